@@ -1,0 +1,210 @@
+"""pipeline.experiment: runs land in a tmp SQLite store with params, tags,
+inputs and metrics; MLflow failures never fail the stage; two processes can
+log into one store at once."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import warnings
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline import experiment
+from pipeline.experiment import (
+    ExperimentWarning,
+    RetryPolicy,
+    dataset_digest,
+    find_run_id,
+    log_metrics_to_run,
+    make_client,
+    stage_run,
+)
+
+FAST = RetryPolicy(attempts=3, base_delay_s=0.01, max_delay_s=0.02)
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri
+
+
+def _dataset(tmp_path: Path) -> Path:
+    folder = tmp_path / "data"
+    (folder / "meta").mkdir(parents=True)
+    (folder / "episode_000000.parquet").write_bytes(b"abc")
+    (folder / "meta" / "info.json").write_text('{"fps": 10}')
+    return folder
+
+
+def test_stage_run_records_params_tags_inputs_metrics(store: str, tmp_path: Path) -> None:
+    data = _dataset(tmp_path)
+    artifact = tmp_path / "stats.json"
+    artifact.write_text('{"n": 1}')
+    with stage_run(
+        "augment",
+        "aug_sweep",
+        "soft-8",
+        params={"material": "soft", "ratio": 8, "augment": {"strategy": "intra", "seed": 0}},
+        tags={"extra": "yes"},
+        inputs=[data],
+    ) as run:
+        assert run.run_id is not None
+        run.log_metrics({"losses/critic": 1.5, "n": 3}, step=10)
+        run.log_metrics({"losses/critic": 0.5}, step=20)
+        run.log_artifact(artifact)
+        run.log_dict({"a": 1}, "config.json")
+
+    client = make_client()
+    got = client.get_run(run.run_id)
+    assert got.info.status == "FINISHED"
+    assert got.info.run_name == "soft-8"
+    assert got.data.params == {"material": "soft", "ratio": "8", "augment.strategy": "intra", "augment.seed": "0"}
+    tags = got.data.tags
+    assert tags["stage"] == "augment" and tags["study"] == "aug_sweep" and tags["extra"] == "yes"
+    head = subprocess.run(
+        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert tags["mlflow.source.git.commit"] == head
+    digest = experiment.content_digest(data)
+    assert tags[f"input.{data.resolve().as_posix()}"] == digest
+    assert tags[f"input_source.{data.resolve().as_posix()}"] == "content"
+    assert got.inputs.dataset_inputs[0].dataset.digest == digest
+    history = client.get_metric_history(run.run_id, "losses/critic")
+    assert [(m.step, m.value) for m in history] == [(10, 1.5), (20, 0.5)]
+    # Artifacts live next to the store, under mlartifacts/<experiment>.
+    art_dir = tmp_path / "store" / "mlartifacts" / "aug_sweep" / run.run_id / "artifacts"
+    assert (art_dir / "stats.json").read_text() == '{"n": 1}'
+    assert (art_dir / "config.json").exists()
+
+
+def test_later_metrics_onto_existing_run(store: str) -> None:
+    with stage_run("train", "study_b", "run-a", params={"alpha": 2.5}) as run:
+        pass
+    assert find_run_id("study_b", "run-a", stage="train") == run.run_id
+    assert find_run_id("study_b", "nope") is None
+    assert log_metrics_to_run(run.run_id, {"eval/rmse_mean": 0.02})
+    got = make_client().get_run(run.run_id)
+    assert got.data.metrics["eval/rmse_mean"] == pytest.approx(0.02)
+    assert got.info.status == "FINISHED"
+
+
+def test_body_error_marks_run_failed_and_propagates(store: str) -> None:
+    with pytest.raises(RuntimeError, match="boom"), stage_run("train", "study_c", "r", params={}) as run:
+        raise RuntimeError("boom")
+    got = make_client().get_run(run.run_id)
+    assert got.info.status == "FAILED"
+    assert "boom" in got.data.tags["error"]
+
+
+def test_unusable_store_warns_and_stage_continues(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    # The store's folder would have to be created below a regular file.
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{blocker / 'sub' / 'mlflow.db'}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with stage_run("train", "s", "r", params={"a": 1}, policy=FAST) as run:
+            assert run.run_id is None and not run.active
+            assert run.log_metrics({"x": 1.0}) is False
+            body_ran = True
+    assert body_ran
+    assert any(issubclass(w.category, ExperimentWarning) for w in caught)
+
+
+def test_locked_database_is_retried(store: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    with stage_run("train", "study_d", "r", params={}, policy=FAST) as run:
+        client = run._client
+        assert client is not None
+        real = client.log_batch
+        calls = {"n": 0}
+
+        def flaky(*args: object, **kwargs: object) -> object:
+            calls["n"] += 1
+            if calls["n"] <= 2:
+                raise RuntimeError("(sqlite3.OperationalError) database is locked")
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(client, "log_batch", flaky)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", ExperimentWarning)
+            assert run.log_metrics({"x": 2.0}, step=1)
+        assert calls["n"] == 3
+        # Past all retries: a warning, not an exception.
+        calls["n"] = -100
+        with pytest.warns(ExperimentWarning, match="locked"):
+            assert run.log_metrics({"x": 3.0}) is False
+    assert make_client().get_run(run.run_id).data.metrics["x"] == 2.0
+
+
+def test_dvc_lock_digest_preferred_when_current(tmp_path: Path) -> None:
+    data = _dataset(tmp_path)
+    size = sum(p.stat().st_size for p in data.rglob("*") if p.is_file())
+    lock = {
+        "schema": "2.0",
+        "stages": {
+            "track@soft": {
+                "cmd": "x",
+                "outs": [
+                    {
+                        "path": "data",
+                        "hash": "md5",
+                        "md5": "0123456789abcdef0123456789abcdef.dir",
+                        "size": size,
+                        "nfiles": 2,
+                    }
+                ],
+            }
+        },
+    }
+    (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
+    assert dataset_digest(data, root=tmp_path) == ("0123456789abcdef0123456789abcdef.dir", "dvc.lock")
+    # The data changed since DVC recorded it: the lock is stale, hash content.
+    (data / "episode_000001.parquet").write_bytes(b"more")
+    digest, source = dataset_digest(data, root=tmp_path)
+    assert source == "content" and digest == experiment.content_digest(data)
+
+
+_WORKER = textwrap.dedent(
+    """
+    import sys, warnings
+    from pipeline.experiment import ExperimentWarning, stage_run
+    warnings.simplefilter("error", ExperimentWarning)  # a swallowed MLflow failure fails this worker
+    name = sys.argv[1]
+    with stage_run("train", "concurrent", name, params={"worker": name, "material": "soft"}) as run:
+        for step in range(30):
+            run.log_metrics({"loss": float(step)}, step=step)
+    print(run.run_id)
+    """
+)
+
+
+def test_two_processes_log_to_one_store(store: str, tmp_path: Path) -> None:
+    env = {"MLFLOW_TRACKING_URI": store, "PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _WORKER, f"w{i}"],
+            env=env,
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    run_ids = [out.strip().splitlines()[-1] for out, _ in outs]
+    client = make_client()
+    for rid in run_ids:
+        run = client.get_run(rid)
+        assert run.info.status == "FINISHED"
+        assert len(client.get_metric_history(rid, "loss")) == 30
+    assert len(set(run_ids)) == 2
