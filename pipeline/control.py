@@ -30,8 +30,8 @@ class ControlConfig:
     max_speed_mps: float = 0.15
     max_yaw_rate_rps: float = 0.8
     min_duration_s: float = 1.0
-    nominal_speed_mps: float = 0.05
-    nominal_yaw_rate_rps: float = 0.3
+    nominal_speed_mps: float = 0.02
+    nominal_yaw_rate_rps: float = 0.12
 
     def validate(self, prefix: str) -> None:
         check_range(self.rate_hz, f"{prefix}.rate_hz", lo=1.0, hi=1000.0)

@@ -90,7 +90,7 @@ class CameraConfig:
 
 def _default_materials() -> dict[str, MaterialPreset]:
     return {
-        "soft": MaterialPreset(bend_pa=2.0e5, twist_pa=1.0e5, damping=0.002, rgba=(0.8, 0.08, 0.08, 1.0)),
+        "soft": MaterialPreset(bend_pa=1.0e6, twist_pa=4.0e5, damping=0.005, rgba=(0.8, 0.08, 0.08, 1.0)),
         "elastic": MaterialPreset(bend_pa=1.0e7, twist_pa=4.0e6, damping=0.02, rgba=(0.95, 0.85, 0.1, 1.0)),
     }
 
@@ -103,6 +103,7 @@ class SimConfig:
     timestep_s: float = 0.005
     table_friction: float = 0.6
     weld_solref_s: float = 0.01
+    grip_mass_kg: float = 0.2
     materials: dict[str, MaterialPreset] = field(default_factory=_default_materials)
     camera: CameraConfig = field(default_factory=CameraConfig)
 
@@ -113,6 +114,7 @@ class SimConfig:
         check_range(self.timestep_s, f"{prefix}.timestep_s", lo=1e-4, hi=0.02)
         check_range(self.table_friction, f"{prefix}.table_friction", lo=0.0, hi=5.0)
         check_range(self.weld_solref_s, f"{prefix}.weld_solref_s", lo=2 * self.timestep_s)
+        check_range(self.grip_mass_kg, f"{prefix}.grip_mass_kg", lo=0.0, hi=10.0)
         check(len(self.materials) > 0, f"{prefix}.materials", "needs at least one material")
 
     def material(self, name: str) -> MaterialPreset:
@@ -175,6 +177,29 @@ def make_model_xml(cfg: SimConfig, material: str) -> str:
 """
 
 
+def make_model(cfg: SimConfig, material: str) -> mujoco.MjModel:
+    """Compile the rig, adding the grippers' fingertip mass to the two end bodies.
+
+    The weld that holds each end is a soft constraint whose stiffness scales
+    with the welded body's mass; a bare 2.6 g end segment lags its gripper by
+    several mm when the rope drags on the table. The held fingertip mass
+    (``grip_mass_kg``, collision-free and invisible) makes the hold stiff.
+    """
+    spec = mujoco.MjSpec.from_string(make_model_xml(cfg, material))
+    for name in ("dloB_first", "dloB_last"):
+        g = spec.body(name).add_geom()
+        g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+        g.size = [cfg.diameter_m / 2, 0, 0]
+        g.mass = cfg.grip_mass_kg
+        g.contype = 0
+        g.conaffinity = 0
+        g.group = 4
+        g.rgba = [0, 0, 0, 0]
+        if name == "dloB_last":
+            g.pos = [cfg.length_m / cfg.n_segments, 0, 0]
+    return spec.compile()
+
+
 def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
@@ -194,7 +219,7 @@ class DloSim:
     def __init__(self, cfg: SimConfig, material: str) -> None:
         self.cfg = cfg
         self.material = material
-        self.model = mujoco.MjModel.from_xml_string(make_model_xml(cfg, material))
+        self.model = make_model(cfg, material)
         self.data = mujoco.MjData(self.model)
         self._rope_body_ids = np.array(
             [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "dloB_first")]
@@ -209,8 +234,7 @@ class DloSim:
             "left": self.model.body("gripper_left").mocapid[0],
             "right": self.model.body("gripper_right").mocapid[0],
         }
-        self._renderer: mujoco.Renderer | None = None
-        self._depth_renderer: mujoco.Renderer | None = None
+        self._renderer: RgbdRenderer | None = None
         self.reset_straight()
 
     # -- state -------------------------------------------------------------
@@ -261,8 +285,11 @@ class DloSim:
         return np.array([pos[0], pos[1], quat_yaw(self.data.mocap_quat[i])])
 
     def step(self, n: int = 1) -> None:
+        bad = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         mujoco.mj_step(self.model, self.data, nstep=n)
-        if not np.isfinite(self.data.qpos).all() or not np.isfinite(self.data.qvel).all():
+        # MuJoCo resets the state on a bad acceleration and only warns: catch both.
+        unstable = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != bad
+        if unstable or not np.isfinite(self.data.qpos).all() or not np.isfinite(self.data.qvel).all():
             raise SimUnstableError(f"simulation became unstable (NaN/inf) at t={self.data.time:.3f} s")
 
     # -- the DLO -----------------------------------------------------------
@@ -280,23 +307,57 @@ class DloSim:
     # -- camera ------------------------------------------------------------
     def render_rgbd(self) -> tuple[np.ndarray, np.ndarray]:
         """RGB (H, W, 3) uint8 and depth (H, W) float32 metres along the optical axis."""
-        cam = self.cfg.camera
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, cam.height, cam.width)
-            self._depth_renderer = mujoco.Renderer(self.model, cam.height, cam.width)
-            self._depth_renderer.enable_depth_rendering()
-        assert self._depth_renderer is not None
-        self._renderer.update_scene(self.data, camera="top")
-        rgb = self._renderer.render().copy()
-        self._depth_renderer.update_scene(self.data, camera="top")
-        depth = self._depth_renderer.render().astype(np.float32)
-        return rgb, depth
+            self._renderer = RgbdRenderer(self.model, self.cfg.camera.width, self.cfg.camera.height)
+        return self._renderer.render(self.data)
 
     def close(self) -> None:
-        for r in (self._renderer, self._depth_renderer):
-            if r is not None:
-                r.close()
-        self._renderer = self._depth_renderer = None
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+
+class RgbdRenderer:
+    """One offscreen pass that reads colour and depth together.
+
+    ``mujoco.Renderer`` renders the scene twice for RGB and depth; reading both
+    buffers from one pass saves about a quarter of the frame time under OSMesa.
+    Depth is linearised as ``mujoco.Renderer`` does.
+    """
+
+    def __init__(self, model: mujoco.MjModel, width: int, height: int, camera: str = "top") -> None:
+        from mujoco import gl_context
+
+        self.model, self.width, self.height = model, width, height
+        self._gl = gl_context.GLContext(width, height)
+        self._gl.make_current()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._scene = mujoco.MjvScene(model, maxgeom=1000)
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        self._opt = mujoco.MjvOption()
+        self._pert = mujoco.MjvPerturb()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        extent = model.stat.extent
+        self._near = extent * model.vis.map.znear
+        self._far = extent * model.vis.map.zfar
+
+    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        self._gl.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+        rgb = np.empty((self.height, self.width, 3), np.uint8)
+        zbuf = np.empty((self.height, self.width), np.float32)
+        mujoco.mjr_readPixels(rgb, zbuf, self._rect, self._con)
+        depth = self._near / (1.0 - zbuf * (1.0 - self._near / self._far))
+        # OpenGL's origin is the bottom-left pixel.
+        return np.flipud(rgb).copy(), np.flipud(depth).astype(np.float32)
+
+    def close(self) -> None:
+        self._con.free()
+        self._gl.free()
 
 
 def make_sim(cfg: SimConfig, material: str) -> DloSim:

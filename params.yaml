@@ -1,0 +1,80 @@
+# Parameters of every DVC stage, one section per stage (DVC tracks each section
+# a stage lists under `params:` in dvc.yaml). Typed and range-checked by the
+# dataclasses in pipeline/ before any work starts; an unknown key is an error.
+
+materials: [soft, elastic]
+
+sim:                          # pipeline/sim.py SimConfig
+  length_m: 0.55
+  diameter_m: 0.01
+  n_segments: 18              # cable bodies; 18 keeps the sim ~25x real time per core
+  timestep_s: 0.005
+  table_friction: 0.6
+  weld_solref_s: 0.01
+  grip_mass_kg: 0.2
+  materials:
+    soft:                     # red rope
+      bend_pa: 1.0e+6
+      twist_pa: 4.0e+5
+      damping: 0.005
+      rgba: [0.8, 0.08, 0.08, 1.0]
+      density_kg_m3: 1100.0
+    elastic:                  # yellow cord: 10x stiffer in bending, more damped
+      bend_pa: 1.0e+7
+      twist_pa: 4.0e+6
+      damping: 0.02
+      rgba: [0.95, 0.85, 0.1, 1.0]
+      density_kg_m3: 1100.0
+  camera:                     # top-down RGB-D, RealSense D435 424x240 mode
+    width: 424
+    height: 240
+    fovy_deg: 43.6
+    position: [0.45, 0.0, 0.75]
+    depth_noise_m: 0.0
+    jpeg_quality: 90
+
+rig:                          # pipeline/rig.py RigConfig
+  workspace:                  # paper §IV-A safe workspace W_k
+    x: [0.3, 0.6]
+    y_left: [0.1, 0.3]
+    y_right: [-0.3, -0.1]
+    yaw: [-0.7853981634, 0.7853981634]
+  control:                    # trajectory generator + 50 Hz PD velocity controller
+    rate_hz: 50.0
+    kp: 4.0
+    kd: 0.2
+    max_speed_mps: 0.15
+    max_yaw_rate_rps: 0.8
+    min_duration_s: 1.0
+    nominal_speed_mps: 0.02
+    nominal_yaw_rate_rps: 0.12
+
+logs:                         # pipeline/logs.py LogConfig: the MCAP topic contract
+  rate_hz: 20.0
+  camera_rate_hz: 10.0
+  chunk_size_bytes: 4194304
+  topics:
+    left_pose: /yumi/left/pose
+    right_pose: /yumi/right/pose
+    left_cmd: /yumi/left/pose_desired
+    right_cmd: /yumi/right/pose_desired
+    color: /camera/color/image_raw/compressed
+    depth: /camera/aligned_depth_to_color/image_raw
+    camera_info: /camera/color/camera_info
+    tf_static: /tf_static
+    ground_truth: /dlo/centreline_gt
+    events: /episode/event
+
+collect:                      # pipeline/collect.py CollectConfig (paper §III-C)
+  n_episodes: 130             # 100 train + 30 held-out test; paper preset: 1010
+  seed: 0
+  p_left: 0.3
+  p_right: 0.3
+  p_both: 0.3
+  p_inversion: 0.1
+  settle_s: 1.0
+  max_motion_s: 30.0
+  min_gripper_distance_m: 0.25
+  max_gripper_distance_m: 0.53
+  fov_margin_m: 0.03
+  progress: true

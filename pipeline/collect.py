@@ -1,0 +1,372 @@
+"""Scripted data collection (paper §III-C, "Data Collection") into raw MCAP logs.
+
+Per episode, with probability ``p_left``/``p_right``/``p_both`` (0.3 each) a
+new pose is sampled for the left, right or both grippers inside the safe
+workspace; with ``p_inversion`` (0.1) a predetermined semi-random sequence
+inverts the DLO's curvature. Motions are point to point with the controller's
+distance-dependent timing law. Targets are rejected unless the grippers stay
+between ``min_gripper_distance_m`` and ``max_gripper_distance_m`` apart (no
+overstretching: the maximum is below the DLO length) and the DLO's largest
+possible bow stays inside the camera's field of view. The episode ends when
+the motion completes and the rope has settled; its final shape is the goal.
+There is no reset between episodes.
+
+Output: ``<out>/episode_XXXXXX.mcap`` (one episode per file, the topic
+contract of :mod:`pipeline.logs`), ``episode_XXXXXX.state.npz`` (the sim
+state at the episode's end, for resuming) and ``collect.json`` (summary).
+A rerun with the same config resumes after the last finished episode; a
+changed config restarts cleanly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.config import check, check_range, to_dict
+from pipeline.episodes import atomic_write_json
+from pipeline.logs import LogConfig, LogWriter
+from pipeline.rig import SIDES, RigConfig, SimRig
+from pipeline.shape import signed_bow
+from pipeline.sim import SimConfig
+
+MODES = ("left", "right", "both", "inversion")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    n_episodes: int = 230
+    seed: int = 0
+    p_left: float = 0.3
+    p_right: float = 0.3
+    p_both: float = 0.3
+    p_inversion: float = 0.1
+    settle_s: float = 1.0
+    max_motion_s: float = 30.0
+    min_gripper_distance_m: float = 0.25
+    max_gripper_distance_m: float = 0.53
+    fov_margin_m: float = 0.03
+    progress: bool = True
+
+    def validate(self, prefix: str) -> None:
+        check_range(self.n_episodes, f"{prefix}.n_episodes", lo=0)
+        check_range(self.seed, f"{prefix}.seed", lo=0)
+        for name in ("p_left", "p_right", "p_both", "p_inversion"):
+            check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
+        total = self.p_left + self.p_right + self.p_both + self.p_inversion
+        check(abs(total - 1.0) < 1e-6, f"{prefix}.p_inversion", f"mode probabilities must sum to 1, got {total:g}")
+        check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0)
+        check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5)
+        check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)
+        check(
+            self.min_gripper_distance_m < self.max_gripper_distance_m,
+            f"{prefix}.min_gripper_distance_m",
+            f"inverted bounds: {self.min_gripper_distance_m} >= max_gripper_distance_m {self.max_gripper_distance_m}",
+        )
+        check_range(self.fov_margin_m, f"{prefix}.fov_margin_m", lo=0.0)
+
+
+def check_against_sim(cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig, log_cfg: LogConfig) -> None:
+    """Cross-section checks that need more than one params section."""
+    check(
+        cfg.max_gripper_distance_m <= sim_cfg.length_m,
+        "collect.max_gripper_distance_m",
+        f"{cfg.max_gripper_distance_m} m would overstretch the {sim_cfg.length_m} m DLO",
+    )
+    steps = 1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)
+    check(abs(steps - round(steps)) < 1e-6, "logs.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
+    ratio = log_cfg.rate_hz / log_cfg.camera_rate_hz
+    check(abs(ratio - round(ratio)) < 1e-6, "logs.camera_rate_hz", "must divide logs.rate_hz")
+
+
+def fov_bounds(sim_cfg: SimConfig) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Table-plane x and y ranges seen by the camera."""
+    cam = sim_cfg.camera
+    half_v = cam.position[2] * math.tan(math.radians(cam.fovy_deg) / 2)
+    half_h = half_v * cam.width / cam.height
+    # Image vertical is world x, horizontal is world y.
+    return (cam.position[0] - half_v, cam.position[0] + half_v), (cam.position[1] - half_h, cam.position[1] + half_h)
+
+
+def max_bow_m(chord_m: float, length_m: float) -> float:
+    """Bow height of a parabolic arc of arc length L over chord c: L ~ c + 8h^2/(3c)."""
+    return math.sqrt(max(0.0, 3.0 * chord_m * (length_m - chord_m) / 8.0))
+
+
+def feasible(left: np.ndarray, right: np.ndarray, cfg: CollectConfig, sim_cfg: SimConfig) -> bool:
+    d = float(np.linalg.norm(left[:2] - right[:2]))
+    if not cfg.min_gripper_distance_m <= d <= cfg.max_gripper_distance_m:
+        return False
+    (x0, x1), (y0, y1) = fov_bounds(sim_cfg)
+    m = cfg.fov_margin_m
+    h = max_bow_m(d, sim_cfg.length_m)
+    mid = 0.5 * (left[:2] + right[:2])
+    if mid[0] - h < x0 + m or mid[0] + h > x1 - m:
+        return False
+    return all(y0 + m <= p[1] <= y1 - m for p in (left, right))
+
+
+def sample_mode(rng: np.random.Generator, cfg: CollectConfig) -> str:
+    p = np.array([cfg.p_left, cfg.p_right, cfg.p_both, cfg.p_inversion])
+    return str(MODES[int(rng.choice(4, p=p / p.sum()))])
+
+
+def sample_targets(
+    rng: np.random.Generator,
+    mode: str,
+    left: np.ndarray,
+    right: np.ndarray,
+    bow_m: float,
+    cfg: CollectConfig,
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Waypoints (left, right) of one episode."""
+    ws = rig_cfg.workspace
+    if mode == "inversion":
+        return inversion_sequence(rng, bow_m, cfg, sim_cfg, rig_cfg)
+    for _ in range(1000):
+        new_l = rng.uniform(*ws.pose_bounds("left")) if mode in ("left", "both") else left
+        new_r = rng.uniform(*ws.pose_bounds("right")) if mode in ("right", "both") else right
+        if feasible(new_l, new_r, cfg, sim_cfg):
+            return [(np.asarray(new_l), np.asarray(new_r))]
+    # The fixed gripper can leave no feasible pose for the other: move both.
+    return sample_targets(rng, "both", left, right, bow_m, cfg, sim_cfg, rig_cfg)
+
+
+def inversion_sequence(
+    rng: np.random.Generator, bow_m: float, cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Stretch the DLO straight, then compress it with the grippers yawed towards
+    the opposite side, so that it buckles the other way (semi-random amplitudes)."""
+    ws = rig_cfg.workspace
+    side = -np.sign(bow_m) if abs(bow_m) > 0.01 else rng.choice([-1.0, 1.0])
+    xm = rng.uniform(0.42, 0.5)
+    half = 0.5 * min(cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.003, 0.01)
+    stretch_l = ws.clip_pose(np.array([xm, half, 0.0]), "left")
+    stretch_r = ws.clip_pose(np.array([xm, -half, 0.0]), "right")
+    for _ in range(1000):
+        y = rng.uniform(0.13, 0.2)
+        x = xm + side * rng.uniform(0.0, 0.05)
+        yaw = rng.uniform(0.35, 0.75)
+        comp_l = ws.clip_pose(np.array([x, y, side * yaw]), "left")
+        comp_r = ws.clip_pose(np.array([x, -y, -side * yaw]), "right")
+        if feasible(comp_l, comp_r, cfg, sim_cfg):
+            break
+    return [(stretch_l, stretch_r), (comp_l, comp_r)]
+
+
+def config_digest(*cfgs: object) -> str:
+    blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def episode_file(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / f"episode_{k:06d}.mcap"
+
+
+@dataclass
+class EpisodeRecord:
+    episode: int
+    mode: str
+    duration_s: float
+    n_targets: int
+    bow_start_m: float
+    bow_end_m: float
+
+
+class EpisodeRecorder:
+    """Runs one episode on the rig, logging the topic contract at fixed rates."""
+
+    def __init__(self, rig: SimRig, sim_cfg: SimConfig, log_cfg: LogConfig, rng: np.random.Generator) -> None:
+        self.rig, self.sim_cfg, self.log_cfg, self.rng = rig, sim_cfg, log_cfg, rng
+        self.steps_per_log = int(round(1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)))
+        self.logs_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
+        self.K = sim_cfg.camera.intrinsics()
+
+    def log_tick(self, writer: LogWriter) -> None:
+        rig, topics = self.rig, self.log_cfg.topics
+        t_ns = rig.time_ns()
+        left, right = rig.measured_poses()
+        dl, dr = rig.desired_poses()
+        z = self.sim_cfg.diameter_m / 2
+        writer.write_pose(topics.left_pose, t_ns, left, z)
+        writer.write_pose(topics.right_pose, t_ns, right, z)
+        writer.write_pose(topics.left_cmd, t_ns, dl, z)
+        writer.write_pose(topics.right_cmd, t_ns, dr, z)
+        writer.write_centreline(t_ns, rig.sim.centreline())
+        if (rig.step_count // self.steps_per_log) % self.logs_per_camera == 0:
+            rgb, depth = rig.sim.render_rgbd()
+            noise = self.sim_cfg.camera.depth_noise_m
+            if noise > 0:
+                depth = depth + self.rng.normal(0.0, noise, depth.shape).astype(np.float32)
+            depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+            ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.sim_cfg.camera.jpeg_quality])
+            assert ok
+            writer.write_camera(t_ns, jpeg.tobytes(), depth_mm, self.K)
+
+    def run_for(self, writer: LogWriter, duration_s: float, until_done: bool) -> None:
+        n = max(1, int(math.ceil(duration_s / (self.steps_per_log * self.sim_cfg.timestep_s))))
+        for _ in range(n):
+            self.rig.advance(self.steps_per_log)
+            self.log_tick(writer)
+            if until_done and self.rig.motion_done():
+                return
+
+
+def collect(
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+    log_cfg: LogConfig,
+    cfg: CollectConfig,
+    material: str,
+    out_dir: Path,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+) -> dict:
+    """Collect ``cfg.n_episodes`` episodes into ``out_dir``, resuming if possible."""
+    check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
+    sim_cfg.material(material)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    digest = config_digest(sim_cfg, rig_cfg, log_cfg, {**to_dict(cfg), "n_episodes": None, "progress": None}, material)
+    manifest_path = out_dir / "collect.json"
+    records: list[dict] = []
+    start = 0
+    for partial in out_dir.glob("*.partial"):
+        partial.unlink()  # an interrupted episode; it is recollected identically
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+        if manifest.get("config_digest") == digest:
+            records = [r for r in manifest.get("episodes", []) if r["episode"] < cfg.n_episodes]
+            start = len(records)
+            while start > 0 and not (episode_file(out_dir, start - 1).exists() and _state_file(out_dir, start - 1).exists()):
+                start -= 1
+            records = records[:start]
+    if start == 0:
+        for old in list(out_dir.glob("episode_*")):
+            old.unlink()
+    for extra in out_dir.glob("episode_*.mcap"):
+        if int(extra.stem.split("_")[1]) >= cfg.n_episodes:
+            extra.unlink()
+            _state_file(out_dir, int(extra.stem.split("_")[1])).unlink(missing_ok=True)
+
+    rig = SimRig(sim_cfg, rig_cfg, material)
+    if start > 0:
+        saved = np.load(_state_file(out_dir, start - 1))
+        rig.sim.set_state(saved["sim_state"])
+        rig.step_count = int(saved["step_count"])
+        rig.sync_arms_from_sim()
+        for side in SIDES:
+            arm = rig.arms[side]
+            arm.pose, arm.velocity, arm.desired, arm._last_error = (saved[f"arm_{side}"][i].copy() for i in range(4))
+
+    def write_manifest(done: list[dict]) -> None:
+        durations = np.array([r["duration_s"] for r in done]) if done else np.zeros(0)
+        modes = {m: sum(r["mode"] == m for r in done) for m in MODES}
+        inv = [r for r in done if r["mode"] == "inversion"]
+        inverted = sum(np.sign(r["bow_start_m"]) != np.sign(r["bow_end_m"]) and abs(r["bow_end_m"]) > 0.01 for r in inv)
+        atomic_write_json(
+            manifest_path,
+            {
+                "material": material,
+                "config_digest": digest,
+                "n_episodes": len(done),
+                "episode_duration_s": {
+                    "mean": float(durations.mean()) if len(done) else None,
+                    "std": float(durations.std()) if len(done) else None,
+                    "min": float(durations.min()) if len(done) else None,
+                    "max": float(durations.max()) if len(done) else None,
+                },
+                "mode_counts": modes,
+                "inversion_success": (inverted / len(inv)) if inv else None,
+                "episodes": done,
+            },
+        )
+
+    progress = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=cfg.n_episodes, initial=start, desc=f"collect {material}", unit="ep")
+    t_wall = time.perf_counter()
+    try:
+        for k in range(start, cfg.n_episodes):
+            rec = run_episode(rig, sim_cfg, rig_cfg, log_cfg, cfg, material, k, out_dir)
+            records.append(rec.__dict__)
+            write_manifest(records)
+            if on_episode is not None:
+                on_episode(rec)
+            if progress is not None:
+                progress.update(1)
+    finally:
+        if progress is not None:
+            progress.close()
+        rig.sim.close()
+    write_manifest(records)
+    summary = json.loads(manifest_path.read_text())
+    summary["wall_s"] = time.perf_counter() - t_wall
+    summary["resumed_from"] = start
+    return summary
+
+
+def _state_file(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / f"episode_{k:06d}.state.npz"
+
+
+def _arm_state(rig: SimRig, side: str) -> np.ndarray:
+    arm = rig.arms[side]
+    return np.stack([arm.pose, arm.velocity, arm.desired, arm._last_error])
+
+
+def run_episode(
+    rig: SimRig,
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+    log_cfg: LogConfig,
+    cfg: CollectConfig,
+    material: str,
+    k: int,
+    out_dir: Path,
+) -> EpisodeRecord:
+    """One episode into its own MCAP file (``.partial`` until complete)."""
+    rng = np.random.default_rng([cfg.seed, k])
+    recorder = EpisodeRecorder(rig, sim_cfg, log_cfg, rng)
+    mode = sample_mode(rng, cfg)
+    left, right = rig.measured_poses()
+    bow_start = signed_bow(rig.sim.shape())
+    targets = sample_targets(rng, mode, left, right, bow_start, cfg, sim_cfg, rig_cfg)
+    path = episode_file(out_dir, k)
+    t0 = rig.time_s
+    with LogWriter(path, log_cfg) as writer:
+        writer._writer.add_metadata("rig", {"source": "sim", "material": material, "episode": str(k)})
+        t_ns = rig.time_ns()
+        rot, trans = sim_cfg.camera.optical_pose()
+        writer.write_tf_static(t_ns, rot, trans)
+        writer.write_event(t_ns, {"type": "start", "episode": k, "mode": mode})
+        recorder.log_tick(writer)
+        for tl, tr in targets:
+            rig.send_desired(tl, tr)
+            dl, dr = rig.desired_poses()
+            writer.write_event(rig.time_ns(), {"type": "target", "episode": k, "left": dl.tolist(), "right": dr.tolist()})
+            recorder.run_for(writer, cfg.max_motion_s, until_done=True)
+        recorder.run_for(writer, cfg.settle_s, until_done=False)
+        writer.write_event(rig.time_ns(), {"type": "end", "episode": k})
+        writer.commit()
+    state_path = _state_file(out_dir, k)
+    tmp = state_path.with_name(state_path.name + ".tmp.npz")
+    np.savez(
+        tmp,
+        sim_state=rig.sim.get_state(),
+        step_count=rig.step_count,
+        **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},
+    )
+    tmp.replace(state_path)
+    return EpisodeRecord(k, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))

@@ -1,0 +1,54 @@
+"""DVC stage ``collect@<material>``: simulated rig -> raw 20 Hz MCAP logs."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pipeline import experiment
+from pipeline.collect import CollectConfig, check_against_sim, collect
+from pipeline.config import check_material, flatten, load_section
+from pipeline.logs import LogConfig
+from pipeline.rig import RigConfig
+from pipeline.sim import SimConfig
+from pipeline.stage import make_parser, run_stage
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--material", required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    sim_cfg = load_section(SimConfig, "sim", args.params)
+    rig_cfg = load_section(RigConfig, "rig", args.params)
+    log_cfg = load_section(LogConfig, "logs", args.params)
+    cfg = load_section(CollectConfig, "collect", args.params)
+    check_material(args.material, "--material")
+    sim_cfg.material(args.material)
+    check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
+    params = {"material": args.material, **flatten(cfg, "collect"), **flatten(sim_cfg.material(args.material), "material_preset")}
+    with experiment.stage_run("collect", "data", f"collect-{args.material}", params) as run:
+        summary = collect(sim_cfg, rig_cfg, log_cfg, cfg, args.material, args.out)
+        dur = summary["episode_duration_s"]
+        wall = summary["wall_s"]
+        n_new = summary["n_episodes"] - summary["resumed_from"]
+        run.log_metrics(
+            {
+                "collect/n_episodes": summary["n_episodes"],
+                "collect/episode_duration_mean_s": dur["mean"] or 0.0,
+                "collect/episode_duration_std_s": dur["std"] or 0.0,
+                "collect/wall_s": wall,
+                "collect/episodes_per_min": 60.0 * n_new / wall if wall > 0 else 0.0,
+                "collect/inversion_success": summary["inversion_success"] or 0.0,
+            }
+        )
+        run.log_artifact(args.out / "collect.json")
+    print(
+        f"collected {summary['n_episodes']} {args.material} episodes "
+        f"({summary['resumed_from']} resumed), duration {dur['mean']:.1f} ± {dur['std']:.1f} s"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(run_stage(main))
