@@ -78,3 +78,12 @@ collect:                      # pipeline/collect.py CollectConfig (paper §III-C
   max_gripper_distance_m: 0.53
   fov_margin_m: 0.03
   progress: true
+
+ingest:                       # pipeline/ingest.py IngestConfig
+  fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
+  n_test_episodes: 30         # held-out test pool: the last episodes (paper: last 10)
+  max_state_gap_s: 0.5
+  min_episode_frames: 10
+  max_camera_age_s: 0.15
+  interp_tol_s: 0.01
+  require_camera: true

@@ -351,11 +351,12 @@ def run_episode(
         rot, trans = sim_cfg.camera.optical_pose()
         writer.write_tf_static(t_ns, rot, trans)
         writer.write_event(t_ns, {"type": "start", "episode": k, "mode": mode})
-        recorder.log_tick(writer)
-        for tl, tr in targets:
+        for i, (tl, tr) in enumerate(targets):
             rig.send_desired(tl, tr)
             dl, dr = rig.desired_poses()
             writer.write_event(rig.time_ns(), {"type": "target", "episode": k, "left": dl.tolist(), "right": dr.tolist()})
+            if i == 0:
+                recorder.log_tick(writer)  # the episode's first frame already carries its command
             recorder.run_for(writer, cfg.max_motion_s, until_done=True)
         recorder.run_for(writer, cfg.settle_s, until_done=False)
         writer.write_event(rig.time_ns(), {"type": "end", "episode": k})

@@ -1,0 +1,615 @@
+"""Ingest: raw 20 Hz MCAP logs (sim or real rig) -> 10 Hz Parquet episodes.
+
+Inputs: a folder of ``*.mcap`` files and/or rosbag2 folders (``metadata.yaml``
+plus MCAP storage files, as ``ros2 bag record -s mcap`` writes), or one such
+folder itself. Files are read in order (rosbag2: its ``relative_file_paths``)
+and their messages stream through one episode segmenter, so an episode may
+span files.
+
+Alignment on the ``fps`` grid (10 Hz, the paper down-samples 20 Hz to 10 Hz),
+``t_k = t_start + k / fps`` for ``t_k <= t_end``, using header stamps:
+
+* measured poses: linear interpolation between the bracketing samples (yaw
+  unwrapped). At 20 Hz with the grid on the start stamp this picks every other
+  sample exactly; ``state_interpolated`` flags frames with no raw sample within
+  ``interp_tol_s``;
+* commanded poses: zero-order hold (the latest command at or before ``t_k``),
+  because commands are piecewise constant;
+* camera frames: the latest colour/depth pair at or before ``t_k``, its age in
+  ``camera_age_s``; older than ``max_camera_age_s`` is stored as null;
+* ground-truth centreline (sim only): the nearest sample, resampled to 18 points.
+
+Robustness (each case is a one-line error or a logged, counted skip in
+``quality.json``): a file that is not MCAP, a truncated file (complete episodes
+before the cut are kept), a corrupted chunk (CRC or decompression failure:
+episodes overlapping it are skipped), an unexpected schema on a contract topic
+(error), a required topic missing from an episode, NaN/inf samples (dropped and
+interpolated over), non-monotonic or duplicated stamps (sorted, de-duplicated),
+a robot-state gap longer than ``max_state_gap_s``, too few frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import yaml
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_ros2.decoder import DecoderFactory
+
+from pipeline.config import check_range
+from pipeline.episodes import (
+    RAW_EPISODE_SCHEMA,
+    SHAPE,
+    SHAPE_DIM,
+    atomic_write_json,
+    episode_path,
+    fixed_list,
+    write_table,
+)
+from pipeline.logs import LogConfig, Topics, pose_from_msg, quat_to_rotation, stamp_ns
+from pipeline.shape import resample_polyline
+from pipeline.stage import DataError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    fps: float = 10.0
+    n_test_episodes: int = 30
+    max_state_gap_s: float = 0.5
+    min_episode_frames: int = 10
+    max_camera_age_s: float = 0.15
+    interp_tol_s: float = 0.01
+    require_camera: bool = True
+
+    def validate(self, prefix: str) -> None:
+        check_range(self.fps, f"{prefix}.fps", lo=0.1, hi=1000.0)
+        check_range(self.n_test_episodes, f"{prefix}.n_test_episodes", lo=0)
+        check_range(self.max_state_gap_s, f"{prefix}.max_state_gap_s", lo=0.0)
+        check_range(self.min_episode_frames, f"{prefix}.min_episode_frames", lo=2)
+        check_range(self.max_camera_age_s, f"{prefix}.max_camera_age_s", lo=0.0)
+        check_range(self.interp_tol_s, f"{prefix}.interp_tol_s", lo=0.0)
+
+
+# ---------------------------------------------------------------------------
+# Reading: records -> decoded messages, with damage markers instead of crashes
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class Damage:
+    """Part of a file could not be read; messages in [start_ns, end_ns] are lost."""
+
+    file: str
+    start_ns: int
+    end_ns: int
+    reason: str
+
+
+@dataclass
+class Decoded:
+    topic: str
+    stamp_ns: int
+    log_time_ns: int
+    msg: Any
+
+
+def find_log_files(source: Path) -> list[Path]:
+    """MCAP files of a folder (bare files and rosbag2 folders), in reading order."""
+    source = Path(source)
+    if source.is_file():
+        return [source]
+    if not source.is_dir():
+        raise DataError(f"{source}: input folder not found")
+    if (source / "metadata.yaml").exists():
+        return rosbag2_files(source)
+    files: list[Path] = []
+    for entry in sorted(source.iterdir()):
+        if entry.is_dir() and (entry / "metadata.yaml").exists():
+            files.extend(rosbag2_files(entry))
+        elif entry.is_file() and entry.suffix == ".mcap":
+            files.append(entry)
+    return files
+
+
+def rosbag2_files(bag: Path) -> list[Path]:
+    meta_path = bag / "metadata.yaml"
+    try:
+        meta = yaml.safe_load(meta_path.read_text())
+        info = meta["rosbag2_bagfile_information"]
+        storage = info.get("storage_identifier", "mcap")
+        rel = info.get("relative_file_paths") or sorted(p.name for p in bag.glob("*.mcap"))
+    except (yaml.YAMLError, KeyError, TypeError) as exc:
+        raise DataError(f"{meta_path}: not a rosbag2 metadata file ({exc})") from exc
+    if storage != "mcap":
+        raise DataError(f"{meta_path}: storage_identifier {storage!r} is not supported (record with -s mcap)")
+    return [bag / r for r in rel]
+
+
+class LogReader:
+    """Streams decoded contract messages from one MCAP file."""
+
+    def __init__(self, path: Path, topics: Topics) -> None:
+        self.path = Path(path)
+        self.expected = topics.types()
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self._decoders: dict[int, Any] = {}
+        self._factory = DecoderFactory()
+        self.damage: list[Damage] = []
+        self.n_messages = 0
+        self.last_time_ns = 0
+
+    def _check_magic(self) -> None:
+        with open(self.path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
+            raise DataError(f"{self.path}: not an MCAP file (bad magic {head[:8]!r})")
+
+    def _decoder(self, channel_id: int) -> Any:
+        dec = self._decoders.get(channel_id)
+        if dec is not None:
+            return dec
+        channel = self.channels[channel_id]
+        schema = self.schemas.get(channel.schema_id)
+        want = self.expected[channel.topic]
+        if schema is None or schema.name != want:
+            got = None if schema is None else schema.name
+            raise DataError(f"{self.path}: topic {channel.topic} has schema {got!r}, expected {want}")
+        if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
+            raise DataError(
+                f"{self.path}: topic {channel.topic} uses {schema.encoding}/{channel.message_encoding}, expected ros2msg/cdr"
+            )
+        try:
+            dec = self._factory.decoder_for(channel.message_encoding, schema)
+        except Exception as exc:  # mcap_ros2 raises bare McapError subclasses and ValueErrors
+            raise DataError(f"{self.path}: topic {channel.topic}: unknown or invalid schema {schema.name} ({exc})") from exc
+        if dec is None:
+            raise DataError(f"{self.path}: topic {channel.topic}: no decoder for schema {schema.name}")
+        self._decoders[channel_id] = dec
+        return dec
+
+    def _records(self, records: list[Any]) -> Iterator[Decoded]:
+        for rec in records:
+            if isinstance(rec, Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                self.channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                channel = self.channels.get(rec.channel_id)
+                if channel is None:
+                    raise DataError(f"{self.path}: message on unknown channel id {rec.channel_id}")
+                if channel.topic not in self.expected:
+                    continue  # other topics (e.g. /rosout) are not part of the contract
+                try:
+                    msg = self._decoder(rec.channel_id)(rec.data)
+                except DataError:
+                    raise
+                except Exception as exc:
+                    self.damage.append(Damage(str(self.path), rec.log_time, rec.log_time, f"undecodable {channel.topic} message ({exc})"))
+                    continue
+                header = getattr(msg, "header", None)
+                stamp = stamp_ns(header) if header is not None else rec.log_time
+                if stamp == 0:
+                    stamp = rec.log_time
+                self.n_messages += 1
+                self.last_time_ns = max(self.last_time_ns, rec.log_time)
+                yield Decoded(channel.topic, stamp, rec.log_time, msg)
+
+    def __iter__(self) -> Iterator[Decoded]:
+        self._check_magic()
+        stream = open(self.path, "rb")
+        try:
+            reader = StreamReader(stream, emit_chunks=True, validate_crcs=False)
+            records = reader.records
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    break
+                except (McapError, EOFError, ValueError, OSError, IndexError) as exc:
+                    # Truncated or garbled framing: nothing after this point is trustworthy.
+                    self.damage.append(Damage(str(self.path), self.last_time_ns, self.last_time_ns, f"truncated or unreadable after {self.n_messages} messages ({type(exc).__name__}: {exc})"))
+                    break
+                if isinstance(rec, Chunk):
+                    try:
+                        inner = breakup_chunk(rec, validate_crc=True)
+                    except Exception as exc:  # CRC mismatch, zstd error, bad inner framing
+                        self.damage.append(Damage(str(self.path), rec.message_start_time, rec.message_end_time, f"corrupted chunk ({type(exc).__name__}: {exc})"))
+                        continue
+                    yield from self._records(inner)
+                else:
+                    yield from self._records([rec])
+        finally:
+            stream.close()
+
+
+# ---------------------------------------------------------------------------
+# Segmentation and alignment
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeBuffer:
+    episode: int
+    start_ns: int
+    file: str
+    mode: str | None = None
+    end_ns: int | None = None
+    damaged: list[str] = field(default_factory=list)
+    series: dict[str, list[tuple[int, Any]]] = field(default_factory=dict)
+
+    def add(self, topic: str, stamp: int, value: Any) -> None:
+        self.series.setdefault(topic, []).append((stamp, value))
+
+
+@dataclass
+class Quality:
+    files_read: list[str] = field(default_factory=list)
+    files_failed: list[dict[str, str]] = field(default_factory=list)
+    damage: list[dict[str, Any]] = field(default_factory=list)
+    episodes_kept: list[int] = field(default_factory=list)
+    episodes_skipped: list[dict[str, Any]] = field(default_factory=list)
+    frames_interpolated: int = 0
+    samples_dropped: dict[str, int] = field(default_factory=lambda: {"nonfinite": 0, "duplicate_stamp": 0, "out_of_order": 0})
+
+    def skip(self, episode: int | None, file: str, reason: str) -> None:
+        self.episodes_skipped.append({"episode": episode, "file": file, "reason": reason})
+
+
+def _clean_series(samples: list[tuple[int, Any]], quality: Quality, finite_check: bool) -> tuple[np.ndarray, list[Any]]:
+    """Sort by stamp, drop duplicates and non-finite values; counts what was dropped."""
+    if not samples:
+        return np.zeros(0, dtype=np.int64), []
+    stamps = np.array([s for s, _ in samples], dtype=np.int64)
+    if np.any(np.diff(stamps) < 0):
+        quality.samples_dropped["out_of_order"] += int(np.sum(np.diff(stamps) < 0))
+    order = np.argsort(stamps, kind="stable")
+    stamps = stamps[order]
+    values = [samples[i][1] for i in order]
+    keep = np.ones(len(stamps), dtype=bool)
+    keep[1:] = np.diff(stamps) > 0
+    quality.samples_dropped["duplicate_stamp"] += int((~keep).sum())
+    if finite_check:
+        finite = np.array([bool(np.all(np.isfinite(v))) for v in values])
+        quality.samples_dropped["nonfinite"] += int((keep & ~finite).sum())
+        keep &= finite
+    return stamps[keep], [v for v, k in zip(values, keep) if k]
+
+
+def _interp_pose(grid: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    yaw = np.unwrap(poses[:, 2])
+    out = np.stack([np.interp(grid, stamps, poses[:, 0]), np.interp(grid, stamps, poses[:, 1]), np.interp(grid, stamps, yaw)], axis=1)
+    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return out
+
+
+def _hold_index(grid: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Index of the latest sample at or before each grid time (-1 if none)."""
+    return np.searchsorted(stamps, grid, side="right") - 1
+
+
+def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality: Quality) -> pa.Table | None:
+    """Aligned 10 Hz table of one episode, or ``None`` (skip recorded in ``quality``)."""
+    ep, file = buf.episode, buf.file
+    if buf.end_ns is None:
+        quality.skip(ep, file, "no end event (recording cut short)")
+        return None
+    if buf.damaged:
+        quality.skip(ep, file, "; ".join(buf.damaged))
+        return None
+    required = [topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd]
+    if cfg.require_camera:
+        required += [topics.color, topics.depth]
+    for topic in required:
+        if not buf.series.get(topic):
+            quality.skip(ep, file, f"missing required topic {topic}")
+            return None
+
+    step_ns = int(round(1e9 / cfg.fps))
+    grid = np.arange(buf.start_ns, buf.end_ns + 1, step_ns, dtype=np.int64)
+    if len(grid) < cfg.min_episode_frames:
+        quality.skip(ep, file, f"too few frames ({len(grid)} < ingest.min_episode_frames={cfg.min_episode_frames})")
+        return None
+
+    poses = {}
+    interpolated = np.zeros(len(grid), dtype=bool)
+    for key, topic in (("pose_left", topics.left_pose), ("pose_right", topics.right_pose)):
+        stamps, values = _clean_series(buf.series[topic], quality, finite_check=True)
+        if len(stamps) < 2:
+            quality.skip(ep, file, f"{topic}: fewer than 2 valid samples")
+            return None
+        arr = np.array(values)
+        bounds = np.concatenate([[buf.start_ns], stamps, [buf.end_ns]])
+        gaps = np.diff(bounds) / 1e9
+        worst = int(np.argmax(gaps))
+        if gaps[worst] > cfg.max_state_gap_s:
+            at = (bounds[worst] - buf.start_ns) / 1e9
+            quality.skip(ep, file, f"{topic}: robot-state gap of {gaps[worst]:.2f} s at t={at:.2f} s (> ingest.max_state_gap_s={cfg.max_state_gap_s})")
+            return None
+        poses[key] = _interp_pose(grid, stamps, arr)
+        nearest = np.min(np.abs(grid[:, None] - stamps[None, :]), axis=1) if len(stamps) < 20000 else None
+        if nearest is not None:
+            interpolated |= nearest > cfg.interp_tol_s * 1e9
+    for key, topic in (("cmd_left", topics.left_cmd), ("cmd_right", topics.right_cmd)):
+        stamps, values = _clean_series(buf.series[topic], quality, finite_check=True)
+        if len(stamps) == 0:
+            quality.skip(ep, file, f"{topic}: no valid samples")
+            return None
+        idx = np.clip(_hold_index(grid, stamps), 0, None)
+        poses[key] = np.array(values)[idx]
+    quality.frames_interpolated += int(interpolated.sum())
+
+    n = len(grid)
+    color = [None] * n
+    depth = [None] * n
+    age = [None] * n
+    c_stamps, c_values = _clean_series(buf.series.get(topics.color, []), quality, finite_check=False)
+    d_stamps, d_values = _clean_series(buf.series.get(topics.depth, []), quality, finite_check=False)
+    if len(c_stamps) and len(d_stamps):
+        d_lookup = {int(s): v for s, v in zip(d_stamps, d_values)}
+        idx = _hold_index(grid, c_stamps)
+        for k in range(n):
+            i = idx[k]
+            if i < 0:
+                continue
+            a = (grid[k] - c_stamps[i]) / 1e9
+            dv = d_lookup.get(int(c_stamps[i]))
+            if a > cfg.max_camera_age_s or dv is None:
+                continue
+            color[k], depth[k], age[k] = c_values[i], dv, float(a)
+
+    gt = [None] * n
+    g_stamps, g_values = _clean_series(buf.series.get(topics.ground_truth, []), quality, finite_check=True)
+    if len(g_stamps):
+        idx = np.clip(np.searchsorted(g_stamps, grid), 0, len(g_stamps) - 1)
+        prev = np.clip(idx - 1, 0, len(g_stamps) - 1)
+        use_prev = np.abs(g_stamps[prev] - grid) < np.abs(g_stamps[idx] - grid)
+        idx = np.where(use_prev, prev, idx)
+        for k in range(n):
+            if abs(g_stamps[idx[k]] - grid[k]) <= step_ns:
+                gt[k] = resample_polyline(g_values[idx[k]][:, :2]).ravel()
+
+    gt_arr = pa.array([None if g is None else g.tolist() for g in gt], type=SHAPE)
+    table = pa.table(
+        {
+            "episode_index": pa.array(np.full(n, ep, dtype=np.int64)),
+            "frame_index": pa.array(np.arange(n, dtype=np.int64)),
+            "timestamp": pa.array((grid - buf.start_ns) / 1e9),
+            "pose_left": fixed_list(poses["pose_left"], 3),
+            "pose_right": fixed_list(poses["pose_right"], 3),
+            "cmd_left": fixed_list(poses["cmd_left"], 3),
+            "cmd_right": fixed_list(poses["cmd_right"], 3),
+            "log_time_ns": pa.array(grid),
+            "state_interpolated": pa.array(interpolated),
+            "color_jpeg": pa.array(color, type=pa.binary()),
+            "depth_png": pa.array(depth, type=pa.binary()),
+            "camera_age_s": pa.array(age, type=pa.float64()),
+            "gt_shape": gt_arr,
+        },
+        schema=RAW_EPISODE_SCHEMA,
+    )
+    return table
+
+
+# ---------------------------------------------------------------------------
+# Message payload extraction
+# ---------------------------------------------------------------------------
+
+
+def _depth_png(msg: Any, source: str) -> bytes:
+    if msg.encoding not in ("16UC1", "mono16"):
+        raise DataError(f"{source}: depth image encoding {msg.encoding!r} not supported (expected 16UC1 millimetres)")
+    dtype = ">u2" if msg.is_bigendian else "<u2"
+    data = np.frombuffer(bytes(msg.data), dtype=dtype)
+    if data.size != msg.height * msg.width:
+        raise DataError(f"{source}: depth image of {data.size} pixels does not match {msg.width}x{msg.height}")
+    img = data.reshape(msg.height, msg.width).astype(np.uint16)
+    ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise DataError(f"{source}: could not encode depth image")
+    return png.tobytes()
+
+
+def _centreline(msg: Any) -> np.ndarray:
+    return np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses], dtype=np.float64)
+
+
+@dataclass
+class CameraMeta:
+    width: int | None = None
+    height: int | None = None
+    K: list[list[float]] | None = None
+    R: list[list[float]] | None = None
+    t: list[float] | None = None
+
+
+def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConfig, material: str) -> dict[str, Any]:
+    """Ingest every log under ``source`` into ``out_dir`` (episodes, meta, quality)."""
+    t_wall = time.perf_counter()
+    topics = log_cfg.topics
+    files = find_log_files(Path(source))
+    if not files:
+        raise DataError(f"{source}: no MCAP files or rosbag2 folders found")
+    out_dir = Path(out_dir)
+    episodes_dir = out_dir / "episodes"
+    episodes_dir.mkdir(parents=True, exist_ok=True)
+    quality = Quality()
+    camera = CameraMeta()
+    kept: list[dict[str, Any]] = []
+    written: set[Path] = set()
+    open_ep: EpisodeBuffer | None = None
+    damaged_until = -1
+    n_messages = 0
+    n_bytes = 0
+    rate_stamps: list[int] = []
+
+    def close_episode(buf: EpisodeBuffer) -> None:
+        table = build_episode(buf, topics, cfg, quality)
+        if table is None:
+            return
+        path = episode_path(episodes_dir, buf.episode)
+        if path in written:
+            quality.skip(buf.episode, buf.file, "duplicate episode index (kept the first)")
+            return
+        write_table(path, table, RAW_EPISODE_SCHEMA)
+        written.add(path)
+        quality.episodes_kept.append(buf.episode)
+        kept.append({
+            "episode_index": buf.episode,
+            "length": table.num_rows,
+            "duration_s": (buf.end_ns - buf.start_ns) / 1e9 if buf.end_ns else None,
+            "mode": buf.mode,
+            "source_file": buf.file,
+        })
+
+    for path in files:
+        rel = str(path)
+        reader = LogReader(path, topics)
+        n_damage_before = 0
+        try:
+            for m in reader:
+                # A damage marker raised inside the reader applies to the open episode.
+                if len(reader.damage) > n_damage_before:
+                    for d in reader.damage[n_damage_before:]:
+                        damaged_until = max(damaged_until, d.end_ns)
+                        if open_ep is not None:
+                            open_ep.damaged.append(f"{Path(d.file).name}: {d.reason}")
+                    n_damage_before = len(reader.damage)
+                topic = m.topic
+                if topic == topics.events:
+                    try:
+                        event = json.loads(m.msg.data)
+                        etype, ep = event["type"], int(event["episode"])
+                    except (ValueError, KeyError, TypeError) as exc:
+                        raise DataError(f"{path}: malformed event on {topics.events} at log_time {m.log_time_ns} ({exc})") from exc
+                    if etype == "start":
+                        if open_ep is not None:
+                            close_episode(open_ep)
+                        open_ep = EpisodeBuffer(ep, m.stamp_ns, rel, mode=event.get("mode"))
+                        if m.stamp_ns <= damaged_until:
+                            open_ep.damaged.append("starts inside a damaged region")
+                    elif etype == "end" and open_ep is not None and open_ep.episode == ep:
+                        open_ep.end_ns = m.stamp_ns
+                        close_episode(open_ep)
+                        open_ep = None
+                    continue
+                if topic == topics.camera_info and camera.K is None:
+                    camera.width, camera.height = int(m.msg.width), int(m.msg.height)
+                    camera.K = np.array(m.msg.k, dtype=np.float64).reshape(3, 3).tolist()
+                    continue
+                if topic == topics.tf_static and camera.R is None:
+                    for tf in m.msg.transforms:
+                        q, tr = tf.transform.rotation, tf.transform.translation
+                        camera.R = quat_to_rotation(q.w, q.x, q.y, q.z).tolist()
+                        camera.t = [tr.x, tr.y, tr.z]
+                    continue
+                if open_ep is None:
+                    continue
+                if topic in (topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd):
+                    open_ep.add(topic, m.stamp_ns, pose_from_msg(m.msg))
+                    if topic == topics.left_pose and len(rate_stamps) < 2000:
+                        rate_stamps.append(m.stamp_ns)
+                elif topic == topics.color:
+                    open_ep.add(topic, m.stamp_ns, bytes(m.msg.data))
+                elif topic == topics.depth:
+                    open_ep.add(topic, m.stamp_ns, _depth_png(m.msg, f"{path}: {topic}"))
+                elif topic == topics.ground_truth:
+                    open_ep.add(topic, m.stamp_ns, _centreline(m.msg))
+        except DataError as exc:
+            quality.files_failed.append({"file": rel, "error": str(exc)})
+            if "not an MCAP file" not in str(exc):
+                # Contract violations (schema) are errors, not skips.
+                raise
+            continue
+        for d in reader.damage[n_damage_before:]:
+            damaged_until = max(damaged_until, d.end_ns)
+            if open_ep is not None:
+                open_ep.damaged.append(f"{Path(d.file).name}: {d.reason}")
+        quality.files_read.append(rel)
+        quality.damage.extend({"file": d.file, "reason": d.reason} for d in reader.damage)
+        n_messages += reader.n_messages
+        n_bytes += path.stat().st_size
+    if open_ep is not None:
+        close_episode(open_ep)
+
+    # Remove episodes left over from an earlier ingest of different data.
+    for stale in episodes_dir.glob("episode_*.parquet"):
+        if stale not in written:
+            stale.unlink()
+
+    if not kept:
+        reasons = "; ".join(f"episode {s['episode']}: {s['reason']}" for s in quality.episodes_skipped[:5])
+        failed = "; ".join(f"{f['file']}: {f['error']}" for f in quality.files_failed[:3])
+        raise DataError(f"{source}: no usable episode ({reasons or failed or 'no episode events'})")
+
+    kept.sort(key=lambda e: e["episode_index"])
+    ids = [e["episode_index"] for e in kept]
+    n_test = min(cfg.n_test_episodes, max(0, len(ids) - 1))
+    split = {"train": ids[: len(ids) - n_test], "test": ids[len(ids) - n_test :]}
+    lengths = np.array([e["length"] for e in kept])
+    rate = float(1e9 / np.median(np.diff(rate_stamps))) if len(rate_stamps) > 2 else None
+    info = {
+        "codebase_version": "dlo-offline-gcrl/1",
+        "material": material,
+        "fps": cfg.fps,
+        "source_rate_hz": rate,
+        "total_episodes": len(kept),
+        "total_frames": int(lengths.sum()),
+        "episode_length": {"mean": float(lengths.mean()), "std": float(lengths.std()), "min": int(lengths.min()), "max": int(lengths.max())},
+        "split": split,
+        "camera": camera.__dict__,
+        "features": FEATURES,
+        "alignment": {
+            "grid": f"t_k = t_start + k/{cfg.fps:g} s on header stamps",
+            "pose": "linear interpolation (yaw unwrapped)",
+            "cmd": "zero-order hold",
+            "camera": f"latest frame at or before t_k, null if older than {cfg.max_camera_age_s} s",
+            "ground_truth": "nearest sample, resampled to 18 points by arc length",
+        },
+        "topics": log_cfg.topics.__dict__,
+        "sources": {str(p): _sha256(p) for p in files if str(p) in quality.files_read},
+        "episodes": kept,
+    }
+    atomic_write_json(out_dir / "meta" / "info.json", info)
+    atomic_write_json(out_dir / "quality.json", {**quality.__dict__, "n_episodes_kept": len(quality.episodes_kept), "n_episodes_skipped": len(quality.episodes_skipped)})
+    wall = time.perf_counter() - t_wall
+    return {"info": info, "quality": quality, "wall_s": wall, "n_messages": n_messages, "n_bytes": n_bytes}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+FEATURES: dict[str, dict[str, Any]] = {
+    "episode_index": {"dtype": "int64", "shape": [1], "unit": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "unit": None},
+    "timestamp": {"dtype": "float64", "shape": [1], "unit": "s since episode start"},
+    "pose_left": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
+    "pose_right": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
+    "cmd_left": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
+    "cmd_right": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
+    "log_time_ns": {"dtype": "int64", "shape": [1], "unit": "ns"},
+    "state_interpolated": {"dtype": "bool", "shape": [1], "unit": None},
+    "color_jpeg": {"dtype": "binary", "shape": ["H", "W", 3], "unit": "JPEG RGB"},
+    "depth_png": {"dtype": "binary", "shape": ["H", "W"], "unit": "16-bit PNG, mm"},
+    "camera_age_s": {"dtype": "float64", "shape": [1], "unit": "s"},
+    "gt_shape": {"dtype": "float64", "shape": [SHAPE_DIM], "names": "x0,y0,...,x17,y17", "unit": "m", "nullable": True},
+}
+

@@ -1,0 +1,57 @@
+"""DVC stage ``ingest@<material>``: raw MCAP logs -> 10 Hz Parquet episodes.
+
+``--source`` defaults to ``raw/sim/<material>``; point it at a folder of a real
+rig's recordings (bare MCAP files or ``ros2 bag record -s mcap`` folders).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pipeline import experiment
+from pipeline.config import check_material, flatten, load_section
+from pipeline.ingest import IngestConfig, ingest_logs
+from pipeline.logs import LogConfig
+from pipeline.stage import make_parser, run_stage
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--material", required=True)
+    parser.add_argument("--source", type=Path, help="folder of MCAP logs (default raw/sim/<material>)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    log_cfg = load_section(LogConfig, "logs", args.params)
+    cfg = load_section(IngestConfig, "ingest", args.params)
+    check_material(args.material, "--material")
+    source = args.source or Path("raw/sim") / args.material
+    params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
+    with experiment.stage_run("ingest", "data", f"ingest-{args.material}", params, inputs=[source]) as run:
+        result = ingest_logs(source, args.out, log_cfg, cfg, args.material)
+        info, quality, wall = result["info"], result["quality"], result["wall_s"]
+        run.log_metrics(
+            {
+                "ingest/episodes_kept": len(quality.episodes_kept),
+                "ingest/episodes_skipped": len(quality.episodes_skipped),
+                "ingest/frames": info["total_frames"],
+                "ingest/frames_interpolated": quality.frames_interpolated,
+                "ingest/wall_s": wall,
+                "ingest/mb_per_s": result["n_bytes"] / 1e6 / wall,
+                "ingest/frames_per_s": info["total_frames"] / wall,
+            }
+        )
+        run.log_artifact(args.out / "quality.json")
+        run.log_artifact(args.out / "meta" / "info.json")
+    print(
+        f"ingested {info['total_episodes']} {args.material} episodes ({info['total_frames']} frames, "
+        f"{len(quality.episodes_skipped)} skipped) in {wall:.1f} s; split {len(info['split']['train'])} train / "
+        f"{len(info['split']['test'])} test"
+    )
+    for skip in quality.episodes_skipped:
+        print(f"  skipped episode {skip['episode']} ({skip['file']}): {skip['reason']}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(run_stage(main))
