@@ -323,6 +323,13 @@ def _metric_value(name: str, value: Any) -> float | None:
     return out if math.isfinite(out) else float("nan")
 
 
+def _batch_call(**batch: Any) -> Callable[[MlflowClient, str], Any]:
+    def call(client: MlflowClient, run_id: str) -> Any:
+        return client.log_batch(run_id, **batch)
+
+    return call
+
+
 class StageRun:
     """Handle on one MLflow run. Every method swallows (and warns about) MLflow errors.
 
@@ -365,7 +372,7 @@ class StageRun:
         ok = True
         for i in range(0, len(batch), _MAX_METRICS_PER_BATCH):
             chunk = batch[i : i + _MAX_METRICS_PER_BATCH]
-            ok &= self._call("log_metrics", lambda c, r, chunk=chunk: c.log_batch(r, metrics=chunk))
+            ok &= self._call("log_metrics", _batch_call(metrics=chunk))
         return ok
 
     def log_params(self, params: Mapping[str, Any]) -> bool:
@@ -376,14 +383,14 @@ class StageRun:
         ok = True
         for i in range(0, len(flat), _MAX_PARAMS_PER_BATCH):
             chunk = flat[i : i + _MAX_PARAMS_PER_BATCH]
-            ok &= self._call("log_params", lambda c, r, chunk=chunk: c.log_batch(r, params=chunk))
+            ok &= self._call("log_params", _batch_call(params=chunk))
         return ok
 
     def set_tags(self, tags: Mapping[str, Any]) -> bool:
         from mlflow.entities import RunTag
 
         batch = [RunTag(str(k), _param_value(v)) for k, v in tags.items() if v is not None]
-        return self._call("set_tags", lambda c, r: c.log_batch(r, tags=batch)) if batch else True
+        return self._call("set_tags", _batch_call(tags=batch)) if batch else True
 
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> bool:
         """Copy a file (or a folder's files) into the run's artifacts."""

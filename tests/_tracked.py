@@ -1,0 +1,88 @@
+"""Tiny synthetic tracked datasets (real Parquet, TRACKED_EPISODE_SCHEMA) for tests.
+
+Episode k moves both grippers from where episode k-1 ended to a random
+target in the workspace; the shape is an 18-point arc between the grippers
+whose bow follows the yaw difference. Not physics, only plausible numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.episodes import (
+    SHAPE,
+    TRACKED_EPISODE_SCHEMA,
+    atomic_write_json,
+    episode_path,
+    fixed_list,
+    write_table,
+)
+from pipeline.shape import N_POINTS
+from pipeline.workspace import Workspace
+
+
+def synthetic_shape(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(F, 3) x 2 poses -> (F, 36) arc between the grippers."""
+    s = np.linspace(0.0, 1.0, N_POINTS)
+    a, b = left[:, None, :2], right[:, None, :2]
+    chord = b - a
+    normal = np.stack([chord[..., 1], -chord[..., 0]], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    bow = 0.1 * (left[:, 2] - right[:, 2])[:, None, None]
+    pts = a + s[None, :, None] * chord + bow * np.sin(math.pi * s)[None, :, None] * normal
+    return pts.reshape(len(left), -1)
+
+
+def episode_table(
+    index: int, start: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray], n: int
+) -> pa.Table:
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    w = t * t * (3 - 2 * t)  # smoothstep: a point-to-point motion
+    left = start[0] + w * (target[0] - start[0])
+    right = start[1] + w * (target[1] - start[1])
+    shape = synthetic_shape(left, right)
+    return pa.table(
+        {
+            "episode_index": pa.array(np.full(n, index), pa.int64()),
+            "frame_index": pa.array(np.arange(n), pa.int64()),
+            "timestamp": pa.array(np.arange(n) / 10.0),
+            "pose_left": fixed_list(left, 3),
+            "pose_right": fixed_list(right, 3),
+            "cmd_left": fixed_list(np.repeat(target[0][None], n, axis=0), 3),
+            "cmd_right": fixed_list(np.repeat(target[1][None], n, axis=0), 3),
+            "shape": fixed_list(shape, 36),
+            "goal": fixed_list(np.repeat(shape[-1:], n, axis=0), 36),
+            "track_quality": pa.array(np.zeros(n, np.int8), pa.int8()),
+            "gt_shape": pa.nulls(n, SHAPE),
+        }
+    )
+
+
+def write_tracked(
+    folder: Path,
+    n_episodes: int = 10,
+    test_ids: Sequence[int] = (8, 9),
+    seed: int = 0,
+    frames: tuple[int, int] = (6, 12),
+) -> Path:
+    """Write ``n_episodes`` consecutive episodes + ``meta/info.json`` into ``folder``."""
+    rng = np.random.default_rng(seed)
+    ws = Workspace()
+    lo_l, hi_l = ws.pose_bounds("left")
+    lo_r, hi_r = ws.pose_bounds("right")
+    pose = (np.array([0.5, 0.2, 0.0]), np.array([0.5, -0.2, 0.0]))
+    for k in range(n_episodes):
+        target = (rng.uniform(lo_l, hi_l), rng.uniform(lo_r, hi_r))
+        n = int(rng.integers(frames[0], frames[1] + 1))
+        write_table(episode_path(folder, k), episode_table(k, pose, target, n), TRACKED_EPISODE_SCHEMA)
+        pose = target
+    train = [k for k in range(n_episodes) if k not in set(test_ids)]
+    atomic_write_json(
+        Path(folder) / "meta" / "info.json", {"fps": 10, "split": {"train": train, "test": list(test_ids)}}
+    )
+    return Path(folder)
