@@ -255,17 +255,24 @@ class DloSim:
     def time_s(self) -> float:
         return float(self.data.time)
 
+    # The solver's warm start is part of the state: without it the first step
+    # after set_state differs in the last bits and a resumed collection is not
+    # identical to an uninterrupted one.
+    _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_WARMSTART
+
     def get_state(self) -> np.ndarray:
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        spec = self._STATE_SPEC
         size = mujoco.mj_stateSize(self.model, spec)
         state = np.empty(size)
         mujoco.mj_getState(self.model, self.data, state, spec)
         return np.concatenate([state, self.data.mocap_pos.ravel(), self.data.mocap_quat.ravel()])
 
     def set_state(self, state: np.ndarray) -> None:
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        spec = self._STATE_SPEC
         size = mujoco.mj_stateSize(self.model, spec)
         nm = self.model.nmocap
+        if len(state) != size + 7 * nm:
+            raise ValueError(f"state has {len(state)} values, this model's state has {size + 7 * nm}")
         mujoco.mj_setState(self.model, self.data, np.asarray(state[:size]), spec)
         self.data.mocap_pos[:] = np.asarray(state[size : size + 3 * nm]).reshape(nm, 3)
         self.data.mocap_quat[:] = np.asarray(state[size + 3 * nm : size + 7 * nm]).reshape(nm, 4)
