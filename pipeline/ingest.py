@@ -304,11 +304,11 @@ def _hold_index(grid: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality: Quality) -> pa.Table | None:
     """Aligned 10 Hz table of one episode, or ``None`` (skip recorded in ``quality``)."""
     ep, file = buf.episode, buf.file
-    if buf.end_ns is None:
-        quality.skip(ep, file, "no end event (recording cut short)")
-        return None
     if buf.damaged:
         quality.skip(ep, file, "; ".join(buf.damaged))
+        return None
+    if buf.end_ns is None:
+        quality.skip(ep, file, "no end event (recording cut short)")
         return None
     required = [topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd]
     if cfg.require_camera:
@@ -452,6 +452,7 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
     written: set[Path] = set()
     open_ep: EpisodeBuffer | None = None
     damaged_until = -1
+    last_episode: int | None = None
     n_messages = 0
     n_bytes = 0
     rate_stamps: list[int] = []
@@ -498,6 +499,14 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
                     if etype == "start":
                         if open_ep is not None:
                             close_episode(open_ep)
+                        if last_episode is not None and ep > last_episode + 1:
+                            # Whole episodes whose events sat in a damaged or missing region.
+                            lost_in = "; ".join(f"{Path(d['file']).name}: {d['reason']}" for d in quality.damage[-3:]) or "; ".join(
+                                f"{Path(d.file).name}: {d.reason}" for d in reader.damage[-3:]
+                            )
+                            for missing in range(last_episode + 1, ep):
+                                quality.skip(missing, rel, f"episode events lost ({lost_in or 'not in the logs'})")
+                        last_episode = ep
                         open_ep = EpisodeBuffer(ep, m.stamp_ns, rel, mode=event.get("mode"))
                         if m.stamp_ns <= damaged_until:
                             open_ep.damaged.append("starts inside a damaged region")
