@@ -54,7 +54,7 @@ RAW_EPISODE_SCHEMA = pa.schema(
         pa.field("log_time_ns", pa.int64(), nullable=False),
         pa.field("state_interpolated", pa.bool_(), nullable=False),
         pa.field("color_jpeg", pa.binary(), nullable=True),
-        pa.field("depth_png", pa.binary(), nullable=True),  # 16-bit PNG, millimetres
+        pa.field("depth_mm", pa.binary(), nullable=True),  # raw <u2 H x W, millimetres
         pa.field("camera_age_s", pa.float64(), nullable=True),
         pa.field("gt_shape", SHAPE, nullable=True),  # sim only
     ]
@@ -127,7 +127,7 @@ def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        pq.write_table(table.cast(schema), tmp, compression="zstd")
+        pq.write_table(table.cast(schema), tmp, compression="zstd", compression_level=1, use_dictionary=False)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -31,6 +31,7 @@ a robot-state gap longer than ``max_state_gap_s``, too few frames.
 from __future__ import annotations
 
 import hashlib
+import struct
 import json
 import time
 from collections.abc import Iterator
@@ -38,7 +39,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import yaml
@@ -138,6 +138,52 @@ def rosbag2_files(bag: Path) -> list[Path]:
     return [bag / r for r in rel]
 
 
+class _Ns:
+    """Attribute bag standing in for a decoded message on the fast paths."""
+
+    def __init__(self, **kw: Any) -> None:
+        self.__dict__.update(kw)
+
+
+def _cdr_header(data: bytes) -> tuple[int, int, int] | None:
+    """(sec, nanosec, offset after frame_id) of a little-endian CDR std_msgs/Header."""
+    if len(data) < 16 or data[1] != 1:  # only CDR_LE takes the fast path
+        return None
+    sec, nsec, n = struct.unpack_from("<iII", data, 4)
+    return sec, nsec, 16 + n
+
+
+def _fast_pose_stamped(data: bytes) -> Any:
+    head = _cdr_header(data)
+    if head is None:
+        return None
+    sec, nsec, pos = head
+    pos = 4 + ((pos - 4 + 7) & ~7)
+    x, y, z, qx, qy, qz, qw = struct.unpack_from("<7d", data, pos)
+    return _Ns(
+        header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)),
+        pose=_Ns(position=_Ns(x=x, y=y, z=z), orientation=_Ns(x=qx, y=qy, z=qz, w=qw)),
+    )
+
+
+def _fast_pose_array(data: bytes) -> Any:
+    """PoseArray as positions only (N, 3): all that ingest reads of it."""
+    head = _cdr_header(data)
+    if head is None:
+        return None
+    sec, nsec, pos = head
+    pos = 4 + ((pos - 4 + 3) & ~3)
+    (count,) = struct.unpack_from("<I", data, pos)
+    pos = 4 + ((pos + 4 - 4 + 7) & ~7)
+    arr = np.frombuffer(data, dtype="<f8", count=7 * count, offset=pos).reshape(count, 7)
+    return _Ns(header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)), positions=arr[:, :3].copy())
+
+
+# Hand-written CDR decoders for the two high-rate fixed-layout types; the
+# generic mcap_ros2 decoder handles everything else (and is the fallback).
+FAST_DECODERS = {"geometry_msgs/msg/PoseStamped": _fast_pose_stamped, "geometry_msgs/msg/PoseArray": _fast_pose_array}
+
+
 class LogReader:
     """Streams decoded contract messages from one MCAP file."""
 
@@ -178,6 +224,14 @@ class LogReader:
             raise DataError(f"{self.path}: topic {channel.topic}: unknown or invalid schema {schema.name} ({exc})") from exc
         if dec is None:
             raise DataError(f"{self.path}: topic {channel.topic}: no decoder for schema {schema.name}")
+        fast = FAST_DECODERS.get(schema.name)
+        if fast is not None:
+            generic = dec
+
+            def dec(data: bytes, fast=fast, generic=generic) -> Any:
+                msg = fast(data)
+                return generic(data) if msg is None else msg
+
         self._decoders[channel_id] = dec
         return dec
 
@@ -395,7 +449,7 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
             "log_time_ns": pa.array(grid),
             "state_interpolated": pa.array(interpolated),
             "color_jpeg": pa.array(color, type=pa.binary()),
-            "depth_png": pa.array(depth, type=pa.binary()),
+            "depth_mm": pa.array(depth, type=pa.binary()),
             "camera_age_s": pa.array(age, type=pa.float64()),
             "gt_shape": gt_arr,
         },
@@ -409,21 +463,25 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
 # ---------------------------------------------------------------------------
 
 
-def _depth_png(msg: Any, source: str) -> bytes:
+def _depth_mm(msg: Any, source: str) -> bytes:
+    """Raw little-endian uint16 millimetres, as the depth topic carries them.
+
+    Kept raw rather than PNG-encoded: encoding cost ~1 ms a frame, more than
+    the whole decode, and Parquet's zstd compresses the flat table as well.
+    """
     if msg.encoding not in ("16UC1", "mono16"):
         raise DataError(f"{source}: depth image encoding {msg.encoding!r} not supported (expected 16UC1 millimetres)")
-    dtype = ">u2" if msg.is_bigendian else "<u2"
-    data = np.frombuffer(bytes(msg.data), dtype=dtype)
-    if data.size != msg.height * msg.width:
-        raise DataError(f"{source}: depth image of {data.size} pixels does not match {msg.width}x{msg.height}")
-    img = data.reshape(msg.height, msg.width).astype(np.uint16)
-    ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise DataError(f"{source}: could not encode depth image")
-    return png.tobytes()
+    data = bytes(msg.data)
+    if len(data) != 2 * msg.height * msg.width:
+        raise DataError(f"{source}: depth image of {len(data)} bytes does not match {msg.width}x{msg.height} 16-bit")
+    if msg.is_bigendian:
+        data = np.frombuffer(data, ">u2").astype("<u2").tobytes()
+    return data
 
 
 def _centreline(msg: Any) -> np.ndarray:
+    if hasattr(msg, "positions"):
+        return msg.positions
     return np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses], dtype=np.float64)
 
 
@@ -534,7 +592,7 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
                 elif topic == topics.color:
                     open_ep.add(topic, m.stamp_ns, bytes(m.msg.data))
                 elif topic == topics.depth:
-                    open_ep.add(topic, m.stamp_ns, _depth_png(m.msg, f"{path}: {topic}"))
+                    open_ep.add(topic, m.stamp_ns, _depth_mm(m.msg, f"{path}: {topic}"))
                 elif topic == topics.ground_truth:
                     open_ep.add(topic, m.stamp_ns, _centreline(m.msg))
         except DataError as exc:
@@ -617,7 +675,7 @@ FEATURES: dict[str, dict[str, Any]] = {
     "log_time_ns": {"dtype": "int64", "shape": [1], "unit": "ns"},
     "state_interpolated": {"dtype": "bool", "shape": [1], "unit": None},
     "color_jpeg": {"dtype": "binary", "shape": ["H", "W", 3], "unit": "JPEG RGB"},
-    "depth_png": {"dtype": "binary", "shape": ["H", "W"], "unit": "16-bit PNG, mm"},
+    "depth_mm": {"dtype": "binary", "shape": ["H", "W"], "unit": "raw little-endian uint16, mm (aligned to colour)"},
     "camera_age_s": {"dtype": "float64", "shape": [1], "unit": "s"},
     "gt_shape": {"dtype": "float64", "shape": [SHAPE_DIM], "names": "x0,y0,...,x17,y17", "unit": "m", "nullable": True},
 }

@@ -199,3 +199,31 @@ def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path:
     err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(err) == 1 and "no usable episode" in err[0] and str(src) in err[0]
     assert not list(out.rglob("*.parquet")) and not list(out.rglob("*.tmp"))
+
+
+def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
+    from mcap_ros2.decoder import DecoderFactory
+
+    from pipeline.ingest import FAST_DECODERS
+
+    path = write_log(tmp_path / "a.mcap", [0], frames_per_episode=4)
+    factory = DecoderFactory()
+    seen = set()
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            fast = FAST_DECODERS.get(schema.name)
+            if fast is None:
+                continue
+            seen.add(schema.name)
+            ref = factory.decoder_for("cdr", schema)(message.data)
+            got = fast(message.data)
+            assert (got.header.stamp.sec, got.header.stamp.nanosec) == (ref.header.stamp.sec, ref.header.stamp.nanosec)
+            if schema.name.endswith("PoseStamped"):
+                for a in ("x", "y", "z"):
+                    assert getattr(got.pose.position, a) == getattr(ref.pose.position, a)
+                for a in ("x", "y", "z", "w"):
+                    assert getattr(got.pose.orientation, a) == getattr(ref.pose.orientation, a)
+            else:
+                want = np.array([[p.position.x, p.position.y, p.position.z] for p in ref.poses])
+                assert np.array_equal(got.positions, want)
+    assert seen == set(FAST_DECODERS)
