@@ -177,6 +177,10 @@ def make_model_xml(cfg: SimConfig, material: str) -> str:
 """
 
 
+# Radius of the invisible sphere that carries the fingertip mass (see make_model).
+GRIP_INERTIA_RADIUS_M = 0.06
+
+
 def make_model(cfg: SimConfig, material: str) -> mujoco.MjModel:
     """Compile the rig, adding the grippers' fingertip mass to the two end bodies.
 
@@ -184,12 +188,16 @@ def make_model(cfg: SimConfig, material: str) -> mujoco.MjModel:
     with the welded body's mass; a bare 2.6 g end segment lags its gripper by
     several mm when the rope drags on the table. The held fingertip mass
     (``grip_mass_kg``, collision-free and invisible) makes the hold stiff.
+    The same holds for the weld's rotation, whose stiffness scales with the
+    end body's rotational inertia: a point-like fingertip let the elastic cord
+    turn its ends up to 0.6 rad away from the gripper yaw, so the fingertip
+    gets a gripper-sized inertia (a 6 cm sphere: radius of gyration ~4 cm).
     """
     spec = mujoco.MjSpec.from_string(make_model_xml(cfg, material))
     for name in ("dloB_first", "dloB_last"):
         g = spec.body(name).add_geom()
         g.type = mujoco.mjtGeom.mjGEOM_SPHERE
-        g.size = [cfg.diameter_m / 2, 0, 0]
+        g.size = [GRIP_INERTIA_RADIUS_M, 0, 0]
         g.mass = cfg.grip_mass_kg
         g.contype = 0
         g.conaffinity = 0
