@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Quick start 1/2: set up, then run the whole default pipeline (`dvc repro`).
+# Extra arguments go to `dvc repro` (e.g. a stage name, or --force).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+source .venv/bin/activate
+export MUJOCO_GL=${MUJOCO_GL:-osmesa}
+dvc repro "$@"
+dvc metrics show
