@@ -1,0 +1,41 @@
+"""The Gymnasium goal-conditioned wrapper drives the real sim."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.env import DloShapeEnv
+from pipeline.shape import rmse
+
+
+def test_goal_env_contract_and_reward() -> None:
+    env = DloShapeEnv("soft", max_steps=3)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    assert obs["observation"].shape == (42,) and obs["desired_goal"].shape == (36,)
+    assert env.observation_space.contains(obs)
+    goal = obs["desired_goal"].astype(np.float64)
+    # The generated goal is a reachable, non-straight shape: not the start.
+    assert rmse(goal, obs["achieved_goal"].astype(np.float64)) > 0.005
+    action = env.action_space.sample()
+    obs2, reward, terminated, truncated, info = env.step(action)
+    assert reward == env.compute_reward(obs2["achieved_goal"], obs2["desired_goal"], info)
+    assert np.isclose(-reward, rmse(goal, obs2["achieved_goal"].astype(np.float64)))
+    assert not terminated and not truncated
+    # The measured poses move towards the commanded action.
+    assert np.linalg.norm(obs2["observation"][36:40] - action[:4]) < np.linalg.norm(obs["observation"][36:40] - action[:4])
+    # compute_reward is vectorised, as HER-style relabelling code expects.
+    batch = env.compute_reward(np.stack([goal, goal]), np.stack([goal, goal + 0.01]), {})
+    assert batch.shape == (2,) and batch[0] == 0.0 and np.isclose(batch[1], -np.sqrt(2) * 0.01)
+    env.close()
+
+
+def test_goal_from_options() -> None:
+    env = DloShapeEnv("elastic", max_steps=1)
+    straight = np.stack([np.full(18, 0.5), np.linspace(0.275, -0.275, 18)], axis=1).ravel()
+    obs, _ = env.reset(seed=1, options={"goal": straight})
+    assert np.allclose(obs["desired_goal"], straight)
+    assert rmse(straight, obs["achieved_goal"].astype(np.float64)) < 0.005
+    _, _, _, truncated, _ = env.step(env.action_space.sample())
+    assert truncated
+    env.close()
