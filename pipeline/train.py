@@ -1,0 +1,689 @@
+"""TD3+BC training of the goal-conditioned shape-control policy (paper §IV-A, "Training Procedure").
+
+Contract
+--------
+Input: a :class:`~pipeline.augment.GoalDataset` (``dataset.npz`` written by
+the augment stage: 78-D ``g || s`` observations, 6-D desired-pose actions,
+``-RMSE`` rewards, terminals). Output (:func:`export_model`) in
+``processed/models/<run>/``:
+
+* ``policy.pt``: TorchScript greedy policy (d3rlpy ``save_policy``); loads
+  with ``torch.jit.load`` alone and maps a batch of raw (N, 78) observations
+  to (N, 6) desired poses ``[xl, yl, xr, yr, yaw_l, yaw_r]`` inside the
+  workspace. Both scalers are inside the graph.
+* ``model.d3``: the full d3rlpy model (``d3rlpy.load_learnable``; import this
+  module first so the D2RL encoder type is registered);
+* ``config.json``: resolved config, run spec, dataset digest, versions;
+* ``metrics.json``: final losses, steps/s, wall time, steps.
+
+Method (paper): TD3+BC (Fujimoto & Gu 2021) in d3rlpy,
+``pi = argmax E[lambda Q(s, pi(s, g), g) - (pi(s, g) - a)^2]`` with
+``lambda = alpha / mean|Q|``. Actor and critic are D2RL networks (Sinha et
+al. 2020): the input (the state, or state-action for the critic) is
+concatenated to the input of every hidden layer; 4 x 256 ReLU layers with
+batch norm and 0.5 dropout; Adam (0.9, 0.999, 1e-8), lr 1e-4 for both, batch
+256, gamma 0.95, 1e6 steps in the paper. Observations are standardised
+(mean/std of the dataset); actions are min-max scaled to [-1, 1] with the
+workspace bounds, so the tanh actor can only command poses inside W_k.
+
+Sampling: transitions are drawn uniformly with replacement, as d3rlpy's
+``ReplayBuffer.sample_transition_batch`` with its ``BasicTransitionPicker``
+does (next observation from the next row, zeros after a terminal), but
+vectorised over precomputed arrays: the per-transition Python loop of
+d3rlpy costs more than the gradient step of this small network on CPU.
+
+Resumability: every ``checkpoint_every_steps`` the full model (d3rlpy
+``save``: networks, target networks, Adam states, scalers), the step count
+and the RNG states (torch, sampler) are written, then ``latest.json`` is
+replaced atomically. A later call with the same fingerprint (config, run
+spec, dataset digest) continues from there, so a killed run ends with the
+same step count, and the same weights, as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import random
+import re
+import shutil
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import d3rlpy
+import numpy as np
+import torch
+from d3rlpy.algos import TD3PlusBC, TD3PlusBCConfig
+from d3rlpy.base import LearnableConfigWithShape
+from d3rlpy.dataset import TransitionMiniBatch
+from d3rlpy.logging import D3RLPyLogger, LoggerAdapter, LoggerAdapterFactory, NoopAdapterFactory
+from d3rlpy.models.encoders import EncoderFactory, register_encoder_factory
+from d3rlpy.models.torch import Encoder, EncoderWithAction
+from d3rlpy.optimizers import AdamFactory
+from d3rlpy.preprocessing import MinMaxActionScaler, StandardObservationScaler
+from torch import nn
+
+from pipeline.augment import ACTION_DIM, OBS_DIM, STRATEGIES, GoalDataset
+from pipeline.config import MATERIALS, check, check_range, to_dict
+from pipeline.episodes import atomic_write_json
+from pipeline.experiment import StageRun
+from pipeline.workspace import Workspace
+
+POLICY_FILE = "policy.pt"
+MODEL_FILE = "model.d3"
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.json"
+LATEST = "latest.json"
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The ``train`` section of params.yaml (hyperparameters shared by all runs)."""
+
+    n_steps: int = 3000  # gradient steps (paper: 1e6)
+    n_steps_per_epoch: int = 500  # losses are averaged and logged once per epoch
+    checkpoint_every_steps: int = 1000  # full-model checkpoint interval
+    batch_size: int = 256
+    gamma: float = 0.95  # paper's hyperparameter search
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    hidden_units: int = 256  # D2RL width
+    n_layers: int = 4  # D2RL depth
+    batch_norm: bool = True
+    dropout: float = 0.5  # 0 disables dropout
+    tau: float = 0.005  # TD3 target update rate (d3rlpy default)
+    n_critics: int = 2
+    target_smoothing_sigma: float = 0.2
+    target_smoothing_clip: float = 0.5
+    update_actor_interval: int = 2  # TD3 delayed policy update
+    device: str = "cpu"  # cpu | cuda | cuda:N
+    torch_threads: int = 1  # 0: torch default; >1 oversubscribes 2 shared cores (2-20x slower)
+    keep_checkpoints: bool = False  # keep checkpoints/ after a finished run
+
+    def validate(self, prefix: str = "train") -> None:
+        for name in ("n_steps", "n_steps_per_epoch", "checkpoint_every_steps", "batch_size", "hidden_units"):
+            check(getattr(self, name) >= 1, f"{prefix}.{name}", f"must be >= 1, got {getattr(self, name)}")
+        for name in ("n_layers", "n_critics", "update_actor_interval"):
+            check(getattr(self, name) >= 1, f"{prefix}.{name}", f"must be >= 1, got {getattr(self, name)}")
+        check_range(self.gamma, f"{prefix}.gamma", 0.0, 1.0)
+        check(self.gamma < 1.0, f"{prefix}.gamma", "must be < 1")
+        for name in ("actor_lr", "critic_lr", "adam_eps", "tau"):
+            check_range(getattr(self, name), f"{prefix}.{name}", 0.0)
+            check(getattr(self, name) > 0, f"{prefix}.{name}", "must be > 0")
+        check_range(self.tau, f"{prefix}.tau", hi=1.0)
+        for i, beta in enumerate(self.adam_betas):
+            check_range(beta, f"{prefix}.adam_betas[{i}]", 0.0)
+            check(beta < 1.0, f"{prefix}.adam_betas[{i}]", f"must be < 1, got {beta}")
+        check_range(self.dropout, f"{prefix}.dropout", 0.0)
+        check(self.dropout < 1.0, f"{prefix}.dropout", f"must be < 1, got {self.dropout}")
+        check_range(self.target_smoothing_sigma, f"{prefix}.target_smoothing_sigma", 0.0)
+        check_range(self.target_smoothing_clip, f"{prefix}.target_smoothing_clip", 0.0)
+        check(
+            re.fullmatch(r"cpu|cuda(:\d+)?", self.device) is not None,
+            f"{prefix}.device",
+            f"must be cpu, cuda or cuda:N, got {self.device!r}",
+        )
+        check(self.torch_threads >= 0, f"{prefix}.torch_threads", f"must be >= 0, got {self.torch_threads}")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """The per-run values dvc.yaml's foreach passes on the command line."""
+
+    run: str
+    material: str
+    ratio: float
+    alpha: float  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3)
+    seed: int
+    strategy: str = "intra"
+    study: str = "train"
+
+    def validate(self, prefix: str = "train") -> None:
+        check(bool(self.run) and "/" not in self.run, f"{prefix}.run", f"must be a plain name, got {self.run!r}")
+        check(
+            self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}"
+        )
+        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+        check_range(self.alpha, f"{prefix}.alpha")
+        check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0, got {self.alpha!r}")
+        check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
+        check(
+            self.strategy in STRATEGIES,
+            f"{prefix}.strategy",
+            f"must be one of {list(STRATEGIES)}, got {self.strategy!r}",
+        )
+        check(bool(self.study), f"{prefix}.study", "must not be empty")
+
+    def params(self) -> dict[str, Any]:
+        """The run's MLflow params (the sweep axes at top level)."""
+        ratio = int(self.ratio) if float(self.ratio).is_integer() else self.ratio
+        return {
+            "material": self.material,
+            "ratio": ratio,
+            "alpha": self.alpha,
+            "seed": self.seed,
+            "strategy": self.strategy,
+        }
+
+
+# --------------------------------------------------------------------------- D2RL networks
+
+
+class _D2RLTrunk(nn.Module):  # type: ignore[misc]
+    """Hidden layers where layer i > 0 sees ``[h_{i-1}, x]`` (D2RL dense input)."""
+
+    def __init__(self, in_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None):
+        super().__init__()
+        blocks = []
+        for i in range(n_layers):
+            # Same block order as d3rlpy's VectorEncoder: linear, activation, BN, dropout.
+            layers: list[nn.Module] = [
+                nn.Linear(in_size if i == 0 else hidden_units + in_size, hidden_units),
+                nn.ReLU(),
+            ]
+            if batch_norm:
+                layers.append(nn.BatchNorm1d(hidden_units))
+            if dropout:
+                layers.append(nn.Dropout(dropout))
+            blocks.append(nn.Sequential(*layers))
+        self.blocks = nn.ModuleList(blocks)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.blocks[0](x)
+        for block in self.blocks[1:]:
+            h = block(torch.cat([h, x], dim=1))
+        return h
+
+
+class D2RLEncoder(Encoder):  # type: ignore[misc]
+    """State(-goal) encoder of the actor: ``g || s`` -> features."""
+
+    def __init__(
+        self, observation_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None
+    ):
+        super().__init__()
+        self.trunk = _D2RLTrunk(observation_size, hidden_units, n_layers, batch_norm, dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.trunk(x)
+
+
+class D2RLEncoderWithAction(EncoderWithAction):  # type: ignore[misc]
+    """State-action encoder of the critic: ``[g || s, a]`` is the dense input."""
+
+    def __init__(
+        self,
+        observation_size: int,
+        action_size: int,
+        hidden_units: int,
+        n_layers: int,
+        batch_norm: bool,
+        dropout: float | None,
+    ):
+        super().__init__()
+        self.trunk = _D2RLTrunk(observation_size + action_size, hidden_units, n_layers, batch_norm, dropout)
+
+    def forward(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.trunk(torch.cat([x, action], dim=1))
+
+
+def _flat_size(observation_shape: Any) -> int:
+    shape = (observation_shape,) if isinstance(observation_shape, int) else tuple(observation_shape)
+    if len(shape) != 1:
+        raise ValueError(f"D2RL needs a flat observation, got shape {shape}")
+    return int(shape[0])
+
+
+@dataclass()
+class D2RLEncoderFactory(EncoderFactory):  # type: ignore[misc]
+    """d3rlpy encoder factory (type ``d2rl``) for the paper's D2RL actor and critic."""
+
+    hidden_units: int = 256
+    n_layers: int = 4
+    use_batch_norm: bool = True
+    dropout_rate: float = 0.5  # 0: no dropout layers
+
+    def create(self, observation_shape: Any) -> D2RLEncoder:
+        return D2RLEncoder(
+            _flat_size(observation_shape), self.hidden_units, self.n_layers, self.use_batch_norm, self._dropout
+        )
+
+    def create_with_action(
+        self, observation_shape: Any, action_size: int, discrete_action: bool = False
+    ) -> D2RLEncoderWithAction:
+        if discrete_action:
+            raise ValueError("D2RLEncoderFactory supports continuous actions only")
+        return D2RLEncoderWithAction(
+            _flat_size(observation_shape),
+            action_size,
+            self.hidden_units,
+            self.n_layers,
+            self.use_batch_norm,
+            self._dropout,
+        )
+
+    @property
+    def _dropout(self) -> float | None:
+        return self.dropout_rate or None
+
+    @staticmethod
+    def get_type() -> str:
+        return "d2rl"
+
+
+def _register() -> None:
+    # d3rlpy must know the type to deserialise model.d3; it asserts on a
+    # second registration of the same name (e.g. this module run twice).
+    try:
+        register_encoder_factory(D2RLEncoderFactory)
+    except AssertionError:
+        pass
+
+
+_register()
+
+
+# --------------------------------------------------------------------------- algorithm
+
+
+def observation_stats(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean/std for d3rlpy's StandardObservationScaler (it adds eps 1e-3)."""
+    obs = np.asarray(observations, dtype=np.float64)
+    return obs.mean(axis=0), obs.std(axis=0)
+
+
+def make_algo(
+    cfg: TrainConfig, spec: RunSpec, workspace: Workspace, obs_mean: np.ndarray, obs_std: np.ndarray
+) -> TD3PlusBC:
+    """A built (not yet trained) d3rlpy TD3+BC with D2RL networks and both scalers."""
+    encoder = D2RLEncoderFactory(
+        hidden_units=cfg.hidden_units,
+        n_layers=cfg.n_layers,
+        use_batch_norm=cfg.batch_norm,
+        dropout_rate=cfg.dropout,
+    )
+    optim = AdamFactory(betas=tuple(cfg.adam_betas), eps=cfg.adam_eps)
+    lo, hi = workspace.action_bounds()
+    algo = TD3PlusBCConfig(
+        actor_learning_rate=cfg.actor_lr,
+        critic_learning_rate=cfg.critic_lr,
+        actor_optim_factory=optim,
+        critic_optim_factory=optim,
+        actor_encoder_factory=encoder,
+        critic_encoder_factory=encoder,
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        tau=cfg.tau,
+        n_critics=cfg.n_critics,
+        target_smoothing_sigma=cfg.target_smoothing_sigma,
+        target_smoothing_clip=cfg.target_smoothing_clip,
+        alpha=spec.alpha,
+        update_actor_interval=cfg.update_actor_interval,
+        observation_scaler=StandardObservationScaler(mean=np.asarray(obs_mean), std=np.asarray(obs_std)),
+        action_scaler=MinMaxActionScaler(minimum=lo, maximum=hi),
+    ).create(device=cfg.device)
+    algo.create_impl((OBS_DIM,), ACTION_DIM)
+    return algo
+
+
+class TransitionSampler:
+    """Uniform mini-batches of transitions, as d3rlpy's BasicTransitionPicker builds them.
+
+    Actions are clipped to the workspace bounds: the action scaler maps the
+    bounds to [-1, 1], the range of the tanh actor.
+    """
+
+    def __init__(self, dataset: GoalDataset, workspace: Workspace):
+        rows = dataset.rows
+        obs = np.asarray(rows["observations"], dtype=np.float32)
+        lo, hi = workspace.action_bounds()
+        actions = np.clip(np.asarray(rows["actions"], dtype=np.float64), lo, hi).astype(np.float32)
+        terminal = np.asarray(rows["terminals"], dtype=np.float32)
+        self.n_clipped = int(np.sum(np.any(actions != np.asarray(rows["actions"], dtype=np.float32), axis=1)))
+        after = terminal[:, None] > 0
+        self.observations = obs
+        self.actions = actions
+        self.rewards = np.asarray(rows["rewards"], dtype=np.float32)[:, None]
+        self.terminals = terminal[:, None]
+        self.next_observations = np.where(after, 0.0, np.roll(obs, -1, axis=0)).astype(np.float32)
+        self.next_actions = np.where(after, 0.0, np.roll(actions, -1, axis=0)).astype(np.float32)
+        self.intervals = np.ones_like(self.terminals)
+
+    def __len__(self) -> int:
+        return int(self.observations.shape[0])
+
+    def batch(self, index: np.ndarray) -> TransitionMiniBatch:
+        return TransitionMiniBatch(
+            observations=self.observations[index],
+            actions=self.actions[index],
+            rewards=self.rewards[index],
+            next_observations=self.next_observations[index],
+            next_actions=self.next_actions[index],
+            terminals=self.terminals[index],
+            intervals=self.intervals[index],
+            transitions=[],
+        )
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionMiniBatch:
+        return self.batch(rng.integers(0, len(self), size=batch_size))
+
+
+# --------------------------------------------------------------------------- MLflow logging
+
+
+class MLflowAdapter(LoggerAdapter):  # type: ignore[misc]
+    """d3rlpy LoggerAdapter: one MLflow metrics batch per committed epoch.
+
+    Loss names get a ``losses/`` prefix and d3rlpy's ``time_*`` timings a
+    ``perf/`` one (CleanRL-style grouping); the step is the global gradient step.
+    """
+
+    def __init__(self, run: StageRun):
+        self._run = run
+        self._pending: dict[str, float] = {}
+
+    def write_params(self, params: dict[str, Any]) -> None:
+        # d3rlpy's serialised config: an artifact, not params (they would
+        # clash with the flattened stage params on a resumed run).
+        self._run.log_dict(params, "d3rlpy_config.json")
+
+    def before_write_metric(self, epoch: int, step: int) -> None:
+        self._pending = {}
+
+    def write_metric(self, epoch: int, step: int, name: str, value: float) -> None:
+        group = "perf" if name.startswith("time_") else "losses"
+        self._pending[f"{group}/{name}"] = value
+
+    def after_write_metric(self, epoch: int, step: int) -> None:
+        self._run.log_metrics({**self._pending, "charts/epoch": epoch}, step=step)
+        self._pending = {}
+
+    def save_model(self, epoch: int, algo: Any) -> None:
+        pass  # checkpoints are written by train_policy, on their own interval
+
+    def close(self) -> None:
+        pass
+
+    def watch_model(self, epoch: int, step: int) -> None:
+        pass
+
+
+class MLflowAdapterFactory(LoggerAdapterFactory):  # type: ignore[misc]
+    def __init__(self, run: StageRun):
+        self._run = run
+
+    def create(self, algo: Any, experiment_name: str, n_steps_per_epoch: int) -> MLflowAdapter:
+        return MLflowAdapter(self._run)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def dataset_fingerprint(dataset: GoalDataset) -> str:
+    h = hashlib.md5()
+    for name in sorted(dataset.rows):
+        arr = np.ascontiguousarray(dataset.rows[name])
+        h.update(f"{name}{arr.dtype}{arr.shape}".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def run_fingerprint(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, dataset_digest: str) -> str:
+    """What a checkpoint must match to be resumed (names/study and bookkeeping excluded)."""
+    what = {
+        "train": {k: v for k, v in to_dict(cfg).items() if k not in ("keep_checkpoints", "torch_threads")},
+        "run": spec.params(),
+        "workspace": to_dict(workspace),
+        "dataset": dataset_digest,
+    }
+    return hashlib.md5(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    algo: TD3PlusBC
+    step: int
+    state: dict[str, Any]
+    meta: dict[str, Any]
+
+
+def read_latest(folder: Path) -> dict[str, Any] | None:
+    """``latest.json`` of a checkpoint folder, or ``None``."""
+    path = Path(folder) / LATEST
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return None
+
+
+def save_checkpoint(
+    folder: Path, algo: TD3PlusBC, step: int, state: Mapping[str, Any], meta: Mapping[str, Any]
+) -> None:
+    """Write model + training state, then point ``latest.json`` at them; drop older ones."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    model, extra = f"step_{step:09d}.d3", f"step_{step:09d}.state.pt"
+    for name, write in ((model, lambda p: algo.save(p)), (extra, lambda p: torch.save(dict(state), p))):
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            write(tmp)
+            os.replace(tmp, folder / name)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    atomic_write_json(folder / LATEST, {**meta, "step": step, "model": model, "state": extra})
+    for old in folder.glob("step_*"):
+        if old.name not in (model, extra):
+            old.unlink(missing_ok=True)
+
+
+def load_checkpoint(folder: Path, fingerprint: str, device: str) -> Checkpoint | None:
+    """The latest checkpoint if it matches ``fingerprint``; ``None`` (with a warning if unusable)."""
+    meta = read_latest(folder)
+    if meta is None:
+        return None
+    if meta.get("fingerprint") != fingerprint:
+        warnings.warn(f"{folder}: checkpoint is from another config/dataset; starting over", stacklevel=2)
+        return None
+    try:
+        algo = d3rlpy.load_learnable(str(Path(folder) / meta["model"]), device=device)
+        state = torch.load(Path(folder) / meta["state"], weights_only=False)
+    except (OSError, KeyError, RuntimeError, EOFError, ValueError) as exc:
+        warnings.warn(f"{folder}: unreadable checkpoint ({exc}); starting over", stacklevel=2)
+        return None
+    assert isinstance(algo, TD3PlusBC)
+    algo.set_grad_step(int(meta["step"]))
+    return Checkpoint(algo=algo, step=int(meta["step"]), state=state, meta=meta)
+
+
+def _rng_state(rng: np.random.Generator, wall_s: float) -> dict[str, Any]:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy_sampler": rng.bit_generator.state,
+        "numpy_global": np.random.get_state(),
+        "python": random.getstate(),
+        "wall_s": wall_s,
+    }
+
+
+def _restore_rng(state: Mapping[str, Any], rng: np.random.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    rng.bit_generator.state = state["numpy_sampler"]
+    np.random.set_state(state["numpy_global"])
+    random.setstate(state["python"])
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    algo: TD3PlusBC
+    total_steps: int
+    resumed_from_step: int
+    losses: dict[str, float]  # last committed epoch
+    history: list[dict[str, float]]  # one entry per committed epoch (this session)
+    steps_per_s: float  # this session
+    wall_s: float  # all sessions
+    n_clipped_actions: int
+
+
+StepHook = Callable[[int], None]
+
+
+def train_policy(
+    dataset: GoalDataset,
+    cfg: TrainConfig,
+    spec: RunSpec,
+    workspace: Workspace,
+    checkpoints: Path,
+    logger_adapter: LoggerAdapterFactory | None = None,
+    checkpoint_meta: Mapping[str, Any] | None = None,
+    after_step: StepHook | None = None,
+) -> TrainResult:
+    """Train (or resume) TD3+BC on ``dataset`` for ``cfg.n_steps`` gradient steps in total.
+
+    ``checkpoint_meta`` is stored in ``latest.json`` (the stage keeps the
+    MLflow run id there); ``after_step`` is called after every step, after
+    any checkpoint of that step (tests inject failures through it).
+    """
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    fingerprint = run_fingerprint(cfg, spec, workspace, dataset_fingerprint(dataset))
+    sampler = TransitionSampler(dataset, workspace)
+    rng = np.random.default_rng(spec.seed)
+    ckpt = load_checkpoint(checkpoints, fingerprint, cfg.device)
+    if ckpt is None:
+        d3rlpy.seed(spec.seed)
+        algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
+        step, wall_before = 0, 0.0
+    else:
+        algo, step, wall_before = ckpt.algo, ckpt.step, float(ckpt.state.get("wall_s", 0.0))
+        _restore_rng(ckpt.state, rng)
+    start_step = step
+    logger = D3RLPyLogger(
+        algo=algo,
+        adapter_factory=logger_adapter or NoopAdapterFactory(),
+        experiment_name=spec.run,
+        n_steps_per_epoch=cfg.n_steps_per_epoch,
+        with_timestamp=False,
+    )
+    if ckpt is None:
+        # What d3rlpy's fitter logs as params (its save_config), without
+        # echoing the whole scaler statistics to the console.
+        logger.adapter.write_params(
+            LearnableConfigWithShape(
+                observation_shape=(OBS_DIM,), action_size=ACTION_DIM, config=algo.config
+            ).serialize_to_dict()
+        )
+    meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+    history: list[dict[str, float]] = []
+    losses: dict[str, float] = {}
+    t0 = time.perf_counter()
+    epoch_t0, epoch_step0 = t0, step
+    while step < cfg.n_steps:
+        with logger.measure_time("step"):
+            loss = algo.update(sampler.sample(cfg.batch_size, rng))
+        for name, value in loss.items():
+            logger.add_metric(name, value)
+        step += 1
+        if step % cfg.n_steps_per_epoch == 0 or step == cfg.n_steps:
+            now = time.perf_counter()
+            logger.add_metric("time_steps_per_s", (step - epoch_step0) / max(now - epoch_t0, 1e-9))
+            losses = logger.commit(math.ceil(step / cfg.n_steps_per_epoch), step)
+            history.append({"step": step, **losses})
+            epoch_t0, epoch_step0 = now, step
+        if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
+            wall = wall_before + time.perf_counter() - t0
+            save_checkpoint(checkpoints, algo, step, _rng_state(rng, wall), meta)
+        if after_step is not None:
+            after_step(step)
+    elapsed = time.perf_counter() - t0
+    logger.close()
+    return TrainResult(
+        algo=algo,
+        total_steps=step,
+        resumed_from_step=start_step,
+        losses={k: float(v) for k, v in losses.items()},
+        history=history,
+        steps_per_s=(step - start_step) / elapsed if elapsed > 0 and step > start_step else 0.0,
+        wall_s=wall_before + elapsed,
+        n_clipped_actions=sampler.n_clipped,
+    )
+
+
+def clear_checkpoints(folder: Path) -> None:
+    folder = Path(folder)
+    if (folder / LATEST).exists() or any(folder.glob("step_*")):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- export
+
+
+def versions() -> dict[str, str]:
+    return {
+        "d3rlpy": d3rlpy.__version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def _save_policy(algo: TD3PlusBC, path: str) -> None:
+    with warnings.catch_warnings():
+        # d3rlpy's scalers assert on shapes while traced; the check is on the
+        # feature dims only, so the trace does generalise over batch sizes.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        algo.save_policy(path)
+
+
+def export_model(out: Path, result: TrainResult, config: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
+    """Write policy.pt, model.d3, config.json and metrics.json into ``out`` (each atomically)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, write in (
+        (POLICY_FILE, lambda p: _save_policy(result.algo, p)),
+        (MODEL_FILE, lambda p: result.algo.save(p)),
+    ):
+        # save_policy picks the format from the extension: keep it on the temp name.
+        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{Path(name).stem}.", suffix=Path(name).suffix)
+        os.close(fd)
+        try:
+            write(tmp)
+            os.replace(tmp, out / name)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    atomic_write_json(out / CONFIG_FILE, dict(config))
+    atomic_write_json(out / METRICS_FILE, dict(metrics))
+
+
+def final_metrics(result: TrainResult) -> dict[str, Any]:
+    return {
+        "total_steps": result.total_steps,
+        "resumed_from_step": result.resumed_from_step,
+        "steps_per_s": result.steps_per_s,
+        "wall_s": result.wall_s,
+        "losses": {k: v for k, v in result.losses.items() if not k.startswith("time_")},
+        "n_clipped_actions": result.n_clipped_actions,
+    }
+
+
+def load_policy(path: Path) -> torch.jit.ScriptModule:
+    """The exported TorchScript policy: (N, 78) float32 observations -> (N, 6) desired poses."""
+    return torch.jit.load(str(path), map_location="cpu")

@@ -1,0 +1,285 @@
+"""pipeline.train / stages.train: tiny-budget TD3+BC runs on a tiny augmented dataset."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import d3rlpy
+import numpy as np
+import pytest
+import torch
+from _tracked import write_tracked
+from d3rlpy.dataset import MDPDataset
+from torch import nn
+
+from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, run_augment
+from pipeline.config import ConfigError, from_mapping
+from pipeline.stage import run_stage
+from pipeline.train import (
+    LATEST,
+    D2RLEncoder,
+    D2RLEncoderFactory,
+    D2RLEncoderWithAction,
+    RunSpec,
+    TrainConfig,
+    TransitionSampler,
+    export_model,
+    final_metrics,
+    load_policy,
+    read_latest,
+    train_policy,
+)
+from pipeline.workspace import Workspace
+from stages import train as train_stage
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = TrainConfig(
+    n_steps=20,
+    n_steps_per_epoch=10,
+    checkpoint_every_steps=5,
+    batch_size=32,
+    hidden_units=16,
+    n_layers=2,
+)
+SPEC = RunSpec(run="tiny", material="soft", ratio=2, alpha=2.5, seed=0, strategy="intra", study="unit")
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("train")
+    tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
+    out = root / "datasets" / "soft-2"
+    run_augment(tracked, out, "soft", 2, AugmentConfig(min_cut_frames=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(dataset_dir: Path) -> GoalDataset:
+    return read_dataset(dataset_dir)
+
+
+def _linears(module: nn.Module) -> list[nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+def test_d2rl_feeds_the_input_to_every_hidden_layer() -> None:
+    factory = D2RLEncoderFactory(hidden_units=8, n_layers=4, use_batch_norm=True, dropout_rate=0.5)
+    actor = factory.create((78,))
+    critic = factory.create_with_action((78,), 6)
+    assert isinstance(actor, D2RLEncoder) and isinstance(critic, D2RLEncoderWithAction)
+    assert [m.in_features for m in _linears(actor)] == [78, 86, 86, 86]
+    assert [m.in_features for m in _linears(critic)] == [84, 92, 92, 92]
+    assert sum(isinstance(m, nn.BatchNorm1d) for m in actor.modules()) == 4
+    assert [m.p for m in actor.modules() if isinstance(m, nn.Dropout)] == [0.5] * 4
+    x = torch.randn(5, 78)
+    assert actor(x).shape == (5, 8) and critic(x, torch.randn(5, 6)).shape == (5, 8)
+    # The dense input really reaches the last layer: perturbing x changes it
+    # even with the previous layer's output held fixed.
+    actor.eval()
+    trunk = actor.trunk
+    h = trunk.blocks[2](torch.cat([trunk.blocks[1](torch.cat([trunk.blocks[0](x), x], 1)), x], 1))
+    out_a = trunk.blocks[3](torch.cat([h, x], 1))
+    out_b = trunk.blocks[3](torch.cat([h, x + 1.0], 1))
+    assert not torch.allclose(out_a, out_b)
+
+
+def test_paper_network_and_optimiser_in_d3rlpy(dataset: GoalDataset, tmp_path: Path) -> None:
+    from pipeline.train import make_algo, observation_stats
+
+    algo = make_algo(TrainConfig(), SPEC, Workspace(), *observation_stats(dataset.rows["observations"]))
+    cfg = algo.config
+    assert (cfg.gamma, cfg.batch_size, cfg.alpha) == (0.95, 256, 2.5)
+    assert cfg.actor_learning_rate == cfg.critic_learning_rate == 1e-4
+    assert tuple(cfg.actor_optim_factory.betas) == (0.9, 0.999) and cfg.actor_optim_factory.eps == 1e-8
+    policy = algo.impl.modules.policy
+    assert [m.in_features for m in _linears(policy)] == [78, 334, 334, 334, 256]  # 4 x 256 + linear head
+    q = algo.impl.modules.q_funcs[0]
+    assert [m.in_features for m in _linears(q)] == [84, 340, 340, 340, 256]
+    lo, hi = Workspace().action_bounds()
+    np.testing.assert_allclose(cfg.action_scaler.minimum, lo)
+    np.testing.assert_allclose(cfg.action_scaler.maximum, hi)
+
+
+def test_sampler_matches_d3rlpy_transition_picker(dataset: GoalDataset) -> None:
+    rows = dataset.rows
+    mdp = MDPDataset(rows["observations"], rows["actions"], rows["rewards"][:, None], rows["terminals"])
+    sampler = TransitionSampler(dataset, Workspace())
+    assert mdp.transition_count == len(sampler)
+    for i in range(0, len(sampler), 7):
+        episode, t = mdp.buffer[i]
+        ref = mdp.transition_picker(episode, t)
+        got = sampler.batch(np.array([i]))
+        np.testing.assert_allclose(got.observations[0], ref.observation)
+        np.testing.assert_allclose(got.next_observations[0], ref.next_observation)
+        np.testing.assert_allclose(got.actions[0], ref.action, atol=1e-7)
+        assert got.rewards[0, 0] == pytest.approx(float(ref.reward[0]))
+        assert got.terminals[0, 0] == ref.terminal
+
+
+def test_train_exports_a_torch_only_policy_within_bounds(dataset: GoalDataset, tmp_path: Path) -> None:
+    result = train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "ckpt")
+    assert result.total_steps == 20 and result.algo.grad_step == 20 and result.resumed_from_step == 0
+    assert [h["step"] for h in result.history] == [10, 20]
+    assert {"critic_loss", "actor_loss", "bc_loss"} <= set(result.losses)
+    out = tmp_path / "model"
+    export_model(out, result, {"run": "tiny"}, final_metrics(result))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["total_steps"] == 20 and metrics["steps_per_s"] > 0 and "critic_loss" in metrics["losses"]
+
+    obs = dataset.rows["observations"][:9]
+    expected = result.algo.predict(obs)
+    # Far outside the data too: the tanh + min-max scaler keep poses inside W_k.
+    extreme = (obs * 50.0).astype(np.float32)
+    np.save(tmp_path / "obs.npy", np.concatenate([obs, extreme]))
+    script = textwrap.dedent(
+        f"""
+        import sys, numpy as np, torch
+        policy = torch.jit.load({str(out / "policy.pt")!r})
+        with torch.no_grad():
+            act = policy(torch.from_numpy(np.load({str(tmp_path / "obs.npy")!r})))
+        assert "d3rlpy" not in sys.modules
+        np.save({str(tmp_path / "act.npy")!r}, act.numpy())
+        """
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=120, cwd=tmp_path)
+    act = np.load(tmp_path / "act.npy")
+    assert act.shape == (18, 6)
+    np.testing.assert_allclose(act[:9], expected, atol=1e-5)
+    lo, hi = Workspace().action_bounds()
+    assert np.all(act >= lo - 1e-6) and np.all(act <= hi + 1e-6)
+    # The full model reloads with d3rlpy (D2RL type registered by pipeline.train).
+    again = d3rlpy.load_learnable(str(out / "model.d3"))
+    np.testing.assert_allclose(again.predict(obs), expected, atol=1e-6)
+    assert load_policy(out / "policy.pt")(torch.from_numpy(obs)).shape == (9, 6)
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def test_injected_crash_resumes_from_last_checkpoint(dataset: GoalDataset, tmp_path: Path) -> None:
+    reference = train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "ref")
+
+    def crash_at_12(step: int) -> None:
+        if step == 12:
+            raise Crash("killed")
+
+    ckpt = tmp_path / "ckpt"
+    with pytest.raises(Crash):
+        train_policy(dataset, TINY, SPEC, Workspace(), ckpt, after_step=crash_at_12)
+    assert read_latest(ckpt)["step"] == 10
+    resumed = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
+    assert resumed.resumed_from_step == 10
+    assert resumed.total_steps == 20 and resumed.algo.grad_step == 20
+    assert [h["step"] for h in resumed.history] == [20]
+    # Same RNG streams, optimiser and BN state: identical to never crashing.
+    ref_state = reference.algo.impl.modules.policy.state_dict()
+    for name, value in resumed.algo.impl.modules.policy.state_dict().items():
+        torch.testing.assert_close(value, ref_state[name], rtol=0, atol=0, msg=name)
+    # A checkpoint from another config is not resumed.
+    other = train_policy(dataset, TrainConfig(**{**TINY.__dict__, "gamma": 0.9}), SPEC, Workspace(), ckpt)
+    assert other.resumed_from_step == 0
+
+
+def test_config_errors_name_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"train\.alpha"):
+        from_mapping(RunSpec, {**SPEC.__dict__, "alpha": 0.0}, "train")
+    with pytest.raises(ConfigError, match=r"train\.dropout"):
+        from_mapping(TrainConfig, {"dropout": 1.0}, "train")
+    with pytest.raises(ConfigError, match=r"train\.learning_rate"):
+        from_mapping(TrainConfig, {"learning_rate": 1e-3}, "train")
+
+
+PARAMS = """
+train:
+  n_steps: {n_steps}
+  n_steps_per_epoch: 50
+  checkpoint_every_steps: 50
+  batch_size: 32
+  hidden_units: 16
+  n_layers: 2
+  torch_threads: 1
+"""
+
+
+def _argv(params: Path, dataset_dir: Path, out: Path, alpha: str = "2.5") -> list[str]:
+    return [
+        "--params", str(params), "--run", "soft-2-a2.5-s0", "--material", "soft", "--ratio", "2",
+        "--alpha", alpha, "--seed", "0", "--strategy", "intra", "--study", "unit_train",
+        "--dataset", str(dataset_dir), "--out", str(out),
+    ]  # fmt: skip
+
+
+def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    params = tmp_path / "params.yaml"
+    params.write_text(PARAMS.format(n_steps=600))
+    out = tmp_path / "models" / "soft-2-a2.5-s0"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "MLFLOW_TRACKING_URI": store}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stages.train", *_argv(params, dataset_dir, out)],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    latest = out / "checkpoints" / LATEST
+    deadline = time.monotonic() + 90
+    while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+    killed = read_latest(out / "checkpoints")
+    assert killed is not None and 50 <= killed["step"] < 600
+    assert not (out / "policy.pt").exists()
+
+    assert run_stage(train_stage.main, _argv(params, dataset_dir, out)) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    config = json.loads((out / "config.json").read_text())
+    assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 600
+    assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 600
+    assert config["mlflow_run_id"] == killed["mlflow_run_id"]  # the same MLflow run continues
+    assert not (out / "checkpoints").exists()  # cleared after a finished run
+
+    from pipeline.experiment import make_client
+
+    client = make_client(store)
+    run = client.get_run(config["mlflow_run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["alpha"] == "2.5" and run.data.params["ratio"] == "2" and run.data.params["seed"] == "0"
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "losses/critic_loss")]
+    assert steps[-1] == 600 and len(steps) == len(set(steps)) and killed["step"] + 50 in steps
+    assert "final/critic_loss" in run.data.metrics
+
+
+def test_stage_errors_name_key_or_file(
+    dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    params = tmp_path / "params.yaml"
+    params.write_text(PARAMS.format(n_steps=10))
+    out = tmp_path / "m"
+    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, alpha="0")) == 2
+    assert "train.alpha" in capsys.readouterr().err
+    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, alpha="-1")) == 2
+    assert "train.alpha" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_stage(train_stage.main, _argv(params, empty, out)) == 2
+    assert str(empty / "dataset.npz") in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    with np.load(dataset_dir / "dataset.npz") as npz:
+        data = {k: npz[k] for k in npz.files}
+    data["actions"] = data["actions"][:, :4]
+    np.savez(bad / "dataset.npz", **data)
+    assert run_stage(train_stage.main, _argv(params, bad, out)) == 2
+    err = capsys.readouterr().err
+    assert str(bad / "dataset.npz") in err and "actions" in err
+    assert not out.exists()
