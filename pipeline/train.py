@@ -182,6 +182,31 @@ class RunSpec:
 # --------------------------------------------------------------------------- D2RL networks
 
 
+class Dropout(nn.Module):  # type: ignore[misc]
+    """Inverted dropout, as ``nn.Dropout``, with the mask drawn by ``uniform_ + compare``.
+
+    On CPU, torch's ``bernoulli_`` kernel behind ``nn.Dropout`` took 1.1 ms
+    per 256 x 256 mask against 0.28 ms for ``rand_like(x) >= p`` here, and
+    was 29% of a TD3+BC step of the paper network (benchmarks/train_speed.py).
+    Same distribution: each unit kept with probability 1 - p, scaled 1/(1 - p).
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = torch.rand_like(x) >= self.p
+        return x * keep.to(x.dtype) * (1.0 / (1.0 - self.p))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 class _D2RLTrunk(nn.Module):  # type: ignore[misc]
     """Hidden layers where layer i > 0 sees ``[h_{i-1}, x]`` (D2RL dense input)."""
 
@@ -197,7 +222,7 @@ class _D2RLTrunk(nn.Module):  # type: ignore[misc]
             if batch_norm:
                 layers.append(nn.BatchNorm1d(hidden_units))
             if dropout:
-                layers.append(nn.Dropout(dropout))
+                layers.append(Dropout(dropout))
             blocks.append(nn.Sequential(*layers))
         self.blocks = nn.ModuleList(blocks)
 

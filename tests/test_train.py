@@ -27,6 +27,7 @@ from pipeline.train import (
     D2RLEncoder,
     D2RLEncoderFactory,
     D2RLEncoderWithAction,
+    Dropout,
     RunSpec,
     TrainConfig,
     TransitionSampler,
@@ -77,7 +78,7 @@ def test_d2rl_feeds_the_input_to_every_hidden_layer() -> None:
     assert [m.in_features for m in _linears(actor)] == [78, 86, 86, 86]
     assert [m.in_features for m in _linears(critic)] == [84, 92, 92, 92]
     assert sum(isinstance(m, nn.BatchNorm1d) for m in actor.modules()) == 4
-    assert [m.p for m in actor.modules() if isinstance(m, nn.Dropout)] == [0.5] * 4
+    assert [m.p for m in actor.modules() if isinstance(m, Dropout)] == [0.5] * 4
     x = torch.randn(5, 78)
     assert actor(x).shape == (5, 8) and critic(x, torch.randn(5, 6)).shape == (5, 8)
     # The dense input really reaches the last layer: perturbing x changes it
@@ -88,6 +89,17 @@ def test_d2rl_feeds_the_input_to_every_hidden_layer() -> None:
     out_a = trunk.blocks[3](torch.cat([h, x], 1))
     out_b = trunk.blocks[3](torch.cat([h, x + 1.0], 1))
     assert not torch.allclose(out_a, out_b)
+
+
+def test_dropout_keeps_half_and_rescales() -> None:
+    torch.manual_seed(0)
+    drop = Dropout(0.5)
+    y = drop(torch.ones(200, 500))
+    assert set(torch.unique(y).tolist()) == {0.0, 2.0}
+    assert (y > 0).float().mean().item() == pytest.approx(0.5, abs=0.01)
+    drop.eval()
+    x = torch.randn(3, 4)
+    assert torch.equal(drop(x), x)
 
 
 def test_paper_network_and_optimiser_in_d3rlpy(dataset: GoalDataset, tmp_path: Path) -> None:
