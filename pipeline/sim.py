@@ -306,6 +306,10 @@ class DloSim:
         unstable = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != bad
         if unstable or not np.isfinite(self.data.qpos).all() or not np.isfinite(self.data.qvel).all():
             raise SimUnstableError(f"simulation became unstable (NaN/inf) at t={self.data.time:.3f} s")
+        # mj_step leaves the body frames at the configuration *before* its last
+        # integration; recompute them so centreline() and the camera see the state
+        # at data.time, exactly as after set_state (a resumed collection must match).
+        mujoco.mj_kinematics(self.model, self.data)
 
     # -- the DLO -----------------------------------------------------------
     def centreline(self) -> np.ndarray:
