@@ -81,6 +81,9 @@ def check_against_sim(cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
         "collect.max_gripper_distance_m",
         f"{cfg.max_gripper_distance_m} m would overstretch the {sim_cfg.length_m} m DLO",
     )
+    # SimRig checks this too, but only once the output folder has been prepared.
+    steps = 1.0 / (rig_cfg.control.rate_hz * sim_cfg.timestep_s)
+    check(abs(steps - round(steps)) < 1e-6, "rig.control.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
     steps = 1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)
     check(abs(steps - round(steps)) < 1e-6, "logs.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
     ratio = log_cfg.rate_hz / log_cfg.camera_rate_hz
