@@ -66,9 +66,7 @@ def main() -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = TrainConfig(
-        batch_size=args.batch_size, hidden_units=args.hidden_units, n_layers=args.n_layers, device=args.device
-    )
+    cfg = TrainConfig(batch_size=args.batch_size, hidden_units=args.hidden_units, n_layers=args.n_layers, device=args.device)
     spec = RunSpec(run="bench", material="soft", ratio=8, alpha=2.5, seed=0)
     data = synthetic_dataset(args.transitions, episode_len=40)
     algo = make_algo(cfg, spec, Workspace(), *observation_stats(data.rows["observations"]))
@@ -86,9 +84,7 @@ def main() -> None:
     if not args.skip_d3rlpy_sampler:
         rows = data.rows
         mdp = MDPDataset(rows["observations"], rows["actions"], rows["rewards"][:, None], rows["terminals"])
-        slow = time_steps(
-            algo.update, lambda: mdp.sample_transition_batch(cfg.batch_size), max(args.steps // 2, 1), args.warmup
-        )
+        slow = time_steps(algo.update, lambda: mdp.sample_transition_batch(cfg.batch_size), max(args.steps // 2, 1), args.warmup)
         t0 = time.perf_counter()
         for _ in range(50):
             mdp.sample_transition_batch(cfg.batch_size)

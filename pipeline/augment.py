@@ -225,9 +225,7 @@ def read_tracked(folder: Path) -> TrackedSet:
         if not path.exists():
             raise SchemaError(f"{path}: listed in split.train but missing")
         episodes[i] = read_tracked_episode(path, expected_index=i)
-    return TrackedSet(
-        folder=folder, episodes=episodes, train_ids=train_ids, test_ids=test_ids, fps=float(info.get("fps", 10))
-    )
+    return TrackedSet(folder=folder, episodes=episodes, train_ids=train_ids, test_ids=test_ids, fps=float(info.get("fps", 10)))
 
 
 # --------------------------------------------------------------------------- relabelling
@@ -425,14 +423,12 @@ def augment_tracked(tracked: TrackedSet, ratio: float, cfg: AugmentConfig) -> Go
 def dataset_stats(dataset: GoalDataset, tracked: TrackedSet) -> dict[str, Any]:
     rewards = dataset.rows["rewards"]
     strategies, counts = np.unique(dataset.episodes["episode_strategy"], return_counts=True)
-    sources = sorted(
-        {int(i) for i in dataset.rows["source_ids"]} | {int(i) for i in dataset.episodes["episode_goal_source"]}
-    )
+    sources = sorted({int(i) for i in dataset.rows["source_ids"]} | {int(i) for i in dataset.episodes["episode_goal_source"]})
     return {
         "n_episodes": dataset.n_episodes,
         "n_transitions": dataset.n_transitions,
         "n_original_episodes": int(np.sum(dataset.episodes["episode_strategy"] == ORIGINAL)),
-        "episodes_per_strategy": {str(s): int(c) for s, c in zip(strategies, counts)},
+        "episodes_per_strategy": {str(s): int(c) for s, c in zip(strategies, counts, strict=True)},
         "reward_mean": float(rewards.mean()),
         "reward_min": float(rewards.min()),
         "reward_max": float(rewards.max()),
@@ -485,10 +481,7 @@ def read_dataset(folder: Path) -> GoalDataset:
             raise SchemaError(f"{path}: {name} has {arr.shape[0]} rows, rewards has {n}")
     if rows["terminals"][-1] != 1.0:
         raise SchemaError(f"{path}: the last transition is not terminal")
-    if (
-        int(episodes["episode_length"].sum()) != n
-        or int(rows["terminals"].sum()) != episodes["episode_length"].shape[0]
-    ):
+    if int(episodes["episode_length"].sum()) != n or int(rows["terminals"].sum()) != episodes["episode_length"].shape[0]:
         raise SchemaError(f"{path}: episode lengths/terminals do not add up to {n} transitions")
     for name in ("observations", "actions", "rewards"):
         if not np.all(np.isfinite(rows[name])):

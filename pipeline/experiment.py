@@ -431,14 +431,19 @@ class StageRun:
         return self._call("set_terminated", lambda c, r: c.set_terminated(r, status))
 
 
-def _start(
-    experiment: str, run_name: str, tags: Mapping[str, Any], policy: RetryPolicy, run_id: str | None
-) -> StageRun:
+def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: RetryPolicy, run_id: str | None) -> StageRun:
     try:
         client = make_client()
         if run_id is not None:
-            with_retry(lambda: client.update_run(run_id, status="RUNNING"), policy)
-            return StageRun(client, run_id, policy)
+            try:
+                with_retry(lambda: client.update_run(run_id, status="RUNNING"), policy)
+                return StageRun(client, run_id, policy)
+            except Exception as exc:  # noqa: BLE001 - e.g. the run lives in another store
+                warnings.warn(
+                    f"MLflow run {run_id} cannot be reopened ({exc}); starting a new run",
+                    ExperimentWarning,
+                    stacklevel=3,
+                )
         exp_id = get_or_create_experiment(client, experiment, policy)
         str_tags = {k: _param_value(v) for k, v in tags.items() if v is not None}
         run = with_retry(lambda: client.create_run(exp_id, run_name=run_name, tags=str_tags), policy)
@@ -483,7 +488,7 @@ def stage_run(
         **(tags or {}),
     }
     run = _start(experiment, run_name, all_tags, policy, run_id)
-    if run_id is not None:
+    if run_id is not None and run.run_id == run_id:
         run.set_tags(all_tags)
     run.log_params(params)
     if inputs:
@@ -519,9 +524,7 @@ def log_metrics_to_run(
         return run.log_metrics(metrics, step=step)
 
 
-def find_run_id(
-    experiment: str, run_name: str, stage: str | None = None, policy: RetryPolicy = DEFAULT_RETRY
-) -> str | None:
+def find_run_id(experiment: str, run_name: str, stage: str | None = None, policy: RetryPolicy = DEFAULT_RETRY) -> str | None:
     """Latest run called ``run_name`` (optionally of ``stage``) in ``experiment``, or ``None``."""
     try:
         client = make_client()

@@ -153,9 +153,7 @@ class RunSpec:
 
     def validate(self, prefix: str = "train") -> None:
         check(bool(self.run) and "/" not in self.run, f"{prefix}.run", f"must be a plain name, got {self.run!r}")
-        check(
-            self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}"
-        )
+        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
         check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
         check_range(self.alpha, f"{prefix}.alpha")
         check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0, got {self.alpha!r}")
@@ -236,9 +234,7 @@ class _D2RLTrunk(nn.Module):  # type: ignore[misc]
 class D2RLEncoder(Encoder):  # type: ignore[misc]
     """State(-goal) encoder of the actor: ``g || s`` -> features."""
 
-    def __init__(
-        self, observation_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None
-    ):
+    def __init__(self, observation_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None):
         super().__init__()
         self.trunk = _D2RLTrunk(observation_size, hidden_units, n_layers, batch_norm, dropout)
 
@@ -282,9 +278,7 @@ class D2RLEncoderFactory(EncoderFactory):  # type: ignore[misc]
     dropout_rate: float = 0.5  # 0: no dropout layers
 
     def create(self, observation_shape: Any) -> D2RLEncoder:
-        return D2RLEncoder(
-            _flat_size(observation_shape), self.hidden_units, self.n_layers, self.use_batch_norm, self._dropout
-        )
+        return D2RLEncoder(_flat_size(observation_shape), self.hidden_units, self.n_layers, self.use_batch_norm, self._dropout)
 
     def create_with_action(
         self, observation_shape: Any, action_size: int, discrete_action: bool = False
@@ -330,9 +324,7 @@ def observation_stats(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return obs.mean(axis=0), obs.std(axis=0)
 
 
-def make_algo(
-    cfg: TrainConfig, spec: RunSpec, workspace: Workspace, obs_mean: np.ndarray, obs_std: np.ndarray
-) -> TD3PlusBC:
+def make_algo(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, obs_mean: np.ndarray, obs_std: np.ndarray) -> TD3PlusBC:
     """A built (not yet trained) d3rlpy TD3+BC with D2RL networks and both scalers."""
     encoder = D2RLEncoderFactory(
         hidden_units=cfg.hidden_units,
@@ -494,9 +486,7 @@ def read_latest(folder: Path) -> dict[str, Any] | None:
         return None
 
 
-def save_checkpoint(
-    folder: Path, algo: TD3PlusBC, step: int, state: Mapping[str, Any], meta: Mapping[str, Any]
-) -> None:
+def save_checkpoint(folder: Path, algo: TD3PlusBC, step: int, state: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
     """Write model + training state, then point ``latest.json`` at them; drop older ones."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -611,9 +601,7 @@ def train_policy(
         # What d3rlpy's fitter logs as params (its save_config), without
         # echoing the whole scaler statistics to the console.
         logger.adapter.write_params(
-            LearnableConfigWithShape(
-                observation_shape=(OBS_DIM,), action_size=ACTION_DIM, config=algo.config
-            ).serialize_to_dict()
+            LearnableConfigWithShape(observation_shape=(OBS_DIM,), action_size=ACTION_DIM, config=algo.config).serialize_to_dict()
         )
     meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
     history: list[dict[str, float]] = []

@@ -38,9 +38,7 @@ def synthetic_shape(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return pts.reshape(len(left), -1)
 
 
-def episode_table(
-    index: int, start: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray], n: int
-) -> pa.Table:
+def episode_table(index: int, start: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray], n: int) -> pa.Table:
     t = np.linspace(0.0, 1.0, n)[:, None]
     w = t * t * (3 - 2 * t)  # smoothstep: a point-to-point motion
     left = start[0] + w * (target[0] - start[0])
@@ -82,7 +80,5 @@ def write_tracked(
         write_table(episode_path(folder, k), episode_table(k, pose, target, n), TRACKED_EPISODE_SCHEMA)
         pose = target
     train = [k for k in range(n_episodes) if k not in set(test_ids)]
-    atomic_write_json(
-        Path(folder) / "meta" / "info.json", {"fps": 10, "split": {"train": train, "test": list(test_ids)}}
-    )
+    atomic_write_json(Path(folder) / "meta" / "info.json", {"fps": 10, "split": {"train": train, "test": list(test_ids)}})
     return Path(folder)

@@ -143,12 +143,7 @@ def test_held_out_test_episodes_never_appear(tmp_path: Path, strategy: str) -> N
     # which are the same instants as its neighbours' last and first ones).
     test_shapes = np.concatenate(
         [
-            pq.read_table(episode_path(folder, i))
-            .column("shape")
-            .combine_chunks()
-            .flatten()
-            .to_numpy()
-            .reshape(-1, 36)[1:-1]
+            pq.read_table(episode_path(folder, i)).column("shape").combine_chunks().flatten().to_numpy().reshape(-1, 36)[1:-1]
             for i in test_ids
         ]
     )
@@ -164,9 +159,7 @@ def test_deterministic_given_seed(tracked_dir: Path) -> None:
     c = augment_tracked(tracked, 4, AugmentConfig(strategy="mixed", seed=8))
     for k in a.rows:
         np.testing.assert_array_equal(a.rows[k], b.rows[k])
-    assert a.rows["rewards"].shape != c.rows["rewards"].shape or not np.array_equal(
-        a.rows["rewards"], c.rows["rewards"]
-    )
+    assert a.rows["rewards"].shape != c.rows["rewards"].shape or not np.array_equal(a.rows["rewards"], c.rows["rewards"])
 
 
 def test_config_errors_name_the_key(tracked_dir: Path, tmp_path: Path) -> None:

@@ -28,9 +28,16 @@ FAST = RetryPolicy(attempts=3, base_delay_s=0.01, max_delay_s=0.02)
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # One store for the module (each test uses its own experiment): creating
+    # and migrating a SQLite store costs seconds.
+    return tmp_path_factory.mktemp("store")
+
+
 @pytest.fixture
-def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
-    uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
+def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    uri = f"sqlite:///{store_dir / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     return uri
 
@@ -43,7 +50,7 @@ def _dataset(tmp_path: Path) -> Path:
     return folder
 
 
-def test_stage_run_records_params_tags_inputs_metrics(store: str, tmp_path: Path) -> None:
+def test_stage_run_records_params_tags_inputs_metrics(store: str, store_dir: Path, tmp_path: Path) -> None:
     data = _dataset(tmp_path)
     artifact = tmp_path / "stats.json"
     artifact.write_text('{"n": 1}')
@@ -79,7 +86,7 @@ def test_stage_run_records_params_tags_inputs_metrics(store: str, tmp_path: Path
     history = client.get_metric_history(run.run_id, "losses/critic")
     assert [(m.step, m.value) for m in history] == [(10, 1.5), (20, 0.5)]
     # Artifacts live next to the store, under mlartifacts/<experiment>.
-    art_dir = tmp_path / "store" / "mlartifacts" / "aug_sweep" / run.run_id / "artifacts"
+    art_dir = store_dir / "mlartifacts" / "aug_sweep" / run.run_id / "artifacts"
     assert (art_dir / "stats.json").read_text() == '{"n": 1}'
     assert (art_dir / "config.json").exists()
 
@@ -185,7 +192,10 @@ _WORKER = textwrap.dedent(
 )
 
 
-def test_two_processes_log_to_one_store(store: str, tmp_path: Path) -> None:
+def test_two_processes_log_to_one_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A fresh store: both workers also race to create and migrate it.
+    store = f"sqlite:///{tmp_path / 'fresh' / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
     env = {"MLFLOW_TRACKING_URI": store, "PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
     procs = [
         subprocess.Popen(
@@ -199,7 +209,7 @@ def test_two_processes_log_to_one_store(store: str, tmp_path: Path) -> None:
         for i in range(2)
     ]
     outs = [p.communicate(timeout=120) for p in procs]
-    for p, (out, err) in zip(procs, outs):
+    for p, (_out, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-2000:]
     run_ids = [out.strip().splitlines()[-1] for out, _ in outs]
     client = make_client()
@@ -208,3 +218,18 @@ def test_two_processes_log_to_one_store(store: str, tmp_path: Path) -> None:
         assert run.info.status == "FINISHED"
         assert len(client.get_metric_history(rid, "loss")) == 30
     assert len(set(run_ids)) == 2
+
+
+def test_reopen_run_continues_it_or_starts_a_new_one(store: str) -> None:
+    with stage_run("train", "study_e", "r", params={"alpha": 2.5}) as first:
+        first.log_metrics({"loss": 1.0}, step=1)
+    with stage_run("train", "study_e", "r", params={"alpha": 2.5}, run_id=first.run_id) as again:
+        again.log_metrics({"loss": 0.5}, step=2)
+    assert again.run_id == first.run_id
+    client = make_client()
+    assert [m.step for m in client.get_metric_history(first.run_id, "loss")] == [1, 2]
+    assert client.get_run(first.run_id).info.status == "FINISHED"
+    with pytest.warns(ExperimentWarning, match="cannot be reopened"):
+        with stage_run("train", "study_e", "r", params={}, run_id="0" * 32, policy=FAST) as fresh:
+            pass
+    assert fresh.run_id not in (None, first.run_id, "0" * 32)

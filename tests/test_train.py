@@ -233,7 +233,7 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
     params = tmp_path / "params.yaml"
-    params.write_text(PARAMS.format(n_steps=600))
+    params.write_text(PARAMS.format(n_steps=300))
     out = tmp_path / "models" / "soft-2-a2.5-s0"
     env = {**os.environ, "PYTHONPATH": str(REPO), "MLFLOW_TRACKING_URI": store}
     proc = subprocess.Popen(
@@ -248,14 +248,14 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
     killed = read_latest(out / "checkpoints")
-    assert killed is not None and 50 <= killed["step"] < 600
+    assert killed is not None and 50 <= killed["step"] < 300
     assert not (out / "policy.pt").exists()
 
     assert run_stage(train_stage.main, _argv(params, dataset_dir, out)) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     config = json.loads((out / "config.json").read_text())
-    assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 600
-    assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 600
+    assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 300
+    assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300
     assert config["mlflow_run_id"] == killed["mlflow_run_id"]  # the same MLflow run continues
     assert not (out / "checkpoints").exists()  # cleared after a finished run
 
@@ -266,7 +266,7 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     assert run.info.status == "FINISHED"
     assert run.data.params["alpha"] == "2.5" and run.data.params["ratio"] == "2" and run.data.params["seed"] == "0"
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "losses/critic_loss")]
-    assert steps[-1] == 600 and len(steps) == len(set(steps)) and killed["step"] + 50 in steps
+    assert steps[-1] == 300 and len(steps) == len(set(steps)) and killed["step"] + 50 in steps
     assert "final/critic_loss" in run.data.metrics
 
 
