@@ -1,0 +1,457 @@
+"""pipeline.collect + stages/collect.py (paper §III-C) on real MuJoCo into tmp_path.
+
+* the scripted episodes follow the mode probabilities and stay inside the
+  workspace and the feasibility bounds (sampling only, no physics);
+* a short real collection writes the MCAP topic contract of pipeline.logs,
+  checked with an independent decoder (rosbags + its standard ROS 2 Humble
+  type store, not the mcap-ros2 package that wrote the files);
+* collections are deterministic in the seed, survive SIGTERM mid-episode and
+  resume to the identical messages, and restart cleanly on a config change;
+* bad params fail the stage CLI with exit status 2 and the key's name before
+  anything is simulated or written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from conftest import REPO_ROOT
+from mcap.reader import make_reader
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from pipeline.collect import (
+    MODES,
+    CollectConfig,
+    collect,
+    feasible,
+    fov_bounds,
+    max_bow_m,
+    sample_mode,
+    sample_targets,
+)
+from pipeline.config import load_section
+from pipeline.logs import LogConfig
+from pipeline.rig import RigConfig
+from pipeline.sim import SimConfig
+
+TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+SEED = 6  # its first episodes are right, right, inversion: three modes, one and two targets
+N_EPISODES = 3
+# Short episodes (motions cut at 4 s, so the next episode starts from a
+# moving rope and a restarting trajectory); everything else is params.yaml.
+SMALL = {
+    "collect.n_episodes": N_EPISODES,
+    "collect.seed": SEED,
+    "collect.progress": False,
+    "collect.max_motion_s": 4.0,
+    "collect.settle_s": 0.5,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Configs:
+    sim: SimConfig
+    rig: RigConfig
+    logs: LogConfig
+    collect: CollectConfig
+
+
+def _load(params: Path) -> Configs:
+    return Configs(
+        load_section(SimConfig, "sim", params),
+        load_section(RigConfig, "rig", params),
+        load_section(LogConfig, "logs", params),
+        load_section(CollectConfig, "collect", params),
+    )
+
+
+def _collect(cfg: Configs, out: Path, **changes: Any) -> dict:
+    return collect(cfg.sim, cfg.rig, cfg.logs, dataclasses.replace(cfg.collect, **changes), "soft", out)
+
+
+@pytest.fixture(scope="module")
+def small_params(tmp_path_factory: pytest.TempPathFactory, write_params: Callable[..., Path]) -> Path:
+    return write_params(tmp_path_factory.mktemp("params"), SMALL)
+
+
+@pytest.fixture(scope="module")
+def cfg(small_params: Path) -> Configs:
+    return _load(small_params)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory: pytest.TempPathFactory, cfg: Configs) -> tuple[Path, dict]:
+    """The reference: an uninterrupted collection of N_EPISODES with SEED."""
+    out = tmp_path_factory.mktemp("collection")
+    return out, _collect(cfg, out)
+
+
+@pytest.fixture(scope="module")
+def other_seed(tmp_path_factory: pytest.TempPathFactory, cfg: Configs) -> Path:
+    out = tmp_path_factory.mktemp("other_seed")
+    _collect(cfg, out, seed=SEED + 4, n_episodes=1)
+    return out
+
+
+# -- decoding with rosbags ---------------------------------------------------------------
+
+
+def _plain(obj: Any) -> Any:
+    """A decoded rosbags message as comparable plain data."""
+    if isinstance(obj, np.ndarray):
+        return (obj.dtype.str, obj.shape, obj.tobytes())
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    return obj
+
+
+def _read(path: Path) -> tuple[dict[str, str], list[tuple[str, int, Any]]]:
+    """(topic -> type, [(topic, log_time_ns, message)]) of one MCAP file."""
+    with Reader(path) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        msgs = [(c.topic, t, TYPESTORE.deserialize_cdr(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    return types, msgs
+
+
+def _decoded_folder(folder: Path) -> dict[str, list[tuple[str, int, Any]]]:
+    return {p.name: [(topic, t, _plain(m)) for topic, t, m in _read(p)[1]] for p in sorted(folder.glob("episode_*.mcap"))}
+
+
+def _stamp_ns(header: Any) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+def _has_footer(path: Path) -> bool:
+    data = path.read_bytes()
+    if not (data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)):
+        return False
+    with path.open("rb") as f:
+        return make_reader(f).get_summary() is not None
+
+
+def _yaw(q: Any) -> float:
+    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+
+
+# -- sampling statistics (no physics) -------------------------------------------------------
+
+
+def test_mode_frequencies_follow_the_probabilities(cfg: Configs) -> None:
+    n = 4000
+    # The stream each episode uses (run_episode): one generator per (seed, episode).
+    counts = Counter(sample_mode(np.random.default_rng([cfg.collect.seed, k]), cfg.collect) for k in range(n))
+    probs = dict(zip(MODES, (cfg.collect.p_left, cfg.collect.p_right, cfg.collect.p_both, cfg.collect.p_inversion), strict=True))
+    assert set(counts) == set(MODES)
+    chi2 = sum((counts[m] - n * p) ** 2 / (n * p) for m, p in probs.items())
+    assert chi2 < 16.27  # chi-square, 3 dof, p = 0.001
+    for mode, p in probs.items():
+        assert abs(counts[mode] / n - p) < 4 * math.sqrt(p * (1 - p) / n), mode
+
+
+def test_sampled_targets_are_inside_the_workspace_and_feasible(cfg: Configs) -> None:
+    ws, cc, sim = cfg.rig.workspace, cfg.collect, cfg.sim
+    (x0, x1), (y0, y1) = fov_bounds(sim)
+    rng = np.random.default_rng(0)
+    half = sim.length_m / 2
+    left, right = np.array([0.5, half, 0.0]), np.array([0.5, -half, 0.0])  # the straight start
+    seen = Counter()
+    for k in range(1500):
+        ep_rng = np.random.default_rng([cc.seed, k])
+        mode = sample_mode(ep_rng, cc)
+        bow = float(rng.uniform(-0.06, 0.06))
+        targets = sample_targets(ep_rng, mode, left, right, bow, cc, sim, cfg.rig)
+        assert len(targets) == (2 if mode == "inversion" else 1)
+        for tl, tr in targets:
+            for side, pose in (("left", tl), ("right", tr)):
+                lo, hi = ws.pose_bounds(side)
+                assert (pose >= lo - 1e-12).all() and (pose <= hi + 1e-12).all(), (k, mode, side, pose)
+            assert feasible(tl, tr, cc, sim), (k, mode, tl, tr)
+            d = float(np.linalg.norm(tl[:2] - tr[:2]))
+            assert cc.min_gripper_distance_m <= d <= cc.max_gripper_distance_m < sim.length_m
+            # Independently of feasible(): the grippers and the largest bow the
+            # DLO can make between them stay inside the camera's view.
+            h = max_bow_m(d, sim.length_m)
+            mid = 0.5 * (tl[:2] + tr[:2])
+            assert x0 + cc.fov_margin_m <= mid[0] - h and mid[0] + h <= x1 - cc.fov_margin_m
+            assert all(y0 + cc.fov_margin_m <= p[1] <= y1 - cc.fov_margin_m for p in (tl, tr))
+        tl, tr = targets[-1]
+        if mode == "left" and not np.array_equal(tr, right):
+            seen["fallback"] += 1  # no feasible left pose: both move (documented fallback)
+        elif mode == "left":
+            assert not np.array_equal(tl, left)
+        if mode == "right" and not np.array_equal(tl, left):
+            seen["fallback"] += 1
+        if mode == "inversion":
+            (sl, sr), (cl, cr) = targets
+            assert sl[2] == sr[2] == 0.0  # stretched straight ...
+            assert np.linalg.norm(sl[:2] - sr[:2]) > cc.max_gripper_distance_m - 0.021
+            assert np.linalg.norm(cl[:2] - cr[:2]) < np.linalg.norm(sl[:2] - sr[:2])  # ... then compressed
+            if abs(bow) > 0.01:
+                assert np.sign(cl[2]) == -np.sign(bow) and np.sign(cr[2]) == np.sign(bow)
+        seen[mode] += 1
+        left, right = tl, tr
+    assert seen["fallback"] < 0.05 * (seen["left"] + seen["right"])
+
+
+# -- a real collection ------------------------------------------------------------------------
+
+
+def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
+    out, summary = collection
+    manifest = json.loads((out / "collect.json").read_text())
+    assert summary["resumed_from"] == 0 and summary["wall_s"] > 0
+    assert manifest["material"] == "soft" and manifest["n_episodes"] == N_EPISODES
+    episodes = manifest["episodes"]
+    assert [e["episode"] for e in episodes] == list(range(N_EPISODES))
+    expected = [sample_mode(np.random.default_rng([SEED, k]), cfg.collect) for k in range(N_EPISODES)]
+    assert [e["mode"] for e in episodes] == expected == ["right", "right", "inversion"]
+    assert manifest["mode_counts"] == {m: expected.count(m) for m in MODES}
+    durations = np.array([e["duration_s"] for e in episodes])
+    stats = manifest["episode_duration_s"]
+    assert stats["mean"] == pytest.approx(durations.mean()) and stats["std"] == pytest.approx(durations.std())
+    assert stats["min"] == pytest.approx(durations.min()) and stats["max"] == pytest.approx(durations.max())
+    for e in episodes:
+        assert e["n_targets"] == (2 if e["mode"] == "inversion" else 1)
+        budget = e["n_targets"] * cfg.collect.max_motion_s + cfg.collect.settle_s + 1 / cfg.logs.rate_hz
+        assert cfg.collect.settle_s < e["duration_s"] <= budget + 1e-9
+    for a, b in zip(episodes, episodes[1:], strict=False):
+        assert b["bow_start_m"] == a["bow_end_m"]  # no reset between episodes
+    inv = [e for e in episodes if e["mode"] == "inversion"]
+    assert manifest["inversion_success"] in (0.0, 1.0 / len(inv), 1.0)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["collect.json"] + [f"episode_{k:06d}.{ext}" for k in range(N_EPISODES) for ext in ("mcap", "state.npz")]
+
+
+def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg: Configs) -> None:
+    out, summary = collection
+    topics = cfg.logs.topics
+    cam = cfg.sim.camera
+    pose_period_ns = round(1e9 / cfg.logs.rate_hz)
+    camera_period_ns = round(1e9 / cfg.logs.camera_rate_hz)
+    rot_expected, trans_expected = cam.optical_pose()
+    previous_end: dict[str, Any] | None = None
+    for record in summary["episodes"]:
+        k = record["episode"]
+        path = out / f"episode_{k:06d}.mcap"
+        assert _has_footer(path)
+        with path.open("rb") as f:
+            reader = make_reader(f)
+            chunks = reader.get_summary().chunk_indexes
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert chunks and {c.compression for c in chunks} == {"zstd"}
+        assert meta["rig"] == {"source": "sim", "material": "soft", "episode": str(k)}
+
+        types, msgs = _read(path)
+        assert types == topics.types()
+        by_topic: dict[str, list[tuple[int, Any]]] = {}
+        for topic, t, msg in msgs:
+            by_topic.setdefault(topic, []).append((t, msg))
+            assert msg.__msgtype__ == types[topic]
+            # log_time is sim time, and equals the header stamp.
+            stamped = msg.transforms[0] if topic == topics.tf_static else msg
+            if hasattr(stamped, "header"):
+                assert _stamp_ns(stamped.header) == t, topic
+
+        events = [(t, json.loads(m.data)) for t, m in by_topic[topics.events]]
+        assert [e["type"] for _, e in events] == ["start"] + ["target"] * record["n_targets"] + ["end"]
+        assert all(e["episode"] == k for _, e in events) and events[0][1]["mode"] == record["mode"]
+        t_start, t_end = events[0][0], events[-1][0]
+        assert (t_end - t_start) / 1e9 == pytest.approx(record["duration_s"], abs=1e-9)
+        for _, e in events[1:-1]:
+            for side in ("left", "right"):
+                lo, hi = cfg.rig.workspace.pose_bounds(side)
+                assert (np.array(e[side]) >= lo - 1e-12).all() and (np.array(e[side]) <= hi + 1e-12).all()
+        assert all(t_start <= t <= t_end for _, t, _ in msgs)
+
+        for name in ("left_pose", "right_pose", "left_cmd", "right_cmd", "ground_truth"):
+            stamps = np.array([t for t, _ in by_topic[getattr(topics, name)]])
+            assert np.median(np.diff(stamps)) == pose_period_ns, name
+            assert (np.diff(stamps) == pose_period_ns).all(), name  # sim time: exactly 20 Hz
+            assert stamps[0] == t_start and stamps[-1] == t_end
+        for name in ("color", "depth", "camera_info"):
+            stamps = np.array([t for t, _ in by_topic[getattr(topics, name)]])
+            assert np.median(np.diff(stamps)) == camera_period_ns, name
+
+        ((_, tf_msg),) = by_topic[topics.tf_static]
+        tf = tf_msg.transforms[0]
+        assert (tf.header.frame_id, tf.child_frame_id) == ("table", "camera_color_optical_frame")
+        tr, q = tf.transform.translation, tf.transform.rotation
+        np.testing.assert_allclose([tr.x, tr.y, tr.z], trans_expected, atol=1e-12)
+        w, x, y, z = q.w, q.x, q.y, q.z
+        rot = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        np.testing.assert_allclose(rot, rot_expected, atol=1e-12)
+
+        for _, info in by_topic[topics.camera_info]:
+            assert (info.width, info.height) == (cam.width, cam.height)
+            np.testing.assert_allclose(info.k.reshape(3, 3), cam.intrinsics(), rtol=1e-12)
+            assert info.header.frame_id == "camera_color_optical_frame"
+        _, jpeg = by_topic[topics.color][0]
+        assert jpeg.format == "jpeg"
+        rgb = cv2.imdecode(jpeg.data, cv2.IMREAD_COLOR)
+        assert rgb.shape == (cam.height, cam.width, 3)
+        _, depth = by_topic[topics.depth][0]
+        assert (depth.encoding, depth.width, depth.height, depth.step) == ("16UC1", cam.width, cam.height, 2 * cam.width)
+        depth_mm = depth.data.view("<u2").reshape(cam.height, cam.width)
+        assert abs(float(np.median(depth_mm)) - 1000 * cam.position[2]) <= 2  # the table
+
+        # Ground truth: n_segments + 1 centreline points whose ends are at the grippers.
+        for (_, gt), (_, lp), (_, rp) in zip(
+            by_topic[topics.ground_truth], by_topic[topics.left_pose], by_topic[topics.right_pose], strict=True
+        ):
+            pts = np.array([[p.position.x, p.position.y, p.position.z] for p in gt.poses])
+            assert pts.shape == (cfg.sim.n_segments + 1, 3)
+            assert np.linalg.norm(pts[0, :2] - [lp.pose.position.x, lp.pose.position.y]) < 2e-3
+            assert np.linalg.norm(pts[-1, :2] - [rp.pose.position.x, rp.pose.position.y]) < 2e-3
+        # Commanded poses are the episode's target once it is sent.
+        _, last_target = events[-2]
+        _, last_cmd = by_topic[topics.left_cmd][-1]
+        np.testing.assert_allclose(
+            [last_cmd.pose.position.x, last_cmd.pose.position.y, _yaw(last_cmd.pose.orientation)], last_target["left"], atol=1e-12
+        )
+        # Episodes chain without a reset: this one starts where the last one ended.
+        first_pose = by_topic[topics.left_pose][0]
+        if previous_end is not None:
+            assert first_pose[0] == previous_end["t"]
+            assert _plain(first_pose[1].pose) == _plain(previous_end["pose"])
+        previous_end = {"t": by_topic[topics.left_pose][-1][0], "pose": by_topic[topics.left_pose][-1][1].pose}
+
+
+def test_same_seed_same_messages_other_seed_differs(
+    collection: tuple[Path, dict], other_seed: Path, cfg: Configs, tmp_path: Path
+) -> None:
+    reference = _decoded_folder(collection[0])
+    _collect(cfg, tmp_path / "again", n_episodes=2)  # the episodes' streams do not depend on n_episodes
+    again = _decoded_folder(tmp_path / "again")
+    assert list(again) == ["episode_000000.mcap", "episode_000001.mcap"]
+    for name, msgs in again.items():
+        assert msgs == reference[name], name
+    other = _decoded_folder(other_seed)["episode_000000.mcap"]
+    assert other != reference["episode_000000.mcap"]
+    event = [m for topic, _, m in other if topic == cfg.logs.topics.events][0]
+    assert json.loads(event["data"])["mode"] != "right"  # the other seed starts with another mode
+
+
+def _run_stage(params: Path, out: Path, env: dict[str, str], material: str = "soft") -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "stages.collect", "--params", str(params), "--material", material, "--out", str(out)],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_sigterm_mid_episode_then_resume_gives_identical_messages(
+    collection: tuple[Path, dict], other_seed: Path, small_params: Path, cfg: Configs, stage_env: dict[str, str], tmp_path: Path
+) -> None:
+    out = tmp_path / "raw"
+    cmd = [sys.executable, "-m", "stages.collect", "--params", str(small_params), "--material", "soft", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=stage_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        # Wait until episode 0 is finished and episode 1 is being written.
+        while not (out / "episode_000001.mcap.partial").exists():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+
+    finished = sorted(out.glob("episode_*.mcap"))
+    manifest = json.loads((out / "collect.json").read_text())
+    assert [p.name for p in finished] == [f"episode_{k:06d}.mcap" for k in range(manifest["n_episodes"])]
+    assert 1 <= manifest["n_episodes"] < N_EPISODES
+    for path in finished:
+        assert _has_footer(path)
+        _read(path)  # rosbags reads every finished file
+    # The interrupted episode never got its final name.
+    assert not (out / f"episode_{manifest['n_episodes']:06d}.mcap").exists()
+
+    rerun = _run_stage(small_params, out, stage_env)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"collected {N_EPISODES} soft episodes ({manifest['n_episodes']} resumed)" in rerun.stdout
+    assert not list(out.glob("*.partial")) and not list(out.glob("*.tmp*"))
+    assert _decoded_folder(out) == _decoded_folder(collection[0])
+    resumed = json.loads((out / "collect.json").read_text())
+    reference = json.loads((collection[0] / "collect.json").read_text())
+    assert resumed["episodes"] == reference["episodes"]
+    assert resumed["config_digest"] == reference["config_digest"]
+
+    # A changed config (another seed) restarts from scratch in the same folder.
+    summary = _collect(cfg, out, seed=SEED + 4, n_episodes=1)
+    assert summary["resumed_from"] == 0 and summary["n_episodes"] == 1
+    assert sorted(p.name for p in out.iterdir()) == ["collect.json", "episode_000000.mcap", "episode_000000.state.npz"]
+    assert _decoded_folder(out) == _decoded_folder(other_seed)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "material", "key"),
+    [
+        ({"collect.n_episodes": -3}, "soft", "collect.n_episodes"),
+        ({"rig.workspace.x": [0.6, 0.3]}, "soft", "rig.workspace.x"),
+        ({}, "rubber", "--material"),
+        ({"collect.n_episode": 5}, "soft", "collect.n_episode"),
+        ({"collect.seed": "zero"}, "soft", "collect.seed"),
+        ({"sim.materials.elastic.bend_pa": "stiff"}, "elastic", "sim.materials.elastic.bend_pa"),
+        ({"collect.max_gripper_distance_m": 0.6}, "soft", "collect.max_gripper_distance_m"),
+        ({"logs.camera_rate_hz": 7.0}, "soft", "logs.camera_rate_hz"),
+        ({"rig.control.rate_hz": 30.0}, "soft", "rig.control.rate_hz"),
+    ],
+    ids=[
+        "negative_count",
+        "inverted_bounds",
+        "unknown_material",
+        "unknown_key",
+        "wrong_type",
+        "nested_type",
+        "overstretch",
+        "camera_rate",
+        "control_rate",
+    ],
+)
+def test_bad_params_fail_before_any_simulation(
+    overrides: dict[str, Any],
+    material: str,
+    key: str,
+    tmp_path: Path,
+    write_params: Callable[..., Path],
+    stage_env: dict[str, str],
+) -> None:
+    params = write_params(tmp_path, {**SMALL, **overrides})
+    out = tmp_path / "raw"
+    result = _run_stage(params, out, stage_env, material)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith(f"error: {key}: "), result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists()  # nothing written
+    assert not (tmp_path / "mlruns").exists()  # and no MLflow run started
