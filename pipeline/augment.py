@@ -431,7 +431,7 @@ def dataset_stats(dataset: GoalDataset, tracked: TrackedSet) -> dict[str, Any]:
         "episodes_per_strategy": {str(s): int(c) for s, c in zip(strategies, counts, strict=True)},
         "reward_mean": float(rewards.mean()),
         "reward_min": float(rewards.min()),
-        "reward_max": float(rewards.max()),
+        "reward_max": float(rewards.max()) + 0.0,  # no "-0.0" in the JSON
         "mean_episode_length": float(dataset.episodes["episode_length"].mean()),
         "source_episodes": sources,
         "excluded_test_episodes": list(tracked.test_ids),
