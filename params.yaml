@@ -3,6 +3,7 @@
 # dataclasses in pipeline/ before any work starts; an unknown key is an error.
 
 materials: [soft, elastic]
+ratios: [1, 2, 4, 6, 8]       # augmentation ratios: dvc.yaml matrix augment@<material>-<ratio>
 
 sim:                          # pipeline/sim.py SimConfig
   length_m: 0.55
@@ -75,7 +76,7 @@ collect:                      # pipeline/collect.py CollectConfig (paper §III-C
   settle_s: 1.0
   max_motion_s: 30.0
   min_gripper_distance_m: 0.25
-  max_gripper_distance_m: 0.53
+  max_gripper_distance_m: 0.545    # < 0.55 m DLO length: never overstretched
   fov_margin_m: 0.03
   progress: true
 
@@ -87,3 +88,50 @@ ingest:                       # pipeline/ingest.py IngestConfig
   max_camera_age_s: 0.15
   interp_tol_s: 0.01
   require_camera: true
+
+track:                        # pipeline/tracking.py + stages/track.py
+  source: camera              # camera | ground_truth
+
+augment:                      # pipeline/augment.py AugmentConfig (paper §III-C)
+  strategy: intra             # intra | inter | mixed
+  seed: 0
+  min_cut_frames: 3
+  max_future_episodes: 3
+
+train:                        # pipeline/train.py TrainConfig, shared by every train@<run>
+  n_steps: 3000               # paper: 1e6 (profiles/paper.yaml)
+  n_steps_per_epoch: 500
+  checkpoint_every_steps: 1000
+  batch_size: 256
+  gamma: 0.95
+  actor_lr: 1.0e-4
+  critic_lr: 1.0e-4
+  adam_betas: [0.9, 0.999]
+  adam_eps: 1.0e-8
+  hidden_units: 256           # D2RL: 4 x 256, ReLU, batch norm, dropout 0.5
+  n_layers: 4
+  batch_norm: true
+  dropout: 0.5
+  tau: 0.005
+  n_critics: 2
+  target_smoothing_sigma: 0.2
+  target_smoothing_clip: 0.5
+  update_actor_interval: 2
+  device: cpu
+  torch_threads: 1
+  keep_checkpoints: false
+
+# The paper's experiments, one train@<key> stage each (dvc.yaml foreach).
+# Keys are free-form run names; the values are what the run trains with.
+# 1. augmentation sweep on soft at alpha 2.5; 2. alpha sweep on soft at 8x
+# (its 2.5 point is soft-8x-a2.5-s0); 3. elastic at the best setting.
+experiments:
+  soft-1x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-4x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
+  soft-6x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a1.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
+  soft-8x-a2.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
+  soft-8x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  elastic-8x-a3.0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}

@@ -52,7 +52,7 @@ class CollectConfig:
     settle_s: float = 1.0
     max_motion_s: float = 30.0
     min_gripper_distance_m: float = 0.25
-    max_gripper_distance_m: float = 0.53
+    max_gripper_distance_m: float = 0.545
     fov_margin_m: float = 0.03
     progress: bool = True
 
@@ -148,18 +148,28 @@ def sample_targets(
 def inversion_sequence(
     rng: np.random.Generator, bow_m: float, cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Stretch the DLO straight, then compress it with the grippers yawed towards
-    the opposite side, so that it buckles the other way (semi-random amplitudes)."""
+    """The predetermined semi-random curvature inversion.
+
+    1. Stretch the DLO almost straight (grippers ``max_gripper_distance_m``
+       apart) with both grippers yawed towards the *opposite* side of the
+       current bow: the clamped end tangents now prefer the new side;
+    2. compress it with the same yaw, so that it buckles to the new side.
+
+    Amplitudes (x, compression, yaw) are random. Sweeping the grippers across
+    the bow instead works for a soft rope but not for a stiff cord; stretching
+    first works for both (measured with ``inversion_success`` in collect.json).
+    """
     ws = rig_cfg.workspace
     side = -np.sign(bow_m) if abs(bow_m) > 0.01 else rng.choice([-1.0, 1.0])
     xm = rng.uniform(0.42, 0.5)
-    half = 0.5 * min(cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.003, 0.01)
-    stretch_l = ws.clip_pose(np.array([xm, half, 0.0]), "left")
-    stretch_r = ws.clip_pose(np.array([xm, -half, 0.0]), "right")
+    half = 0.5 * min(cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.0, 0.002)
+    yaw = rng.uniform(0.55, 0.78)
+    stretch_l = ws.clip_pose(np.array([xm, half, side * yaw]), "left")
+    stretch_r = ws.clip_pose(np.array([xm, -half, -side * yaw]), "right")
+    comp_l, comp_r = stretch_l, stretch_r
     for _ in range(1000):
         y = rng.uniform(0.13, 0.2)
-        x = xm + side * rng.uniform(0.0, 0.05)
-        yaw = rng.uniform(0.35, 0.75)
+        x = xm + rng.uniform(-0.02, 0.02)
         comp_l = ws.clip_pose(np.array([x, y, side * yaw]), "left")
         comp_r = ws.clip_pose(np.array([x, -y, -side * yaw]), "right")
         if feasible(comp_l, comp_r, cfg, sim_cfg):
