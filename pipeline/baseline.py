@@ -1,0 +1,205 @@
+"""Shape-servoing baseline: Berenson's diminishing-rigidity Jacobian (paper §IV-A).
+
+D. Berenson, "Manipulation of deformable objects without modeling and
+simulating deformation", IROS 2013. For DLO point i and gripper g in the
+plane, the diminishing-rigidity Jacobian maps the gripper's twist
+``(v_x, v_y, omega)`` to the point's velocity::
+
+    J_ig = exp(-k d_ig) [[1, 0, -(y_i - y_g)],
+                         [0, 1,   x_i - x_g ]]
+
+where ``d_ig`` is the geodesic distance along the DLO (arc length of the
+current shape) from point i to the end that gripper g holds (the left one
+holds the first point, the right one the last). Stacking both grippers for
+the 18 points gives J (36 x 6, columns ``[v_xl, v_yl, w_l, v_xr, v_yr,
+w_r]``). The gripper twists are the damped least-squares solution
+
+    u = gain * (J^T J + damping^2 I)^-1 J^T (q^d - q^c),
+
+saturated per gripper at ``max_speed_mps`` / ``max_yaw_rate_rps``,
+integrated over one policy period (``1 / evaluate.policy_rate_hz``) from the
+measured poses, kept from overstretching (grippers at most
+``max_gripper_distance_m`` apart, Berenson's stretching constraint) and
+clipped to the safe workspace. The paper uses ``k = 1`` after a
+non-exhaustive tuning; the other values here were set once from the
+geometry (they are not tuned on the test shapes).
+
+:class:`DiminishingRigidityPolicy` has the RL policy's call signature
+(batch of 78-D observations -> batch of 6-D desired poses), so the same
+evaluation loop, controller and limits serve both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import check_range, to_dict
+from pipeline.episodes import SHAPE_DIM
+from pipeline.evaluate import (
+    ACTION_DIM,
+    OBS_DIM,
+    EvaluationPaths,
+    OnlineTracker,
+    RrdWriter,
+    check_mode,
+    evaluate_policy,
+    load_online_tracker,
+    load_stage_configs,
+    record_evaluation,
+    rescore_logs,
+)
+from pipeline.shape import N_POINTS
+from pipeline.sim import CameraConfig
+from pipeline.workspace import Workspace, poses_to_action
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """The ``baseline`` section of params.yaml."""
+
+    k: float = 1.0  # diminishing-rigidity constant (1/m); paper: k = 1
+    gain: float = 1.0  # servo gain (1/s): fraction of the shape error corrected per second
+    damping: float = 0.05  # damped least-squares lambda (m): regularises the near-collinear translation columns
+    max_speed_mps: float = 0.05  # per-gripper translational speed limit of the servo command
+    max_yaw_rate_rps: float = 0.3  # per-gripper yaw-rate limit of the servo command
+    max_gripper_distance_m: float = 0.53  # stretching constraint (below the 0.55 m DLO length)
+
+    def validate(self, prefix: str) -> None:
+        check_range(self.k, f"{prefix}.k", lo=0.0, hi=100.0)
+        check_range(self.gain, f"{prefix}.gain", lo=0.0, hi=100.0)
+        check_range(self.damping, f"{prefix}.damping", lo=0.0, hi=10.0)
+        check_range(self.max_speed_mps, f"{prefix}.max_speed_mps", lo=1e-4, hi=10.0)
+        check_range(self.max_yaw_rate_rps, f"{prefix}.max_yaw_rate_rps", lo=1e-4, hi=100.0)
+        check_range(self.max_gripper_distance_m, f"{prefix}.max_gripper_distance_m", lo=0.01, hi=10.0)
+
+
+def geodesic_distances(shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length from each point to the left end (point 0) and to the right end (last point)."""
+    q = np.asarray(shape, dtype=np.float64).reshape(-1, 2)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    return s, s[-1] - s
+
+
+def gripper_jacobian(shape: np.ndarray, gripper_xy: np.ndarray, d: np.ndarray, k: float) -> np.ndarray:
+    """(2N, 3) J of one gripper: rows ``[x0, y0, x1, y1, ...]``, columns ``(v_x, v_y, omega)``."""
+    q = np.asarray(shape, dtype=np.float64).reshape(-1, 2)
+    w = np.exp(-k * d)
+    rel = q - np.asarray(gripper_xy, dtype=np.float64)[:2]
+    J = np.zeros((2 * len(q), 3))
+    J[0::2, 0] = w
+    J[1::2, 1] = w
+    J[0::2, 2] = -w * rel[:, 1]
+    J[1::2, 2] = w * rel[:, 0]
+    return J
+
+
+def diminishing_rigidity_jacobian(shape: np.ndarray, left: np.ndarray, right: np.ndarray, k: float) -> np.ndarray:
+    """Stacked (36, 6) Jacobian, columns ``[v_xl, v_yl, w_l, v_xr, v_yr, w_r]``."""
+    d_left, d_right = geodesic_distances(shape)
+    return np.hstack([gripper_jacobian(shape, left, d_left, k), gripper_jacobian(shape, right, d_right, k)])
+
+
+def servo_twists(goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: np.ndarray, cfg: BaselineConfig) -> np.ndarray:
+    """Saturated damped least-squares twists (6,) ``[v_xl, v_yl, w_l, v_xr, v_yr, w_r]``."""
+    J = diminishing_rigidity_jacobian(shape, left, right, cfg.k)
+    error = (np.asarray(goal, dtype=np.float64) - np.asarray(shape, dtype=np.float64)).reshape(-1)
+    u = cfg.gain * np.linalg.solve(J.T @ J + cfg.damping**2 * np.eye(6), J.T @ error)
+    for g in (0, 3):
+        speed = float(np.linalg.norm(u[g : g + 2]))
+        if speed > cfg.max_speed_mps:
+            u[g : g + 2] *= cfg.max_speed_mps / speed
+        u[g + 2] = np.clip(u[g + 2], -cfg.max_yaw_rate_rps, cfg.max_yaw_rate_rps)
+    return u
+
+
+def limit_stretch(left: np.ndarray, right: np.ndarray, max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pull the grippers towards their midpoint when they would overstretch the DLO."""
+    left, right = left.copy(), right.copy()
+    chord = right[:2] - left[:2]
+    dist = float(np.linalg.norm(chord))
+    if dist > max_distance_m:
+        mid = 0.5 * (left[:2] + right[:2])
+        half = 0.5 * max_distance_m * chord / dist
+        left[:2], right[:2] = mid - half, mid + half
+    return left, right
+
+
+class DiminishingRigidityPolicy:
+    """Berenson's servo as a policy: (B, 78) observations -> (B, 6) desired poses."""
+
+    def __init__(self, cfg: BaselineConfig, workspace: Workspace, period_s: float) -> None:
+        self.cfg, self.workspace, self.period_s = cfg, workspace, period_s
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float64)
+        goal = obs[:SHAPE_DIM].reshape(N_POINTS, 2)
+        shape = obs[SHAPE_DIM : 2 * SHAPE_DIM].reshape(N_POINTS, 2)
+        p = obs[2 * SHAPE_DIM :]  # [xl, yl, xr, yr, yaw_l, yaw_r]
+        left = np.array([p[0], p[1], p[4]])
+        right = np.array([p[2], p[3], p[5]])
+        u = servo_twists(goal, shape, left, right, self.cfg)
+        new_left, new_right = limit_stretch(
+            left + u[:3] * self.period_s, right + u[3:] * self.period_s, self.cfg.max_gripper_distance_m
+        )
+        return poses_to_action(self.workspace.clip_pose(new_left, "left"), self.workspace.clip_pose(new_right, "right"))
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observations, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != OBS_DIM:
+            raise ValueError(f"baseline: expected (batch, {OBS_DIM}) observations, got {obs.shape}")
+        out = np.stack([self.act(o) for o in obs]) if len(obs) else np.zeros((0, ACTION_DIM))
+        return out
+
+
+def make_baseline_policy(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float) -> DiminishingRigidityPolicy:
+    return DiminishingRigidityPolicy(cfg, workspace, 1.0 / policy_rate_hz)
+
+
+def evaluate_baseline(
+    mode: str,
+    params: Path,
+    material: str,
+    paths: EvaluationPaths,
+    score_logs_only: bool,
+    study: str = "baselines",
+    write_rrd: RrdWriter | None = None,
+    tracker_factory: Callable[[Path, str, CameraConfig], OnlineTracker] | None = None,
+) -> dict[str, Any]:
+    """``baseline@<material>``: the Berenson servo on the same protocol as the RL policies."""
+    from pipeline.config import check_material, flatten, load_section
+
+    check_mode(mode)
+    cfgs = load_stage_configs(params)
+    cfg = load_section(BaselineConfig, "baseline", params)
+    check_material(material, "--material")
+    cfgs.sim.material(material)
+    name = f"baseline-{material}"
+    extra = {"baseline": to_dict(cfg)}
+    if score_logs_only:
+        metrics = rescore_logs(mode, paths, cfgs.logs, cfgs.evaluate, name, material, write_rrd, extra)
+    else:
+        policy = make_baseline_policy(cfg, cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz)
+        tracker = (tracker_factory or load_online_tracker)(params, material, cfgs.sim.camera) if mode == "robot" else None
+        metrics = evaluate_policy(
+            policy,
+            name,
+            material,
+            mode,
+            paths,
+            cfgs.sim,
+            cfgs.rig,
+            cfgs.logs,
+            cfgs.evaluate,
+            tracker=tracker,
+            write_rrd=write_rrd,
+            extra=extra,
+        )
+    mlflow_params = {"material": material, "mode": mode, **flatten(cfg, "baseline"), **flatten(cfgs.evaluate, "evaluate")}
+    inputs = [paths.tracked] if paths.tracked is not None else []
+    record_evaluation(metrics, f"baseline_{mode}", study, f"{name}-{mode}", mlflow_params, inputs, paths.out_json, None)
+    return metrics
