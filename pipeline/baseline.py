@@ -169,6 +169,7 @@ def evaluate_baseline(
     study: str = "baselines",
     write_rrd: RrdWriter | None = None,
     tracker_factory: Callable[[Path, str, CameraConfig], OnlineTracker] | None = None,
+    goal_split: str = "test",
 ) -> dict[str, Any]:
     """``baseline@<material>``: the Berenson servo on the same protocol as the RL policies."""
     from pipeline.config import check_material, flatten, load_section
@@ -198,8 +199,16 @@ def evaluate_baseline(
             tracker=tracker,
             write_rrd=write_rrd,
             extra=extra,
+            goal_split=goal_split,
         )
-    mlflow_params = {"material": material, "mode": mode, **flatten(cfg, "baseline"), **flatten(cfgs.evaluate, "evaluate")}
+    mlflow_params = {
+        "material": material,
+        "mode": mode,
+        "goal_split": goal_split,
+        **flatten(cfg, "baseline"),
+        **flatten(cfgs.evaluate, "evaluate"),
+    }
     inputs = [paths.tracked] if paths.tracked is not None else []
-    record_evaluation(metrics, f"baseline_{mode}", study, f"{name}-{mode}", mlflow_params, inputs, paths.out_json, None)
+    run_name = f"{name}-{mode}" if goal_split == "test" else f"{name}-{mode}-{goal_split}-goals"
+    record_evaluation(metrics, f"baseline_{mode}", study, run_name, mlflow_params, inputs, paths.out_json, None)
     return metrics

@@ -109,6 +109,8 @@ CLASSES = ("straight", "convex", "concave")
 PAPER = "paper"
 RANDOM = "random"
 MODES = ("sim", "robot")
+GOAL_SPLITS = ("test", "train")
+TRACKER_SECTIONS = ("tracker", "tracking")  # params section of pipeline.tracking.TrackerConfig
 logger = logging.getLogger("pipeline.evaluate")
 
 DEFAULT_PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
@@ -217,31 +219,38 @@ def make_goal(episode: int, shape: np.ndarray, straight_tol_m: float, what: str)
     return Goal(episode, q, curvature_class(q, straight_tol_m), signed_bow(q))
 
 
-def load_goal_pool(tracked_dir: Path, straight_tol_m: float) -> list[Goal]:
-    """The goals of the ``split.test`` episodes of a tracked folder, by episode id."""
+def load_goal_pool(tracked_dir: Path, straight_tol_m: float, split: str = "test") -> list[Goal]:
+    """The goals of a split's episodes of a tracked folder, by episode id.
+
+    ``split`` is ``test`` for every reported number; ``train`` exists so that
+    parameters (e.g. the baseline's) can be tuned without seeing test shapes.
+    """
     tracked_dir = Path(tracked_dir)
+    if split not in GOAL_SPLITS:
+        raise ConfigError(f"--goal-split: must be one of {list(GOAL_SPLITS)}, got {split!r}")
+    info_path = tracked_dir / "meta" / "info.json"
     try:
         info = read_info(tracked_dir)
     except SchemaError as exc:
         raise EvaluationError(str(exc)) from exc
     try:
-        test_ids = sorted(int(k) for k in info["split"]["test"])
+        ids = sorted(int(k) for k in info["split"][split])
     except (KeyError, TypeError, ValueError) as exc:
-        raise EvaluationError(f"{tracked_dir / 'meta' / 'info.json'}: no usable split.test list ({exc})") from exc
-    if not test_ids:
-        raise EvaluationError(f"{tracked_dir / 'meta' / 'info.json'}: split.test is empty; there are no test goals")
+        raise EvaluationError(f"{info_path}: no usable split.{split} list ({exc})") from exc
+    if not ids:
+        raise EvaluationError(f"{info_path}: split.{split} is empty; there are no {split} goals")
     goals = []
-    for k in test_ids:
+    for k in ids:
         path = episode_path(tracked_dir, k)
         if not path.exists():
-            raise EvaluationError(f"{path}: test episode {k} listed in split.test is missing")
+            raise EvaluationError(f"{path}: {split} episode {k} listed in split.{split} is missing")
         try:
             table = read_table(path, TRACKED_EPISODE_SCHEMA)
         except SchemaError as exc:
-            raise EvaluationError(f"goal of test episode {k}: {exc}") from exc
+            raise EvaluationError(f"goal of {split} episode {k}: {exc}") from exc
         if table.num_rows == 0:
-            raise EvaluationError(f"{path}: test episode {k} has no frames, so no goal")
-        goals.append(make_goal(k, column_array(table, "goal")[-1], straight_tol_m, f"{path} (goal of test episode {k})"))
+            raise EvaluationError(f"{path}: {split} episode {k} has no frames, so no goal")
+        goals.append(make_goal(k, column_array(table, "goal")[-1], straight_tol_m, f"{path} (goal of {split} episode {k})"))
     return goals
 
 
@@ -276,8 +285,8 @@ def pool_by_class(pool: Sequence[Goal], cfg: EvaluateConfig) -> dict[str, list[G
     if short:
         have = ", ".join(f"{c}: {len(by_class[c])}/{need[c]}" for c in CLASSES)
         raise EvaluationError(
-            f"test goals: too few {', '.join(short)} shapes for evaluate.sequence_pattern ({have} available/needed "
-            f"with evaluate.straight_tol_m={cfg.straight_tol_m} m among {len(pool)} test episodes)"
+            f"goal pool: too few {', '.join(short)} shapes for evaluate.sequence_pattern ({have} available/needed "
+            f"with evaluate.straight_tol_m={cfg.straight_tol_m} m among {len(pool)} episodes)"
         )
     return by_class
 
@@ -355,10 +364,17 @@ class TorchScriptPolicy:
             )
 
     def _forward(self, observations: np.ndarray) -> np.ndarray:
-        with self._torch.no_grad():
-            x = self._torch.as_tensor(np.asarray(observations, dtype=np.float32))
-            out = self._module(x)
-        if not isinstance(out, self._torch.Tensor):
+        torch = self._torch
+        # One thread: a batch-1 MLP gains nothing from intra-op parallelism, and on a
+        # shared 2-core machine OpenMP spinning made each call 18 ms instead of 0.13 ms.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                out = self._module(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
+        finally:
+            torch.set_num_threads(threads)
+        if not isinstance(out, torch.Tensor):
             raise TypeError(f"returned {type(out).__name__}, not a tensor")
         return out.detach().cpu().numpy().astype(np.float64)
 
@@ -522,7 +538,8 @@ class TrackedSource:
 def load_online_tracker(params: Path, material: str, camera: CameraConfig) -> OnlineTracker:
     """The project's online tracker: ``pipeline.tracking.make_online_tracker(cfg, material, camera)``.
 
-    Its config is the ``tracking`` section of ``params`` (defaults when absent).
+    Its config is the ``tracker`` section of ``params`` (pipeline.tracking.TrackerConfig,
+    as the track stage reads it; defaults when absent).
     """
     from pipeline.config import from_mapping, read_params
 
@@ -534,7 +551,8 @@ def load_online_tracker(params: Path, material: str, camera: CameraConfig) -> On
     if cfg_cls is None:
         raise EvaluationError("robot mode: pipeline.tracking has no TrackerConfig")
     data = read_params(params)
-    cfg = from_mapping(cfg_cls, data["tracking"], "tracking") if "tracking" in data else cfg_cls()
+    section = next((name for name in TRACKER_SECTIONS if name in data), None)
+    cfg = from_mapping(cfg_cls, data[section], section) if section is not None else cfg_cls()
     factory = getattr(tracking, "make_online_tracker", None)
     if factory is not None:
         tracker: OnlineTracker = factory(cfg, material, camera)
@@ -1210,6 +1228,7 @@ def evaluate_policy(
     robot: EvalRobot | None = None,
     write_rrd: RrdWriter | None = None,
     extra: Mapping[str, Any] | None = None,
+    goal_split: str = "test",
 ) -> dict[str, Any]:
     """Roll out the paper + random sequences, score them from their logs, write the outputs.
 
@@ -1223,7 +1242,7 @@ def evaluate_policy(
     check_against_logs(cfg, log_cfg, sim_cfg.timestep_s)
     if paths.tracked is None:
         raise EvaluationError("evaluation needs a tracked folder (--tracked) for its test goals")
-    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m)
+    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split)
     sequences = make_sequences(pool, cfg, mode)
     t0 = time.perf_counter()
     owns_rig = rig is None and robot is None
@@ -1262,8 +1281,9 @@ def evaluate_policy(
         "wall_s": time.perf_counter() - t0,
         "rollout_wall_s": rollout_s,
         "sim_time_s": len(sequences) * cfg.n_shapes * cfg.hold_s,
-        "n_test_goals": len(pool),
-        "test_goal_classes": {c: sum(g.curvature == c for g in pool) for c in CLASSES},
+        "goal_split": goal_split,
+        "n_goals": len(pool),
+        "goal_classes": {c: sum(g.curvature == c for g in pool) for c in CLASSES},
         "config": resolved_config(cfg),
         **(extra or {}),
     }
@@ -1322,6 +1342,12 @@ def add_evaluation_args(parser: Any) -> None:
     parser.add_argument("--rrd", type=Path, help="Rerun recording (reports/rerun/<mode>/<run>.rrd)")
     parser.add_argument("--log-dir", type=Path, help="where the 20 Hz MCAP evaluation logs are written")
     parser.add_argument("--score-logs", type=Path, help="score the evaluation logs in this folder instead of running")
+    parser.add_argument(
+        "--goal-split",
+        choices=GOAL_SPLITS,
+        default="test",
+        help="goals from split.test (reported) or split.train (for tuning only)",
+    )
 
 
 def record_evaluation(
@@ -1359,6 +1385,7 @@ def evaluate_trained_run(
     study: str | None = None,
     write_rrd: RrdWriter | None = None,
     tracker_factory: Callable[[Path, str, CameraConfig], OnlineTracker] | None = None,
+    goal_split: str = "test",
 ) -> dict[str, Any]:
     """``evaluate_<mode>@<run>``: a training run's policy on the protocol, scored and recorded."""
     from pipeline.config import check_material, flatten
@@ -1391,17 +1418,22 @@ def evaluate_trained_run(
             tracker=tracker,
             write_rrd=write_rrd,
             extra=extra,
+            goal_split=goal_split,
         )
     mlflow_params: dict[str, Any] = {
         "material": material,
         "run": run,
         "mode": mode,
+        "goal_split": goal_split,
         **train_info,
         **flatten(cfgs.evaluate, "evaluate"),
     }
     inputs = [Path(model)] + ([paths.tracked] if paths.tracked is not None else [])
     from pipeline import experiment
 
-    train_run = train_run_id(info) or experiment.find_run_id(study, run, stage="train")
-    record_evaluation(metrics, stage, study, f"{stage}-{run}", mlflow_params, inputs, paths.out_json, train_run)
+    # Only test-goal results are the run's evaluation; train-goal ones are for tuning.
+    reported = goal_split == "test"
+    train_run = (train_run_id(info) or experiment.find_run_id(study, run, stage="train")) if reported else None
+    name = f"{stage}-{run}" if reported else f"{stage}-{run}-{goal_split}-goals"
+    record_evaluation(metrics, stage, study, name, mlflow_params, inputs, paths.out_json, train_run)
     return metrics

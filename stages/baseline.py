@@ -31,7 +31,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error("one of --log-dir or --score-logs is required")
     paths = EvaluationPaths(args.tracked, args.out, args.rrd, log_dir)
     m = evaluate_baseline(
-        args.mode, args.params, args.material, paths, args.score_logs is not None, args.study, write_evaluation_rrd
+        args.mode,
+        args.params,
+        args.material,
+        paths,
+        args.score_logs is not None,
+        args.study,
+        write_evaluation_rrd,
+        goal_split=args.goal_split,
     )
     print(
         f"baseline-{args.material} ({args.mode}): paper RMSE {m['rmse_mean']:.4f} ± {m['rmse_std']:.4f} m "

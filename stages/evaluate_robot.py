@@ -43,6 +43,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         args.material,
         args.study,
         write_evaluation_rrd,
+        goal_split=args.goal_split,
     )
     rand = m["random"]
     print(

@@ -224,6 +224,12 @@ def test_random_sequences_are_balanced_seeded_and_grouped_in_order_sets(tracked:
     assert [[g.episode for g in s.goals] for s in robot[1:]] == [[g.episode for g in s.goals] for s in seqs[:3]]
 
 
+def test_train_goals_only_on_request(tracked: Path) -> None:
+    assert [g.episode for g in load_goal_pool(tracked, 0.01, "train")] == [0, 1]
+    with pytest.raises(ConfigError, match="--goal-split"):
+        load_goal_pool(tracked, 0.01, "validation")
+
+
 def test_too_few_goals_of_a_class_is_an_error_naming_the_class(tmp_path: Path) -> None:
     folder = write_goal_folder(tmp_path / "t", bows=(0.0, 0.03, 0.04, 0.05, -0.03, -0.04, -0.05), ids=tuple(range(7)))
     pool = load_goal_pool(folder, 0.01)
