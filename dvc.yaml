@@ -87,6 +87,87 @@ stages:
         - rig.workspace
       outs:
         - processed/models/${key}
+
+  baseline:
+    foreach: ${materials}
+    do:
+      cmd: >-
+        python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
+        --out reports/eval/sim/baseline-${item}.json --rrd reports/rerun/sim/baseline-${item}.rrd
+        --log-dir processed/eval_logs/sim/baseline-${item} &&
+        python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked
+        --out reports/eval/robot/baseline-${item}.json --rrd reports/rerun/robot/baseline-${item}.rrd
+        --log-dir processed/eval_logs/robot/baseline-${item}
+      deps:
+        - stages/baseline.py
+        - pipeline/baseline.py
+        - pipeline/evaluate.py
+        - pipeline/tracking.py
+        - processed/${item}/tracked
+      params:
+        - sim
+        - rig
+        - logs
+        - evaluate
+        - baseline
+        - tracker
+      outs:
+        - processed/eval_logs/sim/baseline-${item}
+        - processed/eval_logs/robot/baseline-${item}
+        - reports/rerun/sim/baseline-${item}.rrd
+        - reports/rerun/robot/baseline-${item}.rrd
       metrics:
-        - processed/models/${key}/metrics.json:
+        - reports/eval/sim/baseline-${item}.json:
+            cache: false
+        - reports/eval/robot/baseline-${item}.json:
+            cache: false
+
+  evaluate_sim:
+    foreach: ${experiments}
+    do:
+      cmd: >-
+        python -m stages.evaluate_sim --run ${key} --model processed/models/${key}
+        --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json
+        --rrd reports/rerun/sim/${key}.rrd --log-dir processed/eval_logs/sim/${key}
+      deps:
+        - stages/evaluate_sim.py
+        - pipeline/evaluate.py
+        - processed/models/${key}
+        - processed/${item.material}/tracked
+      params:
+        - sim
+        - rig
+        - logs
+        - evaluate
+      outs:
+        - processed/eval_logs/sim/${key}
+        - reports/rerun/sim/${key}.rrd
+      metrics:
+        - reports/eval/sim/${key}.json:
+            cache: false
+
+  evaluate_robot:
+    foreach: ${robot_runs}
+    do:
+      cmd: >-
+        python -m stages.evaluate_robot --run ${key} --model processed/models/${key}
+        --tracked processed/${item}/tracked --out reports/eval/robot/${key}.json
+        --rrd reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
+      deps:
+        - stages/evaluate_robot.py
+        - pipeline/evaluate.py
+        - pipeline/tracking.py
+        - processed/models/${key}
+        - processed/${item}/tracked
+      params:
+        - sim
+        - rig
+        - logs
+        - evaluate
+        - tracker
+      outs:
+        - processed/eval_logs/robot/${key}
+        - reports/rerun/robot/${key}.rrd
+      metrics:
+        - reports/eval/robot/${key}.json:
             cache: false

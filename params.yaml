@@ -67,7 +67,7 @@ logs:                         # pipeline/logs.py LogConfig: the MCAP topic contr
     events: /episode/event
 
 collect:                      # pipeline/collect.py CollectConfig (paper §III-C)
-  n_episodes: 130             # 100 train + 30 held-out test; paper preset: 1010
+  n_episodes: 130             # 90 train + 40 held-out test; paper preset: 1010
   seed: 0
   p_left: 0.3
   p_right: 0.3
@@ -82,15 +82,54 @@ collect:                      # pipeline/collect.py CollectConfig (paper §III-C
 
 ingest:                       # pipeline/ingest.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
-  n_test_episodes: 30         # held-out test pool: the last episodes (paper: last 10)
+  n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
+                              # for balanced straight/convex/concave sequences
   max_state_gap_s: 0.5
   min_episode_frames: 10
   max_camera_age_s: 0.15
   interp_tol_s: 0.01
   require_camera: true
 
-track:                        # pipeline/tracking.py + stages/track.py
-  source: camera              # camera | ground_truth
+track:                        # pipeline/track_episodes.py TrackConfig
+  source: camera              # camera | ground_truth (the sim's centreline, for ablations)
+  workers: 2                  # processes; contiguous episode blocks, later blocks re-initialise
+  max_lost_fraction: 0.5      # skip an episode whose DLO is not found in more frames than this
+
+tracker:                      # pipeline/tracking.py TrackerConfig (paper §III-A: M = 30, N = 18)
+  hsv:
+    soft:
+      hue: [170, 10]
+      sat: [120, 255]
+      val: [50, 255]
+    elastic:
+      hue: [15, 40]
+      sat: [120, 255]
+      val: [80, 255]
+  length_m: 0.55
+  radius_m: 0.005
+  n_sections: 30
+  n_points: 18
+  lattice_half_width_m: 0.006
+  ref_spacing_m: 0.005
+  ref_arc_samples: 5
+  voxel_m: 0.003
+  depth_range_m: [0.1, 3.0]
+  z_range_m: [-0.01, 0.03]
+  iterations: 6
+  converge_m: 0.0002
+  data_weight: 0.5
+  gripper_weight: 50.0
+  plane_weight: 0.05
+  match_max_m: 0.006
+  min_points: 40
+  residual_quantile: 0.95
+  reinit_residual_m: 0.005
+  residual_max_m: 0.008
+  reinit_link_m: 0.01
+  jump_max_m: 0.02
+  jump_window: 5
+  max_gap_frames: 5
+  smoothing_frames: 1
 
 augment:                      # pipeline/augment.py AugmentConfig (paper §III-C)
   strategy: intra             # intra | inter | mixed
@@ -135,3 +174,29 @@ experiments:
   soft-8x-a2.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
   soft-8x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
   elastic-8x-a3.0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+
+evaluate:                     # pipeline/evaluate.py EvaluateConfig (paper §IV-A testing procedure)
+  hold_s: 5.0                 # each goal held 5 s; 8 goals = 40 s without reset
+  n_shapes: 8                 # 2 straight, 3 convex, 3 concave
+  sequence_pattern: [convex, concave, straight, convex, concave, straight, convex, concave]
+  policy_rate_hz: 2.0         # policy queried at 2 Hz; the controller runs at 50 Hz
+  n_random_sequences: 20      # sim mode, beyond the paper: random balanced sequences and orders
+  n_random_sequences_robot: 2 # robot mode renders and tracks online: fewer sequences
+  orders_per_set: 2           # each random goal set is run in this many random orders
+  seed: 0
+  straight_tol_m: 0.01        # |mean signed bow| below this is "straight"
+  start_x_m: 0.5              # the DLO starts straight along x = 0.5 m
+  sim_log_camera: false
+
+baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 2013 diminishing rigidity)
+  k: 1.0
+  gain: 1.0                   # 1/s
+  damping: 0.05
+  max_speed_mps: 0.05
+  max_yaw_rate_rps: 0.3
+  max_gripper_distance_m: 0.53
+
+# evaluate_robot@<run>: the full Fig. 2 loop (camera -> tracker -> policy) for these runs.
+robot_runs:
+  soft-8x-a3.0-s0: soft
+  elastic-8x-a3.0-s0: elastic

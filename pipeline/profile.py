@@ -3,7 +3,8 @@
 ``python -m pipeline.profile tiny`` rewrites ``params.yaml`` with the tiny
 test profile (used by the end-to-end test on a copy of the repo);
 ``python -m pipeline.profile paper`` applies the paper-scale preset. Lists
-are replaced, not merged. Unknown keys are caught by the stage loaders.
+are replaced, not merged, and so are the run lists (``experiments``,
+``robot_runs``). Unknown keys are caught by the stage loaders.
 """
 
 from __future__ import annotations
@@ -19,11 +20,17 @@ import yaml
 from pipeline.config import ConfigError, read_params
 
 
-def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+# Sections a profile replaces whole: its run list is the profile's own.
+REPLACED = frozenset({"experiments", "robot_runs"})
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any], top: bool = True) -> dict[str, Any]:
     out = dict(base)
     for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = deep_merge(out[key], value)
+        if top and key in REPLACED:
+            out[key] = value
+        elif isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value, top=False)
         else:
             out[key] = value
     return out

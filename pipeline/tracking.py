@@ -560,6 +560,10 @@ class LatticeTracker:
             chain = np.vstack([chain[:1], inner, chain[-1:]])
         return np.column_stack([chain, np.full(len(chain), self.cfg.radius_m)])
 
+    def request_reinit(self) -> None:
+        """Re-initialise from the observed cloud on the next frame (the shape is unknown)."""
+        self._need_reinit = True
+
     # -- per frame -----------------------------------------------------------
     def update(self, points: np.ndarray, left_pose: np.ndarray, right_pose: np.ndarray) -> FrameResult:
         """Fit the lattice to one frame's (P, 3) table-frame cloud."""

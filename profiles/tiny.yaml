@@ -1,5 +1,27 @@
-# Tiny end-to-end profile: every stage on minutes of CPU. Used by
-# tests/test_pipeline_e2e.py on a copy of the repo.
+# Tiny end-to-end profile: every stage on a few minutes of CPU. Used by
+# tests/test_pipeline_e2e.py on a copy of the repo (python -m pipeline.profile tiny).
+ratios: [1, 2]
 collect:
-  n_episodes: 14
+  n_episodes: 16
   progress: false
+ingest:
+  n_test_episodes: 8
+track:
+  workers: 1
+train:
+  n_steps: 40
+  n_steps_per_epoch: 20
+  checkpoint_every_steps: 20
+  hidden_units: 32
+experiments:
+  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+  elastic-2x-a3.0-s0: {study: elastic, material: elastic, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+evaluate:
+  hold_s: 1.0
+  n_shapes: 3
+  sequence_pattern: [convex, concave, straight]
+  n_random_sequences: 2
+  n_random_sequences_robot: 0
+robot_runs:
+  soft-2x-a3.0-s0: soft
