@@ -31,8 +31,8 @@ a robot-state gap longer than ``max_state_gap_s``, too few frames.
 from __future__ import annotations
 
 import hashlib
-import struct
 import json
+import struct
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -340,7 +340,7 @@ def _clean_series(samples: list[tuple[int, Any]], quality: Quality, finite_check
         finite = np.array([bool(np.all(np.isfinite(v))) for v in values])
         quality.samples_dropped["nonfinite"] += int((keep & ~finite).sum())
         keep &= finite
-    return stamps[keep], [v for v, k in zip(values, keep) if k]
+    return stamps[keep], [v for v, k in zip(values, keep, strict=False) if k]
 
 
 def _interp_pose(grid: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -413,7 +413,7 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
     c_stamps, c_values = _clean_series(buf.series.get(topics.color, []), quality, finite_check=False)
     d_stamps, d_values = _clean_series(buf.series.get(topics.depth, []), quality, finite_check=False)
     if len(c_stamps) and len(d_stamps):
-        d_lookup = {int(s): v for s, v in zip(d_stamps, d_values)}
+        d_lookup = {int(s): v for s, v in zip(d_stamps, d_values, strict=False)}
         idx = _hold_index(grid, c_stamps)
         for k in range(n):
             i = idx[k]

@@ -19,7 +19,6 @@ import yaml
 
 from pipeline.config import ConfigError, read_params
 
-
 # Sections a profile replaces whole: its run list is the profile's own.
 REPLACED = frozenset({"experiments", "robot_runs"})
 

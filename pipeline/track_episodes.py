@@ -198,7 +198,7 @@ def track_dataset(
     counts = dict.fromkeys(QUALITY_NAMES.values(), 0)
     errors_pred, errors_gt = [], []
     written = set()
-    for res, path in zip(results, paths):
+    for res, path in zip(results, paths, strict=False):
         raw = read_table(path, RAW_EPISODE_SCHEMA)
         lost = float(np.mean(res.quality == TRACK_LOST))
         for code, name in QUALITY_NAMES.items():

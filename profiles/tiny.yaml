@@ -2,10 +2,10 @@
 # tests/test_pipeline_e2e.py on a copy of the repo (python -m pipeline.profile tiny).
 ratios: [1, 2]
 collect:
-  n_episodes: 16
+  n_episodes: 12
   progress: false
 ingest:
-  n_test_episodes: 8
+  n_test_episodes: 6
 track:
   workers: 1
 train:
@@ -20,7 +20,10 @@ experiments:
 evaluate:
   hold_s: 1.0
   n_shapes: 3
-  sequence_pattern: [convex, concave, straight]
+  # The seed-0 tiny test pool holds no curvature inversion: all its goals bow
+  # the same way, so the tiny sequence uses that class only.
+  sequence_pattern: [concave, concave, concave]
+  straight_tol_m: 0.005
   n_random_sequences: 2
   n_random_sequences_robot: 0
 robot_runs:

@@ -181,7 +181,7 @@ def test_rosbags_written_bag_ingests_to_the_same_episodes(tmp_path: Path) -> Non
     a = list_episodes(tmp_path / "o1" / "episodes")
     b = list_episodes(tmp_path / "o2" / "episodes")
     assert [p.name for p in a] == [p.name for p in b] == ["episode_000000.parquet", "episode_000001.parquet"]
-    for pa_, pb_ in zip(a, b):
+    for pa_, pb_ in zip(a, b, strict=False):
         assert pq.read_table(pa_).equals(pq.read_table(pb_))
 
 
@@ -210,7 +210,7 @@ def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
     factory = DecoderFactory()
     seen = set()
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        for schema, _channel, message in make_reader(f).iter_messages():
             fast = FAST_DECODERS.get(schema.name)
             if fast is None:
                 continue

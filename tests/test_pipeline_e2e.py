@@ -1,0 +1,114 @@
+"""End to end: `dvc repro` of the tiny profile on a copy of the repo, then a
+parameter edit that must rerun exactly the stages depending on it."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+pytestmark = pytest.mark.slow
+
+
+def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: int = 900) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def ran_stages(output: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.fixture(scope="module")
+def tiny_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str], str]:
+    root = tmp_path_factory.mktemp("e2e") / "repo"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    for rel in files:
+        src = REPO / rel
+        if src.is_file():
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, root / rel)
+    env = {
+        **os.environ,
+        "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
+        "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db",
+        "MUJOCO_GL": "osmesa",
+        "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t",
+    }
+    run(["git", "init", "-q"], root, env)
+    run([sys.executable, "-m", "pipeline.profile", "tiny"], root, env)
+    run(["git", "add", "-A"], root, env)
+    run(["git", "commit", "-qm", "tiny"], root, env)
+    proc = run([str(VENV_BIN / "dvc"), "repro"], root, env, timeout=1200)
+    return root, env, proc.stdout + proc.stderr
+
+
+def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    root, _, output = tiny_repo
+    stages = ran_stages(output)
+    names = {s.split("@")[0] for s in stages}
+    expected = {"collect", "ingest", "track", "augment", "train", "baseline", "evaluate_sim", "evaluate_robot"}
+    dvc_stages = set(yaml.safe_load((root / "dvc.yaml").read_text())["stages"])
+    assert expected <= names and names == dvc_stages
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    for material in params["materials"]:
+        assert len(list((root / "raw/sim" / material).glob("episode_*.mcap"))) == params["collect"]["n_episodes"]
+        info = json.loads((root / "processed" / material / "tracked/meta/info.json").read_text())
+        assert len(info["split"]["test"]) == params["ingest"]["n_test_episodes"]
+        metrics = json.loads((root / "processed" / material / "tracking_metrics.json").read_text())
+        assert metrics["mean_mm"] < 3.0 and metrics["p95_mm"] < 10.0
+    for run_name in params["experiments"]:
+        assert (root / "processed/models" / run_name / "policy.pt").stat().st_size > 0
+        result = json.loads((root / "reports/eval/sim" / f"{run_name}.json").read_text())
+        assert len(result["rmse_per_shape"]) == params["evaluate"]["n_shapes"]
+        assert 0.0 < result["rmse_mean"] < 0.5
+    for run_name in params["robot_runs"]:
+        assert json.loads((root / "reports/eval/robot" / f"{run_name}.json").read_text())["mode"] == "robot"
+    if "report" in dvc_stages:
+        assert (root / "reports/index.html").stat().st_size > 0
+        table = json.loads((root / "reports/table1.json").read_text())
+        assert set(table) == set(params["materials"])
+
+
+def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    root, env, _ = tiny_repo
+    dvc = str(VENV_BIN / "dvc")
+    status = json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}")
+    assert status == {}, f"pipeline not up to date after repro: {status}"
+
+    params_path = root / "params.yaml"
+    params = yaml.safe_load(params_path.read_text())
+    edited = "soft-2x-a3.0-s0"
+    assert params["experiments"][edited]["alpha"] == 3.0
+    params["experiments"][edited]["alpha"] = 3.5
+    params_path.write_text(yaml.safe_dump(params, sort_keys=False))
+
+    status = json.loads(run([dvc, "status", "--json"], root, env).stdout)
+    # Only the stage whose command takes that alpha is stale now; downstream
+    # stages follow once its outputs change.
+    assert set(status) == {f"train@{edited}"}
+
+    output = run([dvc, "repro"], root, env, timeout=900)
+    rerun = ran_stages(output.stdout + output.stderr)
+    robot_runs = yaml.safe_load(params_path.read_text())["robot_runs"]
+    expected = {f"train@{edited}", f"evaluate_sim@{edited}"}
+    if edited in robot_runs:
+        expected.add(f"evaluate_robot@{edited}")
+    if "report" in yaml.safe_load((root / "dvc.yaml").read_text())["stages"]:
+        expected.add("report")
+    assert rerun == expected
+    config = json.loads((root / "processed/models" / edited / "config.json").read_text())
+    assert config["run"]["alpha"] == 3.5
+    assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}
