@@ -1,0 +1,28 @@
+# Paper-scale preset (Laezza et al., §IV-A): 1000 training episodes per material,
+# 1e6 TD3+BC gradient steps per run, the full alpha sweep. Apply with
+#   python -m pipeline.profile paper && dvc repro
+# and train on a GPU machine (set train.device: cuda, train.torch_threads: 0).
+# The held-out pool is 40 episodes rather than the paper's 10, so that balanced
+# straight/convex/concave sequences can be drawn from it (random sequences).
+collect:
+  n_episodes: 1040
+ingest:
+  n_test_episodes: 40
+train:
+  n_steps: 1000000
+  n_steps_per_epoch: 10000
+  checkpoint_every_steps: 50000
+  device: cpu
+  torch_threads: 0
+experiments:
+  soft-1x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-4x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
+  soft-6x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a1.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
+  soft-8x-a1.5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.5, seed: 0, strategy: intra}
+  soft-8x-a2.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
+  soft-8x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  soft-8x-a3.5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.5, seed: 0, strategy: intra}
+  elastic-8x-a3.0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}

@@ -1,0 +1,54 @@
+"""Every shipped profile merges into a params.yaml that all stage loaders accept."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.augment import AugmentConfig
+from pipeline.collect import CollectConfig, check_against_sim
+from pipeline.config import ConfigError, load_section
+from pipeline.evaluate import EvaluateConfig
+from pipeline.ingest import IngestConfig
+from pipeline.logs import LogConfig
+from pipeline.profile import apply_profile
+from pipeline.rig import RigConfig
+from pipeline.sim import SimConfig
+from pipeline.track_episodes import TrackConfig
+from pipeline.tracking import TrackerConfig
+from pipeline.train import RunSpec, TrainConfig
+
+REPO = Path(__file__).resolve().parents[1]
+SECTIONS = {
+    "sim": SimConfig, "rig": RigConfig, "logs": LogConfig, "collect": CollectConfig, "ingest": IngestConfig,
+    "track": TrackConfig, "tracker": TrackerConfig, "augment": AugmentConfig, "train": TrainConfig, "evaluate": EvaluateConfig,
+}
+
+
+@pytest.mark.parametrize("profile", [None, "tiny", "paper"])
+def test_profile_loads(tmp_path: Path, profile: str | None) -> None:
+    params = tmp_path / "params.yaml"
+    shutil.copy(REPO / "params.yaml", params)
+    if profile is not None:
+        merged = apply_profile(profile, params, REPO / "profiles")
+        override = yaml.safe_load((REPO / "profiles" / f"{profile}.yaml").read_text())
+        # Run lists are replaced whole, other sections merged key by key.
+        assert merged["experiments"] == override["experiments"]
+    cfgs = {name: load_section(cls, name, params) for name, cls in SECTIONS.items()}
+    check_against_sim(cfgs["collect"], cfgs["sim"], cfgs["rig"], cfgs["logs"])
+    data = yaml.safe_load(params.read_text())
+    for run, spec in data["experiments"].items():
+        assert spec["material"] in data["materials"] and spec["ratio"] in data["ratios"], run
+        RunSpec(run=run, **spec).validate()
+    for run, material in data["robot_runs"].items():
+        assert data["experiments"][run]["material"] == material
+
+
+def test_unknown_profile_names_the_known_ones(tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    shutil.copy(REPO / "params.yaml", params)
+    with pytest.raises(ConfigError, match="unknown profile 'huge'.*paper, tiny"):
+        apply_profile("huge", params, REPO / "profiles")
