@@ -204,6 +204,7 @@ class EpisodeRecorder:
         self.steps_per_log = int(round(1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)))
         self.logs_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
         self.K = sim_cfg.camera.intrinsics()
+        self.tick = 0
 
     def log_tick(self, writer: LogWriter) -> None:
         rig, topics = self.rig, self.log_cfg.topics
@@ -216,7 +217,10 @@ class EpisodeRecorder:
         writer.write_pose(topics.left_cmd, t_ns, dl, z)
         writer.write_pose(topics.right_cmd, t_ns, dr, z)
         writer.write_centreline(t_ns, rig.sim.centreline())
-        if (rig.step_count // self.steps_per_log) % self.logs_per_camera == 0:
+        # Camera ticks are counted from the episode's start, so that every frame
+        # of the 10 Hz episode grid has an image taken at its own instant.
+        tick, self.tick = self.tick, self.tick + 1
+        if tick % self.logs_per_camera == 0:
             rgb, depth = rig.sim.render_rgbd()
             noise = self.sim_cfg.camera.depth_noise_m
             if noise > 0:

@@ -20,9 +20,11 @@ RATE_HZ = 20.0
 STEP_NS = 50_000_000
 
 
-def synthetic_frame(cam: CameraConfig, k: int) -> tuple[bytes, np.ndarray]:
+def synthetic_frame(cam: CameraConfig, k: int, rope: bool = True) -> tuple[bytes, np.ndarray]:
+    """A table-coloured frame, with a red line standing in for the rope unless ``rope`` is False."""
     rgb = np.full((cam.height, cam.width, 3), (140, 150, 170), np.uint8)
-    cv2.line(rgb, (60, 120 + k % 5), (360, 120), (204, 20, 20), 4)
+    if rope:
+        cv2.line(rgb, (60, 120 + k % 5), (360, 120), (204, 20, 20), 4)
     ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1])
     depth = np.full((cam.height, cam.width), 750, np.uint16)
     return jpeg.tobytes(), depth
@@ -132,6 +134,7 @@ def write_log(
     skip_topics: tuple[str, ...] = (),
     gap_episode: int | None = None,
     rosbags_dir: Path | None = None,
+    no_rope_episodes: tuple[int, ...] = (),
 ) -> Path:
     """Write ``episodes`` (ids) as one MCAP file at 20 Hz, camera at 10 Hz.
 
@@ -176,7 +179,7 @@ def write_log(
                 pts = np.stack([np.full(19, 0.5), np.linspace(0.275, -0.275, 19), np.full(19, 0.005)], axis=1)
                 w.write_centreline(t_ns, pts)
                 if k % 2 == 0 and topics.color not in skip_topics:
-                    jpeg, depth = synthetic_frame(cam, k)
+                    jpeg, depth = synthetic_frame(cam, k, rope=ep not in no_rope_episodes)
                     w.write_camera(t_ns, jpeg, depth, K)
                 t_ns += STEP_NS
             w.write_event(t_ns - STEP_NS, {"type": "end", "episode": ep})

@@ -1,0 +1,101 @@
+"""track@<material> on real collected and ingested episodes, and on broken ones."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from pipeline.collect import CollectConfig, collect
+from pipeline.episodes import RAW_EPISODE_SCHEMA, TRACKED_EPISODE_SCHEMA, column_array, list_episodes, read_table, write_table
+from pipeline.ingest import IngestConfig, ingest_logs
+from pipeline.logs import LogConfig
+from pipeline.rig import RigConfig
+from pipeline.sim import SimConfig
+from pipeline.stage import DataError
+from pipeline.track_episodes import TrackConfig, track_dataset
+from pipeline.tracking import TrackerConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ingested(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("track")
+    collect(SimConfig(), RigConfig(), LogConfig(), CollectConfig(n_episodes=4, progress=False), "soft", root / "raw")
+    ingest_logs(root / "raw", root / "processed", LogConfig(), IngestConfig(n_test_episodes=1), "soft")
+    return root / "processed"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_camera_tracking_matches_ground_truth(ingested: Path, tmp_path: Path, workers: int) -> None:
+    out = tmp_path / "tracked"
+    result = track_dataset(ingested / "episodes", out, TrackConfig(workers=workers), TrackerConfig(), "soft")
+    m = result["metrics"]
+    assert m["mean_mm"] < 3.0 and m["p95_mm"] < 10.0, m
+    assert m["fps"] > 0 and m["n_frames"] == sum(read_table(p, TRACKED_EPISODE_SCHEMA).num_rows for p in list_episodes(out))
+    assert result["kept"] == [0, 1, 2, 3]
+    table = read_table(out / "episode_000002.parquet", TRACKED_EPISODE_SCHEMA)
+    shape, goal = column_array(table, "shape"), column_array(table, "goal")
+    assert np.allclose(goal, shape[-1])  # the goal is the episode's final tracked shape
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["split"] == {"train": [0, 1, 2], "test": [3]}
+    quality = json.loads((out / "quality.json").read_text())
+    assert sum(quality["frame_quality"].values()) == m["n_frames"]
+
+
+def test_ground_truth_source_copies_the_sim_shape(ingested: Path, tmp_path: Path) -> None:
+    out = tmp_path / "gt"
+    track_dataset(ingested / "episodes", out, TrackConfig(source="ground_truth"), TrackerConfig(), "soft")
+    raw = read_table(ingested / "episodes/episode_000001.parquet", RAW_EPISODE_SCHEMA)
+    tracked = read_table(out / "episode_000001.parquet", TRACKED_EPISODE_SCHEMA)
+    assert np.array_equal(column_array(tracked, "shape"), column_array(raw, "gt_shape"))
+
+
+def _blank_out(episodes: Path, episode: int) -> None:
+    """Replace an episode's colour frames by an empty table (the DLO out of view)."""
+    path = episodes / f"episode_{episode:06d}.parquet"
+    table = read_table(path, RAW_EPISODE_SCHEMA)
+    first = cv2.imdecode(np.frombuffer(table.column("color_jpeg")[0].as_py(), np.uint8), cv2.IMREAD_COLOR)
+    blank = np.empty_like(first)
+    blank[:] = np.median(first.reshape(-1, 3), axis=0).astype(np.uint8)
+    jpeg = cv2.imencode(".jpg", blank)[1].tobytes()
+    col = pa.array([jpeg] * table.num_rows, type=pa.binary())
+    write_table(path, table.set_column(table.schema.get_field_index("color_jpeg"), "color_jpeg", col), RAW_EPISODE_SCHEMA)
+
+
+def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: Path, tmp_path: Path) -> None:
+    shutil.copytree(ingested, tmp_path / "p")
+    _blank_out(tmp_path / "p/episodes", 1)
+    result = track_dataset(tmp_path / "p/episodes", tmp_path / "t", TrackConfig(workers=1), TrackerConfig(), "soft")
+    skipped = {s["episode"]: s["reason"] for s in result["skipped"]}
+    assert list(skipped) == [1] and "DLO not found in 100% of frames" in skipped[1]
+    assert result["kept"] == [0, 2, 3]
+    assert result["metrics"]["frame_quality"]["lost"] >= read_table(tmp_path / "p/episodes/episode_000001.parquet", RAW_EPISODE_SCHEMA).num_rows
+    assert not (tmp_path / "t/episode_000001.parquet").exists()
+    q = json.loads((tmp_path / "t/quality.json").read_text())
+    assert q["episodes_skipped"][0]["episode"] == 1
+    # The tracker recovers on the next episode (re-initialised from the cloud).
+    assert result["metrics"]["mean_mm"] < 5.0
+
+    for ep in (0, 2, 3):
+        _blank_out(tmp_path / "p/episodes", ep)
+    with pytest.raises(DataError, match="no episode could be tracked.*DLO not found"):
+        track_dataset(tmp_path / "p/episodes", tmp_path / "t2", TrackConfig(workers=1), TrackerConfig(), "soft")
+
+
+def test_track_cli_errors_name_the_problem(tmp_path: Path, ingested: Path) -> None:
+    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
+    base = [sys.executable, "-m", "stages.track", "--params", str(REPO / "params.yaml"), "--out", str(tmp_path / "o"), "--metrics", str(tmp_path / "m.json")]
+    missing = subprocess.run(base + ["--material", "soft", "--episodes", str(tmp_path / "nope")], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "no episode_*.parquet files" in missing.stderr
+    bad_material = subprocess.run(base + ["--material", "rubber", "--episodes", str(ingested / "episodes")], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert bad_material.returncode == 2 and "unknown material 'rubber'" in bad_material.stderr
+    assert not (tmp_path / "o").exists()
