@@ -200,7 +200,9 @@ def test_sampled_targets_are_inside_the_workspace_and_feasible(cfg: Configs) -> 
             seen["fallback"] += 1
         if mode == "inversion":
             (sl, sr), (cl, cr) = targets
-            assert sl[2] == sr[2] == 0.0  # stretched straight ...
+            # Stretched with both grippers yawed towards the new side ...
+            assert sl[2] == -sr[2] and 0.55 <= abs(sl[2]) <= 0.78
+            assert (cl[2], cr[2]) == (sl[2], sr[2])
             assert np.linalg.norm(sl[:2] - sr[:2]) > cc.max_gripper_distance_m - 0.021
             assert np.linalg.norm(cl[:2] - cr[:2]) < np.linalg.norm(sl[:2] - sr[:2])  # ... then compressed
             if abs(bow) > 0.01:
@@ -455,3 +457,26 @@ def test_bad_params_fail_before_any_simulation(
     assert "Traceback" not in result.stderr
     assert not out.exists()  # nothing written
     assert not (tmp_path / "mlruns").exists()  # and no MLflow run started
+
+
+@pytest.mark.parametrize("material", ["soft", "elastic"])
+def test_inversion_sequence_inverts_the_curvature(material: str) -> None:
+    """The predetermined semi-random sequence flips the sign of the bow (paper §III-C)."""
+    from pipeline.collect import inversion_sequence
+    from pipeline.rig import SimRig
+    from pipeline.shape import signed_bow
+
+    sim, rig_cfg, cc = SimConfig(), RigConfig(), CollectConfig()
+    rig = SimRig(sim, rig_cfg, material)
+    rng = np.random.default_rng(7)
+    flips = 0
+    for start_side in (1.0, -1.0, 1.0):
+        d = rig.send_desired(np.array([0.45, 0.17, start_side * 0.6]), np.array([0.45, -0.17, -start_side * 0.6]))
+        rig.wait(d + 0.5)
+        before = signed_bow(rig.sim.shape())
+        for tl, tr in inversion_sequence(rng, before, cc, sim, rig_cfg):
+            rig.wait(rig.send_desired(tl, tr) + 0.3)
+        rig.wait(1.0)
+        after = signed_bow(rig.sim.shape())
+        flips += int(np.sign(after) != np.sign(before) and abs(after) > 0.01)
+    assert flips == 3
