@@ -177,9 +177,17 @@ def inversion_sequence(
     return [(stretch_l, stretch_r), (comp_l, comp_r)]
 
 
+# Modules whose code shapes the recorded messages: a resume after any of them
+# changed would mix two versions of the data, so the digest covers them too.
+_RECORDING_MODULES = ("sim.py", "control.py", "rig.py", "collect.py", "logs.py", "ros2_msgdefs.json")
+
+
 def config_digest(*cfgs: object) -> str:
-    blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    h = hashlib.sha256(json.dumps([to_dict(c) for c in cfgs], sort_keys=True).encode())
+    here = Path(__file__).parent
+    for name in _RECORDING_MODULES:
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def episode_file(out_dir: Path, k: int) -> Path:
