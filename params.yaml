@@ -161,19 +161,20 @@ train:                        # pipeline/train.py TrainConfig, shared by every t
   keep_checkpoints: false
 
 # The paper's experiments, one train@<key> stage each (dvc.yaml foreach).
-# Keys are free-form run names; the values are what the run trains with.
+# Keys are free-form run names without dots (DVC's `-S` splits keys on dots:
+# `p` stands for the decimal point); the values are what the run trains with.
 # 1. augmentation sweep on soft at alpha 2.5; 2. alpha sweep on soft at 8x
-# (its 2.5 point is soft-8x-a2.5-s0); 3. elastic at the best setting.
+# (its 2.5 point is soft-8x-a2p5-s0); 3. elastic at the best setting.
 experiments:
-  soft-1x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
-  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
-  soft-4x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
-  soft-6x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
-  soft-8x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
-  soft-8x-a1.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
-  soft-8x-a2.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
-  soft-8x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
-  elastic-8x-a3.0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  soft-1x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-4x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
+  soft-6x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a1p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
+  soft-8x-a2p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
+  soft-8x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  elastic-8x-a3p0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
 
 evaluate:                     # pipeline/evaluate.py EvaluateConfig (paper §IV-A testing procedure)
   hold_s: 5.0                 # each goal held 5 s; 8 goals = 40 s without reset
@@ -198,5 +199,5 @@ baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 20
 
 # evaluate_robot@<run>: the full Fig. 2 loop (camera -> tracker -> policy) for these runs.
 robot_runs:
-  soft-8x-a3.0-s0: soft
-  elastic-8x-a3.0-s0: elastic
+  soft-8x-a3p0-s0: soft
+  elastic-8x-a3p0-s0: elastic

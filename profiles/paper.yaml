@@ -15,14 +15,14 @@ train:
   device: cpu
   torch_threads: 0
 experiments:
-  soft-1x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
-  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
-  soft-4x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
-  soft-6x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
-  soft-8x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
-  soft-8x-a1.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
-  soft-8x-a1.5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.5, seed: 0, strategy: intra}
-  soft-8x-a2.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
-  soft-8x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
-  soft-8x-a3.5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.5, seed: 0, strategy: intra}
-  elastic-8x-a3.0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  soft-1x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-4x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
+  soft-6x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a1p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
+  soft-8x-a1p5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.5, seed: 0, strategy: intra}
+  soft-8x-a2p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
+  soft-8x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  soft-8x-a3p5-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.5, seed: 0, strategy: intra}
+  elastic-8x-a3p0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}

@@ -14,9 +14,9 @@ train:
   checkpoint_every_steps: 20
   hidden_units: 32
 experiments:
-  soft-2x-a2.5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
-  soft-2x-a3.0-s0: {study: alpha_sweep, material: soft, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
-  elastic-2x-a3.0-s0: {study: elastic, material: elastic, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+  soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
+  soft-2x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+  elastic-2x-a3p0-s0: {study: elastic, material: elastic, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
 evaluate:
   hold_s: 1.0
   n_shapes: 3
@@ -27,4 +27,4 @@ evaluate:
   n_random_sequences: 2
   n_random_sequences_robot: 0
 robot_runs:
-  soft-2x-a3.0-s0: soft
+  soft-2x-a3p0-s0: soft

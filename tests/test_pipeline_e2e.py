@@ -90,7 +90,7 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
 
     params_path = root / "params.yaml"
     params = yaml.safe_load(params_path.read_text())
-    edited = "soft-2x-a3.0-s0"
+    edited = "soft-2x-a3p0-s0"
     assert params["experiments"][edited]["alpha"] == 3.0
     params["experiments"][edited]["alpha"] = 3.5
     params_path.write_text(yaml.safe_dump(params, sort_keys=False))
