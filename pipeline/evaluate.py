@@ -110,7 +110,6 @@ PAPER = "paper"
 RANDOM = "random"
 MODES = ("sim", "robot")
 GOAL_SPLITS = ("test", "train")
-TRACKER_SECTIONS = ("tracker", "tracking")  # params section of pipeline.tracking.TrackerConfig
 logger = logging.getLogger("pipeline.evaluate")
 
 DEFAULT_PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
@@ -536,49 +535,11 @@ class TrackedSource:
 
 
 def load_online_tracker(params: Path, material: str, camera: CameraConfig) -> OnlineTracker:
-    """The project's online tracker: ``pipeline.tracking.make_online_tracker(cfg, material, camera)``.
+    """The project's online tracker, configured by the ``tracker`` section of ``params``."""
+    from pipeline.config import load_section
+    from pipeline.tracking import TrackerConfig, make_online_tracker
 
-    Its config is the ``tracker`` section of ``params`` (pipeline.tracking.TrackerConfig,
-    as the track stage reads it; defaults when absent).
-    """
-    from pipeline.config import from_mapping, read_params
-
-    try:
-        from pipeline import tracking
-    except ImportError as exc:
-        raise EvaluationError(f"robot mode needs pipeline.tracking, which cannot be imported ({exc})") from exc
-    cfg_cls = getattr(tracking, "TrackerConfig", None) or getattr(tracking, "TrackingConfig", None)
-    if cfg_cls is None:
-        raise EvaluationError("robot mode: pipeline.tracking has no TrackerConfig")
-    data = read_params(params)
-    section = next((name for name in TRACKER_SECTIONS if name in data), None)
-    cfg = from_mapping(cfg_cls, data[section], section) if section is not None else cfg_cls()
-    factory = getattr(tracking, "make_online_tracker", None)
-    if factory is not None:
-        tracker: OnlineTracker = factory(cfg, material, camera)
-        return tracker
-    # TODO(tracking): remove once pipeline.tracking.make_online_tracker exists; until
-    # then compose its documented per-frame chain (segment -> cloud -> lattice).
-    logger.warning("pipeline.tracking.make_online_tracker is missing; composing segment_dlo/point_cloud/make_tracker")
-    return _ComposedTracker(tracking, cfg, material, camera)
-
-
-class _ComposedTracker:
-    """Online tracker from pipeline.tracking's per-frame steps (stop-gap, see TODO above)."""
-
-    def __init__(self, tracking: Any, cfg: Any, material: str, camera: CameraConfig) -> None:
-        self._t, self._cfg = tracking, cfg
-        self._hsv = cfg.hsv_for(material)
-        self._cam = tracking.CameraModel.from_config(camera)
-        self._tracker = tracking.make_tracker(cfg)
-
-    def reset(self, left_pose: np.ndarray, right_pose: np.ndarray) -> None:
-        self._tracker.reset(left_pose, right_pose)
-
-    def update(self, rgb: np.ndarray, depth_m: np.ndarray, left_pose: np.ndarray, right_pose: np.ndarray) -> np.ndarray:
-        t, cam = self._t, self._cam
-        pts = t.point_cloud(t.segment_dlo(rgb, self._hsv), depth_m, cam.K, cam.rotation, cam.translation, self._cfg)
-        return np.asarray(self._tracker.update(pts, left_pose, right_pose).shape)
+    return make_online_tracker(load_section(TrackerConfig, "tracker", params), material, camera)
 
 
 # --------------------------------------------------------------------------- rollout

@@ -708,6 +708,33 @@ def make_tracker(cfg: TrackerConfig) -> LatticeTracker:
     return LatticeTracker(cfg)
 
 
+class OnlineTracker:
+    """The per-frame chain for the robot loop: (rgb, depth) + gripper poses -> shape.
+
+    Used by ``evaluate_robot`` (paper Fig. 2: camera -> DLO tracking -> policy).
+    """
+
+    def __init__(self, cfg: TrackerConfig, material: str, camera: CameraModel) -> None:
+        self.cfg = cfg
+        self.hsv = cfg.hsv_for(material)
+        self.camera = camera
+        self.tracker = LatticeTracker(cfg)
+        self.last: FrameResult | None = None
+
+    def reset(self, left_pose: np.ndarray, right_pose: np.ndarray) -> None:
+        self.tracker.reset(left_pose, right_pose)
+
+    def update(self, rgb: np.ndarray, depth_m: np.ndarray, left_pose: np.ndarray, right_pose: np.ndarray) -> np.ndarray:
+        cam = self.camera
+        points = point_cloud(segment_dlo(rgb, self.hsv), depth_m, cam.K, cam.rotation, cam.translation, self.cfg)
+        self.last = self.tracker.update(points, left_pose, right_pose)
+        return self.last.shape
+
+
+def make_online_tracker(cfg: TrackerConfig, material: str, camera: CameraConfig) -> OnlineTracker:
+    return OnlineTracker(cfg, material, CameraModel.from_config(camera))
+
+
 # -- episodes ---------------------------------------------------------------------------
 
 
