@@ -1,0 +1,81 @@
+"""DVC stage ``report``: Table I, Fig. 5, Fig. 6, tracking error, training curves and
+an HTML page, regenerated from the stages' metric files (pipeline/report.py).
+
+``python -m stages.report --params params.yaml --eval reports/eval --tracking processed
+--models processed/models --out reports``
+
+Reads ``<eval>/<mode>/<run>.json`` (every ``experiments`` run and
+``baseline-<material>``), ``<tracking>/<material>/tracking_metrics.json`` and
+``<models>/<run>/metrics.json`` (+ ``losses.csv``, else the train run's
+MLflow loss history). A missing or broken input shows as "missing"; the
+stage fails (exit 2) only when none is usable. Records its own MLflow run
+(experiment ``report.experiment``) with the HTML, figures and tables as
+artifacts.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pipeline import experiment
+from pipeline.config import flatten, read_params
+from pipeline.report import (
+    FIGURE_FILES,
+    InputPaths,
+    Provenance,
+    check_reportable,
+    collect_inputs,
+    load_report_params,
+    mlflow_loss_history,
+    now_utc,
+    table1,
+    table1_metrics,
+    write_report,
+)
+from pipeline.stage import make_parser, run_stage
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument("--eval", type=Path, required=True, help="evaluation metrics folder (reports/eval)")
+    parser.add_argument("--tracking", type=Path, required=True, help="folder of <material>/tracking_metrics.json (processed)")
+    parser.add_argument("--models", type=Path, required=True, help="trained models folder (processed/models)")
+    parser.add_argument("--out", type=Path, required=True, help="report folder (reports)")
+    args = parser.parse_args(argv)
+    params = load_report_params(read_params(args.params))
+    cfg = params.report
+    paths = InputPaths(args.eval, args.tracking, args.models)
+    data = collect_inputs(params, paths, history_fallback=mlflow_loss_history())
+    check_reportable(data)
+
+    sha, dirty = experiment.git_commit()
+    mlflow_params = {**flatten(cfg, "report"), "mode": cfg.mode, "n_experiments": len(params.experiments)}
+    inputs = [args.eval / cfg.mode, args.models, *(args.tracking / m / "tracking_metrics.json" for m in params.materials)]
+    with experiment.stage_run(
+        "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
+    ) as run:
+        prov = Provenance(sha, dirty, now_utc(), run.run_id, str(args.params))
+        written = write_report(data, args.out, prov)
+        table = table1(data)
+        missing = data.missing()
+        run.log_metrics({**table1_metrics(table), "report/n_missing": len(missing), "report/n_usable": data.n_usable()})
+        run.set_tags({"report.missing": "; ".join(f"{what}: {m.reason}" for what, m in missing)[:5000] or None})
+        for path in written:
+            run.log_artifact(path, "plots" if path.name == "plots" else None)
+
+    print(f"{args.out / 'index.html'}: report of {data.n_usable()} inputs ({len(missing)} missing)")
+    for material, e in table.items():
+        base, rl = (e[side]["mean"] for side in ("baseline", "rl"))
+        print(
+            f"  Table I {material}: baseline {'missing' if base is None else f'{base:.4f} m'}, "
+            f"RL ({e['runs']['rl']}) {'missing' if rl is None else f'{rl:.4f} m'}"
+        )
+    for what, m in missing:
+        print(f"  missing {what}: {m}", file=sys.stderr)
+    print(f"  figures: {', '.join(FIGURE_FILES)}")
+
+
+if __name__ == "__main__":
+    sys.exit(run_stage(main))

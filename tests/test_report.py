@@ -1,0 +1,432 @@
+"""pipeline/report.py + stages/report.py on real metric files in tmp_path.
+
+The evaluation files are made by pipeline.evaluate's own scoring summary
+(``summarise`` over GoalScore/SequenceScore) and writer (``write_outputs``),
+so they have exactly the format the evaluate stages write; the tracking and
+training files follow stages/track.py and pipeline/train.py. Broken inputs
+are real broken files (absent, truncated JSON, keys missing).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import shutil
+import struct
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline import experiment
+from pipeline.evaluate import EvaluationResult, GoalScore, SequenceScore, summarise, write_outputs
+from pipeline.report import (
+    InputPaths,
+    Missing,
+    collect_inputs,
+    load_report_params,
+    read_evaluation,
+)
+from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
+from pipeline.stage import run_stage
+from stages import report as report_stage
+
+REPO = Path(__file__).resolve().parents[1]
+TOL_M = 0.01
+PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
+
+# The paper's runs plus a second seed of 4x (seeds of a setting are pooled).
+EXPERIMENTS = {
+    "soft-1x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 1, "alpha": 2.5, "seed": 0, "strategy": "intra"},
+    "soft-2x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"},
+    "soft-4x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 4, "alpha": 2.5, "seed": 0, "strategy": "intra"},
+    "soft-4x-a2p5-s1": {"study": "aug_sweep", "material": "soft", "ratio": 4, "alpha": 2.5, "seed": 1, "strategy": "intra"},
+    "soft-8x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 8, "alpha": 2.5, "seed": 0, "strategy": "intra"},
+    "soft-8x-a1p0-s0": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 1.0, "seed": 0, "strategy": "intra"},
+    "soft-8x-a3p0-s0": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
+    "elastic-8x-a3p0-s0": {"study": "elastic", "material": "elastic", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
+}
+REPORT = {"rl_runs": {"soft": "soft-8x-a3p0-s0", "elastic": "elastic-8x-a3p0-s0"}, "mode": "sim"}
+MLFLOW_CURVE_RUN = "soft-1x-a2p5-s0"  # its curve comes from MLflow, the others' from losses.csv
+TRACKING = {
+    "soft": {"material": "soft", "mean_mm": 3.2, "p95_mm": 7.5, "max_mm": 15.1, "fps": 41.0, "fps_per_core": 22.0},
+    "elastic": {"material": "elastic", "mean_mm": 2.1, "p95_mm": 5.0, "max_mm": 9.9, "fps": 45.0, "fps_per_core": 23.0},
+}
+
+
+def goal_shape(curvature: str, k: int) -> np.ndarray:
+    """An 18-point DLO along y at x ~ 0.5, bowed +x (convex), -x (concave) or straight."""
+    bow = {"convex": 0.04, "concave": -0.04, "straight": 0.0}[curvature] * (1 + 0.1 * k)
+    t = np.linspace(0.0, 1.0, N_POINTS)
+    return np.stack([0.5 + bow * np.sin(np.pi * t), np.linspace(0.26, -0.26, N_POINTS)], axis=1)
+
+
+def goal_scores(errors: list[float], offset: int = 0) -> tuple[GoalScore, ...]:
+    """One GoalScore per paper-pattern goal, the reached shape the goal shifted by ``error`` along x (RMSE = error)."""
+    out = []
+    for j, err in enumerate(errors):
+        curv = PATTERN[j % len(PATTERN)]
+        goal = goal_shape(curv, j + offset)
+        reached = goal + np.array([err, 0.0])
+        out.append(
+            GoalScore(
+                index=j,
+                episode=100 + j + offset,
+                curvature=curv,
+                goal=goal,
+                start_shape=goal_shape("straight", 0),
+                reached=reached,
+                rmse_m=float(rmse(goal, reached)),
+                goal_bow_m=signed_bow(goal),
+                reached_bow_m=signed_bow(reached),
+                reached_curvature=curvature_class(reached, TOL_M),
+            )
+        )
+    return tuple(out)
+
+
+def write_evaluation(path: Path, material: str, policy: str, paper_errors: list[float], random_errors: list[list[float]]) -> dict:
+    """An evaluation metrics file as pipeline.evaluate writes it (summarise + write_outputs)."""
+    scores = [SequenceScore("paper", 0, None, None, "ground_truth", Path("paper.mcap"), goal_scores(paper_errors))]
+    for i, errs in enumerate(random_errors):
+        scores.append(
+            SequenceScore("random", i + 1, i // 2, i % 2, "ground_truth", Path(f"random_{i:03d}.mcap"), goal_scores(errs, 7))
+        )
+    metrics = {"material": material, "policy": policy, "mode": "sim", "shape_source": "ground_truth", **summarise(scores, TOL_M)}
+    return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0})
+
+
+@dataclass
+class Inputs:
+    root: Path
+    params: Path
+    eval_dir: Path
+    tracking_dir: Path
+    models_dir: Path
+    out: Path
+    paper: dict[str, list[float]]  # run -> per-shape RMSE of the paper sequence
+    random: dict[str, list[list[float]]]
+    finals: dict[str, dict]  # run -> final losses written to metrics.json
+
+    def argv(self, out: Path | None = None) -> list[str]:
+        return [
+            "--params", str(self.params), "--eval", str(self.eval_dir), "--tracking", str(self.tracking_dir),
+            "--models", str(self.models_dir), "--out", str(out or self.out),
+        ]  # fmt: skip
+
+
+def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
+    rng = np.random.default_rng(7)
+    params = write_params(root, {"experiments": EXPERIMENTS, "report": REPORT})
+    eval_dir, tracking_dir, models_dir = root / "reports" / "eval", root / "processed", root / "processed" / "models"
+    paper, random, finals = {}, {}, {}
+    names = [f"baseline-{m}" for m in ("soft", "elastic")] + list(EXPERIMENTS)
+    for i, name in enumerate(names):
+        material = "elastic" if "elastic" in name else "soft"
+        scale = 0.044 if name.startswith("baseline") else 0.04 - 0.002 * i
+        paper[name] = [float(v) for v in rng.uniform(0.3, 1.7, 8) * scale]
+        random[name] = [[float(v) for v in rng.uniform(0.3, 1.7, 8) * scale] for _ in range(4)]
+        write_evaluation(eval_dir / "sim" / f"{name}.json", material, name, paper[name], random[name])
+    for material, m in TRACKING.items():
+        path = tracking_dir / material / "tracking_metrics.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps({**m, "frame_quality": {"ok": 10}}))
+    for i, name in enumerate(EXPERIMENTS):
+        folder = models_dir / name
+        folder.mkdir(parents=True)
+        steps = [20, 40, 60]
+        losses = {
+            "critic_loss": [1.0 / (i + s) for s in steps],
+            "actor_loss": [-0.5 - s / 100 for s in steps],
+            "bc_loss": [0.1] * 3,
+        }
+        finals[name] = {k: v[-1] for k, v in losses.items()}
+        (folder / "metrics.json").write_text(
+            json.dumps({"total_steps": 60, "resumed_from_step": 0, "steps_per_s": 30.0, "wall_s": 2.0, "losses": finals[name]})
+        )
+        if name == MLFLOW_CURVE_RUN:
+            with experiment.stage_run("train", "aug_sweep", name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
+                for j, s in enumerate(steps):
+                    run.log_metrics({f"losses/{k}": v[j] for k, v in losses.items()}, step=s)
+        else:
+            with open(folder / "losses.csv", "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(["step", "epoch", *losses])
+                for j, s in enumerate(steps):
+                    w.writerow([s, j + 1, *(v[j] for v in losses.values())])
+    return Inputs(root, params, eval_dir, tracking_dir, models_dir, root / "reports", paper, random, finals)
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("store")
+
+
+@pytest.fixture
+def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    uri = f"sqlite:///{store_dir / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory: pytest.TempPathFactory, write_params: Callable[..., Path], store_dir: Path) -> Inputs:
+    with pytest.MonkeyPatch.context() as mp:  # the MLflow-history run goes into the module's store
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store_dir / 'mlflow.db'}")
+        return build_inputs(tmp_path_factory.mktemp("inputs"), write_params)
+
+
+@pytest.fixture
+def inputs(pristine: Inputs, tmp_path: Path, store: str) -> Inputs:
+    """A private copy of the full input set (tests break files in it)."""
+    root = tmp_path / "work"
+    shutil.copytree(pristine.root, root)
+    moved = {
+        k: root / Path(getattr(pristine, k)).relative_to(pristine.root)
+        for k in ("params", "eval_dir", "tracking_dir", "models_dir", "out")
+    }
+    return Inputs(root, paper=pristine.paper, random=pristine.random, finals=pristine.finals, **moved)
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values)
+    return {"mean": a.mean(), "std": a.std(), "min": a.min(), "max": a.max()}
+
+
+FIGURES = ("fig5_aug_sweep.png", "fig5_alpha_sweep.png", "fig6_final_shapes.png", "tracking_error.png", "training_curves.png")
+
+
+# --------------------------------------------------------------------------- the full report
+
+
+def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, store: str, capsys: pytest.CaptureFixture) -> None:
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    out = inputs.out
+
+    # Table I: exactly {material: {baseline: {mean, std, min, max}, rl: {...}}} + sibling keys, in metres.
+    table = json.loads((out / "table1.json").read_text())
+    assert set(table) == {"soft", "elastic"}
+    for material, rl_run in REPORT["rl_runs"].items():
+        for side, run in (("baseline", f"baseline-{material}"), ("rl", rl_run)):
+            assert set(table[material][side]) == {"mean", "std", "min", "max"}
+            assert table[material][side] == pytest.approx(stats(inputs.paper[run]), abs=1e-12)
+            pooled = [v for seq in inputs.random[run] for v in seq]
+            rand = table[material]["random"][side]
+            assert rand["mean"] == pytest.approx(np.mean(pooled)) and rand["std"] == pytest.approx(np.std(pooled))
+            assert rand["n_sequences"] == 4
+        assert table[material]["runs"] == {"baseline": f"baseline-{material}", "rl": rl_run}
+        assert table[material]["missing"] == {}
+    md = (out / "table1.md").read_text()
+    soft_rl = stats(inputs.paper["soft-8x-a3p0-s0"])
+    assert f"{soft_rl['mean']:.3f} ± {soft_rl['std']:.3f}" in md and f"[{soft_rl['min']:.3f}, {soft_rl['max']:.3f}]" in md
+    assert "missing" not in md
+
+    for name in FIGURES:
+        w, h = png_size(out / name)
+        assert w > 300 and h > 200, name
+    assert png_size(out / "fig6_final_shapes.png")[0] > 1000  # 8 goal columns
+
+    assert json.loads((out / "tracking.json").read_text()) == {
+        m: {k: v[k] for k in ("mean_mm", "p95_mm", "max_mm", "fps")} for m, v in TRACKING.items()
+    }
+
+    # dvc plots data: Fig. 5 settings in order, seeds pooled, 8x alpha 2.5 as the 2.5 point.
+    aug = read_csv(out / "plots" / "aug_sweep.csv")
+    assert [r["ratio"] for r in aug] == ["1", "2", "4", "8"]
+    four = inputs.paper["soft-4x-a2p5-s0"] + inputs.paper["soft-4x-a2p5-s1"]
+    assert float(aug[2]["rmse_mean"]) == pytest.approx(np.mean(four)) and aug[2]["n_shapes"] == "16" and aug[2]["n_runs"] == "2"
+    assert float(aug[0]["baseline_rmse_mean"]) == pytest.approx(np.mean(inputs.paper["baseline-soft"]))
+    alpha = read_csv(out / "plots" / "alpha_sweep.csv")
+    assert [r["alpha"] for r in alpha] == ["1", "2.5", "3"]
+    assert float(alpha[1]["rmse_mean"]) == pytest.approx(np.mean(inputs.paper["soft-8x-a2p5-s0"]))
+    assert len(read_csv(out / "plots" / "aug_sweep_shapes.csv")) == 5 * 8
+    curves = read_csv(out / "plots" / "training_curves.csv")
+    assert {r["run"] for r in curves} == set(EXPERIMENTS)  # losses.csv and the MLflow history alike
+    mlflow_curve = [r for r in curves if r["run"] == MLFLOW_CURVE_RUN]
+    assert [int(r["step"]) for r in mlflow_curve] == [20, 40, 60]
+    assert float(mlflow_curve[-1]["critic_loss"]) == pytest.approx(inputs.finals[MLFLOW_CURVE_RUN]["critic_loss"])
+    assert read_csv(out / "plots" / "training" / "elastic-8x-a3p0-s0.csv")[0].keys() == {
+        "step",
+        "actor_loss",
+        "bc_loss",
+        "critic_loss",
+    }
+
+    # HTML: self-contained, with Table I, every figure, the per-run table, the params and the commit.
+    page = (out / "index.html").read_text()
+    # The commit recorded at run time (others may commit or edit meanwhile, so not re-read here).
+    manifest = json.loads((out / "report_manifest.json").read_text())
+    sha, dirty = manifest["git_commit"], manifest["git_dirty"]
+    kind = subprocess.run(["git", "-C", str(REPO), "cat-file", "-t", sha], capture_output=True, text=True).stdout.strip()
+    assert kind == "commit" and isinstance(dirty, bool)
+    assert f"{sha} ({'dirty working tree' if dirty else 'clean'})" in page
+    assert page.count("data:image/png;base64,") == len(FIGURES) and 'src="http' not in page
+    assert f"{soft_rl['mean']:.3f} ± {soft_rl['std']:.3f}" in page
+    assert all(run in page for run in EXPERIMENTS)
+    params_text = page.split('<pre id="params">', 1)[1].split("</pre>", 1)[0]
+    assert yaml.safe_load(_unescape(params_text)) == yaml.safe_load(inputs.params.read_text())
+    body = re.sub(r"data:image/png;base64,[^\"]+", "", page.split("<body>", 1)[1].split("<h2>Parameters</h2>")[0])
+    assert "missing" not in body.lower()
+
+    assert manifest["n_missing"] == 0 and manifest["report"]["rl_runs"] == REPORT["rl_runs"]
+
+    # MLflow: the report's own run, with the page, figures and tables as artifacts.
+    client = experiment.make_client()
+    exp = client.get_experiment_by_name("report")
+    (run,) = client.search_runs([exp.experiment_id], filter_string="attributes.run_name = 'report-sim'")
+    assert run.info.status == "FINISHED" and run.data.tags["git_commit"] == sha
+    assert run.info.run_id in page
+    assert run.data.metrics["table1/soft/rl_mean"] == pytest.approx(soft_rl["mean"])
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"index.html", "table1.json", "table1.md", "tracking.json", "plots", *FIGURES} <= artifacts
+    assert "Table I soft" in capsys.readouterr().out
+
+
+def _unescape(text: str) -> str:
+    import html
+
+    return html.unescape(text)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytest.CaptureFixture) -> None:
+    sim = inputs.eval_dir / "sim"
+    (sim / "soft-2x-a2p5-s0.json").unlink()  # a sweep item never evaluated
+    text = (sim / "soft-1x-a2p5-s0.json").read_text()
+    (sim / "soft-1x-a2p5-s0.json").write_text(text[: len(text) // 2])  # a run killed mid-write
+    broken = json.loads((sim / "elastic-8x-a3p0-s0.json").read_text())
+    del broken["rmse_per_shape"]
+    (sim / "elastic-8x-a3p0-s0.json").write_text(json.dumps(broken))  # the elastic RL run of Table I
+    one_seed = json.loads((sim / "soft-4x-a2p5-s1.json").read_text())
+    one_seed["rmse_mean"] = "nan"
+    (sim / "soft-4x-a2p5-s1.json").write_text(json.dumps(one_seed))  # one of two seeds
+    (inputs.tracking_dir / "elastic" / "tracking_metrics.json").unlink()
+    (inputs.models_dir / "soft-8x-a1p0-s0" / "metrics.json").write_text("{not json")
+    (inputs.models_dir / "soft-8x-a1p0-s0" / "losses.csv").write_text("step,critic_loss\n20,abc\n")
+
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    out = inputs.out
+    table = json.loads((out / "table1.json").read_text())
+    assert table["elastic"]["rl"] == {"mean": None, "std": None, "min": None, "max": None}
+    assert "missing key 'rmse_per_shape'" in table["elastic"]["missing"]["rl"]
+    assert table["elastic"]["baseline"] == pytest.approx(stats(inputs.paper["baseline-elastic"]))
+    assert table["soft"]["missing"] == {}
+    md = (out / "table1.md").read_text()
+    assert "| missing | missing |" in md and "elastic rl:" in md
+
+    aug = read_csv(out / "plots" / "aug_sweep.csv")
+    assert [r["ratio"] for r in aug] == ["4", "8"]  # 1x unreadable, 2x absent
+    assert aug[0]["n_runs"] == "1" and float(aug[0]["rmse_mean"]) == pytest.approx(np.mean(inputs.paper["soft-4x-a2p5-s0"]))
+    assert json.loads((out / "tracking.json").read_text()).keys() == {"soft"}
+    for name in FIGURES:
+        png_size(out / name)
+
+    page = (out / "index.html").read_text()
+    warn = page.split('<div class="warn">', 1)[1].split("</div>", 1)[0]
+    assert "7 input(s) missing or unusable" in warn
+    for needle in (
+        "soft-2x-a2p5-s0.json</code>: missing (file not found)",
+        "soft-1x-a2p5-s0.json</code>: not valid JSON",
+        "elastic-8x-a3p0-s0.json</code>: missing key &#x27;rmse_per_shape&#x27;",
+        "soft-4x-a2p5-s1.json</code>: rmse_mean &#x27;nan&#x27; disagrees",
+        "tracking_metrics.json</code>: missing (file not found)",
+        "soft-8x-a1p0-s0/metrics.json</code>: not valid JSON",
+        "losses.csv</code>: non-numeric value",
+    ):
+        assert needle in warn, needle
+    assert page.count('<td class="missing">') >= 10
+    manifest = json.loads((out / "report_manifest.json").read_text())
+    assert manifest["n_missing"] == 7 and manifest["inputs"]["evaluations"]["soft-2x-a2p5-s0"].startswith("missing")
+    assert "missing evaluation soft-2x-a2p5-s0" in capsys.readouterr().err
+
+
+def test_nothing_reportable_exits_2_without_outputs(tmp_path: Path, write_params: Callable[..., Path], stage_env: dict) -> None:
+    params = write_params(tmp_path, {"experiments": EXPERIMENTS, "report": REPORT})
+    (tmp_path / "eval" / "sim").mkdir(parents=True)
+    (tmp_path / "eval" / "sim" / "baseline-soft.json").write_text("")  # present but empty: still nothing usable
+    out = tmp_path / "reports"
+    argv = ["--params", str(params), "--eval", str(tmp_path / "eval"), "--tracking", str(tmp_path / "none")]
+    argv += ["--models", str(tmp_path / "none"), "--out", str(out)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "stages.report", *argv], cwd=REPO, env=stage_env, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: nothing to report: none of the 28 inputs is usable")
+    assert "baseline-soft.json: not valid JSON" in lines[0]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("report", "message"),
+    [
+        (
+            {"rl_runs": {"soft": "elastic-8x-a3p0-s0"}},
+            "report.rl_runs.soft: run 'elastic-8x-a3p0-s0' trains on elastic, not soft",
+        ),
+        ({"rl_runs": {"soft": "soft-9x"}}, "report.rl_runs.soft: run 'soft-9x' is not in experiments"),
+        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "modes": "sim"}, "report.modes: unknown key"),
+        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "mode": "real"}, "report.mode: must be one of ['sim', 'robot']"),
+        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "aug_sweep": {"studies": []}}, "report.aug_sweep.studies: must name"),
+    ],
+)
+def test_bad_report_params_exit_2_naming_the_key(
+    report: dict, message: str, tmp_path: Path, write_params: Callable[..., Path], capsys: pytest.CaptureFixture
+) -> None:
+    params = write_params(tmp_path, {"experiments": EXPERIMENTS, "report": report})
+    argv = ["--params", str(params), "--eval", str(tmp_path), "--tracking", str(tmp_path), "--models", str(tmp_path)]
+    assert run_stage(report_stage.main, [*argv, "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {message}")
+    assert not (tmp_path / "out").exists()
+
+
+def test_read_evaluation_checks_contents(tmp_path: Path) -> None:
+    path = tmp_path / "e.json"
+    good = write_evaluation(path, "soft", "p", [0.01, 0.03, 0.02], [[0.02, 0.02, 0.02]])
+    ev = read_evaluation(path, "p", "soft", "sim")
+    assert not isinstance(ev, Missing) and ev.stats()["mean"] == pytest.approx(0.02) and len(ev.final_shapes) == 3
+    assert ev.final_shapes[1].goal.shape == (N_POINTS, 2) and ev.notes == ()
+
+    def variant(**change: Any) -> Missing | Any:
+        path.write_text(json.dumps({**good, **change}))
+        return read_evaluation(path, "p", "soft", "sim")
+
+    assert "material is 'elastic'" in variant(material="elastic").reason
+    assert "mode is 'robot'" in variant(mode="robot").reason
+    assert "not a non-empty list" in variant(rmse_per_shape=[0.01, None, 0.02]).reason
+    assert "not a non-empty list" in variant(rmse_per_shape=[]).reason
+    assert "rmse_max" in variant(rmse_max=0.5).reason
+    no_shapes = variant(final_shapes=[{"goal": [0.0] * 5, "reached": [0.0] * 36}])
+    assert not isinstance(no_shapes, Missing) and no_shapes.final_shapes == () and "final_shapes[0]" in no_shapes.notes[0]
+    path.write_text("[1, 2]")
+    assert "not a JSON object" in read_evaluation(path, "p", "soft", "sim").reason
+    assert "file not found" in read_evaluation(tmp_path / "absent.json", "p", "soft", "sim").reason
+
+
+def test_collect_inputs_without_mlflow_marks_missing_curves(pristine: Inputs, tmp_path: Path) -> None:
+    raw = yaml.safe_load(pristine.params.read_text())
+    data = collect_inputs(load_report_params(raw), InputPaths(pristine.eval_dir, pristine.tracking_dir, pristine.models_dir))
+    assert isinstance(data.curves[MLFLOW_CURVE_RUN], Missing)  # no losses.csv and no fallback reader
+    assert sum(not isinstance(v, Missing) for v in data.curves.values()) == len(EXPERIMENTS) - 1
+    assert all(not isinstance(v, Missing) for v in data.evaluations.values())
