@@ -171,3 +171,56 @@ stages:
       metrics:
         - reports/eval/robot/${key}.json:
             cache: false
+
+  report:
+    cmd: >-
+      python -m stages.report --params params.yaml --eval reports/eval --tracking processed
+      --models processed/models --out reports
+    deps:
+      - stages/report.py
+      - pipeline/report.py
+      - reports/eval/sim
+      - reports/eval/robot
+      - processed/models
+      - processed/soft/tracking_metrics.json
+      - processed/elastic/tracking_metrics.json
+    params:
+      - report
+      - experiments
+      - materials
+    outs:
+      - reports/index.html: {cache: false}
+      - reports/table1.md: {cache: false}
+      - reports/fig5_aug_sweep.png: {cache: false}
+      - reports/fig5_alpha_sweep.png: {cache: false}
+      - reports/fig6_final_shapes.png: {cache: false}
+      - reports/tracking_error.png: {cache: false}
+      - reports/training_curves.png: {cache: false}
+      - reports/report_manifest.json: {cache: false}
+      - reports/plots: {cache: false}
+    metrics:
+      - reports/table1.json: {cache: false}
+      - reports/tracking.json: {cache: false}
+
+plots:
+  - Fig. 5 augmentation sweep (mean RMSE):
+      template: linear
+      x: ratio
+      y: {reports/plots/aug_sweep.csv: [rmse_mean, baseline_rmse_mean]}
+      y_label: RMSE (m)
+  - Fig. 5 augmentation sweep (per shape):
+      template: scatter
+      x: ratio
+      y: {reports/plots/aug_sweep_shapes.csv: rmse}
+  - Fig. 5 alpha sweep (mean RMSE):
+      template: linear
+      x: alpha
+      y: {reports/plots/alpha_sweep.csv: [rmse_mean, baseline_rmse_mean]}
+  - Fig. 5 alpha sweep (per shape):
+      template: scatter
+      x: alpha
+      y: {reports/plots/alpha_sweep_shapes.csv: rmse}
+  - reports/plots/training:
+      template: linear
+      x: step
+      y: critic_loss

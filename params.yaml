@@ -201,3 +201,12 @@ baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 20
 robot_runs:
   soft-8x-a3p0-s0: soft
   elastic-8x-a3p0-s0: elastic
+
+report:                       # pipeline/report.py ReportConfig (Table I, Fig. 5, Fig. 6)
+  mode: sim                   # evaluations from reports/eval/<mode>/
+  rl_runs:                    # RL run of Table I / Fig. 6 (paper: 8x, alpha 3.0 for both)
+    soft: soft-8x-a3p0-s0
+    elastic: elastic-8x-a3p0-s0
+  aug_sweep: {studies: [aug_sweep], material: soft, alpha: 2.5}                # Fig. 5 left, by ratio
+  alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 8}   # Fig. 5 right, by alpha
+  experiment: report          # MLflow experiment of the report run

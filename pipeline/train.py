@@ -53,7 +53,7 @@ import shutil
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -73,13 +73,14 @@ from torch import nn
 
 from pipeline.augment import ACTION_DIM, OBS_DIM, STRATEGIES, GoalDataset
 from pipeline.config import MATERIALS, check, check_range, to_dict
-from pipeline.episodes import atomic_write_json
+from pipeline.episodes import atomic_write_bytes, atomic_write_json
 from pipeline.experiment import StageRun
 from pipeline.workspace import Workspace
 
 POLICY_FILE = "policy.pt"
 MODEL_FILE = "model.d3"
 CONFIG_FILE = "config.json"
+LOSSES_FILE = "losses.csv"
 METRICS_FILE = "metrics.json"
 LATEST = "latest.json"
 
@@ -551,7 +552,7 @@ class TrainResult:
     total_steps: int
     resumed_from_step: int
     losses: dict[str, float]  # last committed epoch
-    history: list[dict[str, float]]  # one entry per committed epoch (this session)
+    history: list[dict[str, float]]  # one entry per committed epoch, across resumes
     steps_per_s: float  # this session
     wall_s: float  # all sessions
     n_clipped_actions: int
@@ -604,7 +605,8 @@ def train_policy(
             LearnableConfigWithShape(observation_shape=(OBS_DIM,), action_size=ACTION_DIM, config=algo.config).serialize_to_dict()
         )
     meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
-    history: list[dict[str, float]] = []
+    # Per-epoch losses survive a resume (kept in the checkpoint state).
+    history: list[dict[str, float]] = [] if ckpt is None else list(ckpt.state.get("history", []))
     losses: dict[str, float] = {}
     t0 = time.perf_counter()
     epoch_t0, epoch_step0 = t0, step
@@ -622,7 +624,7 @@ def train_policy(
             epoch_t0, epoch_step0 = now, step
         if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
             wall = wall_before + time.perf_counter() - t0
-            save_checkpoint(checkpoints, algo, step, _rng_state(rng, wall), meta)
+            save_checkpoint(checkpoints, algo, step, {**_rng_state(rng, wall), "history": list(history)}, meta)
         if after_step is not None:
             after_step(step)
     elapsed = time.perf_counter() - t0
@@ -684,6 +686,15 @@ def export_model(out: Path, result: TrainResult, config: Mapping[str, Any], metr
             raise
     atomic_write_json(out / CONFIG_FILE, dict(config))
     atomic_write_json(out / METRICS_FILE, dict(metrics))
+    atomic_write_bytes(out / LOSSES_FILE, losses_csv(result.history).encode())
+
+
+def losses_csv(history: Sequence[Mapping[str, float]]) -> str:
+    """The training curves: one row per epoch (step, then the loss columns)."""
+    columns = ["step"] + sorted({k for row in history for k in row if k != "step" and not k.startswith("time_")})
+    lines = [",".join(columns)]
+    lines += [",".join(f"{row.get(c, float('nan')):.8g}" if c != "step" else str(int(row["step"])) for c in columns) for row in history]
+    return "\n".join(lines) + "\n"
 
 
 def final_metrics(result: TrainResult) -> dict[str, Any]:

@@ -28,3 +28,8 @@ evaluate:
   n_random_sequences_robot: 0
 robot_runs:
   soft-2x-a3p0-s0: soft
+report:
+  rl_runs:
+    soft: soft-2x-a3p0-s0
+    elastic: elastic-2x-a3p0-s0
+  alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 2}

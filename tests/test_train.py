@@ -190,7 +190,8 @@ def test_injected_crash_resumes_from_last_checkpoint(dataset: GoalDataset, tmp_p
     resumed = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
     assert resumed.resumed_from_step == 10
     assert resumed.total_steps == 20 and resumed.algo.grad_step == 20
-    assert [h["step"] for h in resumed.history] == [20]
+    # The loss history survives the crash: the same epochs as the uninterrupted run.
+    assert [h["step"] for h in resumed.history] == [h["step"] for h in reference.history]
     # Same RNG streams, optimiser and BN state: identical to never crashing.
     ref_state = reference.algo.impl.modules.policy.state_dict()
     for name, value in resumed.algo.impl.modules.policy.state_dict().items():
@@ -295,3 +296,12 @@ def test_stage_errors_name_key_or_file(
     err = capsys.readouterr().err
     assert str(bad / "dataset.npz") in err and "actions" in err
     assert not out.exists()
+
+
+def test_losses_csv_has_one_row_per_epoch() -> None:
+    from pipeline.train import losses_csv
+
+    text = losses_csv([{"step": 20, "critic_loss": 2.0, "actor_loss": -1.0, "time_step": 0.1}, {"step": 40, "critic_loss": 1.5, "actor_loss": -1.2}])
+    lines = text.strip().splitlines()
+    assert lines[0] == "step,actor_loss,critic_loss"
+    assert lines[1:] == ["20,-1,2", "40,-1.2,1.5"]
