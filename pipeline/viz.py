@@ -73,6 +73,26 @@ def make_recording(application_id: str, path: Path | None) -> rr.RecordingStream
     return rec
 
 
+def send_layout(rec: rr.RecordingStream, prefixes: Sequence[str]) -> None:
+    """Default viewer layout: per prefix, the shapes in a top view (metres), the
+    camera image and the RMSE plot side by side; one tab per prefix."""
+    import rerun.blueprint as rrb
+
+    views = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(name=f"{p} shapes (top view)", origin=p, contents=[f"+ {p}/**", f"- {p}/camera"]),
+            rrb.Vertical(
+                rrb.Spatial2DView(name=f"{p} camera", origin=f"{p}/camera"),
+                rrb.TimeSeriesView(name=f"{p} RMSE", origin=p, contents=[f"+ {p}/rmse", f"+ {p}/rmse_window_end"]),
+            ),
+            column_shares=[3, 2],
+            name=p,
+        )
+        for p in prefixes
+    ]
+    rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views) if len(views) > 1 else views[0], collapse_panels=True))
+
+
 def finish_recording(rec: rr.RecordingStream) -> None:
     rec.flush()
     rec.disconnect()  # writes the file's footer
@@ -201,6 +221,7 @@ def write_evaluation_rrd(logs: Sequence[SequenceLog], scores: Sequence[SequenceS
         by_path = {s.path: s for s in scores}
         for log in logs:
             log_sequence(rec, log, by_path.get(log.path))
+        send_layout(rec, [log.name for log in logs])
         rec.log("summary", rr.TextDocument(_summary_text(scores), media_type=rr.MediaType.MARKDOWN), static=True)
         finish_recording(rec)
         os.replace(tmp, path)
@@ -286,6 +307,7 @@ def write_episode_rrd(folder: Path, episode: int, path: Path | None) -> dict[str
         rec = make_recording(f"dlo_episode_{folder.parent.name}_{episode}", None)
         rec.spawn()
         counts = log_episode(rec, folder, episode)
+        send_layout(rec, ["episode"])
         rec.flush()
         return counts
     path = Path(path)
@@ -295,6 +317,7 @@ def write_episode_rrd(folder: Path, episode: int, path: Path | None) -> dict[str
     try:
         rec = make_recording(f"dlo_episode_{folder.parent.name}_{episode}", Path(tmp))
         counts = log_episode(rec, folder, episode)
+        send_layout(rec, ["episode"])
         finish_recording(rec)
         os.replace(tmp, path)
     except BaseException:
