@@ -1398,3 +1398,32 @@ def evaluate_trained_run(
     name = f"{stage}-{run}" if reported else f"{stage}-{run}-{goal_split}-goals"
     record_evaluation(metrics, stage, study, name, mlflow_params, inputs, paths.out_json, train_run)
     return metrics
+
+
+def run_evaluation_stage(mode: str, description: str | None, argv: Sequence[str] | None = None) -> None:
+    """The shared ``main`` of ``stages/evaluate_sim.py`` and ``stages/evaluate_robot.py``."""
+    from pipeline.stage import make_parser
+    from pipeline.viz import write_evaluation_rrd
+
+    parser = make_parser(description or "")
+    parser.add_argument("--run", required=True, help="training run name (processed/models/<run>)")
+    parser.add_argument("--model", type=Path, required=True, help="model folder with policy.pt and config.json")
+    parser.add_argument("--material", help="override config.json's material")
+    parser.add_argument("--study", help="MLflow experiment (default: config.json's study)")
+    add_evaluation_args(parser)
+    args = parser.parse_args(argv)
+    log_dir = args.score_logs or args.log_dir
+    if log_dir is None:
+        parser.error("one of --log-dir or --score-logs is required")
+    paths = EvaluationPaths(args.tracked, args.out, args.rrd, log_dir)
+    m = evaluate_trained_run(
+        mode, args.params, args.run, args.model, paths, args.score_logs is not None, args.material, args.study,
+        write_evaluation_rrd, goal_split=args.goal_split,
+    )  # fmt: skip
+    rand = m["random"]
+    random_mean = rand["rmse_mean"] if rand["rmse_mean"] is None else round(rand["rmse_mean"], 4)
+    print(
+        f"{args.run} ({m['material']}, {mode}): paper RMSE {m['rmse_mean']:.4f} ± {m['rmse_std']:.4f} m "
+        f"[{m['rmse_min']:.4f}, {m['rmse_max']:.4f}], inversion {m['inversion_success']}; "
+        f"{rand['n_sequences']} random: {random_mean} m; wall {m['wall_s']:.1f} s"
+    )
