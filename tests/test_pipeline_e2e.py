@@ -96,9 +96,11 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
     params_path.write_text(yaml.safe_dump(params, sort_keys=False))
 
     status = json.loads(run([dvc, "status", "--json"], root, env).stdout)
-    # Only the stage whose command takes that alpha is stale now; downstream
-    # stages follow once its outputs change.
-    assert set(status) == {f"train@{edited}"}
+    # Stale now: the stage whose command takes that alpha, and the report, which
+    # reads the run's alpha (the alpha-sweep axis). Evaluations follow once the
+    # model changes; nothing else depends on it.
+    dvc_stages = yaml.safe_load((root / "dvc.yaml").read_text())["stages"]
+    assert set(status) == {f"train@{edited}"} | ({"report"} if "report" in dvc_stages else set())
 
     output = run([dvc, "repro"], root, env, timeout=900)
     rerun = ran_stages(output.stdout + output.stderr)
