@@ -392,7 +392,7 @@ def run_episode(
         tmp,
         sim_state=rig.sim.get_state(),
         step_count=rig.step_count,
-        **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},
+        **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},  # type: ignore[arg-type]
     )
     tmp.replace(state_path)
     return EpisodeRecord(k, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))

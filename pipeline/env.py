@@ -111,7 +111,7 @@ class DloShapeEnv(gym.Env):
         """Eq. (2): -RMSE over the 18 points, vectorised over leading axes."""
         return -rmse(np.asarray(desired_goal, dtype=np.float64), np.asarray(achieved_goal, dtype=np.float64))
 
-    def render(self) -> np.ndarray | None:
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
         if self.render_mode == "rgb_array":
             return self.rig.sim.render_rgbd()[0]
         return None

@@ -407,9 +407,9 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
     quality.frames_interpolated += int(interpolated.sum())
 
     n = len(grid)
-    color = [None] * n
-    depth = [None] * n
-    age = [None] * n
+    color: list[bytes | None] = [None] * n
+    depth: list[bytes | None] = [None] * n
+    age: list[float | None] = [None] * n
     c_stamps, c_values = _clean_series(buf.series.get(topics.color, []), quality, finite_check=False)
     d_stamps, d_values = _clean_series(buf.series.get(topics.depth, []), quality, finite_check=False)
     if len(c_stamps) and len(d_stamps):
@@ -425,7 +425,7 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
                 continue
             color[k], depth[k], age[k] = c_values[i], dv, float(a)
 
-    gt = [None] * n
+    gt: list[np.ndarray | None] = [None] * n
     g_stamps, g_values = _clean_series(buf.series.get(topics.ground_truth, []), quality, finite_check=True)
     if len(g_stamps):
         idx = np.clip(np.searchsorted(g_stamps, grid), 0, len(g_stamps) - 1)
