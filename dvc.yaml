@@ -5,6 +5,8 @@ stages:
       cmd: python -m stages.collect --material ${item} --out raw/sim/${item}
       deps:
         - stages/collect.py
+        - pipeline/shape.py
+        - pipeline/workspace.py
         - pipeline/sim.py
         - pipeline/control.py
         - pipeline/rig.py
@@ -43,6 +45,8 @@ stages:
       cmd: python -m stages.track --material ${item} --episodes processed/${item}/episodes --out processed/${item}/tracked --metrics processed/${item}/tracking_metrics.json
       deps:
         - stages/track.py
+        - pipeline/track_episodes.py
+        - pipeline/shape.py
         - pipeline/tracking.py
         - pipeline/episodes.py
         - processed/${item}/episodes
@@ -64,6 +68,8 @@ stages:
     deps:
       - stages/augment.py
       - pipeline/augment.py
+      - pipeline/episodes.py
+      - pipeline/shape.py
       - processed/${item.material}/tracked
     params:
       - augment
@@ -80,6 +86,8 @@ stages:
         --out processed/models/${key} --checkpoints processed/checkpoints/${key}
       deps:
         - stages/train.py
+        - pipeline/augment.py
+        - pipeline/workspace.py
         - pipeline/train.py
         - processed/datasets/${item.material}-${item.ratio}
       params:
@@ -100,6 +108,13 @@ stages:
         --log-dir processed/eval_logs/robot/baseline-${item}
       deps:
         - stages/baseline.py
+        - pipeline/viz.py
+        - pipeline/sim.py
+        - pipeline/rig.py
+        - pipeline/control.py
+        - pipeline/shape.py
+        - pipeline/logs.py
+        - pipeline/workspace.py
         - pipeline/baseline.py
         - pipeline/evaluate.py
         - pipeline/tracking.py
@@ -131,6 +146,13 @@ stages:
         --rrd reports/rerun/sim/${key}.rrd --log-dir processed/eval_logs/sim/${key}
       deps:
         - stages/evaluate_sim.py
+        - pipeline/viz.py
+        - pipeline/sim.py
+        - pipeline/rig.py
+        - pipeline/control.py
+        - pipeline/shape.py
+        - pipeline/logs.py
+        - pipeline/workspace.py
         - pipeline/evaluate.py
         - processed/models/${key}
         - processed/${item.material}/tracked
@@ -155,6 +177,13 @@ stages:
         --rrd reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
       deps:
         - stages/evaluate_robot.py
+        - pipeline/viz.py
+        - pipeline/sim.py
+        - pipeline/rig.py
+        - pipeline/control.py
+        - pipeline/shape.py
+        - pipeline/logs.py
+        - pipeline/workspace.py
         - pipeline/evaluate.py
         - pipeline/tracking.py
         - processed/models/${key}
