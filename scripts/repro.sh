@@ -7,4 +7,7 @@ bash scripts/setup.sh
 source .venv/bin/activate
 export MUJOCO_GL=${MUJOCO_GL:-osmesa}
 dvc repro "$@"
-dvc metrics show
+# The headline table; `dvc metrics show` lists every metric of every run.
+echo
+cat reports/table1.md 2>/dev/null || true
+echo "Report: reports/index.html"

@@ -34,3 +34,5 @@ if [[ ! -f $stamp || "$(cat "$stamp")" != "$want" ]]; then
   .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
   echo "$want" > "$stamp"
 fi
+# The Rerun viewer would otherwise try to send usage analytics.
+.venv/bin/rerun analytics disable >/dev/null 2>&1 || true
