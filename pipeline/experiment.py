@@ -217,7 +217,8 @@ def git_commit(root: Path = REPO_ROOT) -> tuple[str | None, bool | None]:
             ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
         ).stdout.strip()
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            # dvc.lock is rewritten by the running `dvc repro` itself: not a source change.
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)dvc.lock"],
             capture_output=True,
             text=True,
             timeout=10,
