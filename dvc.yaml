@@ -4,61 +4,88 @@ stages:
     do:
       cmd: python -m stages.collect --material ${item} --out raw/sim/${item}
       deps:
-        - stages/collect.py
-        - pipeline/shape.py
-        - pipeline/workspace.py
-        - pipeline/sim.py
-        - pipeline/control.py
-        - pipeline/rig.py
-        - pipeline/collect.py
-        - pipeline/logs.py
+      - stages/collect.py
+      - pipeline/collect.py
+      - pipeline/config.py
+      - pipeline/control.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/logs.py
+      - pipeline/rig.py
+      - pipeline/ros2_msgdefs.json
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/sim.py
+      - pipeline/stage.py
+      - pipeline/workspace.py
       params:
-        - sim
-        - rig
-        - logs
-        - collect
+      - sim
+      - rig
+      - logs
+      - collect
       outs:
-        - raw/sim/${item}:
-            persist: true
+      - raw/sim/${item}:
+          persist: true
 
   ingest:
     foreach: ${materials}
     do:
       cmd: python -m stages.ingest --material ${item} --source raw/sim/${item} --out processed/${item}
       deps:
-        - stages/ingest.py
-        - pipeline/ingest.py
-        - pipeline/logs.py
-        - pipeline/episodes.py
-        - raw/sim/${item}
+      - stages/ingest.py
+      - pipeline/config.py
+      - pipeline/episodes.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/ingest.py
+      - pipeline/layout.py
+      - pipeline/logs.py
+      - pipeline/ros2_msgdefs.json
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/stage.py
+      - pipeline/workspace.py
+      - raw/sim/${item}
       params:
-        - logs
-        - ingest
+      - logs
+      - ingest
       outs:
-        - processed/${item}/episodes
-        - processed/${item}/meta
-        - processed/${item}/quality.json
+      - processed/${item}/episodes
+      - processed/${item}/meta
+      - processed/${item}/quality.json
 
   track:
     foreach: ${materials}
     do:
       cmd: python -m stages.track --material ${item} --episodes processed/${item}/episodes --out processed/${item}/tracked --metrics processed/${item}/tracking_metrics.json
       deps:
-        - stages/track.py
-        - pipeline/track_episodes.py
-        - pipeline/shape.py
-        - pipeline/tracking.py
-        - pipeline/episodes.py
-        - processed/${item}/episodes
-        - processed/${item}/meta
+      - stages/track.py
+      - pipeline/config.py
+      - pipeline/episodes.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/layout.py
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/stage.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
+      - pipeline/workspace.py
+      - processed/${item}/episodes
+      - processed/${item}/meta
       params:
-        - track
-        - tracker
+      - track
+      - tracker
       outs:
-        - processed/${item}/tracked
+      - processed/${item}/tracked
       metrics:
-        - processed/${item}/tracking_metrics.json:
-            cache: false
+      - processed/${item}/tracking_metrics.json:
+          cache: false
 
   augment:
     matrix:
@@ -66,35 +93,51 @@ stages:
       ratio: ${ratios}
     cmd: python -m stages.augment --material ${item.material} --ratio ${item.ratio} --tracked processed/${item.material}/tracked --out processed/datasets/${item.material}-${item.ratio}
     deps:
-      - stages/augment.py
-      - pipeline/augment.py
-      - pipeline/episodes.py
-      - pipeline/shape.py
-      - processed/${item.material}/tracked
+    - stages/augment.py
+    - pipeline/augment.py
+    - pipeline/config.py
+    - pipeline/episodes.py
+    - pipeline/experiment.py
+    - pipeline/files.py
+    - pipeline/layout.py
+    - pipeline/runs.py
+    - pipeline/shape.py
+    - pipeline/stage.py
+    - pipeline/workspace.py
+    - processed/${item.material}/tracked
     params:
-      - augment
+    - augment
     outs:
-      - processed/datasets/${item.material}-${item.ratio}
+    - processed/datasets/${item.material}-${item.ratio}
 
   train:
     foreach: ${experiments}
     do:
       cmd: >-
-        python -m stages.train --run ${key} --study ${item.study} --material ${item.material}
-        --ratio ${item.ratio} --alpha ${item.alpha} --seed ${item.seed} --strategy ${item.strategy}
+        python -m stages.train --run ${key}
         --dataset processed/datasets/${item.material}-${item.ratio}
         --out processed/models/${key} --checkpoints processed/checkpoints/${key}
       deps:
-        - stages/train.py
-        - pipeline/augment.py
-        - pipeline/workspace.py
-        - pipeline/train.py
-        - processed/datasets/${item.material}-${item.ratio}
+      - stages/train.py
+      - pipeline/augment.py
+      - pipeline/config.py
+      - pipeline/episodes.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/layout.py
+      - pipeline/networks.py
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/stage.py
+      - pipeline/train.py
+      - pipeline/workspace.py
+      - processed/datasets/${item.material}-${item.ratio}
       params:
-        - train
-        - rig.workspace
+      - train
+      - rig.workspace
+      - experiments.${key}
       outs:
-        - processed/models/${key}
+      - processed/models/${key}
 
   baseline:
     foreach: ${materials}
@@ -107,35 +150,56 @@ stages:
         --out reports/eval/robot/baseline-${item}.json --rrd reports/rerun/robot/baseline-${item}.rrd
         --log-dir processed/eval_logs/robot/baseline-${item}
       deps:
-        - stages/baseline.py
-        - pipeline/viz.py
-        - pipeline/sim.py
-        - pipeline/rig.py
-        - pipeline/control.py
-        - pipeline/shape.py
-        - pipeline/logs.py
-        - pipeline/workspace.py
-        - pipeline/baseline.py
-        - pipeline/evaluate.py
-        - pipeline/tracking.py
-        - processed/${item}/tracked
+      - stages/_evaluation.py
+      - stages/baseline.py
+      - pipeline/baseline.py
+      - pipeline/config.py
+      - pipeline/control.py
+      - pipeline/episodes.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/config.py
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/policies.py
+      - pipeline/evaluation/protocol.py
+      - pipeline/evaluation/rollout.py
+      - pipeline/evaluation/scoring.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/layout.py
+      - pipeline/logs.py
+      - pipeline/rig.py
+      - pipeline/ros2_msgdefs.json
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/sim.py
+      - pipeline/stage.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
+      - pipeline/viz.py
+      - pipeline/workspace.py
+      - processed/${item}/tracked
       params:
-        - sim
-        - rig
-        - logs
-        - evaluate
-        - baseline
-        - tracker
+      - sim
+      - rig
+      - logs
+      - evaluate
+      - baseline
+      - tracker
       outs:
-        - processed/eval_logs/sim/baseline-${item}
-        - processed/eval_logs/robot/baseline-${item}
-        - reports/rerun/sim/baseline-${item}.rrd
-        - reports/rerun/robot/baseline-${item}.rrd
+      - processed/eval_logs/sim/baseline-${item}
+      - processed/eval_logs/robot/baseline-${item}
+      - reports/rerun/sim/baseline-${item}.rrd
+      - reports/rerun/robot/baseline-${item}.rrd
       metrics:
-        - reports/eval/sim/baseline-${item}.json:
-            cache: false
-        - reports/eval/robot/baseline-${item}.json:
-            cache: false
+      - reports/eval/sim/baseline-${item}.json:
+          cache: false
+      - reports/eval/robot/baseline-${item}.json:
+          cache: false
 
   evaluate_sim:
     foreach: ${experiments}
@@ -145,28 +209,51 @@ stages:
         --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json
         --rrd reports/rerun/sim/${key}.rrd --log-dir processed/eval_logs/sim/${key}
       deps:
-        - stages/evaluate_sim.py
-        - pipeline/viz.py
-        - pipeline/sim.py
-        - pipeline/rig.py
-        - pipeline/control.py
-        - pipeline/shape.py
-        - pipeline/logs.py
-        - pipeline/workspace.py
-        - pipeline/evaluate.py
-        - processed/models/${key}
-        - processed/${item.material}/tracked
+      - stages/_evaluation.py
+      - stages/evaluate_sim.py
+      - pipeline/baseline.py
+      - pipeline/config.py
+      - pipeline/control.py
+      - pipeline/episodes.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/config.py
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/policies.py
+      - pipeline/evaluation/protocol.py
+      - pipeline/evaluation/rollout.py
+      - pipeline/evaluation/scoring.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/layout.py
+      - pipeline/logs.py
+      - pipeline/rig.py
+      - pipeline/ros2_msgdefs.json
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/sim.py
+      - pipeline/stage.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
+      - pipeline/viz.py
+      - pipeline/workspace.py
+      - processed/models/${key}
+      - processed/${item.material}/tracked
       params:
-        - sim
-        - rig
-        - logs
-        - evaluate
+      - sim
+      - rig
+      - logs
+      - evaluate
       outs:
-        - processed/eval_logs/sim/${key}
-        - reports/rerun/sim/${key}.rrd
+      - processed/eval_logs/sim/${key}
+      - reports/rerun/sim/${key}.rrd
       metrics:
-        - reports/eval/sim/${key}.json:
-            cache: false
+      - reports/eval/sim/${key}.json:
+          cache: false
 
   evaluate_robot:
     foreach: ${robot_runs}
@@ -176,80 +263,116 @@ stages:
         --tracked processed/${item}/tracked --out reports/eval/robot/${key}.json
         --rrd reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
       deps:
-        - stages/evaluate_robot.py
-        - pipeline/viz.py
-        - pipeline/sim.py
-        - pipeline/rig.py
-        - pipeline/control.py
-        - pipeline/shape.py
-        - pipeline/logs.py
-        - pipeline/workspace.py
-        - pipeline/evaluate.py
-        - pipeline/tracking.py
-        - processed/models/${key}
-        - processed/${item}/tracked
+      - stages/_evaluation.py
+      - stages/evaluate_robot.py
+      - pipeline/baseline.py
+      - pipeline/config.py
+      - pipeline/control.py
+      - pipeline/episodes.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/config.py
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/policies.py
+      - pipeline/evaluation/protocol.py
+      - pipeline/evaluation/rollout.py
+      - pipeline/evaluation/scoring.py
+      - pipeline/experiment.py
+      - pipeline/files.py
+      - pipeline/layout.py
+      - pipeline/logs.py
+      - pipeline/rig.py
+      - pipeline/ros2_msgdefs.json
+      - pipeline/runs.py
+      - pipeline/shape.py
+      - pipeline/sim.py
+      - pipeline/stage.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
+      - pipeline/viz.py
+      - pipeline/workspace.py
+      - processed/models/${key}
+      - processed/${item}/tracked
       params:
-        - sim
-        - rig
-        - logs
-        - evaluate
-        - tracker
+      - sim
+      - rig
+      - logs
+      - evaluate
+      - tracker
       outs:
-        - processed/eval_logs/robot/${key}
-        - reports/rerun/robot/${key}.rrd
+      - processed/eval_logs/robot/${key}
+      - reports/rerun/robot/${key}.rrd
       metrics:
-        - reports/eval/robot/${key}.json:
-            cache: false
+      - reports/eval/robot/${key}.json:
+          cache: false
 
   report:
     cmd: >-
       python -m stages.report --params params.yaml --eval reports/eval --tracking processed
       --models processed/models --out reports
     deps:
-      - stages/report.py
-      - pipeline/report.py
-      - reports/eval/sim
-      - reports/eval/robot
-      - processed/models
-      - processed/soft/tracking_metrics.json
-      - processed/elastic/tracking_metrics.json
+    - stages/report.py
+    - pipeline/config.py
+    - pipeline/evaluation/__init__.py
+    - pipeline/evaluation/config.py
+    - pipeline/experiment.py
+    - pipeline/files.py
+    - pipeline/report/__init__.py
+    - pipeline/report/config.py
+    - pipeline/report/figures.py
+    - pipeline/report/html.py
+    - pipeline/report/inputs.py
+    - pipeline/report/outputs.py
+    - pipeline/report/tables.py
+    - pipeline/runs.py
+    - pipeline/shape.py
+    - pipeline/stage.py
+    - reports/eval/sim
+    - reports/eval/robot
+    - processed/models
+    - processed/soft/tracking_metrics.json
+    - processed/elastic/tracking_metrics.json
     params:
-      - report
-      - experiments
-      - materials
+    - report
+    - experiments
+    - materials
     outs:
-      - reports/index.html: {cache: false}
-      - reports/table1.md: {cache: false}
-      - reports/fig5_aug_sweep.png: {cache: false}
-      - reports/fig5_alpha_sweep.png: {cache: false}
-      - reports/fig6_final_shapes.png: {cache: false}
-      - reports/tracking_error.png: {cache: false}
-      - reports/training_curves.png: {cache: false}
-      - reports/report_manifest.json: {cache: false}
-      - reports/plots: {cache: false}
+    - reports/index.html: {cache: false}
+    - reports/table1.md: {cache: false}
+    - reports/fig5_aug_sweep.png: {cache: false}
+    - reports/fig5_alpha_sweep.png: {cache: false}
+    - reports/fig6_final_shapes.png: {cache: false}
+    - reports/tracking_error.png: {cache: false}
+    - reports/training_curves.png: {cache: false}
+    - reports/report_manifest.json: {cache: false}
+    - reports/plots: {cache: false}
     metrics:
-      - reports/table1.json: {cache: false}
-      - reports/tracking.json: {cache: false}
+    - reports/table1.json: {cache: false}
+    - reports/tracking.json: {cache: false}
 
 plots:
-  - Fig. 5 augmentation sweep (mean RMSE):
-      template: linear
-      x: ratio
-      y: {reports/plots/aug_sweep.csv: [rmse_mean, baseline_rmse_mean]}
-      y_label: RMSE (m)
-  - Fig. 5 augmentation sweep (per shape):
-      template: scatter
-      x: ratio
-      y: {reports/plots/aug_sweep_shapes.csv: rmse}
-  - Fig. 5 alpha sweep (mean RMSE):
-      template: linear
-      x: alpha
-      y: {reports/plots/alpha_sweep.csv: [rmse_mean, baseline_rmse_mean]}
-  - Fig. 5 alpha sweep (per shape):
-      template: scatter
-      x: alpha
-      y: {reports/plots/alpha_sweep_shapes.csv: rmse}
-  - reports/plots/training:
-      template: linear
-      x: step
-      y: critic_loss
+- Fig. 5 augmentation sweep (mean RMSE):
+    template: linear
+    x: ratio
+    y: {reports/plots/aug_sweep.csv: [rmse_mean, baseline_rmse_mean]}
+    y_label: RMSE (m)
+- Fig. 5 augmentation sweep (per shape):
+    template: scatter
+    x: ratio
+    y: {reports/plots/aug_sweep_shapes.csv: rmse}
+- Fig. 5 alpha sweep (mean RMSE):
+    template: linear
+    x: alpha
+    y: {reports/plots/alpha_sweep.csv: [rmse_mean, baseline_rmse_mean]}
+- Fig. 5 alpha sweep (per shape):
+    template: scatter
+    x: alpha
+    y: {reports/plots/alpha_sweep_shapes.csv: rmse}
+- reports/plots/training:
+    template: linear
+    x: step
+    y: critic_loss

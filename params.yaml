@@ -90,12 +90,12 @@ ingest:                       # pipeline/ingest.py IngestConfig
   interp_tol_s: 0.01
   require_camera: true
 
-track:                        # pipeline/track_episodes.py TrackConfig
+track:                        # pipeline/tracking/config.py TrackConfig
   source: camera              # camera | ground_truth (the sim's centreline, for ablations)
   workers: 2                  # processes; contiguous episode blocks, later blocks re-initialise
   max_lost_fraction: 0.5      # skip an episode whose DLO is not found in more frames than this
 
-tracker:                      # pipeline/tracking.py TrackerConfig (paper §III-A: M = 30, N = 18)
+tracker:                      # pipeline/tracking/config.py TrackerConfig (paper §III-A: M = 30, N = 18)
   hsv:
     soft:
       hue: [170, 10]
@@ -176,7 +176,7 @@ experiments:
   soft-8x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
   elastic-8x-a3p0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
 
-evaluate:                     # pipeline/evaluate.py EvaluateConfig (paper §IV-A testing procedure)
+evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (paper §IV-A testing procedure)
   hold_s: 5.0                 # each goal held 5 s; 8 goals = 40 s without reset
   n_shapes: 8                 # 2 straight, 3 convex, 3 concave
   sequence_pattern: [convex, concave, straight, convex, concave, straight, convex, concave]
@@ -202,7 +202,7 @@ robot_runs:
   soft-8x-a3p0-s0: soft
   elastic-8x-a3p0-s0: elastic
 
-report:                       # pipeline/report.py ReportConfig (Table I, Fig. 5, Fig. 6)
+report:                       # pipeline/report/config.py ReportConfig (Table I, Fig. 5, Fig. 6)
   mode: sim                   # evaluations from reports/eval/<mode>/
   rl_runs:                    # RL run of Table I / Fig. 6 (paper: 8x, alpha 3.0 for both)
     soft: soft-8x-a3p0-s0

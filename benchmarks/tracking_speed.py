@@ -3,16 +3,17 @@
 Per material, drives a :class:`~pipeline.rig.SimRig` through data-collection
 style motions (``pipeline.collect``'s target sampler: single-gripper, both,
 curvature inversions) plus a strongly bent sequence, records encoded frames
-at 10 Hz as ingest delivers them (colour JPEG, 16-bit mm depth PNG, measured
-gripper poses), then times the whole chain - decoding, HSV segmentation,
-point cloud, lattice tracking, post-processing - pinned to one CPU core with
-one thread. Prints frames/s - by wall clock, and by this process's CPU time,
+at 10 Hz as ingest stores them (colour JPEG, raw uint16 mm depth, measured
+gripper poses; ``tests/tracking_harness.py``), then times the chain the
+``track`` stage runs - decoding, HSV segmentation, point cloud, lattice
+tracking, post-processing (:func:`pipeline.tracking.track_episode`) - pinned
+to one CPU core with one thread. Prints frames/s - by wall clock, and by this process's CPU time,
 which other load on a shared core does not inflate - and the per-point error (mean / p95 / max, mm)
 of the 18-point shape versus ``sim.shape()``.
 
 Usage::
 
-    PYTHONPATH=. .venv/bin/python benchmarks/tracking_speed.py [--frames 300] [--materials soft elastic]
+    .venv/bin/python benchmarks/tracking_speed.py [--frames 300] [--materials soft elastic]
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -33,14 +36,11 @@ from pipeline.collect import CollectConfig, sample_mode, sample_targets  # noqa:
 from pipeline.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT  # noqa: E402
 from pipeline.rig import RigConfig, SimRig  # noqa: E402
 from pipeline.sim import SimConfig  # noqa: E402
-from pipeline.tracking import (  # noqa: E402
-    CameraModel,
-    SimSequence,
-    TrackerConfig,
-    record_sim_sequence,
-    track_sequence,
-    tracking_errors,
-)
+from pipeline.tracking import CameraModel, OnlineTracker, TrackerConfig, track_episode, tracking_errors  # noqa: E402
+
+# The recording harness lives with the tests (it is not part of the pipeline).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.tracking_harness import SimSequence, record_sim_sequence  # noqa: E402
 
 
 def bent_waypoints() -> list[tuple[np.ndarray, np.ndarray, float | None]]:
@@ -71,8 +71,7 @@ def make_sequence(material: str, n_frames: int, seed: int, frame_period_s: float
             left, right = tl, tr
     seq = record_sim_sequence(rig, waypoints, frame_period_s=frame_period_s, settle_s=settle_s)
     rig.sim.close()
-    n = min(n_frames, len(seq))
-    return SimSequence(seq.color_jpeg[:n], seq.depth_png[:n], seq.left_poses[:n], seq.right_poses[:n], seq.gt_shapes[:n])
+    return seq.head(min(n_frames, len(seq)))
 
 
 def main() -> None:
@@ -96,7 +95,8 @@ def main() -> None:
         os.sched_setaffinity(0, {core})
         try:
             t0, c0 = time.perf_counter(), time.process_time()
-            shapes, quality = track_sequence(seq.frames(), seq.poses(), camera, cfg, material)
+            tracker = OnlineTracker(cfg, material, camera)
+            shapes, quality = track_episode(tracker, seq.frames(), seq.left_poses, seq.right_poses)
             track_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
         finally:
             os.sched_setaffinity(0, allowed)

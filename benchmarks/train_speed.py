@@ -19,8 +19,10 @@ import numpy as np
 import torch
 from d3rlpy.dataset import MDPDataset
 
-from pipeline.augment import ACTION_DIM, OBS_DIM, GoalDataset
-from pipeline.train import RunSpec, TrainConfig, TransitionSampler, make_algo, observation_stats
+from pipeline.augment import GoalDataset
+from pipeline.layout import ACTION_DIM, OBS_DIM
+from pipeline.runs import RunSpec
+from pipeline.train import TrainConfig, TransitionSampler, make_algo, observation_stats
 from pipeline.workspace import Workspace
 
 PAPER_STEPS = 1_000_000

@@ -57,8 +57,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,22 +66,20 @@ import numpy as np
 
 from pipeline.config import ConfigError, check, check_range, to_dict
 from pipeline.episodes import (
-    SHAPE_DIM,
     TRACKED_EPISODE_SCHEMA,
     SchemaError,
-    atomic_write_json,
     column_array,
     episode_path,
     list_episodes,
     read_info,
     read_table,
 )
+from pipeline.files import atomic_write_bytes, atomic_write_json, staged_dir
+from pipeline.layout import ACTION_DIM, OBS_DIM, make_observations, state_rows
+from pipeline.runs import STRATEGIES
 from pipeline.shape import rmse
 from pipeline.workspace import poses_to_action
 
-STRATEGIES = ("intra", "inter", "mixed")
-OBS_DIM = 2 * SHAPE_DIM + 6  # 78
-ACTION_DIM = 6
 DATASET_FILE = "dataset.npz"
 STATS_FILE = "stats.json"
 CONFIG_FILE = "config.json"
@@ -159,7 +155,7 @@ class TrackedEpisode:
 
     def state(self, rows: slice) -> np.ndarray:
         """``s = [q^c, p_l, p_r, o_l, o_r]`` (42) of the frames in ``rows``."""
-        return np.concatenate([self.shape[rows], poses_to_action(self.pose_left[rows], self.pose_right[rows])], axis=1)
+        return state_rows(self.shape[rows], self.pose_left[rows], self.pose_right[rows])
 
     def commanded(self, rows: slice) -> np.ndarray:
         return poses_to_action(self.cmd_left[rows], self.cmd_right[rows])
@@ -390,7 +386,7 @@ def episode_rows(tracked: TrackedSet, plan: EpisodePlan) -> dict[str, np.ndarray
     terminals = np.zeros(n)
     terminals[-1] = 1.0
     return {
-        "observations": np.concatenate([np.repeat(goal[None], n, axis=0), state], axis=1),
+        "observations": make_observations(np.repeat(goal[None], n, axis=0), state),
         "actions": np.concatenate(actions),
         "rewards": -rmse(goal, np.concatenate(next_shapes)),
         "terminals": terminals,
@@ -444,21 +440,14 @@ def dataset_stats(dataset: GoalDataset, tracked: TrackedSet) -> dict[str, Any]:
 
 def write_dataset(out: Path, dataset: GoalDataset, stats: Mapping[str, Any], config: Mapping[str, Any]) -> None:
     """Write ``dataset.npz`` (atomically), ``stats.json`` and ``config.json`` into ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     arrays: dict[str, Any] = {**dataset.rows, **dataset.episodes}
     np.savez_compressed(buf, **arrays)
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{DATASET_FILE}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-        os.replace(tmp, out / DATASET_FILE)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    atomic_write_json(out / STATS_FILE, dict(stats))
-    atomic_write_json(out / CONFIG_FILE, dict(config))
+    # Built aside and swapped in whole: a failed or killed rerun leaves the old dataset.
+    with staged_dir(Path(out)) as tmp:
+        atomic_write_bytes(tmp / DATASET_FILE, buf.getvalue())
+        atomic_write_json(tmp / STATS_FILE, dict(stats))
+        atomic_write_json(tmp / CONFIG_FILE, dict(config))
 
 
 def read_dataset(folder: Path) -> GoalDataset:

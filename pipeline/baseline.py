@@ -24,38 +24,20 @@ clipped to the safe workspace. The paper uses ``k = 1`` after a
 non-exhaustive tuning; the other values here were set once from the
 geometry (they are not tuned on the test shapes).
 
-:class:`DiminishingRigidityPolicy` has the RL policy's call signature
-(batch of 78-D observations -> batch of 6-D desired poses), so the same
-evaluation loop, controller and limits serve both.
+This module is the math and its config; :func:`servo_step` is one policy
+period of it. :class:`pipeline.evaluation.policies.DiminishingRigidityPolicy`
+wraps it with the RL policy's call signature (batch of 78-D observations ->
+batch of 6-D desired poses), so the same evaluation loop, controller and
+limits serve both.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from pipeline.config import check_range, to_dict
-from pipeline.episodes import SHAPE_DIM
-from pipeline.evaluate import (
-    ACTION_DIM,
-    OBS_DIM,
-    EvaluationPaths,
-    OnlineTracker,
-    RrdWriter,
-    check_mode,
-    evaluate_policy,
-    load_online_tracker,
-    load_stage_configs,
-    record_evaluation,
-    rescore_logs,
-)
-from pipeline.shape import N_POINTS
-from pipeline.sim import CameraConfig
-from pipeline.workspace import Workspace, poses_to_action
+from pipeline.config import check_range
 
 
 @dataclass(frozen=True)
@@ -129,86 +111,10 @@ def limit_stretch(left: np.ndarray, right: np.ndarray, max_distance_m: float) ->
     return left, right
 
 
-class DiminishingRigidityPolicy:
-    """Berenson's servo as a policy: (B, 78) observations -> (B, 6) desired poses."""
-
-    def __init__(self, cfg: BaselineConfig, workspace: Workspace, period_s: float) -> None:
-        self.cfg, self.workspace, self.period_s = cfg, workspace, period_s
-
-    def act(self, observation: np.ndarray) -> np.ndarray:
-        obs = np.asarray(observation, dtype=np.float64)
-        goal = obs[:SHAPE_DIM].reshape(N_POINTS, 2)
-        shape = obs[SHAPE_DIM : 2 * SHAPE_DIM].reshape(N_POINTS, 2)
-        p = obs[2 * SHAPE_DIM :]  # [xl, yl, xr, yr, yaw_l, yaw_r]
-        left = np.array([p[0], p[1], p[4]])
-        right = np.array([p[2], p[3], p[5]])
-        u = servo_twists(goal, shape, left, right, self.cfg)
-        new_left, new_right = limit_stretch(
-            left + u[:3] * self.period_s, right + u[3:] * self.period_s, self.cfg.max_gripper_distance_m
-        )
-        return poses_to_action(self.workspace.clip_pose(new_left, "left"), self.workspace.clip_pose(new_right, "right"))
-
-    def __call__(self, observations: np.ndarray) -> np.ndarray:
-        obs = np.asarray(observations, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[1] != OBS_DIM:
-            raise ValueError(f"baseline: expected (batch, {OBS_DIM}) observations, got {obs.shape}")
-        out = np.stack([self.act(o) for o in obs]) if len(obs) else np.zeros((0, ACTION_DIM))
-        return out
-
-
-def make_baseline_policy(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float) -> DiminishingRigidityPolicy:
-    return DiminishingRigidityPolicy(cfg, workspace, 1.0 / policy_rate_hz)
-
-
-def evaluate_baseline(
-    mode: str,
-    params: Path,
-    material: str,
-    paths: EvaluationPaths,
-    score_logs_only: bool,
-    study: str = "baselines",
-    write_rrd: RrdWriter | None = None,
-    tracker_factory: Callable[[Path, str, CameraConfig], OnlineTracker] | None = None,
-    goal_split: str = "test",
-) -> dict[str, Any]:
-    """``baseline@<material>``: the Berenson servo on the same protocol as the RL policies."""
-    from pipeline.config import check_material, flatten, load_section
-
-    check_mode(mode)
-    cfgs = load_stage_configs(params)
-    cfg = load_section(BaselineConfig, "baseline", params)
-    check_material(material, "--material")
-    cfgs.sim.material(material)
-    name = f"baseline-{material}"
-    extra = {"baseline": to_dict(cfg)}
-    if score_logs_only:
-        metrics = rescore_logs(mode, paths, cfgs.logs, cfgs.evaluate, name, material, write_rrd, extra)
-    else:
-        policy = make_baseline_policy(cfg, cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz)
-        tracker = (tracker_factory or load_online_tracker)(params, material, cfgs.sim.camera) if mode == "robot" else None
-        metrics = evaluate_policy(
-            policy,
-            name,
-            material,
-            mode,
-            paths,
-            cfgs.sim,
-            cfgs.rig,
-            cfgs.logs,
-            cfgs.evaluate,
-            tracker=tracker,
-            write_rrd=write_rrd,
-            extra=extra,
-            goal_split=goal_split,
-        )
-    mlflow_params = {
-        "material": material,
-        "mode": mode,
-        "goal_split": goal_split,
-        **flatten(cfg, "baseline"),
-        **flatten(cfgs.evaluate, "evaluate"),
-    }
-    inputs = [paths.tracked] if paths.tracked is not None else []
-    run_name = f"{name}-{mode}" if goal_split == "test" else f"{name}-{mode}-{goal_split}-goals"
-    record_evaluation(metrics, f"baseline_{mode}", study, run_name, mlflow_params, inputs, paths.out_json, None)
-    return metrics
+def servo_step(
+    goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: np.ndarray, cfg: BaselineConfig, period_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The servo's next gripper poses: the twists integrated over one policy period
+    from the measured poses, then kept from overstretching (not yet workspace-clipped)."""
+    u = servo_twists(goal, shape, left, right, cfg)
+    return limit_stretch(left + u[:3] * period_s, right + u[3:] * period_s, cfg.max_gripper_distance_m)

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import check, check_range, to_dict
-from pipeline.episodes import atomic_write_json
+from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig, LogWriter
 from pipeline.rig import SIDES, RigConfig, SimRig
 from pipeline.shape import signed_bow
@@ -62,7 +62,12 @@ class CollectConfig:
         for name in ("p_left", "p_right", "p_both", "p_inversion"):
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
         total = self.p_left + self.p_right + self.p_both + self.p_inversion
-        check(abs(total - 1.0) < 1e-6, f"{prefix}.p_inversion", f"mode probabilities must sum to 1, got {total:g}")
+        terms = " + ".join(f"{getattr(self, n):g}" for n in ("p_left", "p_right", "p_both", "p_inversion"))
+        check(
+            abs(total - 1.0) < 1e-6,
+            f"{prefix}.p_left/p_right/p_both/p_inversion",
+            f"mode probabilities must sum to 1, got {terms} = {total:g}",
+        )
         check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0)
         check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5)
         check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)

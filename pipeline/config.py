@@ -88,9 +88,7 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
         kt, vt = args
-        return {
-            _coerce(k, kt, f"{key}"): _coerce(v, vt, f"{key}.{k}") for k, v in value.items()
-        }
+        return {_coerce(k, kt, f"{key}"): _coerce(v, vt, f"{key}.{k}") for k, v in value.items()}
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true/false, got {value!r}")
@@ -115,9 +113,7 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(
-            f"{prefix}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})"
-        )
+        raise ConfigError(f"{prefix}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})")
     kwargs = {}
     for name, field in fields.items():
         key = f"{prefix}.{name}"
@@ -139,25 +135,102 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
     return _build(cls, data, prefix)
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects a mapping key given twice (YAML would keep the last one)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    loader.flatten_mapping(node)
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        if key in seen:
+            raise ConfigError(
+                f"{key}: duplicate key (lines {seen[key] + 1} and {key_node.start_mark.line + 1}); YAML would silently keep the last"
+            )
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """YAML with duplicate keys rejected; ConfigError names ``source``."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML ({exc})") from exc
+
+
 def read_params(path: str | Path = "params.yaml") -> dict[str, Any]:
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise ConfigError(f"{path}: params file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    data = parse_yaml(path.read_text(), str(path))
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping")
     return data
 
 
+_REQUIRED = object()
+
+
+class Params:
+    """The one door to ``params.yaml``: read once, then typed sections on demand.
+
+    ``section`` names may be dotted (``rig.workspace``). A section that is
+    present but null is an error everywhere (``augment:`` with nothing under
+    it is more likely a mistake than a wish for defaults); an absent one is
+    an error unless the caller passes ``optional=True``, which builds the
+    dataclass' defaults. ``overrides`` replace keys of the section before it
+    is validated, so a command-line override is checked like the file.
+    """
+
+    def __init__(self, data: Mapping[str, Any], source: str = "params.yaml"):
+        self.data = dict(data)
+        self.source = source
+
+    @classmethod
+    def read(cls, path: str | Path = "params.yaml") -> Params:
+        return cls(read_params(path), str(path))
+
+    def raw(self, name: str, default: Any = _REQUIRED) -> Any:
+        """The plain YAML value at a dotted key; ConfigError when absent and no default is given."""
+        node: Any = self.data
+        for i, part in enumerate(name.split(".")):
+            key = ".".join(name.split(".")[: i + 1])
+            if not isinstance(node, Mapping):
+                raise ConfigError(f"{key}: expected a mapping in {self.source}, got {type(node).__name__}")
+            if part not in node:
+                if default is _REQUIRED:
+                    raise ConfigError(f"{key}: missing section in {self.source}")
+                return default
+            node = node[part]
+        return node
+
+    def section(self, cls: type[T], name: str, overrides: Mapping[str, Any] | None = None, optional: bool = False) -> T:
+        """Section ``name`` as a validated ``cls``; errors name the dotted key."""
+        data = self.raw(name, default=None if optional else _REQUIRED)
+        if data is None:
+            if optional and self.raw(name, default=_ABSENT) is _ABSENT:
+                data = {}
+            else:
+                raise ConfigError(f"{name}: section is null in {self.source}; give its keys or remove it")
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{name}: expected a mapping, got {type(data).__name__} ({data!r})")
+        merged = {**data, **{k: v for k, v in (overrides or {}).items() if v is not None}}
+        return from_mapping(cls, merged, name)
+
+
+_ABSENT = object()
+
+
 def load_section(cls: type[T], section: str, path: str | Path = "params.yaml") -> T:
-    """Load and validate one top-level section of ``params.yaml``."""
-    data = read_params(path)
-    if section not in data:
-        raise ConfigError(f"{section}: missing section in {path}")
-    return from_mapping(cls, data[section], section)
+    """Load and validate one top-level section of ``params.yaml`` (``Params.read(path).section``)."""
+    return Params.read(path).section(cls, section)
 
 
 def to_dict(cfg: Any) -> Any:

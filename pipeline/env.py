@@ -4,7 +4,8 @@
 ``observation``, ``achieved_goal``, ``desired_goal``; a vectorised
 ``compute_reward``) so that other RL code can use the sim directly.
 
-* observation: [shape (36), p_l (2), p_r (2), o_l, o_r] (42), the paper's state;
+* observation: [shape (36), p_l (2), p_r (2), o_l, o_r] (42), the paper's state
+  (the state part of :mod:`pipeline.layout`'s observation, without the goal);
 * achieved_goal / desired_goal: 18x2 shapes flattened (36);
 * action: desired gripper poses [p_l^d, p_r^d, o_l^d, o_r^d] (6) inside the
   safe workspace, applied through the trajectory generator and 50 Hz
@@ -24,10 +25,13 @@ import gymnasium as gym
 import numpy as np
 
 from pipeline.collect import CollectConfig, sample_targets
+from pipeline.layout import OBS_DIM, SHAPE_DIM, state_rows
 from pipeline.rig import RigConfig, SimRig
 from pipeline.shape import rmse
 from pipeline.sim import SimConfig
-from pipeline.workspace import action_to_poses, poses_to_action
+from pipeline.workspace import action_to_poses
+
+STATE_DIM = OBS_DIM - SHAPE_DIM  # 42: the observation without its goal
 
 
 class DloShapeEnv(gym.Env):
@@ -46,28 +50,29 @@ class DloShapeEnv(gym.Env):
         self.sim_cfg = sim_cfg or SimConfig()
         self.rig_cfg = rig_cfg or RigConfig()
         self.material = material
-        self.goals = None if goals is None else np.asarray(goals, dtype=np.float64).reshape(-1, 36)
+        self.goals = None if goals is None else np.asarray(goals, dtype=np.float64).reshape(-1, SHAPE_DIM)
         self.policy_rate_hz = policy_rate_hz
         self.max_steps = max_steps
         self.render_mode = render_mode
         self.rig = SimRig(self.sim_cfg, self.rig_cfg, material)
         lo, hi = self.rig_cfg.workspace.action_bounds()
         self.action_space = gym.spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
-        shape_space = gym.spaces.Box(-2.0, 2.0, shape=(36,), dtype=np.float32)
+        shape_space = gym.spaces.Box(-2.0, 2.0, shape=(SHAPE_DIM,), dtype=np.float32)
         self.observation_space = gym.spaces.Dict(
             {
-                "observation": gym.spaces.Box(-4.0, 4.0, shape=(42,), dtype=np.float32),
+                "observation": gym.spaces.Box(-4.0, 4.0, shape=(STATE_DIM,), dtype=np.float32),
                 "achieved_goal": shape_space,
                 "desired_goal": shape_space,
             }
         )
-        self._goal = np.zeros(36)
+        self._goal = np.zeros(SHAPE_DIM)
         self._steps = 0
 
     def _obs(self) -> dict[str, np.ndarray]:
-        shape = self.rig.sim.shape().ravel()
+        shape = self.rig.sim.shape()
         left, right = self.rig.measured_poses()
-        state = np.concatenate([shape, poses_to_action(left, right)])
+        state = state_rows(shape[None], left[None], right[None])[0]
+        shape = shape.ravel()
         return {
             "observation": state.astype(np.float32),
             "achieved_goal": shape.astype(np.float32),
@@ -89,7 +94,7 @@ class DloShapeEnv(gym.Env):
         super().reset(seed=seed)
         self.rig.reset_straight(0.5)
         if options and "goal" in options:
-            self._goal = np.asarray(options["goal"], dtype=np.float64).reshape(36)
+            self._goal = np.asarray(options["goal"], dtype=np.float64).reshape(SHAPE_DIM)
         elif self.goals is not None:
             self._goal = self.goals[self.np_random.integers(len(self.goals))]
         else:

@@ -17,8 +17,6 @@ table frame; shapes are 18 (x, y) points flattened to 36 values
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +24,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.shape import N_POINTS
+from pipeline.files import atomic_write
+from pipeline.layout import SHAPE_DIM
 
-SHAPE_DIM = 2 * N_POINTS
 POSE = pa.list_(pa.float64(), 3)
 SHAPE = pa.list_(pa.float64(), SHAPE_DIM)
 
@@ -89,49 +87,13 @@ def check_schema(table: pa.Table, schema: pa.Schema, source: str) -> pa.Table:
     return table.select(schema.names)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode())
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> None:
     """Schema-checked, atomic Parquet write (temporary name, then rename)."""
     table = check_schema(table, schema, str(path))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        pq.write_table(table.cast(schema), tmp, compression="zstd", compression_level=1, use_dictionary=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(
+        Path(path),
+        lambda tmp: pq.write_table(table.cast(schema), tmp, compression="zstd", compression_level=1, use_dictionary=False),
+    )
 
 
 def read_table(path: Path, schema: pa.Schema) -> pa.Table:

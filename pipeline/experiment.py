@@ -17,7 +17,14 @@ study, created on first use) and yields a :class:`StageRun` with
   came from are also tags (``input.<path>``, ``input_source.<path>``).
 
 On exit the run is marked FINISHED, or FAILED (and the stage's exception
-re-raised) when the body raised.
+re-raised) when the body raised. A SIGKILLed stage cannot close its run, so
+each run records its host and pid (tags ``host``, ``pid``), and the next start
+of the same stage in the same experiment marks the RUNNING runs whose process
+is gone as KILLED (tag ``error``: why).
+
+Experiment (study) and run names end up in artifact paths: both must be
+plain names (:func:`pipeline.runs.check_name`), or the stage stops with a
+ConfigError naming the value before it opens anything.
 
 Logging must never make a stage fail (STYLE §5: side effects stay at the
 edges). Every MLflow call is retried with exponential backoff, because two
@@ -38,12 +45,12 @@ go through :func:`open_run` or :func:`log_metrics_to_run`;
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import math
 import os
 import random
 import re
+import socket
 import subprocess
 import time
 import warnings
@@ -56,6 +63,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import yaml
 
 from pipeline.config import flatten
+from pipeline.files import tree_digest
+from pipeline.runs import check_name
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -229,27 +238,9 @@ def git_commit(root: Path = REPO_ROOT) -> tuple[str | None, bool | None]:
     return sha or None, bool(status.strip())
 
 
-def _file_md5(path: Path) -> str:
-    h = hashlib.md5()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def content_digest(path: Path) -> str:
-    """md5 of a file, or of a folder's sorted ``(relative path, file md5)`` list.
-
-    Not DVC's ``.dir`` hash (that one hashes DVC's JSON manifest), but just
-    as stable: equal contents give equal digests.
-    """
-    path = Path(path)
-    if path.is_file():
-        return _file_md5(path)
-    h = hashlib.md5()
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        h.update(f"{f.relative_to(path).as_posix()}\0{_file_md5(f)}\n".encode())
-    return h.hexdigest()
+    """md5 of a file or folder (:func:`pipeline.files.tree_digest`)."""
+    return tree_digest(path, "md5")
 
 
 def _size_and_count(path: Path) -> tuple[int, int]:
@@ -446,6 +437,7 @@ def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: Retr
                     stacklevel=3,
                 )
         exp_id = get_or_create_experiment(client, experiment, policy)
+        close_stale_runs(client, exp_id, str(tags.get("stage", "")), policy)
         str_tags = {k: _param_value(v) for k, v in tags.items() if v is not None}
         run = with_retry(lambda: client.create_run(exp_id, run_name=run_name, tags=str_tags), policy)
         return StageRun(client, run.info.run_id, policy)
@@ -456,6 +448,39 @@ def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: Retr
             stacklevel=3,
         )
         return StageRun(None, None, policy)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def close_stale_runs(client: MlflowClient, experiment_id: str, stage: str, policy: RetryPolicy = DEFAULT_RETRY) -> list[str]:
+    """Mark KILLED the RUNNING runs of ``stage`` started on this host by a process that is gone."""
+    if not stage:
+        return []
+    host = socket.gethostname()
+    runs = with_retry(
+        lambda: client.search_runs(
+            [experiment_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'RUNNING'", max_results=1000
+        ),
+        policy,
+    )
+    closed = []
+    for r in runs:
+        pid = r.data.tags.get("pid") or ""
+        if r.data.tags.get("host") != host or not pid.isdigit() or _process_alive(int(pid)):
+            continue
+        run = StageRun(client, r.info.run_id, policy)
+        run.set_tags({"error": f"stale: process {pid} on {host} ended without closing the run (killed?)"})
+        if run.terminate("KILLED"):
+            closed.append(r.info.run_id)
+    return closed
 
 
 @contextmanager
@@ -476,8 +501,12 @@ def stage_run(
     level so runs can be filtered on them. Re-opening a run (a resumed
     training) re-logs only params that did not change; a changed one warns.
     """
+    check_name(experiment, "MLflow experiment (study)")
+    check_name(run_name, "MLflow run name")
     sha, dirty = git_commit()
     all_tags: dict[str, Any] = {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
         "stage": stage,
         "study": experiment,
         "mlflow.runName": run_name,

@@ -26,15 +26,15 @@ episodes overlapping it are skipped), an unexpected schema on a contract topic
 (error), a required topic missing from an episode, NaN/inf samples (dropped and
 interpolated over), non-monotonic or duplicated stamps (sorted, de-duplicated),
 a robot-state gap longer than ``max_state_gap_s``, too few frames.
+
+Messages are decoded by :class:`pipeline.logs.LogReader` (the reading half of
+the topic contract); damage it reports is turned into skips here.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import struct
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,26 +42,20 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import yaml
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.config import check_range
 from pipeline.episodes import (
     RAW_EPISODE_SCHEMA,
     SHAPE,
-    SHAPE_DIM,
-    atomic_write_json,
     episode_path,
     fixed_list,
     write_table,
 )
-from pipeline.logs import LogConfig, Topics, pose_from_msg, quat_to_rotation, stamp_ns
+from pipeline.files import atomic_write_json, file_digest
+from pipeline.layout import SHAPE_DIM
+from pipeline.logs import LogConfig, LogReader, Topics, pose_from_msg, quat_to_rotation
 from pipeline.shape import resample_polyline
 from pipeline.stage import DataError
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 @dataclass(frozen=True)
@@ -84,26 +78,8 @@ class IngestConfig:
 
 
 # ---------------------------------------------------------------------------
-# Reading: records -> decoded messages, with damage markers instead of crashes
+# Sources: the MCAP files of a folder, in reading order (pipeline.logs.LogReader decodes them)
 # ---------------------------------------------------------------------------
-
-
-@dataclass
-class Damage:
-    """Part of a file could not be read; messages in [start_ns, end_ns] are lost."""
-
-    file: str
-    start_ns: int
-    end_ns: int
-    reason: str
-
-
-@dataclass
-class Decoded:
-    topic: str
-    stamp_ns: int
-    log_time_ns: int
-    msg: Any
 
 
 def find_log_files(source: Path) -> list[Path]:
@@ -136,158 +112,6 @@ def rosbag2_files(bag: Path) -> list[Path]:
     if storage != "mcap":
         raise DataError(f"{meta_path}: storage_identifier {storage!r} is not supported (record with -s mcap)")
     return [bag / r for r in rel]
-
-
-class _Ns:
-    """Attribute bag standing in for a decoded message on the fast paths."""
-
-    def __init__(self, **kw: Any) -> None:
-        self.__dict__.update(kw)
-
-
-def _cdr_header(data: bytes) -> tuple[int, int, int] | None:
-    """(sec, nanosec, offset after frame_id) of a little-endian CDR std_msgs/Header."""
-    if len(data) < 16 or data[1] != 1:  # only CDR_LE takes the fast path
-        return None
-    sec, nsec, n = struct.unpack_from("<iII", data, 4)
-    return sec, nsec, 16 + n
-
-
-def _fast_pose_stamped(data: bytes) -> Any:
-    head = _cdr_header(data)
-    if head is None:
-        return None
-    sec, nsec, pos = head
-    pos = 4 + ((pos - 4 + 7) & ~7)
-    x, y, z, qx, qy, qz, qw = struct.unpack_from("<7d", data, pos)
-    return _Ns(
-        header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)),
-        pose=_Ns(position=_Ns(x=x, y=y, z=z), orientation=_Ns(x=qx, y=qy, z=qz, w=qw)),
-    )
-
-
-def _fast_pose_array(data: bytes) -> Any:
-    """PoseArray as positions only (N, 3): all that ingest reads of it."""
-    head = _cdr_header(data)
-    if head is None:
-        return None
-    sec, nsec, pos = head
-    pos = 4 + ((pos - 4 + 3) & ~3)
-    (count,) = struct.unpack_from("<I", data, pos)
-    pos = 4 + ((pos + 4 - 4 + 7) & ~7)
-    arr = np.frombuffer(data, dtype="<f8", count=7 * count, offset=pos).reshape(count, 7)
-    return _Ns(header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)), positions=arr[:, :3].copy())
-
-
-# Hand-written CDR decoders for the two high-rate fixed-layout types; the
-# generic mcap_ros2 decoder handles everything else (and is the fallback).
-FAST_DECODERS = {"geometry_msgs/msg/PoseStamped": _fast_pose_stamped, "geometry_msgs/msg/PoseArray": _fast_pose_array}
-
-
-class LogReader:
-    """Streams decoded contract messages from one MCAP file."""
-
-    def __init__(self, path: Path, topics: Topics) -> None:
-        self.path = Path(path)
-        self.expected = topics.types()
-        self.schemas: dict[int, Schema] = {}
-        self.channels: dict[int, Channel] = {}
-        self._decoders: dict[int, Any] = {}
-        self._factory = DecoderFactory()
-        self.damage: list[Damage] = []
-        self.n_messages = 0
-        self.last_time_ns = 0
-
-    def _check_magic(self) -> None:
-        with open(self.path, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
-        if head != MCAP_MAGIC:
-            raise DataError(f"{self.path}: not an MCAP file (bad magic {head[:8]!r})")
-
-    def _decoder(self, channel_id: int) -> Any:
-        dec = self._decoders.get(channel_id)
-        if dec is not None:
-            return dec
-        channel = self.channels[channel_id]
-        schema = self.schemas.get(channel.schema_id)
-        want = self.expected[channel.topic]
-        if schema is None or schema.name != want:
-            got = None if schema is None else schema.name
-            raise DataError(f"{self.path}: topic {channel.topic} has schema {got!r}, expected {want}")
-        if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
-            raise DataError(
-                f"{self.path}: topic {channel.topic} uses {schema.encoding}/{channel.message_encoding}, expected ros2msg/cdr"
-            )
-        try:
-            dec = self._factory.decoder_for(channel.message_encoding, schema)
-        except Exception as exc:  # mcap_ros2 raises bare McapError subclasses and ValueErrors
-            raise DataError(f"{self.path}: topic {channel.topic}: unknown or invalid schema {schema.name} ({exc})") from exc
-        if dec is None:
-            raise DataError(f"{self.path}: topic {channel.topic}: no decoder for schema {schema.name}")
-        fast = FAST_DECODERS.get(schema.name)
-        if fast is not None:
-            generic = dec
-
-            def dec(data: bytes, fast=fast, generic=generic) -> Any:
-                msg = fast(data)
-                return generic(data) if msg is None else msg
-
-        self._decoders[channel_id] = dec
-        return dec
-
-    def _records(self, records: list[Any]) -> Iterator[Decoded]:
-        for rec in records:
-            if isinstance(rec, Schema):
-                self.schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                self.channels[rec.id] = rec
-            elif isinstance(rec, Message):
-                channel = self.channels.get(rec.channel_id)
-                if channel is None:
-                    raise DataError(f"{self.path}: message on unknown channel id {rec.channel_id}")
-                if channel.topic not in self.expected:
-                    continue  # other topics (e.g. /rosout) are not part of the contract
-                try:
-                    msg = self._decoder(rec.channel_id)(rec.data)
-                except DataError:
-                    raise
-                except Exception as exc:
-                    self.damage.append(Damage(str(self.path), rec.log_time, rec.log_time, f"undecodable {channel.topic} message ({exc})"))
-                    continue
-                header = getattr(msg, "header", None)
-                stamp = stamp_ns(header) if header is not None else rec.log_time
-                if stamp == 0:
-                    stamp = rec.log_time
-                self.n_messages += 1
-                self.last_time_ns = max(self.last_time_ns, rec.log_time)
-                yield Decoded(channel.topic, stamp, rec.log_time, msg)
-
-    def __iter__(self) -> Iterator[Decoded]:
-        self._check_magic()
-        stream = open(self.path, "rb")
-        try:
-            reader = StreamReader(stream, emit_chunks=True, validate_crcs=False)
-            records = reader.records
-            while True:
-                try:
-                    rec = next(records)
-                except StopIteration:
-                    break
-                except (McapError, EOFError, ValueError, OSError, IndexError) as exc:
-                    # Truncated or garbled framing: nothing after this point is trustworthy.
-                    self.damage.append(Damage(str(self.path), self.last_time_ns, self.last_time_ns, f"truncated or unreadable after {self.n_messages} messages ({type(exc).__name__}: {exc})"))
-                    break
-                if isinstance(rec, Chunk):
-                    try:
-                        inner = breakup_chunk(rec, validate_crc=True)
-                    except Exception as exc:  # CRC mismatch, zstd error, bad inner framing
-                        self.damage.append(Damage(str(self.path), rec.message_start_time, rec.message_end_time, f"corrupted chunk ({type(exc).__name__}: {exc})"))
-                        continue
-                    yield from self._records(inner)
-                else:
-                    yield from self._records([rec])
-        finally:
-            stream.close()
 
 
 # ---------------------------------------------------------------------------
@@ -345,7 +169,9 @@ def _clean_series(samples: list[tuple[int, Any]], quality: Quality, finite_check
 
 def _interp_pose(grid: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
     yaw = np.unwrap(poses[:, 2])
-    out = np.stack([np.interp(grid, stamps, poses[:, 0]), np.interp(grid, stamps, poses[:, 1]), np.interp(grid, stamps, yaw)], axis=1)
+    out = np.stack(
+        [np.interp(grid, stamps, poses[:, 0]), np.interp(grid, stamps, poses[:, 1]), np.interp(grid, stamps, yaw)], axis=1
+    )
     out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
     return out
 
@@ -391,7 +217,11 @@ def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality
         worst = int(np.argmax(gaps))
         if gaps[worst] > cfg.max_state_gap_s:
             at = (bounds[worst] - buf.start_ns) / 1e9
-            quality.skip(ep, file, f"{topic}: robot-state gap of {gaps[worst]:.2f} s at t={at:.2f} s (> ingest.max_state_gap_s={cfg.max_state_gap_s})")
+            quality.skip(
+                ep,
+                file,
+                f"{topic}: robot-state gap of {gaps[worst]:.2f} s at t={at:.2f} s (> ingest.max_state_gap_s={cfg.max_state_gap_s})",
+            )
             return None
         poses[key] = _interp_pose(grid, stamps, arr)
         nearest = np.min(np.abs(grid[:, None] - stamps[None, :]), axis=1) if len(stamps) < 20000 else None
@@ -526,13 +356,15 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
         write_table(path, table, RAW_EPISODE_SCHEMA)
         written.add(path)
         quality.episodes_kept.append(buf.episode)
-        kept.append({
-            "episode_index": buf.episode,
-            "length": table.num_rows,
-            "duration_s": (buf.end_ns - buf.start_ns) / 1e9 if buf.end_ns else None,
-            "mode": buf.mode,
-            "source_file": buf.file,
-        })
+        kept.append(
+            {
+                "episode_index": buf.episode,
+                "length": table.num_rows,
+                "duration_s": (buf.end_ns - buf.start_ns) / 1e9 if buf.end_ns else None,
+                "mode": buf.mode,
+                "source_file": buf.file,
+            }
+        )
 
     for path in files:
         rel = str(path)
@@ -553,15 +385,17 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
                         event = json.loads(m.msg.data)
                         etype, ep = event["type"], int(event["episode"])
                     except (ValueError, KeyError, TypeError) as exc:
-                        raise DataError(f"{path}: malformed event on {topics.events} at log_time {m.log_time_ns} ({exc})") from exc
+                        raise DataError(
+                            f"{path}: malformed event on {topics.events} at log_time {m.log_time_ns} ({exc})"
+                        ) from exc
                     if etype == "start":
                         if open_ep is not None:
                             close_episode(open_ep)
                         if last_episode is not None and ep > last_episode + 1:
                             # Whole episodes whose events sat in a damaged or missing region.
-                            lost_in = "; ".join(f"{Path(d['file']).name}: {d['reason']}" for d in quality.damage[-3:]) or "; ".join(
-                                f"{Path(d.file).name}: {d.reason}" for d in reader.damage[-3:]
-                            )
+                            lost_in = "; ".join(
+                                f"{Path(d['file']).name}: {d['reason']}" for d in quality.damage[-3:]
+                            ) or "; ".join(f"{Path(d.file).name}: {d.reason}" for d in reader.damage[-3:])
                             for missing in range(last_episode + 1, ep):
                                 quality.skip(missing, rel, f"episode events lost ({lost_in or 'not in the logs'})")
                         last_episode = ep
@@ -635,7 +469,12 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
         "source_rate_hz": rate,
         "total_episodes": len(kept),
         "total_frames": int(lengths.sum()),
-        "episode_length": {"mean": float(lengths.mean()), "std": float(lengths.std()), "min": int(lengths.min()), "max": int(lengths.max())},
+        "episode_length": {
+            "mean": float(lengths.mean()),
+            "std": float(lengths.std()),
+            "min": int(lengths.min()),
+            "max": int(lengths.max()),
+        },
         "split": split,
         "camera": camera.__dict__,
         "features": FEATURES,
@@ -647,21 +486,16 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
             "ground_truth": "nearest sample, resampled to 18 points by arc length",
         },
         "topics": log_cfg.topics.__dict__,
-        "sources": {str(p): _sha256(p) for p in files if str(p) in quality.files_read},
+        "sources": {str(p): file_digest(p) for p in files if str(p) in quality.files_read},
         "episodes": kept,
     }
     atomic_write_json(out_dir / "meta" / "info.json", info)
-    atomic_write_json(out_dir / "quality.json", {**quality.__dict__, "n_episodes_kept": len(quality.episodes_kept), "n_episodes_skipped": len(quality.episodes_skipped)})
+    atomic_write_json(
+        out_dir / "quality.json",
+        {**quality.__dict__, "n_episodes_kept": len(quality.episodes_kept), "n_episodes_skipped": len(quality.episodes_skipped)},
+    )
     wall = time.perf_counter() - t_wall
     return {"info": info, "quality": quality, "wall_s": wall, "n_messages": n_messages, "n_bytes": n_bytes}
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 FEATURES: dict[str, dict[str, Any]] = {
@@ -679,4 +513,3 @@ FEATURES: dict[str, dict[str, Any]] = {
     "camera_age_s": {"dtype": "float64", "shape": [1], "unit": "s"},
     "gt_shape": {"dtype": "float64", "shape": [SHAPE_DIM], "names": "x0,y0,...,x17,y17", "unit": "m", "nullable": True},
 }
-

@@ -25,22 +25,48 @@ quaternion. ``tf_static`` carries the calibrated camera pose
 "episode": k, "left": [x, y, yaw], "right": [...]}``, ``{"type": "end",
 "episode": k}``. ``log_time`` is the (sim) time in nanoseconds; chunks are
 zstd-compressed.
+
+Both directions of the contract live here:
+
+* :class:`LogWriter` writes one file (under a ``.partial`` name until
+  :meth:`LogWriter.commit`);
+* :class:`LogReader` streams one file's contract messages as
+  :class:`Decoded` (topic, header stamp, log time, message). It never
+  crashes on damage: a truncated file, a corrupted chunk (CRC or zstd
+  failure) or an undecodable message becomes a :class:`Damage` entry and the
+  rest is still read. A wrong schema on a contract topic, or a file that is
+  not MCAP at all, is a :class:`~pipeline.stage.DataError`. Messages on other
+  topics (``/rosout``) are skipped. The two high-rate fixed-layout types
+  (PoseStamped, PoseArray) are decoded by hand-written CDR readers
+  (:data:`FAST_DECODERS`; a PoseArray then carries ``positions`` (K, 3)
+  only); the generic ``mcap_ros2`` decoder handles every other type and
+  any message the fast path declines (big-endian CDR).
+
+Ingest (:mod:`pipeline.ingest`) and evaluation scoring
+(:mod:`pipeline.evaluation.scoring`) read logs only through the reader.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType
+from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from pipeline.config import check, check_range
+from pipeline.stage import DataError
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_ARRAY = "geometry_msgs/msg/PoseArray"
@@ -163,7 +189,9 @@ class LogWriter:
     def write(self, topic: str, message: dict[str, Any], t_ns: int) -> None:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        self._writer.write_message(topic, self._schemas[self._types[topic]], message, log_time=t_ns, publish_time=t_ns, sequence=seq)
+        self._writer.write_message(
+            topic, self._schemas[self._types[topic]], message, log_time=t_ns, publish_time=t_ns, sequence=seq
+        )
 
     def close(self) -> None:
         if not self._closed:
@@ -193,7 +221,10 @@ class LogWriter:
 
     def write_centreline(self, t_ns: int, points: np.ndarray) -> None:
         poses = [
-            {"position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+            {
+                "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            }
             for p in points
         ]
         self.write(self.topics.ground_truth, {"header": header(t_ns, TABLE_FRAME), "poses": poses}, t_ns)
@@ -272,3 +303,192 @@ def quat_to_rotation(w: float, x: float, y: float, z: float) -> np.ndarray:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass
+class Damage:
+    """Part of a file could not be read; messages in [start_ns, end_ns] are lost."""
+
+    file: str
+    start_ns: int
+    end_ns: int
+    reason: str
+
+
+@dataclass
+class Decoded:
+    topic: str
+    stamp_ns: int
+    log_time_ns: int
+    msg: Any
+
+
+class _Ns:
+    """Attribute bag standing in for a decoded message on the fast paths."""
+
+    def __init__(self, **kw: Any) -> None:
+        self.__dict__.update(kw)
+
+
+def _cdr_header(data: bytes) -> tuple[int, int, int] | None:
+    """(sec, nanosec, offset after frame_id) of a little-endian CDR std_msgs/Header."""
+    if len(data) < 16 or data[1] != 1:  # only CDR_LE takes the fast path
+        return None
+    sec, nsec, n = struct.unpack_from("<iII", data, 4)
+    return sec, nsec, 16 + n
+
+
+def _fast_pose_stamped(data: bytes) -> Any:
+    head = _cdr_header(data)
+    if head is None:
+        return None
+    sec, nsec, pos = head
+    pos = 4 + ((pos - 4 + 7) & ~7)
+    x, y, z, qx, qy, qz, qw = struct.unpack_from("<7d", data, pos)
+    return _Ns(
+        header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)),
+        pose=_Ns(position=_Ns(x=x, y=y, z=z), orientation=_Ns(x=qx, y=qy, z=qz, w=qw)),
+    )
+
+
+def _fast_pose_array(data: bytes) -> Any:
+    """PoseArray as positions only (N, 3): all that ingest reads of it."""
+    head = _cdr_header(data)
+    if head is None:
+        return None
+    sec, nsec, pos = head
+    pos = 4 + ((pos - 4 + 3) & ~3)
+    (count,) = struct.unpack_from("<I", data, pos)
+    pos = 4 + ((pos + 4 - 4 + 7) & ~7)
+    arr = np.frombuffer(data, dtype="<f8", count=7 * count, offset=pos).reshape(count, 7)
+    return _Ns(header=_Ns(stamp=_Ns(sec=sec, nanosec=nsec)), positions=arr[:, :3].copy())
+
+
+# Hand-written CDR decoders for the two high-rate fixed-layout types; the
+# generic mcap_ros2 decoder handles everything else (and is the fallback).
+FAST_DECODERS = {"geometry_msgs/msg/PoseStamped": _fast_pose_stamped, "geometry_msgs/msg/PoseArray": _fast_pose_array}
+
+
+class LogReader:
+    """Streams decoded contract messages from one MCAP file."""
+
+    def __init__(self, path: Path, topics: Topics) -> None:
+        self.path = Path(path)
+        self.expected = topics.types()
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self._decoders: dict[int, Any] = {}
+        self._factory = DecoderFactory()
+        self.damage: list[Damage] = []
+        self.n_messages = 0
+        self.last_time_ns = 0
+
+    def _check_magic(self) -> None:
+        with open(self.path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
+            raise DataError(f"{self.path}: not an MCAP file (bad magic {head[:8]!r})")
+
+    def _decoder(self, channel_id: int) -> Any:
+        dec = self._decoders.get(channel_id)
+        if dec is not None:
+            return dec
+        channel = self.channels[channel_id]
+        schema = self.schemas.get(channel.schema_id)
+        want = self.expected[channel.topic]
+        if schema is None or schema.name != want:
+            got = None if schema is None else schema.name
+            raise DataError(f"{self.path}: topic {channel.topic} has schema {got!r}, expected {want}")
+        if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
+            raise DataError(
+                f"{self.path}: topic {channel.topic} uses {schema.encoding}/{channel.message_encoding}, expected ros2msg/cdr"
+            )
+        try:
+            dec = self._factory.decoder_for(channel.message_encoding, schema)
+        except Exception as exc:  # mcap_ros2 raises bare McapError subclasses and ValueErrors
+            raise DataError(f"{self.path}: topic {channel.topic}: unknown or invalid schema {schema.name} ({exc})") from exc
+        if dec is None:
+            raise DataError(f"{self.path}: topic {channel.topic}: no decoder for schema {schema.name}")
+        fast = FAST_DECODERS.get(schema.name)
+        if fast is not None:
+            generic = dec
+
+            def dec(data: bytes, fast=fast, generic=generic) -> Any:
+                msg = fast(data)
+                return generic(data) if msg is None else msg
+
+        self._decoders[channel_id] = dec
+        return dec
+
+    def _records(self, records: list[Any]) -> Iterator[Decoded]:
+        for rec in records:
+            if isinstance(rec, Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                self.channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                channel = self.channels.get(rec.channel_id)
+                if channel is None:
+                    raise DataError(f"{self.path}: message on unknown channel id {rec.channel_id}")
+                if channel.topic not in self.expected:
+                    continue  # other topics (e.g. /rosout) are not part of the contract
+                try:
+                    msg = self._decoder(rec.channel_id)(rec.data)
+                except DataError:
+                    raise
+                except Exception as exc:
+                    self.damage.append(
+                        Damage(str(self.path), rec.log_time, rec.log_time, f"undecodable {channel.topic} message ({exc})")
+                    )
+                    continue
+                header = getattr(msg, "header", None)
+                stamp = stamp_ns(header) if header is not None else rec.log_time
+                if stamp == 0:
+                    stamp = rec.log_time
+                self.n_messages += 1
+                self.last_time_ns = max(self.last_time_ns, rec.log_time)
+                yield Decoded(channel.topic, stamp, rec.log_time, msg)
+
+    def __iter__(self) -> Iterator[Decoded]:
+        self._check_magic()
+        stream = open(self.path, "rb")
+        try:
+            reader = StreamReader(stream, emit_chunks=True, validate_crcs=False)
+            records = reader.records
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    break
+                except (McapError, EOFError, ValueError, OSError, IndexError) as exc:
+                    # Truncated or garbled framing: nothing after this point is trustworthy.
+                    self.damage.append(
+                        Damage(
+                            str(self.path),
+                            self.last_time_ns,
+                            self.last_time_ns,
+                            f"truncated or unreadable after {self.n_messages} messages ({type(exc).__name__}: {exc})",
+                        )
+                    )
+                    break
+                if isinstance(rec, Chunk):
+                    try:
+                        inner = breakup_chunk(rec, validate_crc=True)
+                    except Exception as exc:  # CRC mismatch, zstd error, bad inner framing
+                        self.damage.append(
+                            Damage(
+                                str(self.path),
+                                rec.message_start_time,
+                                rec.message_end_time,
+                                f"corrupted chunk ({type(exc).__name__}: {exc})",
+                            )
+                        )
+                        continue
+                    yield from self._records(inner)
+                else:
+                    yield from self._records([rec])
+        finally:
+            stream.close()

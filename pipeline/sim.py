@@ -119,7 +119,8 @@ class SimConfig:
 
     def material(self, name: str) -> MaterialPreset:
         if name not in self.materials:
-            raise ConfigError(f"material: unknown material {name!r} (known: {', '.join(self.materials)})")
+            known = ", ".join(self.materials) or "none"
+            raise ConfigError(f"sim.materials.{name}: no preset for material {name!r} in params (known: {known})")
         return self.materials[name]
 
 
@@ -231,10 +232,7 @@ class DloSim:
         self.data = mujoco.MjData(self.model)
         self._rope_body_ids = np.array(
             [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "dloB_first")]
-            + [
-                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"dloB_{i}")
-                for i in range(1, cfg.n_segments - 1)
-            ]
+            + [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"dloB_{i}") for i in range(1, cfg.n_segments - 1)]
             + [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "dloB_last")]
         )
         self._seg_len = cfg.length_m / cfg.n_segments

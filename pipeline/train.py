@@ -11,15 +11,15 @@ the augment stage: 78-D ``g || s`` observations, 6-D desired-pose actions,
   with ``torch.jit.load`` alone and maps a batch of raw (N, 78) observations
   to (N, 6) desired poses ``[xl, yl, xr, yr, yaw_l, yaw_r]`` inside the
   workspace. Both scalers are inside the graph.
-* ``model.d3``: the full d3rlpy model (``d3rlpy.load_learnable``; import this
-  module first so the D2RL encoder type is registered);
+* ``model.d3``: the full d3rlpy model (``d3rlpy.load_learnable``; import
+  :mod:`pipeline.networks` first so the D2RL encoder type is registered);
 * ``config.json``: resolved config, run spec, dataset digest, versions;
 * ``metrics.json``: final losses, steps/s, wall time, steps.
 
 Method (paper): TD3+BC (Fujimoto & Gu 2021) in d3rlpy,
 ``pi = argmax E[lambda Q(s, pi(s, g), g) - (pi(s, g) - a)^2]`` with
 ``lambda = alpha / mean|Q|``. Actor and critic are D2RL networks (Sinha et
-al. 2020): the input (the state, or state-action for the critic) is
+al. 2020, :mod:`pipeline.networks`): the input (the state, or state-action for the critic) is
 concatenated to the input of every hidden layer; 4 x 256 ReLU layers with
 batch norm and 0.5 dropout; Adam (0.9, 0.999, 1e-8), lr 1e-4 for both, batch
 256, gamma 0.95, 1e6 steps in the paper. Observations are standardised
@@ -45,12 +45,11 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
+import pickle
 import platform
 import random
 import re
 import shutil
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -65,23 +64,18 @@ from d3rlpy.algos import TD3PlusBC, TD3PlusBCConfig
 from d3rlpy.base import LearnableConfigWithShape
 from d3rlpy.dataset import TransitionMiniBatch
 from d3rlpy.logging import D3RLPyLogger, LoggerAdapter, LoggerAdapterFactory, NoopAdapterFactory
-from d3rlpy.models.encoders import EncoderFactory, register_encoder_factory
-from d3rlpy.models.torch import Encoder, EncoderWithAction
 from d3rlpy.optimizers import AdamFactory
 from d3rlpy.preprocessing import MinMaxActionScaler, StandardObservationScaler
-from torch import nn
 
-from pipeline.augment import ACTION_DIM, OBS_DIM, STRATEGIES, GoalDataset
-from pipeline.config import MATERIALS, check, check_range, to_dict
-from pipeline.episodes import atomic_write_bytes, atomic_write_json
+from pipeline.augment import GoalDataset
+from pipeline.config import check, check_range, to_dict
 from pipeline.experiment import StageRun
+from pipeline.files import atomic_write, atomic_write_bytes, atomic_write_json, staged_dir
+from pipeline.layout import ACTION_DIM, OBS_DIM
+from pipeline.networks import D2RLEncoderFactory
+from pipeline.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, POLICY_FILE, RunSpec
 from pipeline.workspace import Workspace
 
-POLICY_FILE = "policy.pt"
-MODEL_FILE = "model.d3"
-CONFIG_FILE = "config.json"
-LOSSES_FILE = "losses.csv"
-METRICS_FILE = "metrics.json"
 LATEST = "latest.json"
 
 
@@ -138,182 +132,6 @@ class TrainConfig:
             f"must be cpu, cuda or cuda:N, got {self.device!r}",
         )
         check(self.torch_threads >= 0, f"{prefix}.torch_threads", f"must be >= 0, got {self.torch_threads}")
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """The per-run values dvc.yaml's foreach passes on the command line."""
-
-    run: str
-    material: str
-    ratio: float
-    alpha: float  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3)
-    seed: int
-    strategy: str = "intra"
-    study: str = "train"
-
-    def validate(self, prefix: str = "train") -> None:
-        check(bool(self.run) and "/" not in self.run, f"{prefix}.run", f"must be a plain name, got {self.run!r}")
-        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
-        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
-        check_range(self.alpha, f"{prefix}.alpha")
-        check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0, got {self.alpha!r}")
-        check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
-        check(
-            self.strategy in STRATEGIES,
-            f"{prefix}.strategy",
-            f"must be one of {list(STRATEGIES)}, got {self.strategy!r}",
-        )
-        check(bool(self.study), f"{prefix}.study", "must not be empty")
-
-    def params(self) -> dict[str, Any]:
-        """The run's MLflow params (the sweep axes at top level)."""
-        ratio = int(self.ratio) if float(self.ratio).is_integer() else self.ratio
-        return {
-            "material": self.material,
-            "ratio": ratio,
-            "alpha": self.alpha,
-            "seed": self.seed,
-            "strategy": self.strategy,
-        }
-
-
-# --------------------------------------------------------------------------- D2RL networks
-
-
-class Dropout(nn.Module):  # type: ignore[misc]
-    """Inverted dropout, as ``nn.Dropout``, with the mask drawn by ``uniform_ + compare``.
-
-    On CPU, torch's ``bernoulli_`` kernel behind ``nn.Dropout`` took 1.1 ms
-    per 256 x 256 mask against 0.28 ms for ``rand_like(x) >= p`` here, and
-    was 29% of a TD3+BC step of the paper network (benchmarks/train_speed.py).
-    Same distribution: each unit kept with probability 1 - p, scaled 1/(1 - p).
-    """
-
-    def __init__(self, p: float):
-        super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
-        self.p = p
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training or self.p == 0.0:
-            return x
-        keep = torch.rand_like(x) >= self.p
-        return x * keep.to(x.dtype) * (1.0 / (1.0 - self.p))
-
-    def extra_repr(self) -> str:
-        return f"p={self.p}"
-
-
-class _D2RLTrunk(nn.Module):  # type: ignore[misc]
-    """Hidden layers where layer i > 0 sees ``[h_{i-1}, x]`` (D2RL dense input)."""
-
-    def __init__(self, in_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None):
-        super().__init__()
-        blocks = []
-        for i in range(n_layers):
-            # Same block order as d3rlpy's VectorEncoder: linear, activation, BN, dropout.
-            layers: list[nn.Module] = [
-                nn.Linear(in_size if i == 0 else hidden_units + in_size, hidden_units),
-                nn.ReLU(),
-            ]
-            if batch_norm:
-                layers.append(nn.BatchNorm1d(hidden_units))
-            if dropout:
-                layers.append(Dropout(dropout))
-            blocks.append(nn.Sequential(*layers))
-        self.blocks = nn.ModuleList(blocks)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.blocks[0](x)
-        for block in self.blocks[1:]:
-            h = block(torch.cat([h, x], dim=1))
-        return h
-
-
-class D2RLEncoder(Encoder):  # type: ignore[misc]
-    """State(-goal) encoder of the actor: ``g || s`` -> features."""
-
-    def __init__(self, observation_size: int, hidden_units: int, n_layers: int, batch_norm: bool, dropout: float | None):
-        super().__init__()
-        self.trunk = _D2RLTrunk(observation_size, hidden_units, n_layers, batch_norm, dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.trunk(x)
-
-
-class D2RLEncoderWithAction(EncoderWithAction):  # type: ignore[misc]
-    """State-action encoder of the critic: ``[g || s, a]`` is the dense input."""
-
-    def __init__(
-        self,
-        observation_size: int,
-        action_size: int,
-        hidden_units: int,
-        n_layers: int,
-        batch_norm: bool,
-        dropout: float | None,
-    ):
-        super().__init__()
-        self.trunk = _D2RLTrunk(observation_size + action_size, hidden_units, n_layers, batch_norm, dropout)
-
-    def forward(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.trunk(torch.cat([x, action], dim=1))
-
-
-def _flat_size(observation_shape: Any) -> int:
-    shape = (observation_shape,) if isinstance(observation_shape, int) else tuple(observation_shape)
-    if len(shape) != 1:
-        raise ValueError(f"D2RL needs a flat observation, got shape {shape}")
-    return int(shape[0])
-
-
-@dataclass()
-class D2RLEncoderFactory(EncoderFactory):  # type: ignore[misc]
-    """d3rlpy encoder factory (type ``d2rl``) for the paper's D2RL actor and critic."""
-
-    hidden_units: int = 256
-    n_layers: int = 4
-    use_batch_norm: bool = True
-    dropout_rate: float = 0.5  # 0: no dropout layers
-
-    def create(self, observation_shape: Any) -> D2RLEncoder:
-        return D2RLEncoder(_flat_size(observation_shape), self.hidden_units, self.n_layers, self.use_batch_norm, self._dropout)
-
-    def create_with_action(
-        self, observation_shape: Any, action_size: int, discrete_action: bool = False
-    ) -> D2RLEncoderWithAction:
-        if discrete_action:
-            raise ValueError("D2RLEncoderFactory supports continuous actions only")
-        return D2RLEncoderWithAction(
-            _flat_size(observation_shape),
-            action_size,
-            self.hidden_units,
-            self.n_layers,
-            self.use_batch_norm,
-            self._dropout,
-        )
-
-    @property
-    def _dropout(self) -> float | None:
-        return self.dropout_rate or None
-
-    @staticmethod
-    def get_type() -> str:
-        return "d2rl"
-
-
-def _register() -> None:
-    # d3rlpy must know the type to deserialise model.d3; it asserts on a
-    # second registration of the same name (e.g. this module run twice).
-    try:
-        register_encoder_factory(D2RLEncoderFactory)
-    except AssertionError:
-        pass
-
-
-_register()
 
 
 # --------------------------------------------------------------------------- algorithm
@@ -472,65 +290,99 @@ def run_fingerprint(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, datas
 
 @dataclass(frozen=True)
 class Checkpoint:
-    algo: TD3PlusBC
     step: int
     state: dict[str, Any]
     meta: dict[str, Any]
+
+
+# ``latest.json`` may only name a checkpoint file of this shape, inside its own folder.
+_CHECKPOINT_NAME = re.compile(r"step_\d{9}\.pt")
 
 
 def read_latest(folder: Path) -> dict[str, Any] | None:
     """``latest.json`` of a checkpoint folder, or ``None``."""
     path = Path(folder) / LATEST
     try:
-        return dict(json.loads(path.read_text()))
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    return dict(data) if isinstance(data, dict) else None
 
 
 def save_checkpoint(folder: Path, algo: TD3PlusBC, step: int, state: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
-    """Write model + training state, then point ``latest.json`` at them; drop older ones."""
+    """Write weights + optimiser states + training state as one weights-only file, then
+    point ``latest.json`` at it; drop older ones.
+
+    Only tensors and plain values go in (``torch.load(weights_only=True)``
+    reads it back): the algorithm itself is rebuilt from the project's config
+    on resume, so a checkpoint folder can never make the pipeline run code.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    model, extra = f"step_{step:09d}.d3", f"step_{step:09d}.state.pt"
-    for name, write in ((model, lambda p: algo.save(p)), (extra, lambda p: torch.save(dict(state), p))):
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            write(tmp)
-            os.replace(tmp, folder / name)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-    atomic_write_json(folder / LATEST, {**meta, "step": step, "model": model, "state": extra})
+    name = f"step_{step:09d}.pt"
+    payload = {
+        "step": step,
+        "modules": {k: m.state_dict() for k, m in algo.impl._checkpointer.modules.items()},
+        "state": dict(state),
+    }
+    atomic_write(folder / name, lambda p: torch.save(payload, p))
+    atomic_write_json(folder / LATEST, {**meta, "step": step, "checkpoint": name})
     for old in folder.glob("step_*"):
-        if old.name not in (model, extra):
+        if old.name != name:
             old.unlink(missing_ok=True)
 
 
-def load_checkpoint(folder: Path, fingerprint: str, device: str) -> Checkpoint | None:
-    """The latest checkpoint if it matches ``fingerprint``; ``None`` (with a warning if unusable)."""
+def _unusable(folder: Path, why: str) -> None:
+    warnings.warn(f"{folder}: unusable checkpoint ({why}); starting over", stacklevel=3)
+
+
+def load_checkpoint(folder: Path, fingerprint: str, algo: TD3PlusBC, device: str) -> Checkpoint | None:
+    """Load the latest checkpoint into ``algo`` (freshly built from the config) if it matches
+    ``fingerprint``; ``None``, with a warning saying why, when there is none or it is unusable."""
+    folder = Path(folder)
     meta = read_latest(folder)
     if meta is None:
+        if (folder / LATEST).exists():
+            _unusable(folder, f"{LATEST} is not a JSON object")
         return None
     if meta.get("fingerprint") != fingerprint:
         warnings.warn(f"{folder}: checkpoint is from another config/dataset; starting over", stacklevel=2)
         return None
-    try:
-        algo = d3rlpy.load_learnable(str(Path(folder) / meta["model"]), device=device)
-        state = torch.load(Path(folder) / meta["state"], weights_only=False)
-    except (OSError, KeyError, RuntimeError, EOFError, ValueError) as exc:
-        warnings.warn(f"{folder}: unreadable checkpoint ({exc}); starting over", stacklevel=2)
+    name = meta.get("checkpoint")
+    if not isinstance(name, str) or not _CHECKPOINT_NAME.fullmatch(name):
+        _unusable(folder, f"{LATEST} names {name!r}, not a step_<n>.pt file in this folder")
         return None
-    assert isinstance(algo, TD3PlusBC)
-    algo.set_grad_step(int(meta["step"]))
-    return Checkpoint(algo=algo, step=int(meta["step"]), state=state, meta=meta)
+    try:
+        payload = torch.load(folder / name, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        _unusable(folder, f"{name} is not a weights-only file; refusing to unpickle it: {str(exc).splitlines()[0]}")
+        return None
+    except Exception as exc:  # noqa: BLE001 (truncated zip, random bytes, missing file: all mean "start over")
+        _unusable(folder, f"{name}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+        return None
+    try:
+        modules = algo.impl._checkpointer.modules
+        for key, module in modules.items():
+            module.load_state_dict(payload["modules"][key])
+        step = int(payload["step"])
+        state = dict(payload["state"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        _unusable(folder, f"{name} does not fit this network: {type(exc).__name__}: {exc}")
+        return None
+    if step != meta.get("step"):
+        _unusable(folder, f"{name} holds step {step}, {LATEST} says {meta.get('step')}")
+        return None
+    algo.set_grad_step(step)
+    return Checkpoint(step=step, state=state, meta=meta)
 
 
 def _rng_state(rng: np.random.Generator, wall_s: float) -> dict[str, Any]:
+    """All RNG states as tensors and plain values (weights-only loadable)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         "torch": torch.get_rng_state(),
         "numpy_sampler": rng.bit_generator.state,
-        "numpy_global": np.random.get_state(),
+        "numpy_global": [kind, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(cached)],
         "python": random.getstate(),
         "wall_s": wall_s,
     }
@@ -539,8 +391,10 @@ def _rng_state(rng: np.random.Generator, wall_s: float) -> dict[str, Any]:
 def _restore_rng(state: Mapping[str, Any], rng: np.random.Generator) -> None:
     torch.set_rng_state(state["torch"])
     rng.bit_generator.state = state["numpy_sampler"]
-    np.random.set_state(state["numpy_global"])
-    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, cached = state["numpy_global"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
 
 
 # --------------------------------------------------------------------------- training
@@ -582,13 +436,17 @@ def train_policy(
     fingerprint = run_fingerprint(cfg, spec, workspace, dataset_fingerprint(dataset))
     sampler = TransitionSampler(dataset, workspace)
     rng = np.random.default_rng(spec.seed)
-    ckpt = load_checkpoint(checkpoints, fingerprint, cfg.device)
+    d3rlpy.seed(spec.seed)
+    algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
+    ckpt = load_checkpoint(checkpoints, fingerprint, algo, cfg.device)
     if ckpt is None:
-        d3rlpy.seed(spec.seed)
-        algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
+        if any(Path(checkpoints).glob("step_*")):
+            # A failed load may have filled some modules: rebuild, exactly as a fresh run does.
+            d3rlpy.seed(spec.seed)
+            algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
         step, wall_before = 0, 0.0
     else:
-        algo, step, wall_before = ckpt.algo, ckpt.step, float(ckpt.state.get("wall_s", 0.0))
+        step, wall_before = ckpt.step, float(ckpt.state.get("wall_s", 0.0))
         _restore_rng(ckpt.state, rng)
     start_step = step
     logger = D3RLPyLogger(
@@ -669,31 +527,23 @@ def _save_policy(algo: TD3PlusBC, path: str) -> None:
 
 def export_model(out: Path, result: TrainResult, config: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
     """Write policy.pt, model.d3, config.json and metrics.json into ``out`` (each atomically)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, write in (
-        (POLICY_FILE, lambda p: _save_policy(result.algo, p)),
-        (MODEL_FILE, lambda p: result.algo.save(p)),
-    ):
-        # save_policy picks the format from the extension: keep it on the temp name.
-        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{Path(name).stem}.", suffix=Path(name).suffix)
-        os.close(fd)
-        try:
-            write(tmp)
-            os.replace(tmp, out / name)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-    atomic_write_json(out / CONFIG_FILE, dict(config))
-    atomic_write_json(out / METRICS_FILE, dict(metrics))
-    atomic_write_bytes(out / LOSSES_FILE, losses_csv(result.history).encode())
+    # Built aside and swapped in whole: a failed export leaves the previous model folder.
+    # save_policy picks the format from the extension, which atomic_write keeps.
+    with staged_dir(Path(out)) as tmp:
+        atomic_write(tmp / POLICY_FILE, lambda p: _save_policy(result.algo, str(p)))
+        atomic_write(tmp / MODEL_FILE, lambda p: result.algo.save(str(p)))
+        atomic_write_json(tmp / CONFIG_FILE, dict(config))
+        atomic_write_json(tmp / METRICS_FILE, dict(metrics))
+        atomic_write_bytes(tmp / LOSSES_FILE, losses_csv(result.history).encode())
 
 
 def losses_csv(history: Sequence[Mapping[str, float]]) -> str:
     """The training curves: one row per epoch (step, then the loss columns)."""
     columns = ["step"] + sorted({k for row in history for k in row if k != "step" and not k.startswith("time_")})
     lines = [",".join(columns)]
-    lines += [",".join(f"{row.get(c, float('nan')):.8g}" if c != "step" else str(int(row["step"])) for c in columns) for row in history]
+    lines += [
+        ",".join(f"{row.get(c, float('nan')):.8g}" if c != "step" else str(int(row["step"])) for c in columns) for row in history
+    ]
     return "\n".join(lines) + "\n"
 
 

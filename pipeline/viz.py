@@ -27,8 +27,6 @@ using columnar ``send_columns`` so a 40 s sequence costs milliseconds.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,13 +36,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.episodes import episode_path
+from pipeline.evaluation.protocol import sequence_name
+from pipeline.evaluation.scoring import SequenceLog, SequenceScore
+from pipeline.files import atomic_write
 from pipeline.shape import N_POINTS, rmse
 from pipeline.stage import DataError
 
 if TYPE_CHECKING:
     import rerun as rr
-
-    from pipeline.evaluate import SequenceLog, SequenceScore
 
 GOAL_RGB = (230, 40, 40)
 CURRENT_RGB = (40, 200, 60)
@@ -64,7 +63,8 @@ def table_view(xy: np.ndarray) -> np.ndarray:
 
 
 def make_recording(application_id: str, path: Path | None) -> rr.RecordingStream:
-    """A recording saved to ``path`` (a temporary name until :func:`finish_recording`)."""
+    """A recording saved to ``path`` (a temporary name until :func:`finish_recording`),
+    or, without a path, one for :meth:`~rerun.RecordingStream.spawn`."""
     import rerun as rr
 
     rec = rr.RecordingStream(application_id)
@@ -198,8 +198,6 @@ def log_sequence(rec: rr.RecordingStream, log: SequenceLog, score: SequenceScore
 
 def _summary_text(scores: Sequence[SequenceScore]) -> str:
     lines = ["| sequence | goal | episode | curvature | reached | RMSE (m) |", "|---|---|---|---|---|---|"]
-    from pipeline.evaluate import sequence_name
-
     for s in scores:
         name = sequence_name(s.kind, s.index)
         for g in s.goals:
@@ -212,22 +210,18 @@ def write_evaluation_rrd(logs: Sequence[SequenceLog], scores: Sequence[SequenceS
     import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+
+    def write(tmp: Path) -> None:
         policy = logs[0].policy if logs else None
-        rec = make_recording(f"dlo_eval_{policy or 'policy'}", Path(tmp))
+        rec = make_recording(f"dlo_eval_{policy or 'policy'}", tmp)
         by_path = {s.path: s for s in scores}
         for log in logs:
             log_sequence(rec, log, by_path.get(log.path))
         send_layout(rec, [log.name for log in logs])
         rec.log("summary", rr.TextDocument(_summary_text(scores), media_type=rr.MediaType.MARKDOWN), static=True)
         finish_recording(rec)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
     return path
 
 
@@ -303,26 +297,23 @@ def log_episode(rec: rr.RecordingStream, folder: Path, episode: int, prefix: str
 def write_episode_rrd(folder: Path, episode: int, path: Path | None) -> dict[str, int]:
     """Write one episode to ``path`` (``.rrd``), or open a viewer when ``path`` is None."""
     folder = Path(folder)
+    app = f"dlo_episode_{folder.parent.name}_{episode}"
+    counts: dict[str, int] = {}
     if path is None:
-        rec = make_recording(f"dlo_episode_{folder.parent.name}_{episode}", None)
+        rec = make_recording(app, None)
         rec.spawn()
-        counts = log_episode(rec, folder, episode)
+        counts.update(log_episode(rec, folder, episode))
         send_layout(rec, ["episode"])
         rec.flush()
         return counts
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        rec = make_recording(f"dlo_episode_{folder.parent.name}_{episode}", Path(tmp))
-        counts = log_episode(rec, folder, episode)
+
+    def write(tmp: Path) -> None:
+        rec = make_recording(app, tmp)
+        counts.update(log_episode(rec, folder, episode))
         send_layout(rec, ["episode"])
         finish_recording(rec)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(Path(path), write)
     return counts
 
 

@@ -18,41 +18,15 @@ from pathlib import Path
 
 from pipeline import experiment
 from pipeline.augment import STATS_FILE, AugmentConfig, check_ratio, run_augment
-from pipeline.config import (
-    ConfigError,
-    check_material,
-    from_mapping,
-    read_params,
-    to_dict,
-)
+from pipeline.config import Params, check_material, to_dict
 from pipeline.episodes import SchemaError
 from pipeline.stage import DataError, make_parser, run_stage
-
-
-def parse_ratio(text: str, key: str = "augment.ratio") -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise ConfigError(f"{key}: expected a number, got {text!r}") from None
-    return check_ratio(value, key)
-
-
-def load_config(params: Path, strategy: str | None, seed: int | None) -> AugmentConfig:
-    data = read_params(params)
-    if "augment" not in data:
-        raise ConfigError(f"augment: missing section in {params}")
-    section = dict(data["augment"] or {})
-    if strategy is not None:
-        section["strategy"] = strategy
-    if seed is not None:
-        section["seed"] = seed
-    return from_mapping(AugmentConfig, section, "augment")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--material", required=True)
-    parser.add_argument("--ratio", required=True, help="augmentation ratio r >= 1 (1 = originals only)")
+    parser.add_argument("--ratio", type=float, required=True, help="augmentation ratio r >= 1 (1 = originals only)")
     parser.add_argument("--tracked", type=Path, required=True, help="processed/<material>/tracked")
     parser.add_argument("--out", type=Path, required=True, help="processed/datasets/<material>-<ratio>")
     parser.add_argument("--strategy", default=None, help="override augment.strategy")
@@ -60,9 +34,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--study", default="datasets", help="MLflow experiment")
     parser.add_argument("--run-name", default=None, help="MLflow run name (default: the output folder name)")
     args = parser.parse_args(argv)
-    cfg = load_config(args.params, args.strategy, args.seed)
+    cfg = Params.read(args.params).section(AugmentConfig, "augment", {"strategy": args.strategy, "seed": args.seed})
     check_material(args.material, "augment.material")
-    ratio = parse_ratio(args.ratio)
+    ratio = check_ratio(args.ratio)
     params = {
         "material": args.material,
         "ratio": int(ratio) if ratio.is_integer() else ratio,

@@ -6,6 +6,7 @@ camera + tracker loop (``--mode robot``).
 Outputs as evaluate_sim/evaluate_robot: MCAP logs (``--log-dir``), metrics
 JSON scored from them (``--out``, reports/eval/<mode>/baseline-<material>.json)
 and a Rerun recording (``--rrd``); ``--score-logs DIR`` re-scores logs.
+MLflow: a run ``baseline-<material>-<mode>`` in the ``--study`` experiment.
 """
 
 from __future__ import annotations
@@ -13,10 +14,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from pipeline.baseline import evaluate_baseline
-from pipeline.evaluate import MODES, EvaluationPaths, add_evaluation_args
+from pipeline.baseline import BaselineConfig
+from pipeline.config import flatten
+from pipeline.evaluation.config import MODES
+from pipeline.evaluation.policies import baseline_source
 from pipeline.stage import make_parser, run_stage
-from pipeline.viz import write_evaluation_rrd
+from stages._evaluation import add_evaluation_args, evaluate_source, parse_request, record_evaluation, summary_line
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -26,24 +29,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--study", default="baselines", help="MLflow experiment of the baseline runs")
     add_evaluation_args(parser)
     args = parser.parse_args(argv)
-    log_dir = args.score_logs or args.log_dir
-    if log_dir is None:
-        parser.error("one of --log-dir or --score-logs is required")
-    paths = EvaluationPaths(args.tracked, args.out, args.rrd, log_dir)
-    m = evaluate_baseline(
-        args.mode,
-        args.params,
-        args.material,
-        paths,
-        args.score_logs is not None,
-        args.study,
-        write_evaluation_rrd,
-        goal_split=args.goal_split,
-    )
-    print(
-        f"baseline-{args.material} ({args.mode}): paper RMSE {m['rmse_mean']:.4f} ± {m['rmse_std']:.4f} m "
-        f"[{m['rmse_min']:.4f}, {m['rmse_max']:.4f}], inversion {m['inversion_success']}; wall {m['wall_s']:.1f} s"
-    )
+    request = parse_request(parser, args)
+    cfg = request.params.section(BaselineConfig, "baseline")
+    material = request.cfgs.check_material(args.material, "--material")
+    source = baseline_source(cfg, request.cfgs.rig.workspace, request.cfgs.evaluate.policy_rate_hz, material)
+    metrics = evaluate_source(source, args.mode, request)
+    mlflow_params = {
+        "material": material,
+        "mode": args.mode,
+        "goal_split": request.goal_split,
+        **flatten(cfg, "baseline"),
+        **flatten(request.cfgs.evaluate, "evaluate"),
+    }
+    name = request.run_name(f"{source.name}-{args.mode}")
+    record_evaluation(metrics, f"baseline_{args.mode}", args.study, name, mlflow_params, [request.paths.tracked], args.out)
+    print(summary_line(metrics))
 
 
 if __name__ == "__main__":

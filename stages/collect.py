@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pipeline import experiment
 from pipeline.collect import CollectConfig, check_against_sim, collect
-from pipeline.config import check_material, flatten, load_section
+from pipeline.config import Params, check_material, flatten
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig
@@ -20,15 +20,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--material", required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    sim_cfg = load_section(SimConfig, "sim", args.params)
-    rig_cfg = load_section(RigConfig, "rig", args.params)
-    log_cfg = load_section(LogConfig, "logs", args.params)
-    cfg = load_section(CollectConfig, "collect", args.params)
+    params = Params.read(args.params)
+    sim_cfg = params.section(SimConfig, "sim")
+    rig_cfg = params.section(RigConfig, "rig")
+    log_cfg = params.section(LogConfig, "logs")
+    cfg = params.section(CollectConfig, "collect")
     check_material(args.material, "--material")
     sim_cfg.material(args.material)
     check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
-    params = {"material": args.material, **flatten(cfg, "collect"), **flatten(sim_cfg.material(args.material), "material_preset")}
-    with experiment.stage_run("collect", "data", f"collect-{args.material}", params) as run:
+    run_params = {
+        "material": args.material,
+        **flatten(cfg, "collect"),
+        **flatten(sim_cfg.material(args.material), "material_preset"),
+    }
+    with experiment.stage_run("collect", "data", f"collect-{args.material}", run_params) as run:
         summary = collect(sim_cfg, rig_cfg, log_cfg, cfg, args.material, args.out)
         dur = summary["episode_duration_s"]
         wall = summary["wall_s"]

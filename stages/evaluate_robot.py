@@ -1,11 +1,12 @@
 """DVC stage ``evaluate_robot@<run>``: the full Fig. 2 loop for a trained policy: camera ->
 online tracking (pipeline.tracking) -> policy -> trajectory generator ->
 controller -> robot. The robot is the simulated rig (pipeline.rig.SimRig), the
-default implementation of the Robot protocol (pipeline/evaluate.py).
+default implementation of the robot protocol (pipeline/evaluation/rollout.py).
 
 Writes the 20 Hz MCAP logs (``--log-dir``), the metrics JSON scored from them
 (``--out``) and a Rerun recording (``--rrd``); ``--score-logs DIR`` scores
-logs recorded elsewhere instead of running the robot.
+logs recorded elsewhere instead of running the robot. The shared arguments
+and the MLflow recording are in ``stages/_evaluation.py``.
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from pipeline.evaluate import run_evaluation_stage
 from pipeline.stage import run_stage
+from stages._evaluation import run_trained_stage
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    run_evaluation_stage("robot", __doc__, argv)
+    run_trained_stage("robot", __doc__, argv)
 
 
 if __name__ == "__main__":

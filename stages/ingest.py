@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline import experiment
-from pipeline.config import check_material, flatten, load_section
+from pipeline.config import Params, check_material, flatten
 from pipeline.ingest import IngestConfig, ingest_logs
 from pipeline.logs import LogConfig
 from pipeline.stage import make_parser, run_stage
@@ -23,12 +23,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--source", type=Path, help="folder of MCAP logs (default raw/sim/<material>)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    log_cfg = load_section(LogConfig, "logs", args.params)
-    cfg = load_section(IngestConfig, "ingest", args.params)
+    params = Params.read(args.params)
+    log_cfg = params.section(LogConfig, "logs")
+    cfg = params.section(IngestConfig, "ingest")
     check_material(args.material, "--material")
     source = args.source or Path("raw/sim") / args.material
-    params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
-    with experiment.stage_run("ingest", "data", f"ingest-{args.material}", params, inputs=[source]) as run:
+    run_params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
+    with experiment.stage_run("ingest", "data", f"ingest-{args.material}", run_params, inputs=[source]) as run:
         result = ingest_logs(source, args.out, log_cfg, cfg, args.material)
         info, quality, wall = result["info"], result["quality"], result["wall_s"]
         run.log_metrics(

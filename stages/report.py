@@ -1,13 +1,13 @@
 """DVC stage ``report``: Table I, Fig. 5, Fig. 6, tracking error, training curves and
-an HTML page, regenerated from the stages' metric files (pipeline/report.py).
+an HTML page, regenerated from the stages' metric files (pipeline/report/).
 
 ``python -m stages.report --params params.yaml --eval reports/eval --tracking processed
 --models processed/models --out reports``
 
 Reads ``<eval>/<mode>/<run>.json`` (every ``experiments`` run and
 ``baseline-<material>``), ``<tracking>/<material>/tracking_metrics.json`` and
-``<models>/<run>/metrics.json`` (+ ``losses.csv``, else the train run's
-MLflow loss history). A missing or broken input shows as "missing"; the
+``<models>/<run>/metrics.json`` and ``losses.csv``: files DVC tracks, nothing
+else. A missing or broken input shows as "missing"; the
 stage fails (exit 2) only when none is usable. Records its own MLflow run
 (experiment ``report.experiment``) with the HTML, figures and tables as
 artifacts.
@@ -20,15 +20,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline import experiment
-from pipeline.config import flatten, read_params
+from pipeline.config import Params, flatten
 from pipeline.report import (
     FIGURE_FILES,
+    TRACKING_FILE,
     InputPaths,
     Provenance,
     check_reportable,
     collect_inputs,
     load_report_params,
-    mlflow_loss_history,
     now_utc,
     table1,
     table1_metrics,
@@ -44,15 +44,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--models", type=Path, required=True, help="trained models folder (processed/models)")
     parser.add_argument("--out", type=Path, required=True, help="report folder (reports)")
     args = parser.parse_args(argv)
-    params = load_report_params(read_params(args.params))
+    params = load_report_params(Params.read(args.params))
     cfg = params.report
     paths = InputPaths(args.eval, args.tracking, args.models)
-    data = collect_inputs(params, paths, history_fallback=mlflow_loss_history())
+    data = collect_inputs(params, paths)
     check_reportable(data)
 
     sha, dirty = experiment.git_commit()
     mlflow_params = {**flatten(cfg, "report"), "mode": cfg.mode, "n_experiments": len(params.experiments)}
-    inputs = [args.eval / cfg.mode, args.models, *(args.tracking / m / "tracking_metrics.json" for m in params.materials)]
+    inputs = [args.eval / cfg.mode, args.models, *(args.tracking / m / TRACKING_FILE for m in params.materials)]
     with experiment.stage_run(
         "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
     ) as run:

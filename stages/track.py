@@ -7,11 +7,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline import experiment
-from pipeline.config import check_material, flatten, load_section
-from pipeline.episodes import atomic_write_json
+from pipeline.config import Params, check_material, flatten
+from pipeline.files import atomic_write_json
 from pipeline.stage import make_parser, run_stage
-from pipeline.track_episodes import TrackConfig, track_dataset
-from pipeline.tracking import TrackerConfig
+from pipeline.tracking import TrackConfig, TrackerConfig, track_dataset
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -21,12 +20,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="processed/<material>/tracked")
     parser.add_argument("--metrics", type=Path, required=True, help="tracking metrics JSON")
     args = parser.parse_args(argv)
-    cfg = load_section(TrackConfig, "track", args.params)
-    tracker_cfg = load_section(TrackerConfig, "tracker", args.params)
+    params = Params.read(args.params)
+    cfg = params.section(TrackConfig, "track")
+    tracker_cfg = params.section(TrackerConfig, "tracker")
     check_material(args.material, "--material")
     tracker_cfg.hsv_for(args.material)
-    params = {"material": args.material, **flatten(cfg, "track"), **flatten(tracker_cfg, "tracker")}
-    with experiment.stage_run("track", "data", f"track-{args.material}", params, inputs=[args.episodes]) as run:
+    run_params = {"material": args.material, **flatten(cfg, "track"), **flatten(tracker_cfg, "tracker")}
+    with experiment.stage_run("track", "data", f"track-{args.material}", run_params, inputs=[args.episodes]) as run:
         result = track_dataset(args.episodes, args.out, cfg, tracker_cfg, args.material)
         metrics = {"material": args.material, **result["metrics"]}
         atomic_write_json(args.metrics, metrics)

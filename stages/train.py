@@ -1,38 +1,40 @@
 """DVC stage ``train@<run>``: goal-relabelled dataset -> TD3+BC policy.
 
-``python -m stages.train --params params.yaml --run <name> --material soft
---ratio 8 --alpha 2.5 --seed 0 --strategy intra --study aug_sweep
+``python -m stages.train --params params.yaml --run <name>
 --dataset processed/datasets/soft-8 --out processed/models/<name>``
 
 Shared hyperparameters come from the ``train`` section
 (:class:`pipeline.train.TrainConfig`), the workspace bounds from
-``rig.workspace`` (the paper's W_k when absent); the per-run values come on
-the command line (dvc.yaml's foreach) and are checked as ``train.<key>``.
+``rig.workspace`` (the paper's W_k when absent), and the run's own values
+(material, ratio, α, seed, strategy, study) from its ``experiments.<name>``
+entry (:class:`pipeline.runs.RunSpec`), the one param dvc.yaml lists per run.
+A run whose ``strategy`` differs from the dataset's ``augment.strategy`` is
+refused, as is a dataset of another material or ratio.
 
-Checkpoints go to ``--checkpoints`` (default ``<out>/checkpoints``). DVC
-deletes a stage's outs before running it, so for a killed ``dvc repro`` to
-resume, pass a folder outside the outs (``processed/checkpoints/<run>``) or
-mark the out ``persist: true``. A resumed run logs into the same MLflow run.
+Checkpoints go to ``--checkpoints`` (default ``<out>.checkpoints``, beside the
+model folder, which is swapped in whole when the run finishes). DVC deletes a
+stage's outs before running it, so for a killed ``dvc repro`` to resume, the
+folder must be outside the outs (dvc.yaml passes ``processed/checkpoints/<run>``).
+A resumed run logs into the same MLflow run.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from pipeline import experiment
+from pipeline.augment import CONFIG_FILE as DATASET_CONFIG_FILE
 from pipeline.augment import STATS_FILE, read_dataset
-from pipeline.config import ConfigError, from_mapping, load_section, read_params, to_dict
+from pipeline.config import Params, check, to_dict
 from pipeline.episodes import SchemaError
+from pipeline.layout import ACTION_LAYOUT, OBSERVATION_LAYOUT
+from pipeline.runs import CONFIG_FILE, METRICS_FILE, POLICY_FILE, RunSpec, load_run
 from pipeline.stage import DataError, make_parser, run_stage
 from pipeline.train import (
-    CONFIG_FILE,
-    METRICS_FILE,
-    POLICY_FILE,
     MLflowAdapterFactory,
-    RunSpec,
     TrainConfig,
     clear_checkpoints,
     dataset_fingerprint,
@@ -45,73 +47,69 @@ from pipeline.train import (
 )
 from pipeline.workspace import Workspace
 
-OBSERVATION_LAYOUT = "[goal shape (36) | shape (36) | p_l (2) | p_r (2) | o_l | o_r]"
-ACTION_LAYOUT = "[p_l^d (2) | p_r^d (2) | o_l^d | o_r^d] = [xl, yl, xr, yr, yaw_l, yaw_r]"
+
+def load_run_spec(params: Params, run: str) -> RunSpec:
+    """``experiments.<run>`` of params.yaml, validated."""
+    return load_run(run, params.raw(f"experiments.{run}"), f"experiments.{run}")
 
 
-def _number(text: str, key: str, kind: type) -> Any:
+def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
+    """The dataset was built for this run: same material, ratio and relabelling strategy."""
+    path = dataset_dir / DATASET_CONFIG_FILE
     try:
-        return kind(text)
-    except ValueError:
-        raise ConfigError(f"{key}: expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
-
-
-def load_workspace(params: Path) -> Workspace:
-    """``rig.workspace`` of params.yaml; the paper's bounds when the section is absent."""
-    rig = read_params(params).get("rig") or {}
-    if "workspace" not in rig:
-        return Workspace()
-    return from_mapping(Workspace, rig["workspace"], "rig.workspace")
-
-
-def parse_spec(args: Any) -> RunSpec:
-    return from_mapping(
-        RunSpec,
-        {
-            "run": args.run,
-            "material": args.material,
-            "ratio": _number(args.ratio, "train.ratio", float),
-            "alpha": _number(args.alpha, "train.alpha", float),
-            "seed": _number(args.seed, "train.seed", int),
-            "strategy": args.strategy,
-            "study": args.study,
-        },
-        "train",
+        built = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{path}: dataset config not found (run the augment stage)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"{path}: unreadable dataset config ({exc})") from None
+    key = f"experiments.{spec.run}"
+    strategy = (built.get("augment") or {}).get("strategy")
+    check(
+        strategy == spec.strategy,
+        f"{key}.strategy",
+        f"{spec.strategy!r} differs from the dataset's augment.strategy {strategy!r} ({path})",
+    )
+    check(
+        built.get("material") == spec.material,
+        f"{key}.material",
+        f"{spec.material!r} differs from the dataset's {built.get('material')!r} ({path})",
+    )
+    ratio = built.get("ratio")
+    check(
+        ratio is not None and float(ratio) == spec.ratio,
+        f"{key}.ratio",
+        f"{spec.ratio:g} differs from the dataset's {ratio!r} ({path})",
     )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = make_parser(__doc__)
-    parser.add_argument("--run", required=True, help="run name (the model folder name)")
-    parser.add_argument("--material", required=True)
-    parser.add_argument("--ratio", required=True, help="augmentation ratio of the dataset")
-    parser.add_argument("--alpha", required=True, help="TD3+BC alpha (> 0)")
-    parser.add_argument("--seed", required=True)
-    parser.add_argument("--strategy", default="intra", help="goal relabelling the dataset was built with")
-    parser.add_argument("--study", required=True, help="MLflow experiment")
+    parser.add_argument("--run", required=True, help="run name: its experiments.<run> entry in params.yaml")
     parser.add_argument("--dataset", type=Path, required=True, help="processed/datasets/<material>-<ratio>")
     parser.add_argument("--out", type=Path, required=True, help="processed/models/<run>")
-    parser.add_argument("--checkpoints", type=Path, default=None, help="default: <out>/checkpoints")
+    parser.add_argument("--checkpoints", type=Path, default=None, help="default: <out>.checkpoints, next to the model folder")
     args = parser.parse_args(argv)
-    cfg = load_section(TrainConfig, "train", args.params)
-    workspace = load_workspace(args.params)
-    spec = parse_spec(args)
-    checkpoints = args.checkpoints or args.out / "checkpoints"
+    params = Params.read(args.params)
+    cfg = params.section(TrainConfig, "train")
+    workspace = params.section(Workspace, "rig.workspace", optional=True)
+    spec = load_run_spec(params, args.run)
+    checkpoints = args.checkpoints or args.out.with_name(f"{args.out.name}.checkpoints")
     try:
         dataset = read_dataset(args.dataset)
     except SchemaError as exc:
         raise DataError(str(exc)) from exc
+    check_dataset_matches(spec, args.dataset)
 
     fingerprint = run_fingerprint(cfg, spec, workspace, dataset_fingerprint(dataset))
     latest = read_latest(checkpoints)
     resume_id = latest.get("mlflow_run_id") if latest and latest.get("fingerprint") == fingerprint else None
     digest, digest_source = experiment.dataset_digest(args.dataset)
-    params = {**spec.params(), "train": to_dict(cfg), "workspace": to_dict(workspace)}
+    run_params = {**spec.params(), "train": to_dict(cfg), "workspace": to_dict(workspace)}
     with experiment.stage_run(
         "train",
         spec.study,
         spec.run,
-        params,
+        run_params,
         tags={"model_dir": str(args.out)},
         inputs=[args.dataset],
         run_id=resume_id,

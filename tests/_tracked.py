@@ -17,11 +17,11 @@ import pyarrow as pa
 from pipeline.episodes import (
     SHAPE,
     TRACKED_EPISODE_SCHEMA,
-    atomic_write_json,
     episode_path,
     fixed_list,
     write_table,
 )
+from pipeline.files import atomic_write_json
 from pipeline.shape import N_POINTS
 from pipeline.workspace import Workspace
 

@@ -52,7 +52,9 @@ class RosbagsSink:
 
     def _header(self, t_ns: int, frame: str):
         T = self.T
-        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=frame)
+        return T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id=frame
+        )
 
     def write_pose(self, topic: str, t_ns: int, pose: np.ndarray, z_m: float = 0.0) -> None:
         import math
@@ -71,7 +73,9 @@ class RosbagsSink:
     def write_event(self, t_ns: int, event: dict) -> None:
         import json
 
-        self._write(self.topics.events, "std_msgs/msg/String", self.T["std_msgs/msg/String"](data=json.dumps(event, sort_keys=True)), t_ns)
+        self._write(
+            self.topics.events, "std_msgs/msg/String", self.T["std_msgs/msg/String"](data=json.dumps(event, sort_keys=True)), t_ns
+        )
 
     def write_centreline(self, t_ns: int, points: np.ndarray) -> None:
         T = self.T
@@ -89,17 +93,42 @@ class RosbagsSink:
         T = self.T
         h, w = depth_mm.shape
         frame = "camera_color_optical_frame"
-        self._write(self.topics.color, "sensor_msgs/msg/CompressedImage", T["sensor_msgs/msg/CompressedImage"](
-            header=self._header(t_ns, frame), format="jpeg", data=np.frombuffer(jpeg, np.uint8)), t_ns)
-        self._write(self.topics.depth, "sensor_msgs/msg/Image", T["sensor_msgs/msg/Image"](
-            header=self._header(t_ns, frame), height=h, width=w, encoding="16UC1", is_bigendian=0, step=2 * w,
-            data=np.frombuffer(depth_mm.astype("<u2").tobytes(), np.uint8)), t_ns)
+        self._write(
+            self.topics.color,
+            "sensor_msgs/msg/CompressedImage",
+            T["sensor_msgs/msg/CompressedImage"](
+                header=self._header(t_ns, frame), format="jpeg", data=np.frombuffer(jpeg, np.uint8)
+            ),
+            t_ns,
+        )
+        self._write(
+            self.topics.depth,
+            "sensor_msgs/msg/Image",
+            T["sensor_msgs/msg/Image"](
+                header=self._header(t_ns, frame),
+                height=h,
+                width=w,
+                encoding="16UC1",
+                is_bigendian=0,
+                step=2 * w,
+                data=np.frombuffer(depth_mm.astype("<u2").tobytes(), np.uint8),
+            ),
+            t_ns,
+        )
         fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
         info = T["sensor_msgs/msg/CameraInfo"](
-            header=self._header(t_ns, frame), height=h, width=w, distortion_model="plumb_bob",
-            d=np.zeros(5), k=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]), r=np.eye(3).ravel(),
-            p=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
-            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+            header=self._header(t_ns, frame),
+            height=h,
+            width=w,
+            distortion_model="plumb_bob",
+            d=np.zeros(5),
+            k=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]),
+            r=np.eye(3).ravel(),
+            p=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1.0, 0]),
+            binning_x=0,
+            binning_y=0,
+            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+        )
         self._write(self.topics.camera_info, "sensor_msgs/msg/CameraInfo", info, t_ns)
 
     def write_tf_static(self, t_ns: int, rot: np.ndarray, trans: np.ndarray) -> None:
@@ -108,10 +137,13 @@ class RosbagsSink:
         T = self.T
         qw, qx, qy, qz = rotation_to_quat(rot)
         tf = T["geometry_msgs/msg/TransformStamped"](
-            header=self._header(t_ns, "table"), child_frame_id="camera_color_optical_frame",
+            header=self._header(t_ns, "table"),
+            child_frame_id="camera_color_optical_frame",
             transform=T["geometry_msgs/msg/Transform"](
                 translation=T["geometry_msgs/msg/Vector3"](x=float(trans[0]), y=float(trans[1]), z=float(trans[2])),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)))
+                rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+            ),
+        )
         self._write(self.topics.tf_static, "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](transforms=[tf]), t_ns)
 
     def commit(self) -> None:
@@ -145,7 +177,9 @@ def write_log(
     """
     log_cfg = log_cfg or LogConfig()
     if chunk_size is not None:
-        log_cfg = LogConfig(rate_hz=log_cfg.rate_hz, camera_rate_hz=log_cfg.camera_rate_hz, chunk_size_bytes=chunk_size, topics=log_cfg.topics)
+        log_cfg = LogConfig(
+            rate_hz=log_cfg.rate_hz, camera_rate_hz=log_cfg.camera_rate_hz, chunk_size_bytes=chunk_size, topics=log_cfg.topics
+        )
     topics = log_cfg.topics
     cam = CameraConfig()
     K = cam.intrinsics()

@@ -11,7 +11,6 @@ import pytest
 from _tracked import write_tracked
 
 from pipeline.augment import (
-    OBS_DIM,
     AugmentConfig,
     augment_tracked,
     read_dataset,
@@ -20,6 +19,7 @@ from pipeline.augment import (
 )
 from pipeline.config import ConfigError, from_mapping
 from pipeline.episodes import SchemaError, episode_path
+from pipeline.layout import OBS_DIM
 from pipeline.shape import rmse
 from pipeline.stage import run_stage
 from pipeline.workspace import poses_to_action

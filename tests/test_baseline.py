@@ -1,5 +1,6 @@
-"""pipeline.baseline: Berenson's diminishing-rigidity Jacobian, the damped
-least-squares servo as a policy, and the baseline stage on the real rig."""
+"""pipeline.baseline: Berenson's diminishing-rigidity Jacobian and the damped
+least-squares servo; the servo as a policy (pipeline.evaluation.policies) and
+the baseline stage on the real rig."""
 
 from __future__ import annotations
 
@@ -8,20 +9,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_evaluate import TINY, arc, write_goal_folder, write_params
 
 from pipeline.baseline import (
     BaselineConfig,
-    DiminishingRigidityPolicy,
     diminishing_rigidity_jacobian,
     geodesic_distances,
     limit_stretch,
+    servo_step,
     servo_twists,
 )
 from pipeline.config import ConfigError, from_mapping
-from pipeline.evaluate import make_observation
+from pipeline.evaluation.policies import DiminishingRigidityPolicy
+from pipeline.layout import make_observation
 from pipeline.stage import run_stage
 from pipeline.workspace import Workspace
+from tests.evalfixtures import TINY, arc, write_goal_folder, write_params
 
 LEFT = np.array([0.5, 0.23, 0.0])
 RIGHT = np.array([0.5, -0.23, 0.0])
@@ -100,6 +102,17 @@ def test_policy_has_the_rl_signature_and_stays_in_the_workspace() -> None:
     assert act[2, 0] == pytest.approx(0.5 + BaselineConfig().max_speed_mps * 0.5)  # speed-limited step in +x
     with pytest.raises(ValueError, match=r"expected \(batch, 78\)"):
         policy(obs[:, :70])
+
+
+def test_servo_step_integrates_the_twists_over_one_period() -> None:
+    cfg = BaselineConfig()
+    shape, goal = arc(0.0), arc(0.03)
+    u = servo_twists(goal, shape, LEFT, RIGHT, cfg)
+    left, right = servo_step(goal, shape, LEFT, RIGHT, cfg, 0.5)
+    np.testing.assert_allclose(left, LEFT + 0.5 * u[:3])
+    np.testing.assert_allclose(right, RIGHT + 0.5 * u[3:])
+    wide_left, wide_right = servo_step(shape, shape, LEFT + [0.0, 0.2, 0.0], RIGHT, cfg, 0.5)  # 0.66 m apart
+    assert np.linalg.norm(wide_left[:2] - wide_right[:2]) == pytest.approx(cfg.max_gripper_distance_m)
 
 
 def test_stretch_limit_keeps_the_midpoint() -> None:

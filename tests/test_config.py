@@ -5,6 +5,7 @@ the dotted key."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ from conftest import PARAMS_FILE, override_params
 from pipeline.collect import CollectConfig
 from pipeline.config import (
     ConfigError,
+    Params,
     check_material,
     flatten,
     from_mapping,
@@ -25,6 +27,7 @@ from pipeline.config import (
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig
+from pipeline.workspace import Workspace
 
 SECTIONS: dict[str, type] = {"sim": SimConfig, "rig": RigConfig, "logs": LogConfig, "collect": CollectConfig}
 
@@ -50,14 +53,16 @@ def test_repo_params_load_and_round_trip(section: str) -> None:
 
 
 def test_repo_params_values_are_typed(repo_params: dict[str, Any]) -> None:
+    """The loader's types, not the tuning: YAML ints become floats, lists become tuples."""
     sim = _load(repo_params, "sim", {})
-    assert sim.materials["elastic"].bend_pa == pytest.approx(10 * sim.materials["soft"].bend_pa)
-    assert isinstance(sim.camera.position, tuple) and len(sim.camera.position) == 3
+    assert all(type(m.bend_pa) is float and m.bend_pa > 0 for m in sim.materials.values())
+    assert isinstance(sim.camera.position, tuple) and [type(v) for v in sim.camera.position] == [float] * 3
     rig = _load(repo_params, "rig", {})
-    assert rig.workspace.x == (0.3, 0.6)
-    assert rig.workspace.yaw == pytest.approx((-math.pi / 4, math.pi / 4))
+    for bounds in (rig.workspace.x, rig.workspace.y_left, rig.workspace.y_right, rig.workspace.yaw):
+        assert isinstance(bounds, tuple) and [type(v) for v in bounds] == [float, float] and bounds[0] < bounds[1]
     collect = _load(repo_params, "collect", {})
-    assert (collect.p_left, collect.p_right, collect.p_both, collect.p_inversion) == (0.3, 0.3, 0.3, 0.1)
+    probs = (collect.p_left, collect.p_right, collect.p_both, collect.p_inversion)
+    assert [type(p) for p in probs] == [float] * 4 and math.isclose(sum(probs), 1.0)
 
 
 @pytest.mark.parametrize(
@@ -102,7 +107,7 @@ def test_wrong_type_is_named(repo_params: dict[str, Any], section: str, override
     [
         ("collect", {"collect.n_episodes": -1}, "collect.n_episodes"),
         ("collect", {"collect.p_left": 1.5}, "collect.p_left"),
-        ("collect", {"collect.p_left": 0.5}, "collect.p_inversion"),  # probabilities no longer sum to 1
+        ("collect", {"collect.p_left": 0.5}, "collect.p_left/p_right/p_both/p_inversion"),  # no longer sum to 1
         ("collect", {"collect.min_gripper_distance_m": 0.6}, "collect.min_gripper_distance_m"),
         ("sim", {"sim.timestep_s": 0.5}, "sim.timestep_s"),
         ("sim", {"sim.length_m": float("nan")}, "sim.length_m"),
@@ -170,5 +175,44 @@ def test_unknown_material_is_named(repo_params: dict[str, Any]) -> None:
         check_material("rubber", "--material")
     assert check_material("elastic") == "elastic"
     sim = _load(repo_params, "sim", {})
-    with pytest.raises(ConfigError, match=r"^material: unknown material 'rubber' \(known: soft, elastic\)"):
+    with pytest.raises(ConfigError, match=r"^sim\.materials\.rubber: no preset for material 'rubber' in params \(known: soft, elastic\)"):
         sim.material("rubber")
+
+
+def test_params_reads_once_and_loads_dotted_sections_with_overrides(tmp_path: Path, repo_params: dict[str, Any]) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(repo_params))
+    params = Params.read(path)
+    path.unlink()  # every section below comes from the one read
+    assert params.section(Workspace, "rig.workspace") == _load(repo_params, "rig", {}).workspace
+    cfg = params.section(CollectConfig, "collect", {"seed": 7, "n_episodes": None})
+    assert cfg.seed == 7 and cfg.n_episodes == repo_params["collect"]["n_episodes"]  # None overrides nothing
+    with pytest.raises(ConfigError, match=r"^collect\.seed: expected an integer"):
+        params.section(CollectConfig, "collect", {"seed": "x"})  # an override is validated like the file
+    with pytest.raises(ConfigError, match=r"^rig\.hands: missing section"):
+        params.section(Workspace, "rig.hands")
+    assert params.section(Workspace, "rig.hands", optional=True) == Workspace()
+
+
+@pytest.mark.parametrize("section", ["collect", "rig.workspace"])
+def test_null_section_is_an_error_even_when_optional(section: str) -> None:
+    data: dict[str, Any] = {"collect": None, "rig": {"workspace": None}}
+    cls = CollectConfig if section == "collect" else Workspace
+    for optional in (False, True):
+        with pytest.raises(ConfigError, match=rf"^{re.escape(section)}: section is null"):
+            Params(data).section(cls, section, optional=optional)
+
+
+def test_non_mapping_section_names_the_section() -> None:
+    with pytest.raises(ConfigError, match=r"^collect: expected a mapping, got list"):
+        Params({"collect": [1, 2]}).section(CollectConfig, "collect")
+
+
+def test_duplicate_yaml_keys_are_refused_with_both_lines(tmp_path: Path) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text("collect:\n  seed: 1\n  n_episodes: 4\n  seed: 2\n")
+    with pytest.raises(ConfigError, match=r"params\.yaml: seed: duplicate key \(lines 2 and 4\)"):
+        read_params(path)
+    path.write_text("collect: {seed: 1}\ncollect: {seed: 2}\n")
+    with pytest.raises(ConfigError, match=r"collect: duplicate key \(lines 1 and 2\)"):
+        Params.read(path)

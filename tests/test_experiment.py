@@ -233,3 +233,54 @@ def test_reopen_run_continues_it_or_starts_a_new_one(store: str) -> None:
         with stage_run("train", "study_e", "r", params={}, run_id="0" * 32, policy=FAST) as fresh:
             pass
     assert fresh.run_id not in (None, first.run_id, "0" * 32)
+
+
+def test_sigkilled_stage_run_is_marked_killed_on_next_start(store: str, tmp_path: Path) -> None:
+    """A SIGKILLed stage cannot close its MLflow run; the next start of that stage does,
+    and leaves a RUNNING run of a live process alone."""
+    script = textwrap.dedent(
+        """
+        import sys, time
+        from pipeline.experiment import stage_run
+        with stage_run("track", "stale_runs", sys.argv[1], {"n": 1}) as run:
+            print(run.run_id, flush=True)
+            time.sleep(600)
+        """
+    )
+    env = {"MLFLOW_TRACKING_URI": store, "PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
+    procs = [
+        subprocess.Popen([sys.executable, "-c", script, name], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+        for name in ("killed", "alive")
+    ]
+    try:
+        ids = [p.stdout.readline().strip() for p in procs]  # type: ignore[union-attr]
+        assert all(ids), "child did not open its run"
+        procs[0].kill()
+        procs[0].wait(timeout=30)
+        client = make_client()
+        assert client.get_run(ids[0]).info.status == "RUNNING"  # nobody closed it
+        with stage_run("track", "stale_runs", "next", {"n": 2}):
+            pass
+        killed, alive = (client.get_run(i) for i in ids)
+        assert killed.info.status == "KILLED" and "ended without closing the run" in killed.data.tags["error"]
+        assert alive.info.status == "RUNNING"
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(timeout=30)
+
+
+@pytest.mark.parametrize(
+    ("study", "run_name", "key"),
+    [("..", "r", "MLflow experiment"), ("ok", "../../x", "MLflow run name"), ("a/b", "r", "MLflow experiment")],
+)
+def test_names_that_would_escape_the_artifact_folder_are_refused(
+    store: str, store_dir: Path, study: str, run_name: str, key: str
+) -> None:
+    from pipeline.config import ConfigError
+
+    before = set(store_dir.parent.iterdir())
+    with pytest.raises(ConfigError, match=rf"^{key}.*must be a plain name"):
+        with stage_run("train", study, run_name, {}):
+            raise AssertionError("the body must not run")
+    assert set(store_dir.parent.iterdir()) == before

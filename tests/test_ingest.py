@@ -192,8 +192,24 @@ def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path:
     env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "stages.ingest", "--params", str(REPO / "params.yaml"), "--material", "soft", "--source", str(src), "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "stages.ingest",
+            "--params",
+            str(REPO / "params.yaml"),
+            "--material",
+            "soft",
+            "--source",
+            str(src),
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2
     err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
@@ -204,7 +220,7 @@ def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path:
 def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
     from mcap_ros2.decoder import DecoderFactory
 
-    from pipeline.ingest import FAST_DECODERS
+    from pipeline.logs import FAST_DECODERS
 
     path = write_log(tmp_path / "a.mcap", [0], frames_per_episode=4)
     factory = DecoderFactory()

@@ -8,8 +8,8 @@ UI is started through the script on a free localhost port with
 MLFLOW_TRACKING_URI pointing at that store, and headless Chromium (Debian's
 /usr/bin/chromium driven by Playwright) opens the experiment's runs page,
 turns on the param and metric columns through the "Columns" menu, checks the
-cells, then opens the compare-runs page. Screenshots go to
-reports/screenshots/mlflow_runs.png and mlflow_compare.png.
+cells, then opens the compare-runs page. Screenshots go to the test's
+temporary folder (the README's come from scripts/, from a real pipeline run).
 """
 
 from __future__ import annotations
@@ -32,7 +32,6 @@ from pipeline import experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "mlflow_ui.sh"
-SCREENSHOTS = REPO / "reports" / "screenshots"
 CHROMIUM = Path(os.environ.get("CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
     "--headless",
@@ -94,7 +93,7 @@ def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
         with experiment.stage_run("train", STUDY, name, params) as run:
             pass
         assert run.run_id is not None
-        # evaluate_sim adds its scalars onto the train run (pipeline.evaluate.record_evaluation).
+        # evaluate_sim adds its scalars onto the train run (stages._evaluation.record_evaluation).
         assert experiment.log_metrics_to_run(run.run_id, {"eval_sim/rmse_mean": mean, "eval_sim/rmse_std": std})
         runs.append(SweepRun(name, run.run_id, ratio, 2.5, mean, std))
     exp = experiment.make_client().get_experiment_by_name(STUDY)
@@ -144,7 +143,11 @@ def ui_url(sweep_store: SweepStore, tmp_path: Path) -> Iterator[str]:
         yield url
     finally:
         _stop(proc)
-    assert proc.returncode is not None
+    # The script's whole process group is gone: nothing listens on the port any more.
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"{url}/health", timeout=2)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)
 
 
 @pytest.fixture
@@ -154,10 +157,13 @@ def chromium() -> Path:
 
 
 @pytest.mark.slow
-def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(chromium: Path, sweep_store: SweepStore, ui_url: str) -> None:
+def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(
+    chromium: Path, sweep_store: SweepStore, ui_url: str, tmp_path: Path
+) -> None:
     from playwright.sync_api import expect, sync_playwright
 
-    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    screenshots = tmp_path / "screenshots"
+    screenshots.mkdir()
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(chromium), args=CHROMIUM_ARGS)
         try:
@@ -193,7 +199,7 @@ def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(chromium: Path, swee
                     expect(cell).to_be_visible()
                     expect(cell).to_have_text(text)
             expect(page.get_by_text(f"{len(sweep_store.runs)} matching runs")).to_be_visible()
-            page.screenshot(path=str(SCREENSHOTS / "mlflow_runs.png"))
+            page.screenshot(path=str(screenshots / "mlflow_runs.png"))
 
             ids = json.dumps([r.run_id for r in sweep_store.runs])
             page.goto(f"{ui_url}/#/compare-runs?runs={ids}&experiments={json.dumps([sweep_store.experiment_id])}")
@@ -215,11 +221,11 @@ def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(chromium: Path, swee
             # The page scrolls inside its main panel, so full_page would not help: a tall viewport does.
             page.set_viewport_size({"width": 1600, "height": 2000})
             page.get_by_text("Run details", exact=True).scroll_into_view_if_needed()
-            page.screenshot(path=str(SCREENSHOTS / "mlflow_compare.png"))
+            page.screenshot(path=str(screenshots / "mlflow_compare.png"))
         finally:
             browser.close()
     for name in ("mlflow_runs.png", "mlflow_compare.png"):
-        assert (SCREENSHOTS / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (screenshots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_mlflow_ui_script_rejects_bad_arguments() -> None:

@@ -34,7 +34,9 @@ def ran_stages(output: str) -> set[str]:
 @pytest.fixture(scope="module")
 def tiny_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str], str]:
     root = tmp_path_factory.mktemp("e2e") / "repo"
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.split()
     for rel in files:
         src = REPO / rel
         if src.is_file():
@@ -45,7 +47,10 @@ def tiny_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str,
         "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
         "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db",
         "MUJOCO_GL": "osmesa",
-        "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t",
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
     }
     run(["git", "init", "-q"], root, env)
     run([sys.executable, "-m", "pipeline.profile", "tiny"], root, env)
@@ -76,10 +81,9 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         assert 0.0 < result["rmse_mean"] < 0.5
     for run_name in params["robot_runs"]:
         assert json.loads((root / "reports/eval/robot" / f"{run_name}.json").read_text())["mode"] == "robot"
-    if "report" in dvc_stages:
-        assert (root / "reports/index.html").stat().st_size > 0
-        table = json.loads((root / "reports/table1.json").read_text())
-        assert set(table) == set(params["materials"])
+    assert (root / "reports/index.html").stat().st_size > 0
+    table = json.loads((root / "reports/table1.json").read_text())
+    assert set(table) == set(params["materials"])
 
 
 def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
@@ -99,8 +103,7 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
     # Stale now: the stage whose command takes that alpha, and the report, which
     # reads the run's alpha (the alpha-sweep axis). Evaluations follow once the
     # model changes; nothing else depends on it.
-    dvc_stages = yaml.safe_load((root / "dvc.yaml").read_text())["stages"]
-    assert set(status) == {f"train@{edited}"} | ({"report"} if "report" in dvc_stages else set())
+    assert set(status) == {f"train@{edited}", "report"}
 
     output = run([dvc, "repro"], root, env, timeout=900)
     rerun = ran_stages(output.stdout + output.stderr)
@@ -108,9 +111,31 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
     expected = {f"train@{edited}", f"evaluate_sim@{edited}"}
     if edited in robot_runs:
         expected.add(f"evaluate_robot@{edited}")
-    if "report" in yaml.safe_load((root / "dvc.yaml").read_text())["stages"]:
-        expected.add("report")
+    expected.add("report")
     assert rerun == expected
     config = json.loads((root / "processed/models" / edited / "config.json").read_text())
     assert config["run"]["alpha"] == 3.5
+    assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}
+
+
+def test_mcap_reader_change_marks_every_scored_stage_dirty(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    """Evaluation scores come from the MCAP logs decoded by pipeline/logs.py's LogReader:
+    a change there must make every evaluation (and ingest, which reads the same way) stale."""
+    root, env, _ = tiny_repo
+    dvc = str(VENV_BIN / "dvc")
+    logs = root / "pipeline" / "logs.py"
+    original = logs.read_bytes()
+    try:
+        logs.write_bytes(original + b"\n# a reader change\n")
+        status = json.loads(run([dvc, "status", "--json"], root, env).stdout)
+        params = yaml.safe_load((root / "params.yaml").read_text())
+        expected = {f"evaluate_sim@{r}" for r in params["experiments"]}
+        expected |= {f"evaluate_robot@{r}" for r in params["robot_runs"]}
+        expected |= {f"{stage}@{m}" for stage in ("baseline", "ingest", "collect") for m in params["materials"]}
+        assert expected <= set(status), f"not marked stale: {sorted(expected - set(status))}"
+        for stage in expected:
+            changed = [c for c in status[stage] if isinstance(c, dict) and "changed deps" in c]
+            assert changed and "pipeline/logs.py" in changed[0]["changed deps"], (stage, status[stage])
+    finally:
+        logs.write_bytes(original)
     assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}

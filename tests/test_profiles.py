@@ -11,20 +11,28 @@ import yaml
 from pipeline.augment import AugmentConfig
 from pipeline.collect import CollectConfig, check_against_sim
 from pipeline.config import ConfigError, load_section
-from pipeline.evaluate import EvaluateConfig
+from pipeline.evaluation.config import EvaluateConfig
 from pipeline.ingest import IngestConfig
 from pipeline.logs import LogConfig
 from pipeline.profile import apply_profile
 from pipeline.rig import RigConfig
+from pipeline.runs import RunSpec
 from pipeline.sim import SimConfig
-from pipeline.track_episodes import TrackConfig
-from pipeline.tracking import TrackerConfig
-from pipeline.train import RunSpec, TrainConfig
+from pipeline.tracking import TrackConfig, TrackerConfig
+from pipeline.train import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SECTIONS = {
-    "sim": SimConfig, "rig": RigConfig, "logs": LogConfig, "collect": CollectConfig, "ingest": IngestConfig,
-    "track": TrackConfig, "tracker": TrackerConfig, "augment": AugmentConfig, "train": TrainConfig, "evaluate": EvaluateConfig,
+    "sim": SimConfig,
+    "rig": RigConfig,
+    "logs": LogConfig,
+    "collect": CollectConfig,
+    "ingest": IngestConfig,
+    "track": TrackConfig,
+    "tracker": TrackerConfig,
+    "augment": AugmentConfig,
+    "train": TrainConfig,
+    "evaluate": EvaluateConfig,
 }
 
 

@@ -1,10 +1,11 @@
-"""pipeline/report.py + stages/report.py on real metric files in tmp_path.
+"""pipeline/report/ + stages/report.py on real metric files in tmp_path.
 
-The evaluation files are made by pipeline.evaluate's own scoring summary
+The evaluation files are made by pipeline.evaluation.scoring's own summary
 (``summarise`` over GoalScore/SequenceScore) and writer (``write_outputs``),
 so they have exactly the format the evaluate stages write; the tracking and
-training files follow stages/track.py and pipeline/train.py. Broken inputs
-are real broken files (absent, truncated JSON, keys missing).
+training files follow stages/track.py and pipeline/train.py (file names from
+pipeline.runs). Broken inputs are real broken files (absent, truncated JSON,
+keys missing).
 """
 
 from __future__ import annotations
@@ -26,14 +27,11 @@ import pytest
 import yaml
 
 from pipeline import experiment
-from pipeline.evaluate import EvaluationResult, GoalScore, SequenceScore, summarise, write_outputs
-from pipeline.report import (
-    InputPaths,
-    Missing,
-    collect_inputs,
-    load_report_params,
-    read_evaluation,
-)
+from pipeline.config import ConfigError, Params
+from pipeline.evaluation.scoring import EvaluationResult, GoalScore, SequenceScore, summarise, write_outputs
+from pipeline.report.config import load_report_params
+from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation
+from pipeline.runs import LOSSES_FILE, METRICS_FILE
 from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
 from pipeline.stage import run_stage
 from stages import report as report_stage
@@ -54,7 +52,6 @@ EXPERIMENTS = {
     "elastic-8x-a3p0-s0": {"study": "elastic", "material": "elastic", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
 }
 REPORT = {"rl_runs": {"soft": "soft-8x-a3p0-s0", "elastic": "elastic-8x-a3p0-s0"}, "mode": "sim"}
-MLFLOW_CURVE_RUN = "soft-1x-a2p5-s0"  # its curve comes from MLflow, the others' from losses.csv
 TRACKING = {
     "soft": {"material": "soft", "mean_mm": 3.2, "p95_mm": 7.5, "max_mm": 15.1, "fps": 41.0, "fps_per_core": 22.0},
     "elastic": {"material": "elastic", "mean_mm": 2.1, "p95_mm": 5.0, "max_mm": 9.9, "fps": 45.0, "fps_per_core": 23.0},
@@ -93,7 +90,7 @@ def goal_scores(errors: list[float], offset: int = 0) -> tuple[GoalScore, ...]:
 
 
 def write_evaluation(path: Path, material: str, policy: str, paper_errors: list[float], random_errors: list[list[float]]) -> dict:
-    """An evaluation metrics file as pipeline.evaluate writes it (summarise + write_outputs)."""
+    """An evaluation metrics file as pipeline.evaluation.scoring writes it (summarise + write_outputs)."""
     scores = [SequenceScore("paper", 0, None, None, "ground_truth", Path("paper.mcap"), goal_scores(paper_errors))]
     for i, errs in enumerate(random_errors):
         scores.append(
@@ -148,19 +145,14 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
             "bc_loss": [0.1] * 3,
         }
         finals[name] = {k: v[-1] for k, v in losses.items()}
-        (folder / "metrics.json").write_text(
+        (folder / METRICS_FILE).write_text(
             json.dumps({"total_steps": 60, "resumed_from_step": 0, "steps_per_s": 30.0, "wall_s": 2.0, "losses": finals[name]})
         )
-        if name == MLFLOW_CURVE_RUN:
-            with experiment.stage_run("train", "aug_sweep", name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
-                for j, s in enumerate(steps):
-                    run.log_metrics({f"losses/{k}": v[j] for k, v in losses.items()}, step=s)
-        else:
-            with open(folder / "losses.csv", "w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(["step", "epoch", *losses])
-                for j, s in enumerate(steps):
-                    w.writerow([s, j + 1, *(v[j] for v in losses.values())])
+        with open(folder / LOSSES_FILE, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["step", "epoch", *losses])
+            for j, s in enumerate(steps):
+                w.writerow([s, j + 1, *(v[j] for v in losses.values())])
     return Inputs(root, params, eval_dir, tracking_dir, models_dir, root / "reports", paper, random, finals)
 
 
@@ -177,10 +169,8 @@ def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
 
 
 @pytest.fixture(scope="module")
-def pristine(tmp_path_factory: pytest.TempPathFactory, write_params: Callable[..., Path], store_dir: Path) -> Inputs:
-    with pytest.MonkeyPatch.context() as mp:  # the MLflow-history run goes into the module's store
-        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store_dir / 'mlflow.db'}")
-        return build_inputs(tmp_path_factory.mktemp("inputs"), write_params)
+def pristine(tmp_path_factory: pytest.TempPathFactory, write_params: Callable[..., Path]) -> Inputs:
+    return build_inputs(tmp_path_factory.mktemp("inputs"), write_params)
 
 
 @pytest.fixture
@@ -260,10 +250,10 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert float(alpha[1]["rmse_mean"]) == pytest.approx(np.mean(inputs.paper["soft-8x-a2p5-s0"]))
     assert len(read_csv(out / "plots" / "aug_sweep_shapes.csv")) == 5 * 8
     curves = read_csv(out / "plots" / "training_curves.csv")
-    assert {r["run"] for r in curves} == set(EXPERIMENTS)  # losses.csv and the MLflow history alike
-    mlflow_curve = [r for r in curves if r["run"] == MLFLOW_CURVE_RUN]
-    assert [int(r["step"]) for r in mlflow_curve] == [20, 40, 60]
-    assert float(mlflow_curve[-1]["critic_loss"]) == pytest.approx(inputs.finals[MLFLOW_CURVE_RUN]["critic_loss"])
+    assert {r["run"] for r in curves} == set(EXPERIMENTS)
+    one_curve = [r for r in curves if r["run"] == "soft-1x-a2p5-s0"]
+    assert [int(r["step"]) for r in one_curve] == [20, 40, 60]
+    assert float(one_curve[-1]["critic_loss"]) == pytest.approx(inputs.finals["soft-1x-a2p5-s0"]["critic_loss"])
     assert read_csv(out / "plots" / "training" / "elastic-8x-a3p0-s0.csv")[0].keys() == {
         "step",
         "actor_loss",
@@ -424,9 +414,50 @@ def test_read_evaluation_checks_contents(tmp_path: Path) -> None:
     assert "file not found" in read_evaluation(tmp_path / "absent.json", "p", "soft", "sim").reason
 
 
-def test_collect_inputs_without_mlflow_marks_missing_curves(pristine: Inputs, tmp_path: Path) -> None:
-    raw = yaml.safe_load(pristine.params.read_text())
-    data = collect_inputs(load_report_params(raw), InputPaths(pristine.eval_dir, pristine.tracking_dir, pristine.models_dir))
-    assert isinstance(data.curves[MLFLOW_CURVE_RUN], Missing)  # no losses.csv and no fallback reader
-    assert sum(not isinstance(v, Missing) for v in data.curves.values()) == len(EXPERIMENTS) - 1
+def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
+    inputs: Inputs, store: str, capsys: pytest.CaptureFixture
+) -> None:
+    """The report reads only files DVC tracks: an MLflow train run's loss history is not a fallback."""
+    run_name = "soft-1x-a2p5-s0"
+    (inputs.models_dir / run_name / LOSSES_FILE).unlink()
+    with experiment.stage_run("train", "aug_sweep", run_name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
+        for step in (20, 40, 60):
+            run.log_metrics({"losses/critic_loss": 1.0 / step}, step=step)
+
+    data = collect_inputs(
+        load_report_params(Params.read(inputs.params)), InputPaths(inputs.eval_dir, inputs.tracking_dir, inputs.models_dir)
+    )
+    curve = data.curves[run_name]
+    assert isinstance(curve, Missing) and curve.path == inputs.models_dir / run_name / LOSSES_FILE
+    assert curve.reason == "missing (file not found)"
+    assert [name for name, v in data.curves.items() if isinstance(v, Missing)] == [run_name]
+    assert not isinstance(data.train[run_name], Missing)  # its metrics.json is still read
     assert all(not isinstance(v, Missing) for v in data.evaluations.values())
+
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    curves = read_csv(inputs.out / "plots" / "training_curves.csv")
+    assert {r["run"] for r in curves} == set(EXPERIMENTS) - {run_name}
+    assert not (inputs.out / "plots" / "training" / f"{run_name}.csv").exists()
+    manifest = json.loads((inputs.out / "report_manifest.json").read_text())
+    assert manifest["n_missing"] == 1
+    assert manifest["inputs"]["curves"][run_name] == f"missing (file not found) ({inputs.models_dir / run_name / LOSSES_FILE})"
+    assert f"missing training curve {run_name}" in capsys.readouterr().err
+
+
+def test_experiment_with_alpha_zero_is_refused_naming_the_key(
+    tmp_path: Path, write_params: Callable[..., Path], capsys: pytest.CaptureFixture
+) -> None:
+    """The report loads experiments with pipeline.runs, as train does: TD3+BC needs alpha > 0."""
+    experiments = {**EXPERIMENTS, "soft-8x-a0-s0": {**EXPERIMENTS["soft-8x-a3p0-s0"], "alpha": 0}}
+    params = write_params(tmp_path, {"experiments": experiments, "report": REPORT})
+    with pytest.raises(ConfigError, match=r"^experiments\.soft-8x-a0-s0\.alpha: must be > 0, got 0"):
+        load_report_params(Params.read(params))
+
+    argv = ["--params", str(params), "--eval", str(tmp_path), "--tracking", str(tmp_path), "--models", str(tmp_path)]
+    assert run_stage(report_stage.main, [*argv, "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.startswith("error: experiments.soft-8x-a0-s0.alpha: must be > 0")
+    assert not (tmp_path / "out").exists()
+    # The same entry with alpha > 0 loads: the refusal is about alpha alone.
+    experiments["soft-8x-a0-s0"]["alpha"] = 0.5
+    loaded = load_report_params(Params.read(write_params(tmp_path, {"experiments": experiments, "report": REPORT})))
+    assert loaded.experiments["soft-8x-a0-s0"].alpha == 0.5

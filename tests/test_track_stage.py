@@ -6,9 +6,11 @@ import json
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
+import mlflow
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -19,9 +21,9 @@ from pipeline.ingest import IngestConfig, ingest_logs
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig
-from pipeline.stage import DataError
-from pipeline.track_episodes import TrackConfig, track_dataset
-from pipeline.tracking import TrackerConfig
+from pipeline.stage import DataError, run_stage
+from pipeline.tracking import TrackConfig, TrackerConfig, track_dataset
+from stages import track as track_stage
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,7 +80,10 @@ def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: P
     skipped = {s["episode"]: s["reason"] for s in result["skipped"]}
     assert list(skipped) == [1] and "DLO not found in 100% of frames" in skipped[1]
     assert result["kept"] == [0, 2, 3]
-    assert result["metrics"]["frame_quality"]["lost"] >= read_table(tmp_path / "p/episodes/episode_000001.parquet", RAW_EPISODE_SCHEMA).num_rows
+    assert (
+        result["metrics"]["frame_quality"]["lost"]
+        >= read_table(tmp_path / "p/episodes/episode_000001.parquet", RAW_EPISODE_SCHEMA).num_rows
+    )
     assert not (tmp_path / "t/episode_000001.parquet").exists()
     q = json.loads((tmp_path / "t/quality.json").read_text())
     assert q["episodes_skipped"][0]["episode"] == 1
@@ -91,11 +96,42 @@ def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: P
         track_dataset(tmp_path / "p/episodes", tmp_path / "t2", TrackConfig(workers=1), TrackerConfig(), "soft")
 
 
+def test_track_stage_writes_tracked_episodes_metrics_and_mlflow_run(
+    ingested: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, write_params: Callable[..., Path]
+) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    params = write_params(tmp_path, {"track.source": "ground_truth"})
+    out, metrics_file = tmp_path / "tracked", tmp_path / "metrics" / "track.json"
+    argv = ["--params", str(params), "--material", "soft", "--episodes", str(ingested / "episodes")]
+    assert run_stage(track_stage.main, [*argv, "--out", str(out), "--metrics", str(metrics_file)]) == 0
+    metrics = json.loads(metrics_file.read_text())
+    n_frames = sum(read_table(p, RAW_EPISODE_SCHEMA).num_rows for p in list_episodes(ingested / "episodes"))
+    assert metrics == {
+        "material": "soft",
+        "n_frames": n_frames,
+        "frame_quality": {"ok": n_frames, "filled": 0, "reinit": 0, "lost": 0},
+        "source": "ground_truth",
+    }
+    assert [p.name for p in list_episodes(out)] == [f"episode_{k:06d}.parquet" for k in range(4)]
+    assert json.loads((out / "meta/info.json").read_text())["tracking"] == {"source": "ground_truth", "material": "soft"}
+    client = mlflow.MlflowClient(uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("data").experiment_id])
+    assert run.info.run_name == "track-soft" and run.data.params["track.source"] == "ground_truth"
+    assert run.data.metrics["track/n_frames"] == n_frames and run.data.metrics["track/frames_ok"] == n_frames
+
+
 def test_track_cli_errors_name_the_problem(tmp_path: Path, ingested: Path) -> None:
     env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
-    base = [sys.executable, "-m", "stages.track", "--params", str(REPO / "params.yaml"), "--out", str(tmp_path / "o"), "--metrics", str(tmp_path / "m.json")]
-    missing = subprocess.run(base + ["--material", "soft", "--episodes", str(tmp_path / "nope")], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    base = [sys.executable, "-m", "stages.track", "--params", str(REPO / "params.yaml")]
+    base += ["--out", str(tmp_path / "o"), "--metrics", str(tmp_path / "m.json")]
+
+    def track(material: str, episodes: Path) -> subprocess.CompletedProcess[str]:
+        cmd = [*base, "--material", material, "--episodes", str(episodes)]
+        return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+
+    missing = track("soft", tmp_path / "nope")
     assert missing.returncode == 2 and "no episode_*.parquet files" in missing.stderr
-    bad_material = subprocess.run(base + ["--material", "rubber", "--episodes", str(ingested / "episodes")], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    bad_material = track("rubber", ingested / "episodes")
     assert bad_material.returncode == 2 and "unknown material 'rubber'" in bad_material.stderr
     assert not (tmp_path / "o").exists()

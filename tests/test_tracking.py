@@ -1,8 +1,9 @@
-"""Tests of pipeline/tracking.py on real MuJoCo renders (small sequences)."""
+"""Tests of pipeline/tracking/ on real MuJoCo renders (small sequences), encoded as ingest stores frames."""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -12,23 +13,27 @@ from pipeline.config import ConfigError, from_mapping
 from pipeline.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT
 from pipeline.rig import RigConfig, SimRig
 from pipeline.sim import SimConfig
+from pipeline.stage import DataError
 from pipeline.tracking import (
     CameraModel,
-    FrameDecodeError,
+    Frame,
+    FrameError,
+    FrameResult,
     HsvRange,
     LatticeTracker,
-    SimSequence,
+    OnlineTracker,
     TrackerConfig,
     decode_frame,
-    encode_frame,
+    make_online_tracker,
+    observe_dlo,
     point_cloud,
     postprocess,
-    record_sim_sequence,
     segment_dlo,
+    track_episode,
     track_frames,
-    track_sequence,
     tracking_errors,
 )
+from tests.tracking_harness import SimSequence, encode_frame, record_sim_sequence
 
 SIM = SimConfig()
 CAMERA = CameraModel.from_config(SIM.camera)
@@ -62,8 +67,13 @@ def _chord_deviation(shape: np.ndarray) -> float:
     return float(np.abs((shape - a) @ np.array([-chord[1], chord[0]])).max())
 
 
-def _decoded(seq: SimSequence) -> list[tuple[np.ndarray, np.ndarray]]:
+def _decoded(seq: SimSequence) -> list[Frame]:
     return list(seq.frames())
+
+
+def _track(frames: Sequence[Frame | None], seq: SimSequence, material: str) -> list[FrameResult]:
+    """Raw per-frame results of a fresh online tracker (the chain the track stage runs)."""
+    return track_frames(OnlineTracker(CFG, material, CAMERA), frames, seq.left_poses, seq.right_poses)
 
 
 # -- accuracy and temporal tracking ---------------------------------------------------
@@ -72,7 +82,7 @@ def _decoded(seq: SimSequence) -> list[tuple[np.ndarray, np.ndarray]]:
 @pytest.mark.parametrize("material", ["soft", "elastic"])
 def test_tracking_error_within_targets(sequences: dict[str, SimSequence], material: str) -> None:
     seq = sequences[material]
-    shapes, quality = track_sequence(seq.frames(), seq.poses(), CAMERA, CFG, material)
+    shapes, quality = track_episode(OnlineTracker(CFG, material, CAMERA), seq.frames(), seq.left_poses, seq.right_poses)
     assert shapes.shape == (len(seq), CFG.n_points, 2)
     assert quality.dtype == np.int8
     assert (quality == TRACK_OK).all()
@@ -87,7 +97,7 @@ def test_tracking_error_within_targets(sequences: dict[str, SimSequence], materi
 def test_tracker_carries_a_bent_shape(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["soft"]
     frames = _decoded(seq)
-    results = track_frames(frames, seq.poses(), CAMERA, CFG, "soft")
+    results = _track(frames, seq, "soft")
     # The motion ends strongly bent, and the carried lattice followed it
     # without ever needing a re-initialisation.
     assert min(_chord_deviation(g) for g in seq.gt_shapes[len(seq) // 3 :]) > 0.05
@@ -98,20 +108,20 @@ def test_tracker_carries_a_bent_shape(sequences: dict[str, SimSequence]) -> None
     # A fresh tracker, laid straight between the same grippers, cannot explain
     # the bent frame: it has to re-initialise from the cloud.
     rgb, depth = frames[-1]
-    pts = point_cloud(segment_dlo(rgb, CFG.hsv_for("soft")), depth, CAMERA.K, CAMERA.rotation, CAMERA.translation, CFG)
+    pts = observe_dlo(rgb, depth, CFG.hsv_for("soft"), CAMERA, CFG)
     fresh = LatticeTracker(CFG)
-    fresh.reset(*seq.poses()[-1])
-    assert fresh.update(pts, *seq.poses()[-1]).status == TRACK_REINIT
+    fresh.reset(seq.left_poses[-1], seq.right_poses[-1])
+    assert fresh.update(pts, seq.left_poses[-1], seq.right_poses[-1]).status == TRACK_REINIT
 
 
 def test_lost_when_dlo_not_seen_then_clean_recovery(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["soft"]
-    frames = _decoded(seq)
+    decoded = _decoded(seq)
     blank_at = range(18, 21)  # while the DLO is bending
-    table = np.broadcast_to(frames[0][0][5, 5], frames[0][0].shape).copy()  # all-table image
-    for k in blank_at:
-        frames[k] = (table, frames[k][1])
-    results = track_frames(frames, seq.poses(), CAMERA, CFG, "soft")
+    table = np.broadcast_to(decoded[0][0][5, 5], decoded[0][0].shape).copy()  # all-table image
+    frames: list[Frame | None] = [(table, d[1]) if k in blank_at else d for k, d in enumerate(decoded)]
+    frames[blank_at[-1]] = None  # a frame the recording lacks
+    results = _track(frames, seq, "soft")
     status = np.array([r.status for r in results])
     assert (status[list(blank_at)] == TRACK_LOST).all()
     assert all(results[k].n_points == 0 for k in blank_at)
@@ -136,7 +146,7 @@ def test_partial_occlusion_is_bridged_by_the_lattice(sequences: dict[str, SimSeq
         rgb = frames[k][0].copy()
         rgb[:, 200:220] = frames[k][0][5, 5]
         frames[k] = (rgb, frames[k][1])
-    results = track_frames(frames, seq.poses(), CAMERA, CFG, "elastic")
+    results = _track(frames, seq, "elastic")
     assert all(r.status == TRACK_OK for r in results)
     shapes = np.stack([r.shape for r in results])
     assert tracking_errors(shapes[list(hidden)], seq.gt_shapes[list(hidden)])["p95_mm"] < 10.0
@@ -202,6 +212,30 @@ def test_postprocess_smoothing_and_leading_gap() -> None:
     assert np.abs(out[inner] - truth[inner]).mean() < np.abs(noisy[inner] - truth[inner]).mean()
 
 
+def test_tracking_errors_in_millimetres_for_any_point_layout() -> None:
+    truth = _moving_line(4)
+    pred = truth + np.array([0.003, 0.004])  # 5 mm off at every point
+    pred[2, 5] += np.array([0.0, 0.01])  # one point (3, 14) mm off
+    err = tracking_errors(pred, truth)
+    assert err["mean_mm"] == pytest.approx((71 * 5.0 + np.hypot(3, 14)) / 72)
+    assert err["max_mm"] == pytest.approx(np.hypot(3, 14))
+    assert err["p95_mm"] == pytest.approx(5.0)
+    assert tracking_errors(pred.reshape(4, -1), truth.reshape(-1, 2)) == err  # flattened rows: same points
+    with pytest.raises(ValueError, match="different or no xy points"):
+        tracking_errors(pred[:3], truth)
+
+
+def test_online_tracker_update_is_the_track_chain(sequences: dict[str, SimSequence]) -> None:
+    """The evaluation loop's per-frame call gives the shapes the track stage gets."""
+    seq = sequences["elastic"].head(12)
+    online = make_online_tracker(CFG, "elastic", SIM.camera)
+    poses = zip(seq.left_poses, seq.right_poses, strict=True)
+    shapes = [online.update(rgb, depth, left, right) for (rgb, depth), (left, right) in zip(seq.frames(), poses, strict=True)]
+    results = _track(_decoded(seq), seq, "elastic")
+    np.testing.assert_array_equal(np.stack(shapes), np.stack([r.shape for r in results]))
+    assert online.last is not None and online.last.status == TRACK_OK
+
+
 # -- segmentation and point cloud ---------------------------------------------------------
 
 
@@ -220,7 +254,7 @@ def test_point_cloud_deprojects_to_table_frame() -> None:
     mask = np.zeros_like(depth, bool)
     mask[100:104, 50:60] = True
     cfg = dataclasses.replace(CFG, voxel_m=0.0)
-    pts = point_cloud(mask, depth, CAMERA.K, CAMERA.rotation, CAMERA.translation, cfg)
+    pts = point_cloud(mask, depth, CAMERA, cfg)
     assert pts.shape == (40, 3)
     np.testing.assert_allclose(pts[:, 2], 0.002, atol=1e-6)  # float32 depth
     # Image right is world -y, image down is world -x (sim.CameraConfig).
@@ -235,31 +269,33 @@ def test_point_cloud_deprojects_to_table_frame() -> None:
 
 
 def test_decode_roundtrip(sequences: dict[str, SimSequence]) -> None:
-    rgb, depth = decode_frame(sequences["elastic"].color_jpeg[0], sequences["elastic"].depth_png[0])
+    seq = sequences["elastic"]
+    rgb, depth = decode_frame(seq.color_jpeg[0], seq.depth_mm[0], seq.width, seq.height, "frame 0")
     assert rgb.shape == (SIM.camera.height, SIM.camera.width, 3) and rgb.dtype == np.uint8
     assert depth.dtype == np.float32 and 0.7 < float(np.median(depth)) < 0.76
     c, d = encode_frame(rgb, depth)
-    rgb2, depth2 = decode_frame(c, d)
+    assert d == seq.depth_mm[0]  # millimetre depth survives the round trip exactly
+    rgb2, depth2 = decode_frame(c, d, seq.width, seq.height, "frame 0")
     np.testing.assert_array_equal(depth2, depth)
+    assert np.abs(rgb2.astype(int) - rgb.astype(int)).mean() < 3.0  # JPEG is lossy, not wrong
 
 
 def test_decode_rejects_bad_input(sequences: dict[str, SimSequence]) -> None:
-    jpeg, png = sequences["soft"].color_jpeg[0], sequences["soft"].depth_png[0]
-    with pytest.raises(FrameDecodeError, match="color_jpeg: truncated or corrupt"):
-        decode_frame(jpeg[: len(jpeg) // 2], png)
-    with pytest.raises(FrameDecodeError, match="color_jpeg: not a JPEG"):
-        decode_frame(b"not an image", png)
+    seq = sequences["soft"]
+    jpeg, depth, w, h = seq.color_jpeg[0], seq.depth_mm[0], seq.width, seq.height
+    with pytest.raises(FrameError, match=r"ep 3 frame 7: colour image is not a decodable JPEG"):
+        decode_frame(jpeg[: len(jpeg) // 2], depth, w, h, "ep 3 frame 7")
+    with pytest.raises(FrameError, match="not a decodable JPEG"):
+        decode_frame(b"not an image", depth, w, h, "f")
     garbled = jpeg[:2] + bytes(len(jpeg) - 4) + jpeg[-2:]
-    with pytest.raises(FrameDecodeError, match="color_jpeg"):
-        decode_frame(garbled, png)
-    small = cv2.imencode(".png", np.zeros((120, 212), np.uint16))[1].tobytes()
-    with pytest.raises(FrameDecodeError, match=r"depth_png: size 212x120 does not match the colour image 424x240"):
-        decode_frame(jpeg, small)
-    eight_bit = cv2.imencode(".png", np.zeros((240, 424), np.uint8))[1].tobytes()
-    with pytest.raises(FrameDecodeError, match="depth_png: expected a single-channel 16-bit PNG"):
-        decode_frame(jpeg, eight_bit)
-    with pytest.raises(FrameDecodeError, match="depth_png: not a PNG"):
-        decode_frame(jpeg, jpeg)
+    with pytest.raises(FrameError, match="not a decodable JPEG"):
+        decode_frame(garbled, depth, w, h, "f")
+    small = cv2.imencode(".jpg", np.zeros((120, 212, 3), np.uint8))[1].tobytes()
+    with pytest.raises(FrameError, match=r"colour image is 212x120, camera_info says 424x240"):
+        decode_frame(small, depth, w, h, "f")
+    with pytest.raises(FrameError, match=r"depth image has 101760 bytes, expected 203520 for 424x240"):
+        decode_frame(jpeg, depth[: len(depth) // 2], w, h, "f")
+    assert issubclass(FrameError, DataError)  # a stage reports it as one error line, exit status 2
 
 
 # -- configuration ----------------------------------------------------------------------------------

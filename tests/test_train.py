@@ -21,14 +21,11 @@ from torch import nn
 
 from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, run_augment
 from pipeline.config import ConfigError, from_mapping
+from pipeline.networks import D2RLEncoder, D2RLEncoderFactory, D2RLEncoderWithAction, Dropout
+from pipeline.runs import RunSpec
 from pipeline.stage import run_stage
 from pipeline.train import (
     LATEST,
-    D2RLEncoder,
-    D2RLEncoderFactory,
-    D2RLEncoderWithAction,
-    Dropout,
-    RunSpec,
     TrainConfig,
     TransitionSampler,
     export_model,
@@ -201,9 +198,82 @@ def test_injected_crash_resumes_from_last_checkpoint(dataset: GoalDataset, tmp_p
     assert other.resumed_from_step == 0
 
 
+class _Payload:
+    """A pickle that runs a shell command when unpickled (what a hostile checkpoint carries)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self) -> tuple:
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _crashed_run(dataset: GoalDataset, ckpt: Path) -> dict:
+    def crash_at_12(step: int) -> None:
+        if step == 12:
+            raise Crash("killed")
+
+    with pytest.raises(Crash):
+        train_policy(dataset, TINY, SPEC, Workspace(), ckpt, after_step=crash_at_12)
+    latest = read_latest(ckpt)
+    assert latest is not None and latest["step"] == 10
+    return latest
+
+
+def _assert_same_policy(a, b) -> None:  # noqa: ANN001
+    ref = a.algo.impl.modules.policy.state_dict()
+    for name, value in b.algo.impl.modules.policy.state_dict().items():
+        torch.testing.assert_close(value, ref[name], rtol=0, atol=0, msg=name)
+
+
+def test_planted_pickle_in_a_checkpoint_does_not_run(dataset: GoalDataset, tmp_path: Path) -> None:
+    """Resuming loads weights only: a checkpoint whose pickle calls os.system is refused, unexecuted."""
+    ckpt = tmp_path / "ckpt"
+    latest = _crashed_run(dataset, ckpt)
+    marker = tmp_path / "pwned"
+    import pickle
+
+    (ckpt / latest["checkpoint"]).write_bytes(pickle.dumps(_Payload(marker)))
+    torch.save({"x": _Payload(marker)}, ckpt / "step_000000010.pt")  # the torch zip format too
+    with pytest.warns(UserWarning, match=r"unusable checkpoint .*refusing to unpickle") as caught:
+        result = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
+    assert not marker.exists(), "the planted payload ran"
+    assert len(caught) >= 1 and result.resumed_from_step == 0 and result.total_steps == TINY.n_steps
+    _assert_same_policy(train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "fresh"), result)
+
+
+@pytest.mark.parametrize("name", ["../../evil.pt", "/tmp/evil.pt", "step_000000010.d3", None])
+def test_latest_json_may_only_name_a_checkpoint_in_its_folder(dataset: GoalDataset, tmp_path: Path, name: str | None) -> None:
+    ckpt = tmp_path / "ckpt"
+    latest = _crashed_run(dataset, ckpt)
+    (ckpt / "latest.json").write_text(json.dumps({**latest, "checkpoint": name}))
+    with pytest.warns(UserWarning, match=r"not a step_<n>\.pt file in this folder"):
+        result = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
+    assert result.resumed_from_step == 0
+
+
+@pytest.mark.parametrize("damage", ["random", "truncated", "empty"])
+def test_corrupt_checkpoint_starts_over_with_a_warning(dataset: GoalDataset, tmp_path: Path, damage: str) -> None:
+    """A half-written or random checkpoint never blocks a rerun: reported, then a fresh run."""
+    ckpt = tmp_path / "ckpt"
+    latest = _crashed_run(dataset, ckpt)
+    path = ckpt / latest["checkpoint"]
+    data = path.read_bytes()
+    path.write_bytes({"random": os.urandom(len(data)), "truncated": data[: len(data) // 2], "empty": b""}[damage])
+    with pytest.warns(UserWarning, match=r"unusable checkpoint"):
+        result = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
+    assert result.resumed_from_step == 0 and result.total_steps == TINY.n_steps
+    _assert_same_policy(train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "fresh"), result)
+    (ckpt / "latest.json").write_text("[1, 2")  # and an unreadable latest.json
+    with pytest.warns(UserWarning, match=r"unusable checkpoint \(latest\.json is not a JSON object\)"):
+        assert train_policy(dataset, TINY, SPEC, Workspace(), ckpt).resumed_from_step == 0
+
+
 def test_config_errors_name_the_key() -> None:
     with pytest.raises(ConfigError, match=r"train\.alpha"):
         from_mapping(RunSpec, {**SPEC.__dict__, "alpha": 0.0}, "train")
+    with pytest.raises(ConfigError, match=r"train\.run"):
+        from_mapping(RunSpec, {**SPEC.__dict__, "run": ".."}, "train")
     with pytest.raises(ConfigError, match=r"train\.dropout"):
         from_mapping(TrainConfig, {"dropout": 1.0}, "train")
     with pytest.raises(ConfigError, match=r"train\.learning_rate"):
@@ -219,36 +289,39 @@ train:
   hidden_units: 16
   n_layers: 2
   torch_threads: 1
+experiments:
+  soft-2-a2p5-s0: {{study: unit_train, material: soft, ratio: 2, alpha: {alpha}, seed: 0, strategy: {strategy}}}
 """
 
 
-def _argv(params: Path, dataset_dir: Path, out: Path, alpha: str = "2.5") -> list[str]:
-    return [
-        "--params", str(params), "--run", "soft-2-a2.5-s0", "--material", "soft", "--ratio", "2",
-        "--alpha", alpha, "--seed", "0", "--strategy", "intra", "--study", "unit_train",
-        "--dataset", str(dataset_dir), "--out", str(out),
-    ]  # fmt: skip
+def _params(tmp_path: Path, n_steps: int, alpha: float = 2.5, strategy: str = "intra") -> Path:
+    params = tmp_path / "params.yaml"
+    params.write_text(PARAMS.format(n_steps=n_steps, alpha=alpha, strategy=strategy))
+    return params
+
+
+def _argv(params: Path, dataset_dir: Path, out: Path) -> list[str]:
+    return ["--params", str(params), "--run", "soft-2-a2p5-s0", "--dataset", str(dataset_dir), "--out", str(out)]
 
 
 def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
-    params = tmp_path / "params.yaml"
-    params.write_text(PARAMS.format(n_steps=300))
-    out = tmp_path / "models" / "soft-2-a2.5-s0"
+    params = _params(tmp_path, 300)
+    out = tmp_path / "models" / "soft-2-a2p5-s0"
     env = {**os.environ, "PYTHONPATH": str(REPO), "MLFLOW_TRACKING_URI": store}
     proc = subprocess.Popen(
         [sys.executable, "-m", "stages.train", *_argv(params, dataset_dir, out)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
-    latest = out / "checkpoints" / LATEST
+    latest = out.with_name(f"{out.name}.checkpoints") / LATEST
     deadline = time.monotonic() + 90
     while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
-    killed = read_latest(out / "checkpoints")
+    killed = read_latest(out.with_name(f"{out.name}.checkpoints"))
     assert killed is not None and 50 <= killed["step"] < 300
     assert not (out / "policy.pt").exists()
 
@@ -258,7 +331,7 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 300
     assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300
     assert config["mlflow_run_id"] == killed["mlflow_run_id"]  # the same MLflow run continues
-    assert not (out / "checkpoints").exists()  # cleared after a finished run
+    assert not (out.with_name(f"{out.name}.checkpoints")).exists()  # cleared after a finished run
 
     from pipeline.experiment import make_client
 
@@ -275,13 +348,18 @@ def test_stage_errors_name_key_or_file(
     dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
-    params = tmp_path / "params.yaml"
-    params.write_text(PARAMS.format(n_steps=10))
     out = tmp_path / "m"
-    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, alpha="0")) == 2
-    assert "train.alpha" in capsys.readouterr().err
-    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, alpha="-1")) == 2
-    assert "train.alpha" in capsys.readouterr().err
+    for alpha in (0, -1):
+        assert run_stage(train_stage.main, _argv(_params(tmp_path, 10, alpha=alpha), dataset_dir, out)) == 2
+        assert "experiments.soft-2-a2p5-s0.alpha" in capsys.readouterr().err
+    # A run that claims another relabelling strategy than its dataset was built with.
+    assert run_stage(train_stage.main, _argv(_params(tmp_path, 10, strategy="mixed"), dataset_dir, out)) == 2
+    err = capsys.readouterr().err
+    assert "experiments.soft-2-a2p5-s0.strategy" in err and "'intra'" in err and "config.json" in err
+    params = _params(tmp_path, 10)
+    unknown = ["--params", str(params), "--run", "nope", "--dataset", str(dataset_dir), "--out", str(out)]
+    assert run_stage(train_stage.main, unknown) == 2
+    assert "experiments.nope: missing section" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert run_stage(train_stage.main, _argv(params, empty, out)) == 2
@@ -301,7 +379,12 @@ def test_stage_errors_name_key_or_file(
 def test_losses_csv_has_one_row_per_epoch() -> None:
     from pipeline.train import losses_csv
 
-    text = losses_csv([{"step": 20, "critic_loss": 2.0, "actor_loss": -1.0, "time_step": 0.1}, {"step": 40, "critic_loss": 1.5, "actor_loss": -1.2}])
+    text = losses_csv(
+        [
+            {"step": 20, "critic_loss": 2.0, "actor_loss": -1.0, "time_step": 0.1},
+            {"step": 40, "critic_loss": 1.5, "actor_loss": -1.2},
+        ]
+    )
     lines = text.strip().splitlines()
     assert lines[0] == "step,actor_loss,critic_loss"
     assert lines[1:] == ["20,-1,2", "40,-1.2,1.5"]

@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pytest
-from test_evaluate import arc, episode_table, write_goal_folder
 
 from pipeline.episodes import RAW_EPISODE_SCHEMA, SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
-from pipeline.evaluate import GoalWindow, SequenceLog, score_sequence
+from pipeline.evaluation.scoring import GoalWindow, SequenceLog, score_sequence
 from pipeline.stage import run_stage
 from pipeline.viz import rrd_entities, table_view, write_episode_rrd, write_evaluation_rrd
+from tests.evalfixtures import arc, episode_table, write_goal_folder
 
 
 def jpeg(k: int) -> bytes:
@@ -78,6 +78,8 @@ def test_view_episode_writes_an_rrd_with_every_stream(material: Path, tmp_path: 
     # an ingested folder works too (camera and ground truth, no tracked shape)
     counts = write_episode_rrd(material / "episodes", 3, tmp_path / "raw3.rrd")
     assert counts == {"gt_shape": 5, "grippers": 5, "commanded": 5, "camera": 4}
+    assert rrd_entities(tmp_path / "raw3.rrd")["/episode/camera"] == 4
+    assert sorted(p.name for p in tmp_path.glob("*.rrd*")) == ["ep3.rrd", "raw3.rrd"]  # renamed into place
 
 
 def test_view_episode_missing_episode_is_a_clean_error(
@@ -125,4 +127,4 @@ def test_evaluation_rrd_from_a_sequence_log(tmp_path: Path) -> None:
     assert rows["/paper/goal"] == 2 and rows["/paper/current"] == 21 and rows["/paper/ground_truth"] == 41
     assert rows["/paper/camera"] == 21 and rows["/paper/grippers"] == 41 and rows["/paper/rmse_window_end"] == 2
     assert rows["/paper/rmse"] == 21
-    assert not list((tmp_path / "rr").glob("*.tmp"))
+    assert [p.name for p in (tmp_path / "rr").iterdir()] == ["eval.rrd"]  # no temporary file left

@@ -1,0 +1,181 @@
+"""One evaluation, end to end: any policy source on the protocol, scored from its logs.
+
+:func:`evaluate_policy` is the one path every evaluation takes (a training
+run's policy.pt, the baseline, the reference policies): it builds the
+protocol's sequences from the goal pool (:mod:`~pipeline.evaluation.protocol`),
+rolls them out into MCAP logs (:mod:`~pipeline.evaluation.rollout`), scores
+those logs (:mod:`~pipeline.evaluation.scoring`) and writes the metrics JSON
+(atomically, and only when every sequence completed). :func:`rescore_logs`
+scores logs recorded elsewhere into the same outputs.
+
+Side effects stay with the caller: a Rerun writer (``write_rrd``), the online
+tracker and the robot are passed in; nothing here opens an MLflow run or
+parses arguments (``stages/_evaluation.py`` does). :class:`EvaluationConfigs`
+holds the params sections an evaluation reads, loaded once from a
+:class:`~pipeline.config.Params`.
+
+Metrics file: the scores of :func:`~pipeline.evaluation.scoring.build_metrics`,
+then ``wall_s``, ``rollout_wall_s`` and ``sim_time_s``, the goal split and
+pool (``goal_split``, ``n_goals``, ``goal_classes``), the resolved
+``config``, what the policy source records about itself (a run's ``run``,
+``model`` and ``train``; the baseline's ``baseline``), ``logs`` and ``rrd``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import Params, check_material
+from pipeline.evaluation.config import EvaluateConfig, EvaluationError, check_against_logs, check_mode, resolved_config
+from pipeline.evaluation.policies import PolicySource
+from pipeline.evaluation.protocol import goal_classes, load_goal_pool, make_sequences
+from pipeline.evaluation.rollout import (
+    EvalRobot,
+    GroundTruthSource,
+    NoisyDepthRobot,
+    OnlineTracker,
+    RolloutContext,
+    ShapeSource,
+    TrackedSource,
+    run_sequences,
+)
+from pipeline.evaluation.scoring import RrdWriter, find_sequence_logs, score_logs, write_outputs
+from pipeline.logs import LogConfig
+from pipeline.rig import RigConfig, SimRig
+from pipeline.sim import SimConfig
+
+logger = logging.getLogger("pipeline.evaluation")
+
+
+@dataclass(frozen=True)
+class EvaluationPaths:
+    tracked: Path | None  # tracked folder (goal pool); unused when scoring existing logs
+    out_json: Path  # reports/eval/<mode>/<run>.json
+    rrd: Path | None  # reports/rerun/<mode>/<run>.rrd
+    log_dir: Path  # processed/eval_logs/<mode>/<run>/ (written), or the logs to score
+
+
+@dataclass(frozen=True)
+class EvaluationConfigs:
+    """The params sections every evaluation reads."""
+
+    sim: SimConfig
+    rig: RigConfig
+    logs: LogConfig
+    evaluate: EvaluateConfig
+
+    @classmethod
+    def from_params(cls, params: Params) -> EvaluationConfigs:
+        """Validated before any work, with the cross-section clock checks."""
+        sim_cfg = params.section(SimConfig, "sim")
+        log_cfg = params.section(LogConfig, "logs")
+        cfg = params.section(EvaluateConfig, "evaluate")
+        check_against_logs(cfg, log_cfg, sim_cfg.timestep_s)
+        return cls(sim_cfg, params.section(RigConfig, "rig"), log_cfg, cfg)
+
+    def check_material(self, material: str, key: str) -> str:
+        """A known material that the sim has a preset for."""
+        check_material(material, key)
+        self.sim.material(material)
+        return material
+
+
+def evaluate_policy(
+    source: PolicySource,
+    mode: str,
+    paths: EvaluationPaths,
+    cfgs: EvaluationConfigs,
+    tracker: OnlineTracker | None = None,
+    rig: SimRig | None = None,
+    robot: EvalRobot | None = None,
+    write_rrd: RrdWriter | None = None,
+    goal_split: str = "test",
+) -> dict[str, Any]:
+    """Roll out the paper + random sequences, score them from their logs, write the outputs.
+
+    The robot is ``robot`` if given, else the simulated ``rig`` (a new
+    :class:`~pipeline.rig.SimRig` of the source's material when neither is
+    given). A simulated rig also provides the ground truth: sim mode feeds it
+    to the policy, robot mode only logs it next to what ``tracker`` made of
+    the camera frames. No metric file is written unless every sequence
+    completed.
+    """
+    check_mode(mode)
+    cfg, sim_cfg = cfgs.evaluate, cfgs.sim
+    check_against_logs(cfg, cfgs.logs, sim_cfg.timestep_s)
+    if paths.tracked is None:
+        raise EvaluationError("evaluation needs a tracked folder (--tracked) for its test goals")
+    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split)
+    sequences = make_sequences(pool, cfg, mode)
+    policy = source.make(pool)
+    t0 = time.perf_counter()
+    owns_rig = rig is None and robot is None
+    sim_rig = SimRig(sim_cfg, cfgs.rig, source.material) if owns_rig else rig
+    the_robot: EvalRobot = robot if robot is not None else sim_rig  # type: ignore[assignment]
+    try:
+        if mode == "sim":
+            if sim_rig is None:
+                raise EvaluationError("sim mode needs the simulated rig (its ground-truth state)")
+            shapes: ShapeSource = GroundTruthSource(sim_rig.sim.shape)
+        else:
+            if tracker is None:
+                raise EvaluationError("robot mode needs an online tracker")
+            shapes = TrackedSource(tracker)
+            if robot is None and sim_cfg.camera.depth_noise_m > 0:
+                the_robot = NoisyDepthRobot(the_robot, sim_cfg.camera.depth_noise_m, cfg.seed)
+        ctx = RolloutContext(
+            cfg=cfg,
+            log_cfg=cfgs.logs,
+            workspace=cfgs.rig.workspace,
+            policy_name=source.name,
+            material=source.material,
+            mode=mode,
+            camera=sim_cfg.camera,
+            ground_truth=sim_rig.sim.centreline if sim_rig is not None else None,
+            pose_z_m=sim_cfg.diameter_m / 2,
+        )
+        files = run_sequences(the_robot, policy, shapes, sequences, ctx, paths.log_dir, progress=logger.info)
+    finally:
+        if owns_rig and sim_rig is not None:
+            sim_rig.sim.close()
+    rollout_s = time.perf_counter() - t0
+    result = score_logs(files, cfg, cfgs.logs, mode, source.name, source.material, with_images=mode == "robot")
+    info = {
+        "wall_s": time.perf_counter() - t0,
+        "rollout_wall_s": rollout_s,
+        "sim_time_s": len(sequences) * cfg.n_shapes * cfg.hold_s,
+        "goal_split": goal_split,
+        "n_goals": len(pool),
+        "goal_classes": goal_classes(pool),
+        "config": resolved_config(cfg),
+        **source.info,
+    }
+    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)
+
+
+def rescore_logs(
+    paths: EvaluationPaths,
+    log_cfg: LogConfig,
+    cfg: EvaluateConfig,
+    mode: str | None = None,
+    source: PolicySource | None = None,
+    write_rrd: RrdWriter | None = None,
+) -> dict[str, Any]:
+    """Score evaluation logs recorded elsewhere (``--score-logs``) into the same outputs.
+
+    Without a ``source`` (or ``mode``), the policy, material and mode are the
+    ones the logs' start events name."""
+    t0 = time.perf_counter()
+    name, material = (source.name, source.material) if source is not None else (None, None)
+    result = score_logs(find_sequence_logs(paths.log_dir), cfg, log_cfg, mode, name, material, with_images=True)
+    info = {
+        "wall_s": time.perf_counter() - t0,
+        "scored_from": str(paths.log_dir),
+        "config": resolved_config(cfg),
+        **(source.info if source is not None else {}),
+    }
+    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)

@@ -1,0 +1,252 @@
+"""What evaluation can evaluate: policies and the sources that name and build them.
+
+A :class:`Policy` maps a batch of raw 78-D observations ``g || s``
+(:mod:`pipeline.layout`, eq. 3) to a batch of 6-D desired gripper poses
+``[xl, yl, xr, yr, yaw_l, yaw_r]``. Four kinds share the protocol, so one
+rollout loop, controller and set of limits serve them all:
+
+* a trained actor, ``processed/models/<run>/policy.pt`` (TorchScript, the
+  scalers inside; :func:`load_policy`), with its run spec read from
+  ``config.json`` (:func:`read_model_info`);
+* Berenson's diminishing-rigidity servo (:class:`DiminishingRigidityPolicy`,
+  the math in :mod:`pipeline.baseline`), the paper's baseline (§IV-A);
+* two reference policies that bound the numbers from below and above:
+  :func:`do_nothing` holds the start poses (it returns the measured poses of
+  its observation), so its RMSE is the distance of each goal from where the
+  DLO already is; :class:`PoseOracle` commands, for the active goal, the
+  gripper poses measured at the end of the goal's source episode, i.e. the
+  poses that produced that shape in collection (it reads the goal part of
+  the observation and looks the goal up in the pool it was built from).
+
+A :class:`PolicySource` is a policy to evaluate together with its name (the
+``policy`` of the logs and metrics), material and what the metrics file
+records about it; ``make(pool)`` builds the policy only when a rollout needs
+it (re-scoring logs loads nothing). :func:`trained_source`,
+:func:`baseline_source` and :func:`reference_source` make the sources of the
+evaluation stages.
+
+Importing this module is light: torch is imported when a policy file is
+loaded.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from pipeline.baseline import BaselineConfig, servo_step
+from pipeline.config import to_dict
+from pipeline.evaluation.config import EvaluationError, PolicyError
+from pipeline.evaluation.protocol import Goal
+from pipeline.layout import ACTION_DIM, OBS_DIM, SHAPE_DIM, split_observation
+from pipeline.runs import CONFIG_FILE, POLICY_FILE
+from pipeline.workspace import Workspace, poses_to_action
+
+TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
+REFERENCE_POLICIES = ("do_nothing", "pose_oracle")
+
+
+class Policy(Protocol):
+    """Batch of raw 78-D observations ``g || s`` -> batch of 6-D desired poses."""
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray: ...
+
+
+def check_batch(observations: np.ndarray, who: str) -> np.ndarray:
+    """``observations`` as a float (batch, 78) array, or ValueError naming the policy."""
+    obs = np.asarray(observations, dtype=np.float64)
+    if obs.ndim != 2 or obs.shape[1] != OBS_DIM:
+        raise ValueError(f"{who}: expected (batch, {OBS_DIM}) observations, got {obs.shape}")
+    return obs
+
+
+class TorchScriptPolicy:
+    """A trained actor exported as TorchScript (scalers inside), loaded on CPU."""
+
+    def __init__(self, path: Path) -> None:
+        import torch
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise PolicyError(f"{self.path}: policy file not found")
+        try:
+            self._module = torch.jit.load(str(self.path), map_location="cpu")
+        except Exception as exc:  # torch raises RuntimeError/ValueError on a bad archive
+            raise PolicyError(f"{self.path}: not a loadable TorchScript policy ({type(exc).__name__}: {exc})") from exc
+        self._module.eval()
+        self._torch = torch
+        probe = np.zeros((2, OBS_DIM))
+        try:
+            out = self._forward(probe)
+        except Exception as exc:
+            raise PolicyError(
+                f"{self.path}: policy does not accept a (batch, {OBS_DIM}) observation ({type(exc).__name__}: {exc})"
+            ) from exc
+        if out.shape != (2, ACTION_DIM):
+            raise PolicyError(
+                f"{self.path}: policy maps (2, {OBS_DIM}) observations to {tuple(out.shape)}, expected (2, {ACTION_DIM})"
+            )
+
+    def _forward(self, observations: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        # One thread: a batch-1 MLP gains nothing from intra-op parallelism, and on a
+        # shared 2-core machine OpenMP spinning made each call 18 ms instead of 0.13 ms.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                out = self._module(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
+        finally:
+            torch.set_num_threads(threads)
+        if not isinstance(out, torch.Tensor):
+            raise TypeError(f"returned {type(out).__name__}, not a tensor")
+        return out.detach().cpu().numpy().astype(np.float64)
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        return self._forward(observations)
+
+
+def load_policy(model: Path) -> TorchScriptPolicy:
+    """``<model>/policy.pt`` (or the file itself)."""
+    model = Path(model)
+    return TorchScriptPolicy(model / POLICY_FILE if model.is_dir() or model.suffix != ".pt" else model)
+
+
+def read_model_info(model: Path) -> dict[str, Any]:
+    """The run spec of ``<model>/config.json`` (pipeline.train: ``run`` holds material,
+    ratio, alpha, seed, strategy, study; ``mlflow_run_id`` the training run), flattened;
+    ``{}`` when absent."""
+    path = Path(model) / CONFIG_FILE
+    if not path.exists():
+        return {}
+    try:
+        info = json.loads(path.read_text())
+    except ValueError as exc:
+        raise EvaluationError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(info, dict):
+        raise EvaluationError(f"{path}: expected a JSON object")
+    spec = info.get("run")
+    flat = {k: v for k, v in info.items() if not isinstance(v, Mapping)}
+    if isinstance(spec, Mapping):
+        flat.update({"run_name" if k == "run" else k: v for k, v in spec.items()})
+    return flat
+
+
+def train_info(model_info: Mapping[str, Any]) -> dict[str, Any]:
+    """The sweep axes of a model's run spec (the ``train`` entry of its metrics)."""
+    return {k: model_info[k] for k in TRAIN_INFO_KEYS if k in model_info}
+
+
+def train_run_id(info: Mapping[str, Any]) -> str | None:
+    """The training run's MLflow id (``mlflow_run_id`` of config.json)."""
+    value = info.get("mlflow_run_id")
+    return value if isinstance(value, str) and value else None
+
+
+class DiminishingRigidityPolicy:
+    """Berenson's servo as a policy: (B, 78) observations -> (B, 6) desired poses."""
+
+    def __init__(self, cfg: BaselineConfig, workspace: Workspace, period_s: float) -> None:
+        self.cfg, self.workspace, self.period_s = cfg, workspace, period_s
+
+    def act(self, goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """One observation's desired poses, clipped to the workspace, in action order."""
+        new_left, new_right = servo_step(goal, shape, left, right, self.cfg, self.period_s)
+        return poses_to_action(self.workspace.clip_pose(new_left, "left"), self.workspace.clip_pose(new_right, "right"))
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        obs = split_observation(check_batch(observations, "baseline"))
+        n = len(obs.goal)
+        if n == 0:
+            return np.zeros((0, ACTION_DIM))
+        return np.stack([self.act(obs.goal[i], obs.shape[i], obs.left[i], obs.right[i]) for i in range(n)])
+
+
+def make_baseline_policy(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float) -> DiminishingRigidityPolicy:
+    return DiminishingRigidityPolicy(cfg, workspace, 1.0 / policy_rate_hz)
+
+
+def do_nothing(observations: np.ndarray) -> np.ndarray:
+    """Reference policy: command the measured poses, i.e. hold the start poses."""
+    obs = split_observation(check_batch(observations, "do_nothing"))
+    return poses_to_action(obs.left, obs.right)
+
+
+class PoseOracle:
+    """Reference policy: the gripper poses that ended the active goal's source episode.
+
+    The active goal is found by its shape in the observation, which must be
+    one of the pool's goals (the rollout passes them unchanged)."""
+
+    def __init__(self, goals: Sequence[Goal], tol_m: float = 1e-9) -> None:
+        missing = [g.episode for g in goals if g.end_left is None or g.end_right is None]
+        if not goals or missing:
+            raise PolicyError(f"pose oracle: no end poses for the goals of episodes {missing or '(empty pool)'}")
+        self.episodes = [g.episode for g in goals]
+        self._shapes = np.stack([np.ravel(g.shape) for g in goals])  # (G, 36)
+        self._actions = np.stack([poses_to_action(g.end_left, g.end_right) for g in goals])  # type: ignore[arg-type]
+        self.tol_m = tol_m
+
+    def goal_index(self, goals: np.ndarray) -> np.ndarray:
+        """Pool index of each (B, 36) goal; PolicyError for a goal not in the pool."""
+        dist = np.abs(goals[:, None, :] - self._shapes[None]).max(axis=2)  # (B, G)
+        best = dist.argmin(axis=1)
+        off = dist[np.arange(len(goals)), best] > self.tol_m
+        if off.any():
+            raise PolicyError(
+                f"pose oracle: the goal of observation {int(np.argmax(off))} is none of the pool's goals "
+                f"(closest off by {float(dist[np.argmax(off)].min()):.3g} m)"
+            )
+        return best
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        goals = split_observation(check_batch(observations, "pose_oracle")).goal
+        return self._actions[self.goal_index(goals.reshape(len(goals), SHAPE_DIM))].copy()
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """A policy to evaluate: its name in logs and metrics, its material, how to build it
+    from the goal pool, and what its metrics file records about it."""
+
+    name: str
+    material: str
+    make: Callable[[Sequence[Goal]], Policy]
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+
+def policy_source(name: str, material: str, policy: Policy, info: Mapping[str, Any] | None = None) -> PolicySource:
+    """A source for a policy object that already exists (tests, notebooks)."""
+    return PolicySource(name, material, lambda pool: policy, dict(info or {}))
+
+
+def trained_source(run: str, model: Path, material: str, model_info: Mapping[str, Any]) -> PolicySource:
+    """``processed/models/<run>``'s policy.pt; metrics record the run, model folder and run spec."""
+    info = {"run": run, "model": str(model), "train": train_info(model_info)}
+    return PolicySource(run, material, lambda pool: load_policy(model), info)
+
+
+def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float, material: str) -> PolicySource:
+    """Berenson's servo as ``baseline-<material>``; metrics record its config."""
+    return PolicySource(
+        f"baseline-{material}",
+        material,
+        lambda pool: make_baseline_policy(cfg, workspace, policy_rate_hz),
+        {"baseline": to_dict(cfg)},
+    )
+
+
+def reference_source(name: str, material: str) -> PolicySource:
+    """``do_nothing`` or ``pose_oracle`` as ``<name>-<material>``."""
+    makers: dict[str, Callable[[Sequence[Goal]], Policy]] = {
+        "do_nothing": lambda pool: do_nothing,
+        "pose_oracle": PoseOracle,
+    }
+    if name not in makers:
+        raise PolicyError(f"unknown reference policy {name!r} (known: {', '.join(REFERENCE_POLICIES)})")
+    return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name})

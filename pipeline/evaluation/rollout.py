@@ -1,0 +1,348 @@
+"""Rolling a policy out on a robot through a test sequence, recorded as one MCAP log.
+
+Each sequence starts with the DLO stretched along the ``x = start_x_m``
+(0.5 m) line (:meth:`EvalRobot.reset_straight`), where tracking is
+initialised. Its goals follow without a reset, each held ``hold_s`` (5 s).
+The policy is queried at ``policy_rate_hz`` (2 Hz); its 6-D action
+``[xl, yl, xr, yr, yaw_l, yaw_r]`` becomes the new desired gripper poses
+(:meth:`EvalRobot.send_desired`), which the 50 Hz trajectory generator +
+controller inside the robot track.
+
+The current shape q^c of each observation comes from a :class:`ShapeSource`:
+the simulator's state in sim mode (:class:`GroundTruthSource`), or camera
+frames through an :class:`OnlineTracker` in robot mode (:class:`TrackedSource`,
+paper Fig. 2). :class:`NoisyDepthRobot` adds the camera's depth noise to a
+simulated robot's frames, as collection does.
+
+Log contract
+------------
+Every sequence is one 20 Hz MCAP log (``<log_dir>/<sequence name>.mcap``) in
+the topic contract of :mod:`pipeline.logs`: measured and commanded poses at
+every tick, the ground-truth centreline when the robot is simulated, camera
+frames (``camera_rate_hz``) when the shape source needs them or
+``sim_log_camera`` is set. Events on the events topic (JSON, each with
+``episode`` = sequence index):
+
+* ``{"type": "start", "sequence": "paper"|"random", "set": s, "order": o,
+  "policy": ..., "material": ..., "eval_mode": "sim"|"robot", "mode": "evaluate"}``
+* ``{"type": "goal", "index": j, "source_episode": k, "curvature": c,
+  "shape": [36 values]}`` when goal j becomes active;
+* ``{"type": "target", "left": [x, y, yaw], "right": [...]}`` at every
+  policy query (the collection contract's target event);
+* ``{"type": "shape", "source": "tracked", "shape": [36]}`` at every tracker
+  update (robot mode: the shape the policy saw; the contract has no tracked
+  shape topic);
+* ``{"type": "end"}``.
+
+A log is committed (renamed from ``.partial``) only when its sequence
+completed; an unstable simulation or a bad action stops the evaluation with
+an error naming the sequence, policy step, goal and time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+import cv2
+import numpy as np
+
+from pipeline.evaluation.config import PAPER, RANDOM, EvaluateConfig, EvaluationError, PolicyError
+from pipeline.evaluation.policies import Policy
+from pipeline.evaluation.protocol import SequenceSpec, check_shape
+from pipeline.layout import ACTION_DIM, make_observation
+from pipeline.logs import LogConfig, LogWriter
+from pipeline.rig import RobotObservation
+from pipeline.sim import CameraConfig, SimUnstableError
+from pipeline.workspace import Workspace, action_to_poses
+
+if TYPE_CHECKING:
+    from pipeline.config import Params
+
+
+class EvalRobot(Protocol):
+    """A :class:`pipeline.rig.Robot` that can also be brought to the straight start."""
+
+    def observe(self, with_camera: bool = False) -> RobotObservation: ...
+
+    def send_desired(self, left: np.ndarray, right: np.ndarray) -> Any: ...
+
+    def wait(self, duration_s: float) -> None: ...
+
+    def reset_straight(self, x_m: float = 0.5) -> None: ...
+
+
+class OnlineTracker(Protocol):
+    """What evaluation needs of :func:`pipeline.tracking.make_online_tracker`'s tracker."""
+
+    def reset(self, left_pose: np.ndarray, right_pose: np.ndarray) -> None: ...
+
+    def update(self, rgb: np.ndarray, depth_m: np.ndarray, left_pose: np.ndarray, right_pose: np.ndarray) -> np.ndarray: ...
+
+
+def load_online_tracker(params: Params, material: str, camera: CameraConfig) -> OnlineTracker:
+    """The project's online tracker, configured by the ``tracker`` section of ``params``."""
+    from pipeline.tracking import TrackerConfig, make_online_tracker
+
+    return make_online_tracker(params.section(TrackerConfig, "tracker"), material, camera)
+
+
+class NoisyDepthRobot:
+    """Adds the camera's depth noise (``sim.camera.depth_noise_m``) to a simulated
+    robot's frames, as collection does, so online tracking sees what the
+    offline tracker saw."""
+
+    def __init__(self, robot: EvalRobot, noise_m: float, seed: int) -> None:
+        self.robot, self.noise_m = robot, noise_m
+        self._rng = np.random.default_rng(seed)
+
+    def observe(self, with_camera: bool = False) -> RobotObservation:
+        obs = self.robot.observe(with_camera)
+        if obs.depth_m is not None and self.noise_m > 0:
+            obs.depth_m = obs.depth_m + self._rng.normal(0.0, self.noise_m, obs.depth_m.shape).astype(np.float32)
+        return obs
+
+    def send_desired(self, left: np.ndarray, right: np.ndarray) -> Any:
+        return self.robot.send_desired(left, right)
+
+    def wait(self, duration_s: float) -> None:
+        self.robot.wait(duration_s)
+
+    def reset_straight(self, x_m: float = 0.5) -> None:
+        self.robot.reset_straight(x_m)
+
+
+class ShapeSource(Protocol):
+    """Where the policy's current shape q^c comes from.
+
+    ``start``/``update`` see every logged observation and return a shape to
+    record as a ``shape`` event (a tracker's output), or ``None``;
+    ``current`` is the shape the policy gets at a query.
+    """
+
+    name: str  # "ground_truth" | "tracked"
+    needs_camera: bool
+
+    def start(self, obs: RobotObservation) -> np.ndarray | None: ...
+
+    def update(self, obs: RobotObservation) -> np.ndarray | None: ...
+
+    def current(self) -> np.ndarray: ...
+
+
+class GroundTruthSource:
+    """Sim mode: the simulator's 18-point state (``DloSim.shape``), read at each query.
+
+    Records no events: the log's ground-truth topic already holds it."""
+
+    name = "ground_truth"
+    needs_camera = False
+
+    def __init__(self, shape_fn: Callable[[], np.ndarray]) -> None:
+        self._shape_fn = shape_fn
+
+    def start(self, obs: RobotObservation) -> np.ndarray | None:
+        return None
+
+    def update(self, obs: RobotObservation) -> np.ndarray | None:
+        return None
+
+    def current(self) -> np.ndarray:
+        return np.asarray(self._shape_fn(), dtype=np.float64)
+
+
+class TrackedSource:
+    """Robot mode (Fig. 2): camera frames through the online tracker; the policy
+    gets the latest tracked shape."""
+
+    name = "tracked"
+    needs_camera = True
+
+    def __init__(self, tracker: OnlineTracker) -> None:
+        self.tracker = tracker
+        self._latest: np.ndarray | None = None
+
+    def _track(self, obs: RobotObservation) -> np.ndarray:
+        assert obs.rgb is not None and obs.depth_m is not None
+        shape = self.tracker.update(obs.rgb, obs.depth_m, obs.left_pose, obs.right_pose)
+        self._latest = check_shape(shape, f"tracker output at t={obs.time_s:.2f} s")
+        return self._latest
+
+    def start(self, obs: RobotObservation) -> np.ndarray | None:
+        if obs.rgb is None or obs.depth_m is None:
+            raise EvaluationError("robot mode: the robot returned no camera frame at the start")
+        self.tracker.reset(obs.left_pose, obs.right_pose)
+        return self._track(obs)
+
+    def update(self, obs: RobotObservation) -> np.ndarray | None:
+        if obs.rgb is None or obs.depth_m is None:
+            return None
+        return self._track(obs)
+
+    def current(self) -> np.ndarray:
+        if self._latest is None:
+            raise EvaluationError("robot mode: no tracked shape yet")
+        return self._latest
+
+
+@dataclass(frozen=True)
+class RolloutContext:
+    """Everything a rollout needs besides the policy, robot and sequence."""
+
+    cfg: EvaluateConfig
+    log_cfg: LogConfig
+    workspace: Workspace
+    policy_name: str
+    material: str
+    mode: str
+    camera: CameraConfig
+    ground_truth: Callable[[], np.ndarray] | None = None  # (K, 3) centreline, sim only
+    pose_z_m: float = 0.0
+
+
+def _check_action(action: Any, what: str) -> np.ndarray:
+    arr = np.asarray(action, dtype=np.float64)
+    if arr.shape != (1, ACTION_DIM):
+        raise PolicyError(f"{what}: policy returned shape {arr.shape}, expected (1, {ACTION_DIM})")
+    if not np.isfinite(arr).all():
+        raise PolicyError(f"{what}: policy returned a non-finite action {arr[0].tolist()}")
+    return arr[0]
+
+
+def _t_ns(obs: RobotObservation) -> int:
+    return int(round(obs.time_s * 1e9))
+
+
+class SequenceLogger:
+    """The 20 Hz tick of one evaluation log (topic contract of pipeline.logs)."""
+
+    def __init__(self, writer: LogWriter, ctx: RolloutContext, episode: int) -> None:
+        self.writer, self.ctx, self.episode = writer, ctx, episode
+        self.topics = ctx.log_cfg.topics
+        self.K = ctx.camera.intrinsics()
+
+    def tick(self, obs: RobotObservation, cmd: tuple[np.ndarray, np.ndarray], shape_event: np.ndarray | None) -> None:
+        t_ns = _t_ns(obs)
+        w, z = self.writer, self.ctx.pose_z_m
+        w.write_pose(self.topics.left_pose, t_ns, obs.left_pose, z)
+        w.write_pose(self.topics.right_pose, t_ns, obs.right_pose, z)
+        w.write_pose(self.topics.left_cmd, t_ns, cmd[0], z)
+        w.write_pose(self.topics.right_cmd, t_ns, cmd[1], z)
+        if self.ctx.ground_truth is not None:
+            w.write_centreline(t_ns, self.ctx.ground_truth())
+        if obs.rgb is not None and obs.depth_m is not None:
+            ok, jpeg = cv2.imencode(".jpg", obs.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.ctx.camera.jpeg_quality])
+            if not ok:
+                raise EvaluationError(f"t={obs.time_s:.2f} s: could not JPEG-encode the camera frame")
+            depth_mm = np.clip(np.round(np.nan_to_num(obs.depth_m) * 1000.0), 0, 65535).astype(np.uint16)
+            w.write_camera(t_ns, jpeg.tobytes(), depth_mm, self.K)
+        if shape_event is not None:
+            self.event(t_ns, {"type": "shape", "source": "tracked", "shape": np.ravel(shape_event).tolist()})
+
+    def event(self, t_ns: int, event: dict[str, Any]) -> None:
+        self.writer.write_event(t_ns, {**event, "episode": self.episode})
+
+    def start(self, obs: RobotObservation, spec: SequenceSpec) -> None:
+        """The camera pose and the start event."""
+        cfg, ctx = self.ctx.cfg, self.ctx
+        rot, trans = ctx.camera.optical_pose()
+        self.writer.write_tf_static(_t_ns(obs), rot, trans)
+        self.event(
+            _t_ns(obs),
+            {
+                "type": "start",
+                "mode": "evaluate",
+                "sequence": spec.kind,
+                "set": spec.set_index,
+                "order": spec.order_index,
+                "policy": ctx.policy_name,
+                "material": ctx.material,
+                "eval_mode": ctx.mode,
+                "hold_s": cfg.hold_s,
+                "policy_rate_hz": cfg.policy_rate_hz,
+            },
+        )
+
+
+def run_sequence(
+    robot: EvalRobot, policy: Policy, spec: SequenceSpec, source: ShapeSource, ctx: RolloutContext, log_path: Path
+) -> Path:
+    """Run one sequence from the straight start and record it; returns the committed log."""
+    cfg, log_cfg = ctx.cfg, ctx.log_cfg
+    ticks_per_query = int(round(log_cfg.rate_hz / cfg.policy_rate_hz))
+    ticks_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
+    camera = source.needs_camera or (ctx.mode == "sim" and cfg.sim_log_camera)
+    dt_s = 1.0 / log_cfg.rate_hz
+    robot.reset_straight(cfg.start_x_m)
+    obs = robot.observe(with_camera=camera)
+    first_shape = source.start(obs)
+    cmd = (ctx.workspace.clip_pose(obs.left_pose, "left"), ctx.workspace.clip_pose(obs.right_pose, "right"))
+    with LogWriter(log_path, log_cfg) as writer:
+        log = SequenceLogger(writer, ctx, spec.index)
+        log.start(obs, spec)
+        log.tick(obs, cmd, first_shape)
+        tick = 0
+        step = 0
+        for j, goal in enumerate(spec.goals):
+            log.event(
+                _t_ns(obs),
+                {
+                    "type": "goal",
+                    "index": j,
+                    "source_episode": goal.episode,
+                    "curvature": goal.curvature,
+                    "shape": goal.shape.ravel().tolist(),
+                },
+            )
+            for _ in range(cfg.queries_per_goal):
+                where = f"{spec.name} sequence, policy step {step} (goal {j}, test episode {goal.episode}, t={obs.time_s:.2f} s)"
+                observation = make_observation(goal.shape, source.current(), obs.left_pose, obs.right_pose)
+                action = _check_action(policy(observation[None]), where)
+                left, right = action_to_poses(action)
+                robot.send_desired(left, right)
+                cmd = (ctx.workspace.clip_pose(left, "left"), ctx.workspace.clip_pose(right, "right"))
+                log.event(_t_ns(obs), {"type": "target", "left": cmd[0].tolist(), "right": cmd[1].tolist()})
+                for _ in range(ticks_per_query):
+                    try:
+                        robot.wait(dt_s)
+                    except SimUnstableError as exc:
+                        raise EvaluationError(f"{where}: simulation became unstable ({exc}); no metrics written") from exc
+                    tick += 1
+                    obs = robot.observe(with_camera=camera and tick % ticks_per_camera == 0)
+                    log.tick(obs, cmd, source.update(obs))
+                step += 1
+        log.event(_t_ns(obs), {"type": "end"})
+        writer.commit()
+    return Path(log_path)
+
+
+def clear_sequence_logs(log_dir: Path) -> None:
+    """Old sequence logs of this evaluation would be scored with the new ones."""
+    for pattern in (f"{PAPER}.mcap*", f"{RANDOM}_*.mcap*"):
+        for old in Path(log_dir).glob(pattern):
+            old.unlink()
+
+
+def run_sequences(
+    robot: EvalRobot,
+    policy: Policy,
+    source: ShapeSource,
+    sequences: Sequence[SequenceSpec],
+    ctx: RolloutContext,
+    log_dir: Path,
+    progress: Callable[[str], None] | None = None,
+) -> list[Path]:
+    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``random_000.mcap``, ...)."""
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    clear_sequence_logs(log_dir)
+    paths = []
+    for spec in sequences:
+        t0 = time.perf_counter()
+        paths.append(run_sequence(robot, policy, spec, source, ctx, log_dir / f"{spec.name}.mcap"))
+        if progress is not None:
+            progress(f"{spec.name}: {time.perf_counter() - t0:.1f} s")
+    return paths

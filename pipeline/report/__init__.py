@@ -1,0 +1,73 @@
+"""The paper's results, regenerated from the stages' metric files (paper §IV, Fig. 5, Fig. 6, Table I).
+
+Contract
+--------
+Inputs (paths from ``dvc.yaml``, all of them files DVC tracks; nothing here
+is tuned or re-run):
+
+* ``<eval>/<mode>/<run>.json`` for every training run in params.yaml
+  ``experiments`` and ``<eval>/<mode>/baseline-<material>.json``: the metric
+  files of the evaluation stages (``rmse_per_shape`` over the paper test
+  sequence, its ``rmse_mean/std/min/max``, ``random`` statistics,
+  ``inversion_success``, ``final_shapes`` with goal and reached 18x2 shapes);
+* ``<tracking>/<material>/tracking_metrics.json`` (``mean_mm``, ``p95_mm``,
+  ``max_mm``, ``fps``) of the track stage;
+* ``<models>/<run>/metrics.json`` (final losses, steps, wall time) and
+  ``<models>/<run>/losses.csv`` (``step`` + one column per loss, per epoch)
+  of the train stage (file names from :mod:`pipeline.runs`).
+
+Outputs (:func:`write_report`, every file written atomically) under ``<out>``:
+``table1.md`` / ``table1.json`` (Table I: per material, baseline vs the RL run
+``report.rl_runs`` names, mean, population std, min and max of the RMSE over
+the paper sequence's shapes, in metres, plus the random-sequence statistics
+under ``random``), ``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (Fig. 5:
+boxes over the per-shape RMSEs, seeds of a setting pooled, means as black
+dots, the baseline first), ``fig6_final_shapes.png`` (Fig. 6: goal, RL and
+baseline final shapes of every paper-sequence goal, both materials),
+``tracking_error.png`` / ``tracking.json``, ``training_curves.png``,
+``plots/`` (CSV files for ``dvc plots``), ``index.html`` (all of it, images
+inline, with the per-run metrics, the resolved params and the git commit) and
+``report_manifest.json`` (resolved config, provenance, status of every input).
+
+Bad input never stops the report: a file that is absent, unreadable, not
+JSON or missing keys becomes a :class:`~pipeline.report.inputs.Missing`
+entry, shown as "missing" (with the reason) in the tables, figures and HTML.
+Only when not one input is usable does :func:`check_reportable` raise a
+:class:`~pipeline.stage.DataError`.
+
+Params: the ``report`` section (:class:`~pipeline.report.config.ReportConfig`),
+plus ``experiments`` (:func:`pipeline.runs.load_experiments`) and
+``materials``, all from the stage's one :class:`~pipeline.config.Params`.
+
+Modules, in import order (each imports only those above it):
+
+* :mod:`~pipeline.report.config`: ReportConfig, SweepConfig, the params loader, Provenance;
+* :mod:`~pipeline.report.inputs`: reading the metric files, Missing markers, ReportData;
+* :mod:`~pipeline.report.tables`: Table I, the Fig. 5 sweep points, tracking summary, per-run rows, Markdown;
+* :mod:`~pipeline.report.figures`: the matplotlib figures as PNG bytes;
+* :mod:`~pipeline.report.html`: the self-contained HTML page;
+* :mod:`~pipeline.report.outputs`: writing every file, the manifest, Table I as MLflow metrics.
+
+Light on purpose: no torch, MuJoCo, OpenCV or d3rlpy (matplotlib is
+imported only when a figure is drawn).
+"""
+
+from pipeline.report.config import Provenance, load_report_params, now_utc
+from pipeline.report.figures import FIGURE_FILES
+from pipeline.report.inputs import TRACKING_FILE, InputPaths, check_reportable, collect_inputs
+from pipeline.report.outputs import table1_metrics, write_report
+from pipeline.report.tables import table1
+
+__all__ = [
+    "FIGURE_FILES",
+    "InputPaths",
+    "Provenance",
+    "TRACKING_FILE",
+    "check_reportable",
+    "collect_inputs",
+    "load_report_params",
+    "now_utc",
+    "table1",
+    "table1_metrics",
+    "write_report",
+]

@@ -1,0 +1,121 @@
+"""What the report is made with: its params (``report``, ``experiments``, ``materials``) and provenance.
+
+Contract: :func:`load_report_params` takes the stage's one
+:class:`~pipeline.config.Params` (params.yaml read once) and returns a
+validated :class:`ReportParams`. The ``report`` section is
+:class:`ReportConfig`; the ``experiments`` go through
+:func:`pipeline.runs.load_experiments`, the spec train and evaluation use,
+so a run the train stage would refuse (α = 0, say) is refused here too,
+with ``experiments.<run>.<key>`` in the error. :class:`Provenance` is the
+git commit, time and MLflow run the HTML page and the manifest record.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from pipeline.config import MATERIALS, Params, check, check_range
+from pipeline.evaluation.config import MODES
+from pipeline.runs import RunSpec, load_experiments
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Which ``experiments`` entries one Fig. 5 panel shows."""
+
+    studies: tuple[str, ...]  # runs of these studies...
+    material: str = "soft"  # ...on this material...
+    ratio: float | None = None  # ...and, when set, only at this augmentation ratio
+    alpha: float | None = None  # ...and, when set, only at this alpha
+
+    def validate(self, prefix: str) -> None:
+        check(len(self.studies) > 0, f"{prefix}.studies", "must name at least one study")
+        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        if self.ratio is not None:
+            check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+        if self.alpha is not None:
+            check_range(self.alpha, f"{prefix}.alpha", lo=0.0)
+
+    def selects(self, run: RunSpec) -> bool:
+        return (
+            run.study in self.studies
+            and run.material == self.material
+            and (self.ratio is None or math.isclose(run.ratio, self.ratio))
+            and (self.alpha is None or math.isclose(run.alpha, self.alpha))
+        )
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """The ``report`` section of params.yaml."""
+
+    rl_runs: dict[str, str]  # material -> the run Table I and Fig. 6 show (paper: 8x, alpha 3.0 for both)
+    mode: str = "sim"  # which evaluations: <eval>/<mode>/ (one of pipeline.evaluation.config.MODES)
+    # Fig. 5 left: soft at alpha 2.5 over the augmentation ratios.
+    aug_sweep: SweepConfig = SweepConfig(studies=("aug_sweep",), material="soft", alpha=2.5)
+    # Fig. 5 right: soft 8x over alpha; the paper's 2.5 point is the aug sweep's 8x run.
+    alpha_sweep: SweepConfig = SweepConfig(studies=("alpha_sweep", "aug_sweep"), material="soft", ratio=8.0)
+    experiment: str = "report"  # MLflow experiment of the report's own run
+
+    def validate(self, prefix: str) -> None:
+        check(self.mode in MODES, f"{prefix}.mode", f"must be one of {list(MODES)}, got {self.mode!r}")
+        check(len(self.rl_runs) > 0, f"{prefix}.rl_runs", "must name the RL run of at least one material")
+        for material, run in self.rl_runs.items():
+            check(material in MATERIALS, f"{prefix}.rl_runs.{material}", f"unknown material (known: {', '.join(MATERIALS)})")
+            check(bool(run) and "/" not in run, f"{prefix}.rl_runs.{material}", f"must be a run name, got {run!r}")
+        check(bool(self.experiment), f"{prefix}.experiment", "must not be empty")
+
+
+@dataclass(frozen=True)
+class ReportParams:
+    """Everything the report reads from params.yaml, validated."""
+
+    report: ReportConfig
+    experiments: dict[str, RunSpec]
+    materials: tuple[str, ...]
+    raw: dict[str, Any]  # the whole params file, for the HTML and the manifest
+
+
+def load_report_params(params: Params) -> ReportParams:
+    """``report``, ``experiments`` and ``materials`` of the params file; ConfigError names the key."""
+    cfg = params.section(ReportConfig, "report")
+    experiments = load_experiments(params.raw("experiments", None))
+    materials = params.raw("materials", list(MATERIALS))
+    check(
+        isinstance(materials, list) and all(m in MATERIALS for m in materials),
+        "materials",
+        f"must be a list of {list(MATERIALS)}",
+    )
+    for material, run in cfg.rl_runs.items():
+        key = f"report.rl_runs.{material}"
+        check(run in experiments, key, f"run {run!r} is not in experiments (known: {', '.join(experiments) or 'none'})")
+        check(
+            experiments[run].material == material,
+            key,
+            f"run {run!r} trains on {experiments[run].material}, not {material}",
+        )
+        check(material in materials, key, f"material {material!r} is not in materials {materials}")
+    return ReportParams(cfg, experiments, tuple(materials), dict(params.data))
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Where a report came from: the code's commit, when, and the MLflow run that recorded it."""
+
+    git_commit: str | None
+    git_dirty: bool | None
+    generated_utc: str
+    mlflow_run_id: str | None = None
+    params_file: str = "params.yaml"
+
+    def commit_text(self) -> str:
+        if self.git_commit is None:
+            return "unknown (not a git checkout)"
+        return self.git_commit + (" (dirty working tree)" if self.git_dirty else " (clean)")
+
+
+def now_utc() -> str:
+    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")

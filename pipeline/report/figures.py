@@ -1,0 +1,255 @@
+"""The report's matplotlib figures, as PNG bytes (paper Fig. 5, Fig. 6; tracking error, training curves).
+
+:func:`make_figures` draws every figure of :data:`FIGURE_FILES` from a
+:class:`~pipeline.report.inputs.ReportData`:
+
+* ``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (:func:`plot_sweep`,
+  Fig. 5): boxes over the per-shape RMSEs, seeds of a setting pooled, means
+  as black dots, the baseline first;
+* ``fig6_final_shapes.png`` (:func:`plot_final_shapes`, Fig. 6): goal, RL
+  and baseline final shapes of every paper-sequence goal, both materials;
+* ``tracking_error.png`` (:func:`plot_tracking`) and ``training_curves.png``
+  (:func:`plot_training_curves`).
+
+A missing input is drawn as a "missing" label or placeholder panel, never
+an error. PNGs carry no software or date metadata, so equal inputs give
+equal bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.report.inputs import Evaluation, Missing, ReportData, baseline_name
+from pipeline.report.tables import SweepPoint, axis_label, sweep_points
+
+
+def _figure(width_in: float, height_in: float) -> Any:
+    # The object API, not pyplot: no global backend or figure state.
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
+
+
+def _png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata={"Software": None})
+    return buf.getvalue()
+
+
+def _placeholder(ax: Any, text: str) -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.35", wrap=True)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_sweep(points: Sequence[SweepPoint], baseline: Evaluation | Missing, axis: str, title: str) -> bytes:
+    """Fig. 5 panel: the baseline then one box per setting over the per-shape RMSEs; means as black dots."""
+    fig = _figure(1.1 * (len(points) + 1) + 1.8, 4.0)
+    ax = fig.add_subplot()
+    columns: list[tuple[str, tuple[float, ...]]] = [
+        (
+            "Baseline" + ("\n(missing)" if isinstance(baseline, Missing) else ""),
+            () if isinstance(baseline, Missing) else baseline.rmse_per_shape,
+        )
+    ]
+    columns += [(axis_label(axis, p.value) + p.label_suffix, p.rmse) for p in points]
+    have = [(i + 1, np.asarray(v)) for i, (_, v) in enumerate(columns) if v]
+    if have:
+        ax.boxplot([v for _, v in have], positions=[i for i, _ in have], widths=0.6, showfliers=True)
+        ax.plot([i for i, _ in have], [v.mean() for _, v in have], "ko", label="mean")
+        ax.legend(loc="upper right", frameon=False)
+        top = max(float(v.max()) for _, v in have)
+        for i, (_, v) in enumerate(columns):
+            if not v:
+                ax.text(i + 1, top / 2, "missing", ha="center", va="center", rotation=90, color="tab:red")
+        ax.set_ylim(bottom=0)
+    else:
+        _placeholder(ax, "no usable evaluations for this sweep")
+    ax.set_xticks(range(1, len(columns) + 1), [c[0] for c in columns])
+    ax.set_xlim(0.4, len(columns) + 0.6)
+    ax.set_ylabel("RMSE (m)")
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def _draw_shape(ax: Any, shape: np.ndarray, **style: Any) -> None:
+    # Top-down view from behind the robot: y across (left arm, +y, on the left), x up.
+    ax.plot(shape[:, 1], shape[:, 0], **style)
+
+
+def plot_final_shapes(data: ReportData, max_cols: int = 4) -> bytes:
+    """Fig. 6: for each material a block of panels, one per paper-sequence goal: goal vs RL vs baseline final shapes.
+
+    Every panel has the same limits and a 1:1 aspect, so bows compare across
+    goals and materials as they are on the table.
+    """
+    materials = list(data.cfg.rl_runs)
+    evals = {m: (data.evaluation(data.cfg.rl_runs[m]), data.evaluation(baseline_name(m))) for m in materials}
+    usable = [e for pair in evals.values() for e in pair if isinstance(e, Evaluation)]
+    n_goals = max([len(e.final_shapes) for e in usable] or [1])
+    n_cols = min(max_cols, n_goals)
+    rows_per = math.ceil(n_goals / n_cols)
+    points = [s for e in usable for f in e.final_shapes for s in (f.goal, f.reached)]
+    if points:
+        allp = np.concatenate(points)
+        (x_lo, y_lo), (x_hi, y_hi) = allp.min(axis=0), allp.max(axis=0)
+    else:
+        x_lo, x_hi, y_lo, y_hi = 0.3, 0.6, -0.3, 0.3
+    pad = 0.02
+    x_lim, y_lim = (x_lo - pad, x_hi + pad), (y_hi + pad, y_lo - pad)  # y decreasing: left arm (+y) on the left
+    panel_w = 3.3
+    panel_h = max(0.9, panel_w * (x_lim[1] - x_lim[0]) / (y_lim[0] - y_lim[1])) + 0.75
+    fig = _figure(panel_w * n_cols + 0.8, panel_h * rows_per * len(materials) + 1.0)
+    axes = fig.subplots(rows_per * len(materials), n_cols, squeeze=False)
+    for r, material in enumerate(materials):
+        rl, base = evals[material]
+        shapes = {
+            "RL": rl.final_shapes if isinstance(rl, Evaluation) else (),
+            "baseline": base.final_shapes if isinstance(base, Evaluation) else (),
+        }
+        for j in range(rows_per * n_cols):
+            ax = axes[r * rows_per + j // n_cols, j % n_cols]
+            if j >= n_goals:
+                ax.set_axis_off()
+                continue
+            got = {k: v[j] for k, v in shapes.items() if j < len(v)}
+            if not got:
+                why = ", ".join(
+                    f"{k} {'has no final shapes' if isinstance(e, Evaluation) else 'missing'}"
+                    for k, e in (("RL", rl), ("baseline", base))
+                )
+                _placeholder(ax, f"{material} shape {j + 1}: missing\n({why})")
+                continue
+            ref = next(iter(got.values()))
+            _draw_shape(ax, ref.goal, color="black", ls="--", marker="o", ms=2.5, lw=1.2, label="goal")
+            if "RL" in got:
+                _draw_shape(ax, got["RL"].reached, color="tab:blue", marker=".", ms=3, lw=1.5, label="RL policy")
+            if "baseline" in got:
+                _draw_shape(ax, got["baseline"].reached, color="tab:orange", marker=".", ms=3, lw=1.5, label="baseline")
+            errs = []
+            for key, ev in (("RL", rl), ("BL", base)):
+                ok = isinstance(ev, Evaluation) and j < len(ev.rmse_per_shape)
+                errs.append(f"{key} {ev.rmse_per_shape[j]:.3f} m" if ok else f"{key} missing")  # type: ignore[union-attr]
+            ax.set_title(f"({chr(97 + r)}) {material}, shape {j + 1} ({ref.curvature}): {', '.join(errs)}", fontsize=8)
+            ax.set_xlim(*y_lim)
+            ax.set_ylim(*x_lim)
+            ax.set_aspect("equal", adjustable="box")
+            ax.tick_params(labelsize=6)
+            ax.grid(alpha=0.3)
+            if j % n_cols == 0:
+                ax.set_ylabel("x (m)", fontsize=7)
+            if j // n_cols == rows_per - 1:
+                ax.set_xlabel("y (m)", fontsize=7)
+    handles, labels = [], []
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), frameon=False)
+    fig.suptitle(f"Final vs goal shapes of the paper test sequence ({data.cfg.mode} evaluation; top view, robot at the bottom)")
+    return _png(fig)
+
+
+def plot_tracking(data: ReportData) -> bytes:
+    """Tracking error per material: mean, p95 and max (mm) as grouped bars; frames/s under the name."""
+    from matplotlib.patches import Patch
+
+    fig = _figure(6.0, 3.8)
+    ax = fig.add_subplot()
+    materials = list(data.tracking)
+    width = 0.25
+    keys = (("mean_mm", "mean"), ("p95_mm", "p95"), ("max_mm", "max"))
+    labels = []
+    for i, material in enumerate(materials):
+        m = data.tracking[material]
+        if isinstance(m, Missing):
+            ax.text(i, 0.5, "missing", ha="center", va="center", transform=ax.get_xaxis_transform(), color="tab:red")
+            labels.append(material)
+            continue
+        for j, (key, _) in enumerate(keys):
+            x = i + (j - 1) * width
+            if m.get(key) is not None:
+                bars = ax.bar(x, m[key], width, color=f"C{j}")
+                ax.bar_label(bars, fmt="%.1f", fontsize=7)
+            else:
+                ax.text(x, 0.03, "n/a", ha="center", transform=ax.get_xaxis_transform(), fontsize=7)
+        labels.append(material + (f"\n{m['fps']:.0f} frames/s" if m.get("fps") is not None else ""))
+    ax.set_xticks(range(len(materials)), labels)
+    ax.set_xlim(-0.6, len(materials) - 0.4)
+    ax.set_ylabel("tracking error (mm)")
+    ax.set_title("DLO tracking error vs ground truth (per point)")
+    ax.legend([Patch(color=f"C{j}") for j in range(len(keys))], [k[1] for k in keys], frameon=False, loc="upper right")
+    ax.set_ylim(bottom=0, top=ax.get_ylim()[1] * 1.15)
+    ax.grid(axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def plot_training_curves(data: ReportData) -> bytes:
+    """One panel per loss, one line per run (losses per epoch against the gradient step)."""
+    curves = {k: v for k, v in data.curves.items() if not isinstance(v, Missing)}
+    names = sorted({name for h in curves.values() for name in h}, key=lambda n: (n != "critic_loss", n != "actor_loss", n))
+    missing = [k for k, v in data.curves.items() if isinstance(v, Missing)]
+    fig = _figure(4.2 * max(len(names), 1) + 0.5, 3.8)
+    if not names:
+        _placeholder(fig.add_subplot(), "no training curves")
+    else:
+        axes = fig.subplots(1, len(names), squeeze=False)[0]
+        for ax, name in zip(axes, names, strict=True):
+            for i, (run, history) in enumerate(curves.items()):
+                if name in history:
+                    steps, values = history[name]
+                    ax.plot(steps, values, color=f"C{i % 10}", marker="." if len(steps) < 30 else None, label=run)
+            ax.set_title(name)
+            ax.set_xlabel("gradient step")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7, frameon=False)
+    if missing:
+        fig.suptitle(f"missing curves: {', '.join(missing)}", fontsize=8, color="tab:red")
+    return _png(fig)
+
+
+@dataclass(frozen=True)
+class Figures:
+    """The report's PNGs, by output file name."""
+
+    png: dict[str, bytes] = field(default_factory=dict)
+
+
+FIGURE_FILES = {
+    "fig5_aug_sweep.png": "Fig. 5 (left): augmentation sweep",
+    "fig5_alpha_sweep.png": "Fig. 5 (right): alpha sweep",
+    "fig6_final_shapes.png": "Fig. 6: final shapes",
+    "tracking_error.png": "Tracking error",
+    "training_curves.png": "Training curves",
+}
+
+
+def make_figures(data: ReportData) -> Figures:
+    cfg = data.cfg
+    sweep_base = data.evaluation(baseline_name(cfg.aug_sweep.material))
+    alpha_base = data.evaluation(baseline_name(cfg.alpha_sweep.material))
+    aug = sweep_points(data, cfg.aug_sweep, "ratio")
+    alpha = sweep_points(data, cfg.alpha_sweep, "alpha")
+    return Figures(
+        {
+            "fig5_aug_sweep.png": plot_sweep(
+                aug, sweep_base, "ratio", f"Augmentation ratio ({cfg.aug_sweep.material}, {cfg.mode})"
+            ),
+            "fig5_alpha_sweep.png": plot_sweep(
+                alpha, alpha_base, "alpha", f"BC regularisation α ({cfg.alpha_sweep.material}, {cfg.mode})"
+            ),
+            "fig6_final_shapes.png": plot_final_shapes(data),
+            "tracking_error.png": plot_tracking(data),
+            "training_curves.png": plot_training_curves(data),
+        }
+    )

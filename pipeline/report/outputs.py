@@ -1,0 +1,141 @@
+"""Writing the report: every output file, atomically, and Table I as MLflow metrics.
+
+Contract: :func:`write_report` writes under ``<out>`` (paths from
+``dvc.yaml``): ``table1.md`` / ``table1.json`` (Table I), ``tracking.json``,
+the PNGs of :data:`~pipeline.report.figures.FIGURE_FILES`, ``plots/`` (CSV
+files for ``dvc plots``, :func:`plot_files`, swapped in as one folder),
+``report_manifest.json`` (:func:`manifest`: resolved config, provenance and
+the status of every input) and ``index.html``. Each file goes through
+:mod:`pipeline.files`, so a killed stage leaves old or new files, never a
+half-written one. :func:`table1_metrics` flattens Table I for the stage's
+MLflow run.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import to_dict
+from pipeline.files import atomic_write_bytes, atomic_write_json, atomic_write_text, replace_dir
+from pipeline.report.config import Provenance, SweepConfig
+from pipeline.report.figures import make_figures
+from pipeline.report.html import render_html
+from pipeline.report.inputs import STAT_KEYS, LossHistory, Missing, ReportData, baseline_name, missing_text
+from pipeline.report.tables import (
+    SweepAxis,
+    render_table1_md,
+    sweep_points,
+    sweep_shape_rows,
+    sweep_summary_rows,
+    table1,
+    tracking_summary,
+)
+
+
+def _csv_bytes(rows: Sequence[Mapping[str, Any]], header: Sequence[str]) -> bytes:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(header), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue().encode()
+
+
+def _curve_rows(history: LossHistory) -> tuple[list[str], list[dict[str, Any]]]:
+    names = sorted(history)
+    by_step: dict[float, dict[str, Any]] = {}
+    for name in names:
+        for s, v in zip(*history[name], strict=True):
+            by_step.setdefault(float(s), {"step": int(s)})[name] = float(v)
+    return ["step", *names], [by_step[s] for s in sorted(by_step)]
+
+
+def plot_files(data: ReportData) -> dict[str, bytes]:
+    """CSV files for ``dvc plots``, by path relative to ``plots/``."""
+    cfg = data.cfg
+    files: dict[str, bytes] = {}
+    sweeps: tuple[tuple[str, SweepConfig, SweepAxis], ...] = (
+        ("aug_sweep", cfg.aug_sweep, "ratio"),
+        ("alpha_sweep", cfg.alpha_sweep, "alpha"),
+    )
+    for name, sweep, axis in sweeps:
+        points = sweep_points(data, sweep, axis)
+        base = data.evaluation(baseline_name(sweep.material))
+        header = [axis, "rmse_mean", "rmse_std", "rmse_min", "rmse_max", "n_shapes", "n_runs", "baseline_rmse_mean"]
+        files[f"{name}.csv"] = _csv_bytes(sweep_summary_rows(points, axis, base), header)
+        files[f"{name}_shapes.csv"] = _csv_bytes(sweep_shape_rows(points, axis), [axis, "rmse"])
+    combined: list[dict[str, Any]] = []
+    all_names: set[str] = set()
+    for run, history in data.curves.items():
+        if isinstance(history, Missing):
+            continue
+        header, rows = _curve_rows(history)
+        files[f"training/{run}.csv"] = _csv_bytes(rows, header)
+        all_names.update(header[1:])
+        combined.extend({"run": run, **r} for r in rows)
+    files["training_curves.csv"] = _csv_bytes(combined, ["run", "step", *sorted(all_names)])
+    return files
+
+
+def manifest(data: ReportData, prov: Provenance) -> dict[str, Any]:
+    """Resolved config, provenance and the status of every input (``reports/report_manifest.json``)."""
+    inputs: dict[str, Any] = {}
+    for kind, items in (
+        ("evaluations", data.evaluations),
+        ("training", data.train),
+        ("curves", data.curves),
+        ("tracking", data.tracking),
+    ):
+        inputs[kind] = {name: (f"{missing_text(v)} ({v.path})" if isinstance(v, Missing) else "ok") for name, v in items.items()}
+    return {
+        "report": to_dict(data.cfg),
+        "experiments": {k: to_dict(v) for k, v in data.params.experiments.items()},
+        "materials": list(data.params.materials),
+        "git_commit": prov.git_commit,
+        "git_dirty": prov.git_dirty,
+        "generated_utc": prov.generated_utc,
+        "mlflow_run_id": prov.mlflow_run_id,
+        "inputs": inputs,
+        "n_missing": len(data.missing()),
+    }
+
+
+def write_report(data: ReportData, out_dir: Path, prov: Provenance) -> list[Path]:
+    """Write every report output into ``out_dir``; returns their paths (plots/ as one folder)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = table1(data)
+    figures = make_figures(data)
+    written: list[Path] = []
+
+    def put(name: str, write: Callable[[Path, Any], None], content: Any) -> None:
+        write(out_dir / name, content)
+        written.append(out_dir / name)
+
+    put("table1.md", atomic_write_text, render_table1_md(table, data.cfg.mode))
+    put("table1.json", atomic_write_json, table)
+    put("tracking.json", atomic_write_json, tracking_summary(data))
+    for name, png in figures.png.items():
+        put(name, atomic_write_bytes, png)
+    put("plots", replace_dir, plot_files(data))
+    put("report_manifest.json", atomic_write_json, manifest(data, prov))
+    # Last: an index.html on disk means every file it describes is written.
+    put("index.html", atomic_write_text, render_html(data, table, figures, prov))
+    return written
+
+
+def table1_metrics(table: Mapping[str, Any]) -> dict[str, float]:
+    """Table I as flat MLflow metrics (``table1/soft/rl_mean``...), usable values only."""
+    out = {}
+    for material, e in table.items():
+        for side in ("baseline", "rl"):
+            for k in STAT_KEYS:
+                if e[side][k] is not None:
+                    out[f"table1/{material}/{side}_{k}"] = float(e[side][k])
+            rand = e["random"].get(side) or {}
+            if rand.get("mean") is not None:
+                out[f"table1/{material}/{side}_random_mean"] = float(rand["mean"])
+    return out

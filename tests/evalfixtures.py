@@ -1,0 +1,138 @@
+"""Fixtures of the evaluation tests: real tracked goal folders (Parquet), real
+TorchScript policies, tiny protocol budgets (1 s holds, 2 random sequences)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from pipeline.config import from_mapping
+from pipeline.episodes import SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
+from pipeline.evaluation.config import EvaluateConfig
+from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths
+from pipeline.files import atomic_write_json
+from pipeline.logs import LogConfig
+from pipeline.rig import RigConfig
+from pipeline.shape import N_POINTS
+from pipeline.sim import SimConfig
+
+# Ten test goals: 2 straight, 4 convex, 4 concave (mean signed bow, m); ids 20..29.
+BOWS = (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02)
+TEST_IDS = tuple(range(20, 30))
+TINY = {"hold_s": 1.0, "n_random_sequences": 2, "n_random_sequences_robot": 2, "orders_per_set": 2}
+REPO = Path(__file__).resolve().parents[1]
+START_LEFT = np.array([0.5, 0.23, 0.0])
+START_RIGHT = np.array([0.5, -0.23, 0.0])
+
+
+def write_params(folder: Path, sections: dict[str, dict[str, Any]]) -> Path:
+    """The repository's params.yaml with the given sections merged in, written to ``folder``."""
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    for name, values in sections.items():
+        data[name] = {**(data.get(name) or {}), **values}
+    path = folder / "params.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def arc(bow_m: float, chord_m: float = 0.46, x_m: float = 0.5) -> np.ndarray:
+    """(18, 2) arc from the left (+y) to the right (-y) gripper; mean bow ~ 0.64 * amplitude."""
+    s = np.linspace(0.0, 1.0, N_POINTS)
+    amp = bow_m / np.mean(np.sin(np.pi * s))
+    return np.stack([x_m + amp * np.sin(np.pi * s), 0.5 * chord_m - chord_m * s], axis=1)
+
+
+def end_poses(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct gripper poses that end episode k (what the pose oracle must command)."""
+    return np.array([0.45 + 0.001 * k, 0.2, 0.01 * k]), np.array([0.46 + 0.001 * k, -0.2, -0.01 * k])
+
+
+def episode_table(k: int, goal: np.ndarray, n: int = 3, goal_width: int = 36) -> pa.Table:
+    left = np.repeat(START_LEFT[None], n, axis=0)
+    right = np.repeat(START_RIGHT[None], n, axis=0)
+    left[-1], right[-1] = end_poses(k)
+    flat = np.repeat(np.ravel(goal)[None], n, axis=0)
+    return pa.table(
+        {
+            "episode_index": pa.array(np.full(n, k), pa.int64()),
+            "frame_index": pa.array(np.arange(n), pa.int64()),
+            "timestamp": pa.array(np.arange(n) / 10.0),
+            "pose_left": fixed_list(left, 3),
+            "pose_right": fixed_list(right, 3),
+            "cmd_left": fixed_list(left, 3),
+            "cmd_right": fixed_list(right, 3),
+            "shape": fixed_list(np.repeat(arc(0.0).ravel()[None], n, axis=0), 36),
+            "goal": fixed_list(flat[:, :goal_width] if goal_width <= 36 else flat, goal_width),
+            "track_quality": pa.array(np.zeros(n, np.int8), pa.int8()),
+            "gt_shape": pa.nulls(n, SHAPE),
+        }
+    )
+
+
+def write_goal_folder(folder: Path, bows: tuple[float, ...] = BOWS, ids: tuple[int, ...] = TEST_IDS) -> Path:
+    """A tracked folder whose split.test episodes end in the given arcs (two train episodes too)."""
+    for k in (0, 1):
+        write_table(episode_path(folder, k), episode_table(k, arc(0.01)), TRACKED_EPISODE_SCHEMA)
+    for k, bow in zip(ids, bows, strict=True):
+        write_table(episode_path(folder, k), episode_table(k, arc(bow)), TRACKED_EPISODE_SCHEMA)
+    atomic_write_json(folder / "meta" / "info.json", {"fps": 10, "split": {"train": [0, 1], "test": list(ids)}})
+    return folder
+
+
+class GoalSeekingPolicy(torch.nn.Module):
+    """A real TorchScript policy: grippers follow the goal's end points, the x of the
+    middle shifts towards the goal bow. Maps (B, 78) -> (B, 6) inside the workspace."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("lo", torch.tensor([0.3, 0.1, 0.3, -0.3, -0.785, -0.785]))
+        self.register_buffer("hi", torch.tensor([0.6, 0.3, 0.6, -0.1, 0.785, 0.785]))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        goal = obs[:, :36].reshape(-1, 18, 2)
+        bow = goal[:, :, 0].mean(dim=1) - 0.5 * (goal[:, 0, 0] + goal[:, 17, 0])
+        yaw = 4.0 * bow
+        out = torch.stack([goal[:, 0, 0], goal[:, 0, 1], goal[:, 17, 0], goal[:, 17, 1], yaw, -yaw], dim=1)
+        return torch.maximum(torch.minimum(out, self.hi), self.lo)
+
+
+def save_policy(folder: Path, module: torch.nn.Module, info: dict[str, Any] | None = None) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.jit.script(module).save(str(folder / "policy.pt"))
+    if info is not None:
+        atomic_write_json(folder / "config.json", info)
+    return folder
+
+
+def tiny_cfg(**over: Any) -> EvaluateConfig:
+    return from_mapping(EvaluateConfig, {**TINY, **over}, "evaluate")
+
+
+def tiny_configs(sim_cfg: SimConfig | None = None, **over: Any) -> EvaluationConfigs:
+    """Default sim, rig and log sections with the tiny protocol."""
+    return EvaluationConfigs(sim_cfg or SimConfig(), RigConfig(), LogConfig(), tiny_cfg(**over))
+
+
+def out_paths(tmp_path: Path, tracked: Path | None, mode: str = "sim", run: str = "soft-aug8-s0") -> EvaluationPaths:
+    return EvaluationPaths(
+        tracked,
+        tmp_path / "reports" / "eval" / mode / f"{run}.json",
+        tmp_path / "reports" / "rerun" / mode / f"{run}.rrd",
+        tmp_path / "eval_logs" / mode / run,
+    )
+
+
+def decode(path: Path) -> dict[str, list[tuple[int, Any]]]:
+    """All messages of an MCAP file via mcap + mcap_ros2 directly (not our reader)."""
+    out: dict[str, list[tuple[int, Any]]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            out.setdefault(channel.topic, []).append((message.log_time, msg))
+    return out

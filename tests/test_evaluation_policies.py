@@ -1,0 +1,139 @@
+"""pipeline.evaluation.policies: loading policy.pt, the model's run spec, and the
+two reference policies (unit tests, then a real rollout of each on the sim)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.evaluation.config import EvaluationError, PolicyError
+from pipeline.evaluation.evaluate import evaluate_policy
+from pipeline.evaluation.policies import (
+    PoseOracle,
+    do_nothing,
+    load_policy,
+    read_model_info,
+    reference_source,
+    train_info,
+    trained_source,
+)
+from pipeline.evaluation.protocol import load_goal_pool
+from pipeline.layout import make_observation
+from pipeline.shape import rmse
+from pipeline.workspace import poses_to_action
+from tests.evalfixtures import GoalSeekingPolicy, arc, decode, end_poses, out_paths, save_policy, tiny_configs, write_goal_folder
+
+
+class WrongInput(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin = torch.nn.Linear(10, 6)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.lin(obs)
+
+
+class WrongOutput(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin = torch.nn.Linear(78, 5)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.lin(obs)
+
+
+@pytest.fixture
+def tracked(tmp_path: Path) -> Path:
+    return write_goal_folder(tmp_path / "soft" / "tracked")
+
+
+def test_policy_file_errors_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(PolicyError, match=r"missing[/\\]policy.pt: policy file not found"):
+        load_policy(tmp_path / "missing")
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    (garbage / "policy.pt").write_bytes(b"not a torchscript archive")
+    with pytest.raises(PolicyError, match=r"garbage[/\\]policy.pt: not a loadable TorchScript policy"):
+        load_policy(garbage)
+    with pytest.raises(PolicyError, match=r"wrong_in[/\\]policy.pt: policy does not accept a \(batch, 78\) observation"):
+        load_policy(save_policy(tmp_path / "wrong_in", WrongInput()))
+    with pytest.raises(PolicyError, match=r"wrong_out[/\\]policy.pt: .* to \(2, 5\), expected \(2, 6\)"):
+        load_policy(save_policy(tmp_path / "wrong_out", WrongOutput()))
+
+
+def test_a_trained_source_loads_policy_pt_lazily_and_records_the_run_spec(tmp_path: Path) -> None:
+    spec = {"run": "soft-aug8-s0", "material": "soft", "ratio": 8.0, "alpha": 2.5, "seed": 0, "strategy": "intra", "study": "s"}
+    model = save_policy(tmp_path / "m", GoalSeekingPolicy(), {"run": spec, "mlflow_run_id": "abc", "git": {"commit": "x"}})
+    info = read_model_info(model)
+    assert info["run_name"] == "soft-aug8-s0" and info["mlflow_run_id"] == "abc" and "git" not in info
+    assert train_info(info) == {"ratio": 8.0, "alpha": 2.5, "seed": 0, "study": "s", "strategy": "intra"}
+    source = trained_source("soft-aug8-s0", model, "soft", info)
+    assert (source.name, source.material, source.info["model"]) == ("soft-aug8-s0", "soft", str(model))
+    obs = make_observation(arc(0.03), arc(0.0), np.array([0.5, 0.23, 0.0]), np.array([0.5, -0.23, 0.0]))
+    out = source.make([])(obs[None])
+    np.testing.assert_allclose(out[0, :4], [arc(0.03)[0, 0], arc(0.03)[0, 1], arc(0.03)[17, 0], arc(0.03)[17, 1]], atol=1e-6)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text("{not json")
+    with pytest.raises(EvaluationError, match=r"bad[/\\]config.json: not valid JSON"):
+        read_model_info(tmp_path / "bad")
+    assert read_model_info(tmp_path / "none") == {}
+
+
+def test_do_nothing_returns_the_observed_poses() -> None:
+    left, right = np.array([0.41, 0.22, 0.3]), np.array([0.52, -0.18, -0.2])
+    obs = np.stack([make_observation(arc(0.03), arc(0.01), left, right), make_observation(arc(0.0), arc(0.0), right, left)])
+    out = do_nothing(obs)
+    np.testing.assert_array_equal(out[0], poses_to_action(left, right))
+    np.testing.assert_array_equal(out[1], poses_to_action(right, left))
+    with pytest.raises(ValueError, match=r"do_nothing: expected \(batch, 78\)"):
+        do_nothing(obs[:, :70])
+
+
+def test_pose_oracle_returns_the_end_poses_of_the_active_goals_episode(tracked: Path) -> None:
+    pool = load_goal_pool(tracked, 0.01)
+    oracle = PoseOracle(pool)
+    here = np.array([0.5, 0.23, 0.0]), np.array([0.5, -0.23, 0.0])
+    obs = np.stack([make_observation(g.shape, arc(0.0), *here) for g in (pool[3], pool[7], pool[3])])
+    out = oracle(obs)
+    for row, goal in zip(out, (pool[3], pool[7], pool[3]), strict=True):
+        np.testing.assert_array_equal(row, poses_to_action(*end_poses(goal.episode)))
+    assert not np.array_equal(out[0], out[1])
+    with pytest.raises(PolicyError, match=r"pose oracle: the goal of observation 0 is none of the pool's goals"):
+        oracle(make_observation(arc(0.033), arc(0.0), *here)[None])
+    stripped = [type(g)(g.episode, g.shape, g.curvature, g.bow_m) for g in pool[:2]]
+    with pytest.raises(PolicyError, match=r"no end poses for the goals of episodes \[20, 21\]"):
+        PoseOracle(stripped)
+    with pytest.raises(PolicyError, match="unknown reference policy 'oracle'"):
+        reference_source("oracle", "soft")
+
+
+def test_reference_policies_on_the_protocol(tmp_path: Path, tracked: Path) -> None:
+    """A real rollout of each: do_nothing holds the start, the oracle commands each goal's end poses."""
+    cfgs = tiny_configs(n_random_sequences=0)
+    held = evaluate_policy(reference_source("do_nothing", "soft"), "sim", out_paths(tmp_path, tracked, run="dn"), cfgs)
+    assert (held["policy"], held["reference"]) == ("do_nothing-soft", "do_nothing")
+    reached = [np.array(f["reached"]) for f in held["final_shapes"]]
+    assert max(float(rmse(r, reached[0])) for r in reached) < 1e-3  # the DLO stays where it started
+    for f, value in zip(held["final_shapes"], held["rmse_per_shape"], strict=True):
+        assert value == pytest.approx(float(rmse(np.array(f["goal"]), reached[0])), abs=1e-3)
+
+    paths = out_paths(tmp_path, tracked, run="oracle")
+    oracle = evaluate_policy(reference_source("pose_oracle", "soft"), "sim", paths, cfgs)
+    assert oracle["policy"] == "pose_oracle-soft"
+    events = [json.loads(m.data) for _, m in decode(paths.log_dir / "paper.mcap")[cfgs.logs.topics.events]]
+    active = None
+    n_targets = 0
+    for e in events:
+        if e["type"] == "goal":
+            active = e["source_episode"]
+        elif e["type"] == "target":
+            left, right = end_poses(active)
+            np.testing.assert_allclose(e["left"], left, atol=1e-12)
+            np.testing.assert_allclose(e["right"], right, atol=1e-12)
+            n_targets += 1
+    assert n_targets == 8 * 2
+    assert oracle["rmse_per_shape"] != held["rmse_per_shape"]

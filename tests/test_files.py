@@ -1,0 +1,81 @@
+"""pipeline.files: atomic writes leave the old file or the new one, never a mix or a
+stray temporary file; finished files follow the umask; a staged folder replaces
+its target only on success."""
+
+from __future__ import annotations
+
+import os
+import stat
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from pipeline.files import atomic_write, atomic_write_json, file_digest, replace_dir, staged_dir, tree_digest
+
+
+@pytest.fixture
+def umask() -> Iterator[None]:
+    old = os.umask(0o022)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+@pytest.mark.parametrize(("mask", "file_mode", "dir_mode"), [(0o022, 0o644, 0o755), (0o002, 0o664, 0o775), (0o077, 0o600, 0o700)])
+def test_outputs_follow_the_umask(tmp_path: Path, umask: None, mask: int, file_mode: int, dir_mode: int) -> None:
+    os.umask(mask)
+    atomic_write_json(tmp_path / "a.json", {"x": 1})
+    assert _mode(tmp_path / "a.json") == file_mode
+    with staged_dir(tmp_path / "out") as tmp:
+        (tmp / "f").write_text("x")
+    assert _mode(tmp_path / "out") == dir_mode
+
+
+def test_failed_write_keeps_the_old_file_and_no_temporary(tmp_path: Path) -> None:
+    target = tmp_path / "policy.pt"
+    target.write_bytes(b"old")
+
+    def half_then_fail(tmp: Path) -> None:
+        tmp.write_bytes(b"new but incomplete")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(target, half_then_fail)
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.pt"]
+
+
+def test_temporary_name_keeps_the_extension(tmp_path: Path) -> None:
+    seen: list[str] = []
+    atomic_write(tmp_path / "policy.pt", lambda tmp: seen.append(tmp.name) or tmp.write_bytes(b"x"))
+    assert seen[0].startswith(".policy.pt.") and seen[0].endswith(".pt")
+
+
+def test_staged_dir_swaps_in_only_on_success(tmp_path: Path) -> None:
+    target = tmp_path / "episodes"
+    replace_dir(target, {"a.parquet": b"good", "meta/info.json": b"{}"})
+    with pytest.raises(RuntimeError):
+        with staged_dir(target) as tmp:
+            (tmp / "b.parquet").write_bytes(b"partial")
+            raise RuntimeError("no usable episode")
+    assert sorted(p.relative_to(target).as_posix() for p in target.rglob("*") if p.is_file()) == ["a.parquet", "meta/info.json"]
+    assert [p.name for p in tmp_path.iterdir()] == ["episodes"]  # no staging folder left behind
+    replace_dir(target, {"c.parquet": b"new"})
+    assert [p.name for p in target.iterdir()] == ["c.parquet"]
+
+
+def test_digests_are_content_digests(tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x").write_bytes(b"1")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "x").write_bytes(b"1")
+    assert tree_digest(tmp_path / "a") == tree_digest(tmp_path / "b")
+    (tmp_path / "b" / "x").write_bytes(b"2")
+    assert tree_digest(tmp_path / "a") != tree_digest(tmp_path / "b")
+    assert file_digest(tmp_path / "a" / "x") == "6b86b273ff34fce19d6b804eff5a3f5747ada4eaa22f1d49c01e52ddb7875b4b"  # sha256("1")
