@@ -27,6 +27,11 @@ using columnar ``send_columns`` so a 40 s sequence costs milliseconds.
 
 from __future__ import annotations
 
+import shutil
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -64,7 +69,7 @@ def table_view(xy: np.ndarray) -> np.ndarray:
 
 def make_recording(application_id: str, path: Path | None) -> rr.RecordingStream:
     """A recording saved to ``path`` (a temporary name until :func:`finish_recording`),
-    or, without a path, one for :meth:`~rerun.RecordingStream.spawn`."""
+    or, without a path, one to connect to a viewer (:func:`start_viewer`)."""
     import rerun as rr
 
     rec = rr.RecordingStream(application_id)
@@ -294,14 +299,62 @@ def log_episode(rec: rr.RecordingStream, folder: Path, episode: int, prefix: str
     return counts
 
 
-def write_episode_rrd(folder: Path, episode: int, path: Path | None) -> dict[str, int]:
-    """Write one episode to ``path`` (``.rrd``), or open a viewer when ``path`` is None."""
+VIEWER_PORT = 9876
+LOCALHOST = "127.0.0.1"
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` CLI of this interpreter's environment (the venv's), else the one on PATH."""
+    here = Path(sys.executable).parent / "rerun"
+    found = str(here) if here.exists() else shutil.which("rerun")
+    if found is None:
+        raise DataError("rerun: the Rerun viewer executable was not found (pip install rerun-sdk)")
+    return found
+
+
+def start_viewer(
+    bind: str = LOCALHOST, port: int = VIEWER_PORT, headless: bool = False, timeout_s: float = 30.0
+) -> subprocess.Popen[bytes]:
+    """Start a Rerun viewer (or, ``headless``, only its gRPC server) listening on ``bind:port``.
+
+    ``RecordingStream.spawn`` starts a viewer that listens on every interface
+    (rerun's ``--bind`` defaults to 0.0.0.0); this one binds to ``bind``,
+    localhost unless the caller asks otherwise, as scripts/mlflow_ui.sh does.
+    Returns once the port accepts connections.
+    """
+    cmd = [rerun_executable(), "--bind", bind, "--port", str(port), *(["--serve-grpc"] if headless else [])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    host = LOCALHOST if bind in ("0.0.0.0", "::") else bind
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            err = proc.stderr.read().decode(errors="replace").strip().splitlines() if proc.stderr else []
+            raise DataError(f"rerun viewer on {bind}:{port} exited with {proc.returncode}: {err[-1] if err else 'no output'}")
+        with socket.socket() as probe:
+            probe.settimeout(0.5)
+            if probe.connect_ex((host, port)) == 0:
+                return proc
+        time.sleep(0.2)
+    proc.kill()
+    raise DataError(f"rerun viewer on {bind}:{port} did not start within {timeout_s:.0f} s")
+
+
+def viewer_url(bind: str = LOCALHOST, port: int = VIEWER_PORT) -> str:
+    host = LOCALHOST if bind in ("0.0.0.0", "::") else bind
+    return f"rerun+http://{host}:{port}/proxy"
+
+
+def write_episode_rrd(
+    folder: Path, episode: int, path: Path | None, bind: str = LOCALHOST, port: int = VIEWER_PORT
+) -> dict[str, int]:
+    """Write one episode to ``path`` (``.rrd``), or show it in a viewer on ``bind:port`` when ``path`` is None."""
     folder = Path(folder)
     app = f"dlo_episode_{folder.parent.name}_{episode}"
     counts: dict[str, int] = {}
     if path is None:
         rec = make_recording(app, None)
-        rec.spawn()
+        start_viewer(bind, port)
+        rec.connect_grpc(viewer_url(bind, port))
         counts.update(log_episode(rec, folder, episode))
         send_layout(rec, ["episode"])
         rec.flush()

@@ -30,7 +30,8 @@ from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, eva
 from pipeline.evaluation.policies import PolicySource, read_model_info, train_info, train_run_id, trained_source
 from pipeline.evaluation.rollout import load_online_tracker
 from pipeline.evaluation.scoring import mlflow_metrics
-from pipeline.stage import make_parser
+from pipeline.runs import CONFIG_FILE, check_name
+from pipeline.stage import DataError, make_parser
 from pipeline.viz import write_evaluation_rrd
 
 
@@ -130,8 +131,18 @@ def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | 
     args = parser.parse_args(argv)
     request = parse_request(parser, args)
     info = read_model_info(args.model)
-    material = request.cfgs.check_material(str(args.material or info.get("material", "")), "material (config.json or --material)")
-    study = args.study or str(info.get("study") or "evaluation")
+    if args.material is None and "material" not in info:
+        where = args.model / CONFIG_FILE
+        why = "has no run.material" if where.exists() else "not found"
+        raise DataError(f"{where}: {why}, so the material is unknown; pass --material soft|elastic")
+    key = "--material" if args.material is not None else f"{args.model / CONFIG_FILE}: run.material"
+    material = request.cfgs.check_material(str(args.material or info["material"]), key)
+    study = (
+        check_name(args.study, "--study")
+        if args.study
+        else check_name(str(info.get("study") or "evaluation"), "config.json: run.study")
+    )
+    check_name(args.run, "--run")
     metrics = evaluate_source(trained_source(args.run, args.model, material, info), mode, request)
     stage = f"evaluate_{mode}"
     mlflow_params = {

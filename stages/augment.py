@@ -20,6 +20,7 @@ from pipeline import experiment
 from pipeline.augment import STATS_FILE, AugmentConfig, check_ratio, run_augment
 from pipeline.config import Params, check_material, to_dict
 from pipeline.episodes import SchemaError
+from pipeline.runs import check_name
 from pipeline.stage import DataError, make_parser, run_stage
 
 
@@ -45,6 +46,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "augment": to_dict(cfg),
     }
     run_name = args.run_name or args.out.name
+    check_name(args.study, "--study")
+    check_name(run_name, "--run-name")
     with experiment.stage_run("augment", args.study, run_name, params, inputs=[args.tracked]) as run:
         try:
             result = run_augment(args.tracked, args.out, args.material, ratio, cfg)

@@ -18,6 +18,7 @@ from pipeline.baseline import BaselineConfig
 from pipeline.config import flatten
 from pipeline.evaluation.config import MODES
 from pipeline.evaluation.policies import baseline_source
+from pipeline.runs import check_name
 from pipeline.stage import make_parser, run_stage
 from stages._evaluation import add_evaluation_args, evaluate_source, parse_request, record_evaluation, summary_line
 
@@ -29,6 +30,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--study", default="baselines", help="MLflow experiment of the baseline runs")
     add_evaluation_args(parser)
     args = parser.parse_args(argv)
+    check_name(args.study, "--study")
     request = parse_request(parser, args)
     cfg = request.params.section(BaselineConfig, "baseline")
     material = request.cfgs.check_material(args.material, "--material")

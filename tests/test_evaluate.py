@@ -268,13 +268,17 @@ def test_unstable_sim_stops_with_the_step_and_writes_no_metrics(
     brittle = MaterialPreset(bend_pa=1e12, twist_pa=1e12, damping=0.0, rgba=(1.0, 0.0, 0.0, 1.0))
     sim_cfg = SimConfig(timestep_s=0.01, materials={"soft": brittle})
     paths = out_paths(tmp_path, tracked)
+    paths.log_dir.mkdir(parents=True)
+    (paths.log_dir / "paper.mcap").write_bytes(b"the previous evaluation's log")
     with pytest.raises(
         EvaluationError, match=r"paper sequence, policy step 0 \(goal 0, test episode 21, t=0.00 s\): simulation became unstable"
     ):
         evaluate_policy(trained(model, "p"), "sim", paths, tiny_configs(sim_cfg), write_rrd=write_evaluation_rrd)
     assert not paths.out_json.exists() and not paths.rrd.exists()
-    assert not (paths.log_dir / "paper.mcap").exists()  # only the .partial is left
-    assert (paths.log_dir / "paper.mcap.partial").exists()
+    # The failed rollout was recorded aside: the previous logs are intact, and no staging folder is left.
+    assert [p.name for p in paths.log_dir.iterdir()] == ["paper.mcap"]
+    assert (paths.log_dir / "paper.mcap").read_bytes() == b"the previous evaluation's log"
+    assert [p.name for p in paths.log_dir.parent.iterdir()] == [paths.log_dir.name]
 
 
 def test_non_finite_action_names_the_policy_step(tmp_path: Path, tracked: Path) -> None:

@@ -94,6 +94,13 @@ def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: P
         _blank_out(tmp_path / "p/episodes", ep)
     with pytest.raises(DataError, match="no episode could be tracked.*DLO not found"):
         track_dataset(tmp_path / "p/episodes", tmp_path / "t2", TrackConfig(workers=1), TrackerConfig(), "soft")
+    # A failed re-track into the first output leaves it as it was: same files, same bytes, no staging left.
+    before = {f.relative_to(tmp_path / "t"): f.read_bytes() for f in (tmp_path / "t").rglob("*") if f.is_file()}
+    with pytest.raises(DataError, match="no episode could be tracked"):
+        track_dataset(tmp_path / "p/episodes", tmp_path / "t", TrackConfig(workers=1), TrackerConfig(), "soft")
+    after = {f.relative_to(tmp_path / "t"): f.read_bytes() for f in (tmp_path / "t").rglob("*") if f.is_file()}
+    assert after == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p", "t"]
 
 
 def test_track_stage_writes_tracked_episodes_metrics_and_mlflow_run(

@@ -3,6 +3,8 @@ evaluation logs, written to real .rrd files and read back."""
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 
 import cv2
@@ -128,3 +130,44 @@ def test_evaluation_rrd_from_a_sequence_log(tmp_path: Path) -> None:
     assert rows["/paper/camera"] == 21 and rows["/paper/grippers"] == 41 and rows["/paper/rmse_window_end"] == 2
     assert rows["/paper/rmse"] == 21
     assert [p.name for p in (tmp_path / "rr").iterdir()] == ["eval.rrd"]  # no temporary file left
+
+
+def _listening(port: int) -> set[str]:
+    """Local addresses in LISTEN state on ``port`` (from /proc/net/tcp, tcp6)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, hexport = local.rsplit(":", 1)
+            if state == "0A" and int(hexport, 16) == port:
+                if len(addr) == 8:
+                    found.add(".".join(str(b) for b in reversed(bytes.fromhex(addr))))
+                else:
+                    found.add("::" if set(addr) == {"0"} else addr)
+    return found
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.parametrize(("bind", "expected"), [("127.0.0.1", {"127.0.0.1"}), ("0.0.0.0", {"0.0.0.0"})])
+def test_viewer_listens_only_where_asked(bind: str, expected: set[str]) -> None:
+    """The viewer view_episode starts binds to 127.0.0.1 by default (Rerun's own default is 0.0.0.0);
+    the second case shows the check sees an all-interfaces listener when one is asked for."""
+    import inspect
+
+    from pipeline.viz import LOCALHOST, start_viewer, write_episode_rrd
+
+    assert inspect.signature(write_episode_rrd).parameters["bind"].default == LOCALHOST == "127.0.0.1"
+    port = _free_port()
+    proc = start_viewer(bind, port, headless=True)
+    try:
+        assert _listening(port) == expected
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)

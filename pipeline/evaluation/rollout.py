@@ -50,9 +50,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 import cv2
 import numpy as np
 
-from pipeline.evaluation.config import PAPER, RANDOM, EvaluateConfig, EvaluationError, PolicyError
+from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.policies import Policy
 from pipeline.evaluation.protocol import SequenceSpec, check_shape
+from pipeline.files import staged_dir
 from pipeline.layout import ACTION_DIM, make_observation
 from pipeline.logs import LogConfig, LogWriter
 from pipeline.rig import RobotObservation
@@ -319,13 +320,6 @@ def run_sequence(
     return Path(log_path)
 
 
-def clear_sequence_logs(log_dir: Path) -> None:
-    """Old sequence logs of this evaluation would be scored with the new ones."""
-    for pattern in (f"{PAPER}.mcap*", f"{RANDOM}_*.mcap*"):
-        for old in Path(log_dir).glob(pattern):
-            old.unlink()
-
-
 def run_sequences(
     robot: EvalRobot,
     policy: Policy,
@@ -335,14 +329,17 @@ def run_sequences(
     log_dir: Path,
     progress: Callable[[str], None] | None = None,
 ) -> list[Path]:
-    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``random_000.mcap``, ...)."""
+    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``random_000.mcap``, ...).
+
+    The logs are recorded into a staging folder that replaces ``log_dir`` only
+    when every sequence finished: a failed or killed evaluation leaves the
+    previous logs (and the metrics scored from them) as they were.
+    """
     log_dir = Path(log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    clear_sequence_logs(log_dir)
-    paths = []
-    for spec in sequences:
-        t0 = time.perf_counter()
-        paths.append(run_sequence(robot, policy, spec, source, ctx, log_dir / f"{spec.name}.mcap"))
-        if progress is not None:
-            progress(f"{spec.name}: {time.perf_counter() - t0:.1f} s")
-    return paths
+    with staged_dir(log_dir) as tmp:
+        for spec in sequences:
+            t0 = time.perf_counter()
+            run_sequence(robot, policy, spec, source, ctx, tmp / f"{spec.name}.mcap")
+            if progress is not None:
+                progress(f"{spec.name}: {time.perf_counter() - t0:.1f} s")
+    return [log_dir / f"{spec.name}.mcap" for spec in sequences]

@@ -19,7 +19,7 @@ from typing import Any
 
 from pipeline.config import MATERIALS, Params, check, check_range
 from pipeline.evaluation.config import MODES
-from pipeline.runs import RunSpec, load_experiments
+from pipeline.runs import RunSpec, check_name, load_experiments
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class ReportConfig:
         for material, run in self.rl_runs.items():
             check(material in MATERIALS, f"{prefix}.rl_runs.{material}", f"unknown material (known: {', '.join(MATERIALS)})")
             check(bool(run) and "/" not in run, f"{prefix}.rl_runs.{material}", f"must be a run name, got {run!r}")
-        check(bool(self.experiment), f"{prefix}.experiment", "must not be empty")
+        check_name(self.experiment, f"{prefix}.experiment")
 
 
 @dataclass(frozen=True)

@@ -96,7 +96,17 @@ class TrackerConfig:
         check_range(self.length_m, f"{prefix}.length_m", lo=0.05, hi=5.0)
         check_range(self.radius_m, f"{prefix}.radius_m", lo=5e-4, hi=0.05)
         check_range(self.n_sections, f"{prefix}.n_sections", lo=4, hi=500)
-        check_range(self.n_points, f"{prefix}.n_points", lo=2, hi=self.n_sections)
+        # The episode schema and the observation layout (pipeline/layout.py) are built on N_POINTS.
+        check(
+            self.n_points == N_POINTS,
+            f"{prefix}.n_points",
+            f"must be {N_POINTS}: the tracked-episode schema and the 78-D observation fix {N_POINTS} points, got {self.n_points}",
+        )
+        check(
+            self.n_sections >= self.n_points,
+            f"{prefix}.n_sections",
+            f"must be >= n_points ({self.n_points}), got {self.n_sections}",
+        )
         check_range(self.lattice_half_width_m, f"{prefix}.lattice_half_width_m", lo=self.radius_m, hi=0.1)
         check_range(self.ref_spacing_m, f"{prefix}.ref_spacing_m", lo=5e-4, hi=self.length_m / 4)
         check_range(self.ref_arc_samples, f"{prefix}.ref_arc_samples", lo=1, hi=64)
@@ -123,7 +133,7 @@ class TrackerConfig:
 
     def hsv_for(self, material: str) -> HsvRange:
         if material not in self.hsv:
-            raise ConfigError(f"tracking.hsv: no colour range for material {material!r} (known: {', '.join(self.hsv)})")
+            raise ConfigError(f"tracker.hsv.{material}: no colour range for material {material!r} (known: {', '.join(self.hsv)})")
         return self.hsv[material]
 
 

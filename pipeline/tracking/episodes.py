@@ -48,7 +48,7 @@ from pipeline.episodes import (
     read_table,
     write_table,
 )
-from pipeline.files import atomic_write_json
+from pipeline.files import atomic_write_json, staged_dir
 from pipeline.shape import N_POINTS
 from pipeline.stage import DataError
 from pipeline.tracking.config import CameraModel, TrackConfig, TrackerConfig
@@ -197,11 +197,26 @@ def track_dataset(
         raise DataError(str(exc)) from exc
     track_wall = time.perf_counter() - t_wall
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with staged_dir(out_dir) as staging:
+        return _write_tracked(results, paths, info, staging, cfg, material, episodes_dir, t_wall, track_wall)
+
+
+def _write_tracked(
+    results: list[EpisodeTrack],
+    paths: list[Path],
+    info: dict[str, Any],
+    out_dir: Path,
+    cfg: TrackConfig,
+    material: str,
+    episodes_dir: Path,
+    t_wall: float,
+    track_wall: float,
+) -> dict[str, Any]:
+    """Write the kept episodes, meta and quality into ``out_dir`` (the staging folder
+    that replaces the stage's output only when everything here succeeded)."""
     kept, skipped = [], []
     counts = dict.fromkeys(QUALITY_NAMES.values(), 0)
     errors_pred, errors_gt = [], []
-    written = set()
     for res, path in zip(results, paths, strict=False):
         raw = read_table(path, RAW_EPISODE_SCHEMA)
         for code, name in QUALITY_NAMES.items():
@@ -212,14 +227,10 @@ def track_dataset(
             continue
         target = episode_path(out_dir, res.episode)
         write_table(target, tracked_table(raw, res.shapes, res.quality), TRACKED_EPISODE_SCHEMA)
-        written.add(target)
         kept.append(res.episode)
         if raw.column("gt_shape").null_count == 0:
             errors_pred.append(res.shapes.reshape(-1, 2))
             errors_gt.append(column_array(raw, "gt_shape").reshape(-1, 2))
-    for stale in out_dir.glob("episode_*.parquet"):
-        if stale not in written:
-            stale.unlink()
     if not kept:
         raise DataError(f"{episodes_dir}: no episode could be tracked ({skipped[0]['reason'] if skipped else 'none'})")
 
