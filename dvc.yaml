@@ -84,8 +84,7 @@ stages:
       outs:
       - processed/${item}/tracked
       metrics:
-      - processed/${item}/tracking_metrics.json:
-          cache: false
+      - processed/${item}/tracking_metrics.json
 
   augment:
     matrix:
@@ -196,10 +195,8 @@ stages:
       - reports/rerun/sim/baseline-${item}.rrd
       - reports/rerun/robot/baseline-${item}.rrd
       metrics:
-      - reports/eval/sim/baseline-${item}.json:
-          cache: false
-      - reports/eval/robot/baseline-${item}.json:
-          cache: false
+      - reports/eval/sim/baseline-${item}.json
+      - reports/eval/robot/baseline-${item}.json
 
   evaluate_sim:
     foreach: ${experiments}
@@ -252,8 +249,7 @@ stages:
       - processed/eval_logs/sim/${key}
       - reports/rerun/sim/${key}.rrd
       metrics:
-      - reports/eval/sim/${key}.json:
-          cache: false
+      - reports/eval/sim/${key}.json
 
   evaluate_robot:
     foreach: ${robot_runs}
@@ -307,8 +303,7 @@ stages:
       - processed/eval_logs/robot/${key}
       - reports/rerun/robot/${key}.rrd
       metrics:
-      - reports/eval/robot/${key}.json:
-          cache: false
+      - reports/eval/robot/${key}.json
 
   report:
     cmd: >-
@@ -341,18 +336,18 @@ stages:
     - experiments
     - materials
     outs:
-    - reports/index.html: {cache: false}
-    - reports/table1.md: {cache: false}
-    - reports/fig5_aug_sweep.png: {cache: false}
-    - reports/fig5_alpha_sweep.png: {cache: false}
-    - reports/fig6_final_shapes.png: {cache: false}
-    - reports/tracking_error.png: {cache: false}
-    - reports/training_curves.png: {cache: false}
-    - reports/report_manifest.json: {cache: false}
-    - reports/plots: {cache: false}
+    - reports/index.html
+    - reports/table1.md
+    - reports/fig5_aug_sweep.png
+    - reports/fig5_alpha_sweep.png
+    - reports/fig6_final_shapes.png
+    - reports/tracking_error.png
+    - reports/training_curves.png
+    - reports/report_manifest.json
+    - reports/plots
     metrics:
-    - reports/table1.json: {cache: false}
-    - reports/tracking.json: {cache: false}
+    - reports/table1.json
+    - reports/tracking.json
 
 plots:
 - Fig. 5 augmentation sweep (mean RMSE):
