@@ -5,12 +5,14 @@ stages:
       cmd: python -m stages.collect --material ${item} --out raw/sim/${item}
       deps:
       - stages/collect.py
+      - pipeline/__init__.py
       - pipeline/collect.py
       - pipeline/config.py
       - pipeline/control.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/logs.py
+      - pipeline/progress.py
       - pipeline/rig.py
       - pipeline/ros2_msgdefs.json
       - pipeline/runs.py
@@ -33,11 +35,16 @@ stages:
       cmd: python -m stages.ingest --material ${item} --source raw/sim/${item} --out processed/${item}
       deps:
       - stages/ingest.py
+      - pipeline/__init__.py
       - pipeline/config.py
       - pipeline/episodes.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/ingest.py
+      - pipeline/ingest_align.py
+      - pipeline/ingest_output.py
+      - pipeline/ingest_quality.py
+      - pipeline/ingest_sources.py
       - pipeline/layout.py
       - pipeline/logs.py
       - pipeline/ros2_msgdefs.json
@@ -60,11 +67,13 @@ stages:
       cmd: python -m stages.track --material ${item} --episodes processed/${item}/episodes --out processed/${item}/tracked --metrics processed/${item}/tracking_metrics.json
       deps:
       - stages/track.py
+      - pipeline/__init__.py
       - pipeline/config.py
       - pipeline/episodes.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/layout.py
+      - pipeline/progress.py
       - pipeline/runs.py
       - pipeline/shape.py
       - pipeline/stage.py
@@ -93,12 +102,14 @@ stages:
     cmd: python -m stages.augment --material ${item.material} --ratio ${item.ratio} --tracked processed/${item.material}/tracked --out processed/datasets/${item.material}-${item.ratio}
     deps:
     - stages/augment.py
+    - pipeline/__init__.py
     - pipeline/augment.py
     - pipeline/config.py
     - pipeline/episodes.py
     - pipeline/experiment.py
     - pipeline/files.py
     - pipeline/layout.py
+    - pipeline/progress.py
     - pipeline/runs.py
     - pipeline/shape.py
     - pipeline/stage.py
@@ -118,6 +129,7 @@ stages:
         --out processed/models/${key} --checkpoints processed/checkpoints/${key}
       deps:
       - stages/train.py
+      - pipeline/__init__.py
       - pipeline/augment.py
       - pipeline/config.py
       - pipeline/episodes.py
@@ -125,6 +137,7 @@ stages:
       - pipeline/files.py
       - pipeline/layout.py
       - pipeline/networks.py
+      - pipeline/progress.py
       - pipeline/runs.py
       - pipeline/shape.py
       - pipeline/stage.py
@@ -151,6 +164,7 @@ stages:
       deps:
       - stages/_evaluation.py
       - stages/baseline.py
+      - pipeline/__init__.py
       - pipeline/baseline.py
       - pipeline/config.py
       - pipeline/control.py
@@ -166,6 +180,7 @@ stages:
       - pipeline/files.py
       - pipeline/layout.py
       - pipeline/logs.py
+      - pipeline/progress.py
       - pipeline/rig.py
       - pipeline/ros2_msgdefs.json
       - pipeline/runs.py
@@ -208,6 +223,7 @@ stages:
       deps:
       - stages/_evaluation.py
       - stages/evaluate_sim.py
+      - pipeline/__init__.py
       - pipeline/baseline.py
       - pipeline/config.py
       - pipeline/control.py
@@ -223,6 +239,7 @@ stages:
       - pipeline/files.py
       - pipeline/layout.py
       - pipeline/logs.py
+      - pipeline/progress.py
       - pipeline/rig.py
       - pipeline/ros2_msgdefs.json
       - pipeline/runs.py
@@ -261,6 +278,7 @@ stages:
       deps:
       - stages/_evaluation.py
       - stages/evaluate_robot.py
+      - pipeline/__init__.py
       - pipeline/baseline.py
       - pipeline/config.py
       - pipeline/control.py
@@ -276,6 +294,7 @@ stages:
       - pipeline/files.py
       - pipeline/layout.py
       - pipeline/logs.py
+      - pipeline/progress.py
       - pipeline/rig.py
       - pipeline/ros2_msgdefs.json
       - pipeline/runs.py
@@ -311,6 +330,7 @@ stages:
       --models processed/models --out reports
     deps:
     - stages/report.py
+    - pipeline/__init__.py
     - pipeline/config.py
     - pipeline/evaluation/__init__.py
     - pipeline/evaluation/config.py

@@ -84,6 +84,7 @@ ingest:                       # pipeline/ingest.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
   n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
                               # for balanced straight/convex/concave sequences
+  min_train_episodes: 2       # refuse a split that leaves fewer episodes than this to train on
   max_state_gap_s: 0.5
   min_episode_frames: 10
   max_camera_age_s: 0.15

@@ -16,7 +16,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.collect import CollectConfig, collect
-from pipeline.ingest import IngestConfig, find_log_files, ingest_logs
+from pipeline.ingest import IngestConfig, ingest_logs
+from pipeline.ingest_sources import find_log_files
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig

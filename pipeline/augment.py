@@ -76,6 +76,7 @@ from pipeline.episodes import (
 )
 from pipeline.files import atomic_write_bytes, atomic_write_json, staged_dir
 from pipeline.layout import ACTION_DIM, OBS_DIM, make_observations, state_rows
+from pipeline.progress import progress_bar
 from pipeline.runs import STRATEGIES
 from pipeline.shape import rmse
 from pipeline.workspace import poses_to_action
@@ -397,7 +398,11 @@ def episode_rows(tracked: TrackedSet, plan: EpisodePlan) -> dict[str, np.ndarray
 
 def make_goal_dataset(tracked: TrackedSet, plans: Sequence[EpisodePlan]) -> GoalDataset:
     """Assemble planned episodes into the float32 transition arrays."""
-    parts = [episode_rows(tracked, p) for p in plans]
+    with progress_bar(len(plans), "augment", "ep") as bar:
+        parts = []
+        for p in plans:
+            parts.append(episode_rows(tracked, p))
+            bar.update(1)
     lengths = np.array([p["rewards"].shape[0] for p in parts], dtype=np.int64)
     rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     rows["episode_ids"] = np.repeat(np.arange(len(parts), dtype=np.int64), lengths)

@@ -34,6 +34,7 @@ import numpy as np
 from pipeline.config import check, check_range, to_dict
 from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig, LogWriter
+from pipeline.progress import progress_bar
 from pipeline.rig import SIDES, RigConfig, SimRig
 from pipeline.shape import signed_bow
 from pipeline.sim import SimConfig
@@ -321,11 +322,7 @@ def collect(
             },
         )
 
-    progress = None
-    if cfg.progress:
-        from tqdm import tqdm
-
-        progress = tqdm(total=cfg.n_episodes, initial=start, desc=f"collect {material}", unit="ep")
+    progress = progress_bar(cfg.n_episodes, f"collect {material}", "ep", initial=start, enabled=None if cfg.progress else False)
     t_wall = time.perf_counter()
     try:
         for k in range(start, cfg.n_episodes):
@@ -334,11 +331,9 @@ def collect(
             write_manifest(records)
             if on_episode is not None:
                 on_episode(rec)
-            if progress is not None:
-                progress.update(1)
+            progress.update(1)
     finally:
-        if progress is not None:
-            progress.close()
+        progress.close()
         rig.sim.close()
     write_manifest(records)
     summary = json.loads(manifest_path.read_text())

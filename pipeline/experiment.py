@@ -192,15 +192,29 @@ def _initialise_sqlite(uri: str, db: Path) -> MlflowClient:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+# MLflow 3's UI opens an experiment without this tag on its GenAI onboarding page
+# ("Send your first trace"); with it, on the runs table of a model-training experiment.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+MODEL_TRAINING_KIND = "custom_model_development"
+
+
 def get_or_create_experiment(client: MlflowClient, name: str, policy: RetryPolicy = DEFAULT_RETRY) -> str:
     """Experiment id of ``name``; created (race-safely) when missing."""
 
     def attempt() -> str:
         exp = client.get_experiment_by_name(name)
         if exp is not None:
+            if exp.tags.get(EXPERIMENT_KIND_TAG) is None:
+                client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND)
             return str(exp.experiment_id)
         try:
-            return str(client.create_experiment(name, artifact_location=artifact_location(client.tracking_uri, name)))
+            return str(
+                client.create_experiment(
+                    name,
+                    artifact_location=artifact_location(client.tracking_uri, name),
+                    tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING_KIND},
+                )
+            )
         except Exception:
             # Another worker created it between our lookup and create.
             exp = client.get_experiment_by_name(name)

@@ -1,31 +1,39 @@
 """Ingest: raw 20 Hz MCAP logs (sim or real rig) -> 10 Hz Parquet episodes.
 
-Inputs: a folder of ``*.mcap`` files and/or rosbag2 folders (``metadata.yaml``
-plus MCAP storage files, as ``ros2 bag record -s mcap`` writes), or one such
-folder itself. Files are read in order (rosbag2: its ``relative_file_paths``)
-and their messages stream through one episode segmenter, so an episode may
-span files.
+Inputs: a folder of ``*.mcap`` files and/or rosbag2 folders, or one of them
+(:mod:`pipeline.ingest_sources`: reading order, sessions). The messages of all
+files stream through one episode segmenter (:class:`EpisodeScan`), so an
+episode may span files; each episode is aligned to the ``fps`` grid by
+:mod:`pipeline.ingest_align` (the paper down-samples 20 Hz to 10 Hz).
 
-Alignment on the ``fps`` grid (10 Hz, the paper down-samples 20 Hz to 10 Hz),
-``t_k = t_start + k / fps`` for ``t_k <= t_end``, using header stamps:
+Outputs, in ``out_dir`` (dvc.yaml's ``processed/<material>``):
+``episodes/episode_XXXXXX.parquet`` (:data:`~pipeline.episodes.RAW_EPISODE_SCHEMA`),
+``meta/info.json`` (fps, features, split, camera, source digests, and each
+episode's session and recorded index) and ``quality.json``
+(:mod:`pipeline.ingest_quality`). They are built aside and swapped in only on
+success (:mod:`pipeline.ingest_output`): a failed or killed run leaves the old
+outputs intact.
 
-* measured poses: linear interpolation between the bracketing samples (yaw
-  unwrapped). At 20 Hz with the grid on the start stamp this picks every other
-  sample exactly; ``state_interpolated`` flags frames with no raw sample within
-  ``interp_tol_s``;
-* commanded poses: zero-order hold (the latest command at or before ``t_k``),
-  because commands are piecewise constant;
-* camera frames: the latest colour/depth pair at or before ``t_k``, its age in
-  ``camera_age_s``; older than ``max_camera_age_s`` is stored as null;
-* ground-truth centreline (sim only): the nearest sample, resampled to 18 points.
+Params (``ingest``): ``fps``; ``n_test_episodes``, the held-out test pool (the
+last episodes), refused if it leaves fewer than ``min_train_episodes`` to
+train on; ``max_state_gap_s``, ``min_episode_frames``, ``max_camera_age_s``,
+``interp_tol_s``, ``require_camera`` (see :mod:`pipeline.ingest_align`).
 
-Robustness (each case is a one-line error or a logged, counted skip in
-``quality.json``): a file that is not MCAP, a truncated file (complete episodes
-before the cut are kept), a corrupted chunk (CRC or decompression failure:
-episodes overlapping it are skipped), an unexpected schema on a contract topic
-(error), a required topic missing from an episode, NaN/inf samples (dropped and
-interpolated over), non-monotonic or duplicated stamps (sorted, de-duplicated),
-a robot-state gap longer than ``max_state_gap_s``, too few frames.
+Robustness (each case is a one-line error or a counted skip in ``quality.json``):
+
+* a whole file that cannot be used -- empty, not MCAP, unreadable, a wrong
+  schema or encoding on a contract topic, a malformed episode event -- is
+  skipped with its reason, with every episode that has data in it; the
+  console gets one line of counts by reason. Only when nothing usable remains
+  is it an error;
+* within a file: a truncated file (complete episodes before the cut are
+  kept), a corrupted chunk (CRC or decompression failure: episodes
+  overlapping it are skipped), episodes whose events were lost, and the
+  per-episode cases of :mod:`pipeline.ingest_align`;
+* recorded episode indices that repeat across sessions: every episode is
+  kept and all are renumbered (:func:`pipeline.ingest_output.assign_indices`);
+* a rosbag2 ``metadata.yaml`` naming a missing file, an output folder that is
+  a file or not writable: one line naming the path.
 
 Messages are decoded by :class:`pipeline.logs.LogReader` (the reading half of
 the topic contract); damage it reports is turned into skips here.
@@ -35,26 +43,20 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import yaml
 
 from pipeline.config import check_range
-from pipeline.episodes import (
-    RAW_EPISODE_SCHEMA,
-    SHAPE,
-    episode_path,
-    fixed_list,
-    write_table,
-)
+from pipeline.episodes import RAW_EPISODE_SCHEMA, write_table
 from pipeline.files import atomic_write_json, file_digest
-from pipeline.layout import SHAPE_DIM
-from pipeline.logs import LogConfig, LogReader, Topics, pose_from_msg, quat_to_rotation
-from pipeline.shape import resample_polyline
+from pipeline.ingest_align import FEATURES, EpisodeBuffer, build_episode
+from pipeline.ingest_output import KeptEpisode, assign_indices, place_episodes, split_episodes, staged_output
+from pipeline.ingest_quality import BAD_EVENT, CONTRACT, UNREADABLE, Counters, Quality
+from pipeline.ingest_sources import LogSource, file_problem, find_log_sources
+from pipeline.logs import Decoded, LogConfig, LogReader, Topics, pose_from_msg, quat_to_rotation
 from pipeline.stage import DataError
 
 
@@ -62,6 +64,7 @@ from pipeline.stage import DataError
 class IngestConfig:
     fps: float = 10.0
     n_test_episodes: int = 30
+    min_train_episodes: int = 2
     max_state_gap_s: float = 0.5
     min_episode_frames: int = 10
     max_camera_age_s: float = 0.15
@@ -71,226 +74,11 @@ class IngestConfig:
     def validate(self, prefix: str) -> None:
         check_range(self.fps, f"{prefix}.fps", lo=0.1, hi=1000.0)
         check_range(self.n_test_episodes, f"{prefix}.n_test_episodes", lo=0)
+        check_range(self.min_train_episodes, f"{prefix}.min_train_episodes", lo=1)
         check_range(self.max_state_gap_s, f"{prefix}.max_state_gap_s", lo=0.0)
         check_range(self.min_episode_frames, f"{prefix}.min_episode_frames", lo=2)
         check_range(self.max_camera_age_s, f"{prefix}.max_camera_age_s", lo=0.0)
         check_range(self.interp_tol_s, f"{prefix}.interp_tol_s", lo=0.0)
-
-
-# ---------------------------------------------------------------------------
-# Sources: the MCAP files of a folder, in reading order (pipeline.logs.LogReader decodes them)
-# ---------------------------------------------------------------------------
-
-
-def find_log_files(source: Path) -> list[Path]:
-    """MCAP files of a folder (bare files and rosbag2 folders), in reading order."""
-    source = Path(source)
-    if source.is_file():
-        return [source]
-    if not source.is_dir():
-        raise DataError(f"{source}: input folder not found")
-    if (source / "metadata.yaml").exists():
-        return rosbag2_files(source)
-    files: list[Path] = []
-    for entry in sorted(source.iterdir()):
-        if entry.is_dir() and (entry / "metadata.yaml").exists():
-            files.extend(rosbag2_files(entry))
-        elif entry.is_file() and entry.suffix == ".mcap":
-            files.append(entry)
-    return files
-
-
-def rosbag2_files(bag: Path) -> list[Path]:
-    meta_path = bag / "metadata.yaml"
-    try:
-        meta = yaml.safe_load(meta_path.read_text())
-        info = meta["rosbag2_bagfile_information"]
-        storage = info.get("storage_identifier", "mcap")
-        rel = info.get("relative_file_paths") or sorted(p.name for p in bag.glob("*.mcap"))
-    except (yaml.YAMLError, KeyError, TypeError) as exc:
-        raise DataError(f"{meta_path}: not a rosbag2 metadata file ({exc})") from exc
-    if storage != "mcap":
-        raise DataError(f"{meta_path}: storage_identifier {storage!r} is not supported (record with -s mcap)")
-    return [bag / r for r in rel]
-
-
-# ---------------------------------------------------------------------------
-# Segmentation and alignment
-# ---------------------------------------------------------------------------
-
-
-@dataclass
-class EpisodeBuffer:
-    episode: int
-    start_ns: int
-    file: str
-    mode: str | None = None
-    end_ns: int | None = None
-    damaged: list[str] = field(default_factory=list)
-    series: dict[str, list[tuple[int, Any]]] = field(default_factory=dict)
-
-    def add(self, topic: str, stamp: int, value: Any) -> None:
-        self.series.setdefault(topic, []).append((stamp, value))
-
-
-@dataclass
-class Quality:
-    files_read: list[str] = field(default_factory=list)
-    files_failed: list[dict[str, str]] = field(default_factory=list)
-    damage: list[dict[str, Any]] = field(default_factory=list)
-    episodes_kept: list[int] = field(default_factory=list)
-    episodes_skipped: list[dict[str, Any]] = field(default_factory=list)
-    frames_interpolated: int = 0
-    samples_dropped: dict[str, int] = field(default_factory=lambda: {"nonfinite": 0, "duplicate_stamp": 0, "out_of_order": 0})
-
-    def skip(self, episode: int | None, file: str, reason: str) -> None:
-        self.episodes_skipped.append({"episode": episode, "file": file, "reason": reason})
-
-
-def _clean_series(samples: list[tuple[int, Any]], quality: Quality, finite_check: bool) -> tuple[np.ndarray, list[Any]]:
-    """Sort by stamp, drop duplicates and non-finite values; counts what was dropped."""
-    if not samples:
-        return np.zeros(0, dtype=np.int64), []
-    stamps = np.array([s for s, _ in samples], dtype=np.int64)
-    if np.any(np.diff(stamps) < 0):
-        quality.samples_dropped["out_of_order"] += int(np.sum(np.diff(stamps) < 0))
-    order = np.argsort(stamps, kind="stable")
-    stamps = stamps[order]
-    values = [samples[i][1] for i in order]
-    keep = np.ones(len(stamps), dtype=bool)
-    keep[1:] = np.diff(stamps) > 0
-    quality.samples_dropped["duplicate_stamp"] += int((~keep).sum())
-    if finite_check:
-        finite = np.array([bool(np.all(np.isfinite(v))) for v in values])
-        quality.samples_dropped["nonfinite"] += int((keep & ~finite).sum())
-        keep &= finite
-    return stamps[keep], [v for v, k in zip(values, keep, strict=False) if k]
-
-
-def _interp_pose(grid: np.ndarray, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    yaw = np.unwrap(poses[:, 2])
-    out = np.stack(
-        [np.interp(grid, stamps, poses[:, 0]), np.interp(grid, stamps, poses[:, 1]), np.interp(grid, stamps, yaw)], axis=1
-    )
-    out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    return out
-
-
-def _hold_index(grid: np.ndarray, stamps: np.ndarray) -> np.ndarray:
-    """Index of the latest sample at or before each grid time (-1 if none)."""
-    return np.searchsorted(stamps, grid, side="right") - 1
-
-
-def build_episode(buf: EpisodeBuffer, topics: Topics, cfg: IngestConfig, quality: Quality) -> pa.Table | None:
-    """Aligned 10 Hz table of one episode, or ``None`` (skip recorded in ``quality``)."""
-    ep, file = buf.episode, buf.file
-    if buf.damaged:
-        quality.skip(ep, file, "; ".join(buf.damaged))
-        return None
-    if buf.end_ns is None:
-        quality.skip(ep, file, "no end event (recording cut short)")
-        return None
-    required = [topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd]
-    if cfg.require_camera:
-        required += [topics.color, topics.depth]
-    for topic in required:
-        if not buf.series.get(topic):
-            quality.skip(ep, file, f"missing required topic {topic}")
-            return None
-
-    step_ns = int(round(1e9 / cfg.fps))
-    grid = np.arange(buf.start_ns, buf.end_ns + 1, step_ns, dtype=np.int64)
-    if len(grid) < cfg.min_episode_frames:
-        quality.skip(ep, file, f"too few frames ({len(grid)} < ingest.min_episode_frames={cfg.min_episode_frames})")
-        return None
-
-    poses = {}
-    interpolated = np.zeros(len(grid), dtype=bool)
-    for key, topic in (("pose_left", topics.left_pose), ("pose_right", topics.right_pose)):
-        stamps, values = _clean_series(buf.series[topic], quality, finite_check=True)
-        if len(stamps) < 2:
-            quality.skip(ep, file, f"{topic}: fewer than 2 valid samples")
-            return None
-        arr = np.array(values)
-        bounds = np.concatenate([[buf.start_ns], stamps, [buf.end_ns]])
-        gaps = np.diff(bounds) / 1e9
-        worst = int(np.argmax(gaps))
-        if gaps[worst] > cfg.max_state_gap_s:
-            at = (bounds[worst] - buf.start_ns) / 1e9
-            quality.skip(
-                ep,
-                file,
-                f"{topic}: robot-state gap of {gaps[worst]:.2f} s at t={at:.2f} s (> ingest.max_state_gap_s={cfg.max_state_gap_s})",
-            )
-            return None
-        poses[key] = _interp_pose(grid, stamps, arr)
-        nearest = np.min(np.abs(grid[:, None] - stamps[None, :]), axis=1) if len(stamps) < 20000 else None
-        if nearest is not None:
-            interpolated |= nearest > cfg.interp_tol_s * 1e9
-    for key, topic in (("cmd_left", topics.left_cmd), ("cmd_right", topics.right_cmd)):
-        stamps, values = _clean_series(buf.series[topic], quality, finite_check=True)
-        if len(stamps) == 0:
-            quality.skip(ep, file, f"{topic}: no valid samples")
-            return None
-        idx = np.clip(_hold_index(grid, stamps), 0, None)
-        poses[key] = np.array(values)[idx]
-    quality.frames_interpolated += int(interpolated.sum())
-
-    n = len(grid)
-    color: list[bytes | None] = [None] * n
-    depth: list[bytes | None] = [None] * n
-    age: list[float | None] = [None] * n
-    c_stamps, c_values = _clean_series(buf.series.get(topics.color, []), quality, finite_check=False)
-    d_stamps, d_values = _clean_series(buf.series.get(topics.depth, []), quality, finite_check=False)
-    if len(c_stamps) and len(d_stamps):
-        d_lookup = {int(s): v for s, v in zip(d_stamps, d_values, strict=False)}
-        idx = _hold_index(grid, c_stamps)
-        for k in range(n):
-            i = idx[k]
-            if i < 0:
-                continue
-            a = (grid[k] - c_stamps[i]) / 1e9
-            dv = d_lookup.get(int(c_stamps[i]))
-            if a > cfg.max_camera_age_s or dv is None:
-                continue
-            color[k], depth[k], age[k] = c_values[i], dv, float(a)
-
-    gt: list[np.ndarray | None] = [None] * n
-    g_stamps, g_values = _clean_series(buf.series.get(topics.ground_truth, []), quality, finite_check=True)
-    if len(g_stamps):
-        idx = np.clip(np.searchsorted(g_stamps, grid), 0, len(g_stamps) - 1)
-        prev = np.clip(idx - 1, 0, len(g_stamps) - 1)
-        use_prev = np.abs(g_stamps[prev] - grid) < np.abs(g_stamps[idx] - grid)
-        idx = np.where(use_prev, prev, idx)
-        for k in range(n):
-            if abs(g_stamps[idx[k]] - grid[k]) <= step_ns:
-                gt[k] = resample_polyline(g_values[idx[k]][:, :2]).ravel()
-
-    gt_arr = pa.array([None if g is None else g.tolist() for g in gt], type=SHAPE)
-    table = pa.table(
-        {
-            "episode_index": pa.array(np.full(n, ep, dtype=np.int64)),
-            "frame_index": pa.array(np.arange(n, dtype=np.int64)),
-            "timestamp": pa.array((grid - buf.start_ns) / 1e9),
-            "pose_left": fixed_list(poses["pose_left"], 3),
-            "pose_right": fixed_list(poses["pose_right"], 3),
-            "cmd_left": fixed_list(poses["cmd_left"], 3),
-            "cmd_right": fixed_list(poses["cmd_right"], 3),
-            "log_time_ns": pa.array(grid),
-            "state_interpolated": pa.array(interpolated),
-            "color_jpeg": pa.array(color, type=pa.binary()),
-            "depth_mm": pa.array(depth, type=pa.binary()),
-            "camera_age_s": pa.array(age, type=pa.float64()),
-            "gt_shape": gt_arr,
-        },
-        schema=RAW_EPISODE_SCHEMA,
-    )
-    return table
-
-
-# ---------------------------------------------------------------------------
-# Message payload extraction
-# ---------------------------------------------------------------------------
 
 
 def _depth_mm(msg: Any, source: str) -> bytes:
@@ -317,157 +105,251 @@ def _centreline(msg: Any) -> np.ndarray:
 
 @dataclass
 class CameraMeta:
+    """Intrinsics (the first camera_info) and the camera pose in the table frame (the first tf_static)."""
+
     width: int | None = None
     height: int | None = None
     K: list[list[float]] | None = None
     R: list[list[float]] | None = None
     t: list[float] | None = None
 
+    def take_info(self, msg: Any) -> None:
+        if self.K is None:
+            self.width, self.height = int(msg.width), int(msg.height)
+            self.K = np.array(msg.k, dtype=np.float64).reshape(3, 3).tolist()
 
-def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConfig, material: str) -> dict[str, Any]:
-    """Ingest every log under ``source`` into ``out_dir`` (episodes, meta, quality)."""
-    t_wall = time.perf_counter()
-    topics = log_cfg.topics
-    files = find_log_files(Path(source))
-    if not files:
-        raise DataError(f"{source}: no MCAP files or rosbag2 folders found")
-    out_dir = Path(out_dir)
-    episodes_dir = out_dir / "episodes"
-    episodes_dir.mkdir(parents=True, exist_ok=True)
-    quality = Quality()
-    camera = CameraMeta()
-    kept: list[dict[str, Any]] = []
-    written: set[Path] = set()
-    open_ep: EpisodeBuffer | None = None
-    damaged_until = -1
-    last_episode: int | None = None
-    n_messages = 0
-    n_bytes = 0
-    rate_stamps: list[int] = []
+    def take_tf(self, msg: Any) -> None:
+        if self.R is None:
+            for tf in msg.transforms:
+                q, tr = tf.transform.rotation, tf.transform.translation
+                self.R = quat_to_rotation(q.w, q.x, q.y, q.z).tolist()
+                self.t = [tr.x, tr.y, tr.z]
 
-    def close_episode(buf: EpisodeBuffer) -> None:
-        table = build_episode(buf, topics, cfg, quality)
-        if table is None:
+
+class FileRejected(Exception):
+    """A file that cannot be used: skipped whole, with ``reason`` (a short category) and ``error``."""
+
+    def __init__(self, reason: str, error: str) -> None:
+        super().__init__(error)
+        self.reason, self.error = reason, error
+
+
+@dataclass(frozen=True)
+class _Before:
+    """What a file may change, as it stood before the file (restored when the file is rejected)."""
+
+    n_kept: int
+    n_rate_stamps: int
+    camera: CameraMeta
+    damaged_until: int
+    counters: Counters
+
+
+class EpisodeScan:
+    """The episode segmenter: contract messages of every file, in reading order -> aligned episodes.
+
+    Each episode that passes alignment is written to ``pending`` at once (the
+    final index is known only when every file has been read) and listed in
+    :attr:`kept`.
+    """
+
+    def __init__(self, topics: Topics, cfg: IngestConfig, quality: Quality, pending: Path) -> None:
+        self.topics, self.cfg, self.quality, self.pending = topics, cfg, quality, pending
+        self.kept: list[KeptEpisode] = []
+        self.camera = CameraMeta()
+        self.rate_stamps: list[int] = []
+        self.n_messages = 0
+        self.n_bytes = 0
+        self._open: EpisodeBuffer | None = None
+        self._damaged_until = -1
+        self._last_episode: int | None = None
+        self._session: str | None = None
+        self._n_damage = 0
+        self._n_written = 0
+
+    def read(self, src: LogSource) -> None:
+        """Stream one file; a file that cannot be used is skipped whole (:meth:`_reject`)."""
+        rel = str(src.path)
+        problem = file_problem(src.path)
+        if problem is not None:
+            self.quality.fail_file(rel, *problem)
             return
-        path = episode_path(episodes_dir, buf.episode)
-        if path in written:
-            quality.skip(buf.episode, buf.file, "duplicate episode index (kept the first)")
+        before = _Before(
+            len(self.kept), len(self.rate_stamps), replace(self.camera), self._damaged_until, self.quality.counters()
+        )
+        reader = LogReader(src.path, self.topics)
+        try:
+            self._stream(reader, src)
+        except FileRejected as exc:
+            self._reject(before, rel, exc.reason, exc.error)
             return
-        write_table(path, table, RAW_EPISODE_SCHEMA)
-        written.add(path)
-        quality.episodes_kept.append(buf.episode)
-        kept.append(
-            {
-                "episode_index": buf.episode,
-                "length": table.num_rows,
-                "duration_s": (buf.end_ns - buf.start_ns) / 1e9 if buf.end_ns else None,
-                "mode": buf.mode,
-                "source_file": buf.file,
-            }
+        except DataError as exc:  # the reader's contract checks (schema, encoding, channels)
+            self._reject(before, rel, CONTRACT, str(exc))
+            return
+        except OSError as exc:
+            self._reject(before, rel, UNREADABLE, f"{rel}: unreadable ({exc.strerror or exc})")
+            return
+        self.quality.files_read.append(rel)
+        self.quality.damage.extend({"file": d.file, "reason": d.reason} for d in reader.damage)
+        self.n_messages += reader.n_messages
+        self.n_bytes += src.path.stat().st_size
+
+    def finish(self) -> None:
+        if self._open is not None:
+            self._close(self._open)
+            self._open = None
+
+    def _stream(self, reader: LogReader, src: LogSource) -> None:
+        if src.session != self._session:
+            # Damage marks a time range of its own recording; another session's clock says nothing about it.
+            self._session, self._damaged_until = src.session, -1
+        self._n_damage = 0
+        t = self.topics
+        for m in reader:
+            if len(reader.damage) > self._n_damage:
+                self._take_damage(reader)
+            if m.topic == t.events:
+                self._event(m, reader, src)
+            elif m.topic == t.camera_info:
+                self.camera.take_info(m.msg)
+            elif m.topic == t.tf_static:
+                self.camera.take_tf(m.msg)
+            elif self._open is not None:
+                self._sample(self._open, m, src)
+        self._take_damage(reader)
+
+    def _take_damage(self, reader: LogReader) -> None:
+        """A damage marker raised inside the reader applies to the open episode."""
+        for d in reader.damage[self._n_damage :]:
+            self._damaged_until = max(self._damaged_until, d.end_ns)
+            if self._open is not None:
+                self._open.damaged.append(f"{Path(d.file).name}: {d.reason}")
+        self._n_damage = len(reader.damage)
+
+    def _sample(self, buf: EpisodeBuffer, m: Decoded, src: LogSource) -> None:
+        t = self.topics
+        if m.topic in (t.left_pose, t.right_pose, t.left_cmd, t.right_cmd):
+            buf.add(m.topic, m.stamp_ns, pose_from_msg(m.msg))
+            if m.topic == t.left_pose and len(self.rate_stamps) < 2000:
+                self.rate_stamps.append(m.stamp_ns)
+        elif m.topic == t.color:
+            buf.add(m.topic, m.stamp_ns, bytes(m.msg.data))
+        elif m.topic == t.depth:
+            buf.add(m.topic, m.stamp_ns, _depth_mm(m.msg, f"{src.path}: {m.topic}"))
+        elif m.topic == t.ground_truth:
+            buf.add(m.topic, m.stamp_ns, _centreline(m.msg))
+
+    def _event(self, m: Decoded, reader: LogReader, src: LogSource) -> None:
+        rel = str(src.path)
+        try:
+            event = json.loads(m.msg.data)
+            etype, ep = event["type"], int(event["episode"])
+            if ep < 0:
+                raise ValueError(f"negative episode index {ep}")
+        except (ValueError, KeyError, TypeError) as exc:
+            raise FileRejected(
+                BAD_EVENT, f"{rel}: malformed event on {self.topics.events} at log_time {m.log_time_ns} ({exc})"
+            ) from exc
+        if etype == "start":
+            if self._open is not None:
+                self._close(self._open)
+            if self._last_episode is not None and ep > self._last_episode + 1:
+                # Whole episodes whose events sat in a damaged or missing region.
+                lost_in = "; ".join(f"{Path(d['file']).name}: {d['reason']}" for d in self.quality.damage[-3:]) or "; ".join(
+                    f"{Path(d.file).name}: {d.reason}" for d in reader.damage[-3:]
+                )
+                for missing in range(self._last_episode + 1, ep):
+                    self.quality.skip(missing, rel, f"episode events lost ({lost_in or 'not in the logs'})")
+            self._last_episode = ep
+            self._open = EpisodeBuffer(ep, m.stamp_ns, rel, src.session, mode=event.get("mode"))
+            if m.stamp_ns <= self._damaged_until:
+                self._open.damaged.append("starts inside a damaged region")
+        elif etype == "end" and self._open is not None and self._open.episode == ep:
+            self._open.end_ns = m.stamp_ns
+            self._close(self._open)
+            self._open = None
+
+    def _close(self, buf: EpisodeBuffer) -> None:
+        table = build_episode(buf, self.topics, self.cfg, self.quality)
+        if table is None or buf.end_ns is None:
+            return
+        pending = self.pending / f"{self._n_written:06d}.parquet"
+        self._n_written += 1
+        write_table(pending, table, RAW_EPISODE_SCHEMA)
+        self.kept.append(
+            KeptEpisode(buf.episode, buf.session, buf.file, buf.start_ns, buf.end_ns, table.num_rows, buf.mode, pending)
         )
 
-    for path in files:
-        rel = str(path)
-        reader = LogReader(path, topics)
-        n_damage_before = 0
-        try:
-            for m in reader:
-                # A damage marker raised inside the reader applies to the open episode.
-                if len(reader.damage) > n_damage_before:
-                    for d in reader.damage[n_damage_before:]:
-                        damaged_until = max(damaged_until, d.end_ns)
-                        if open_ep is not None:
-                            open_ep.damaged.append(f"{Path(d.file).name}: {d.reason}")
-                    n_damage_before = len(reader.damage)
-                topic = m.topic
-                if topic == topics.events:
-                    try:
-                        event = json.loads(m.msg.data)
-                        etype, ep = event["type"], int(event["episode"])
-                    except (ValueError, KeyError, TypeError) as exc:
-                        raise DataError(
-                            f"{path}: malformed event on {topics.events} at log_time {m.log_time_ns} ({exc})"
-                        ) from exc
-                    if etype == "start":
-                        if open_ep is not None:
-                            close_episode(open_ep)
-                        if last_episode is not None and ep > last_episode + 1:
-                            # Whole episodes whose events sat in a damaged or missing region.
-                            lost_in = "; ".join(
-                                f"{Path(d['file']).name}: {d['reason']}" for d in quality.damage[-3:]
-                            ) or "; ".join(f"{Path(d.file).name}: {d.reason}" for d in reader.damage[-3:])
-                            for missing in range(last_episode + 1, ep):
-                                quality.skip(missing, rel, f"episode events lost ({lost_in or 'not in the logs'})")
-                        last_episode = ep
-                        open_ep = EpisodeBuffer(ep, m.stamp_ns, rel, mode=event.get("mode"))
-                        if m.stamp_ns <= damaged_until:
-                            open_ep.damaged.append("starts inside a damaged region")
-                    elif etype == "end" and open_ep is not None and open_ep.episode == ep:
-                        open_ep.end_ns = m.stamp_ns
-                        close_episode(open_ep)
-                        open_ep = None
-                    continue
-                if topic == topics.camera_info and camera.K is None:
-                    camera.width, camera.height = int(m.msg.width), int(m.msg.height)
-                    camera.K = np.array(m.msg.k, dtype=np.float64).reshape(3, 3).tolist()
-                    continue
-                if topic == topics.tf_static and camera.R is None:
-                    for tf in m.msg.transforms:
-                        q, tr = tf.transform.rotation, tf.transform.translation
-                        camera.R = quat_to_rotation(q.w, q.x, q.y, q.z).tolist()
-                        camera.t = [tr.x, tr.y, tr.z]
-                    continue
-                if open_ep is None:
-                    continue
-                if topic in (topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd):
-                    open_ep.add(topic, m.stamp_ns, pose_from_msg(m.msg))
-                    if topic == topics.left_pose and len(rate_stamps) < 2000:
-                        rate_stamps.append(m.stamp_ns)
-                elif topic == topics.color:
-                    open_ep.add(topic, m.stamp_ns, bytes(m.msg.data))
-                elif topic == topics.depth:
-                    open_ep.add(topic, m.stamp_ns, _depth_mm(m.msg, f"{path}: {topic}"))
-                elif topic == topics.ground_truth:
-                    open_ep.add(topic, m.stamp_ns, _centreline(m.msg))
-        except DataError as exc:
-            quality.files_failed.append({"file": rel, "error": str(exc)})
-            if "not an MCAP file" not in str(exc):
-                # Contract violations (schema) are errors, not skips.
-                raise
-            continue
-        for d in reader.damage[n_damage_before:]:
-            damaged_until = max(damaged_until, d.end_ns)
-            if open_ep is not None:
-                open_ep.damaged.append(f"{Path(d.file).name}: {d.reason}")
-        quality.files_read.append(rel)
-        quality.damage.extend({"file": d.file, "reason": d.reason} for d in reader.damage)
-        n_messages += reader.n_messages
-        n_bytes += path.stat().st_size
-    if open_ep is not None:
-        close_episode(open_ep)
+    def _reject(self, before: _Before, rel: str, reason: str, error: str) -> None:
+        """Skip a whole file: every episode with data in it, and what it added to the counters and camera."""
+        why = f"has data in skipped file {rel} ({reason})"
+        for ep in self.kept[before.n_kept :]:
+            ep.pending.unlink()
+            self.quality.skip(ep.source_index, ep.source_file, why)
+        del self.kept[before.n_kept :]
+        if self._open is not None:
+            self.quality.skip(self._open.episode, self._open.file, why)
+            self._open = None
+        del self.rate_stamps[before.n_rate_stamps :]
+        self.camera, self._damaged_until = before.camera, before.damaged_until
+        self.quality.restore(before.counters)
+        self.quality.fail_file(rel, reason, error)
 
-    # Remove episodes left over from an earlier ingest of different data.
-    for stale in episodes_dir.glob("episode_*.parquet"):
-        if stale not in written:
-            stale.unlink()
 
-    if not kept:
-        reasons = "; ".join(f"episode {s['episode']}: {s['reason']}" for s in quality.episodes_skipped[:5])
-        failed = "; ".join(f"{f['file']}: {f['error']}" for f in quality.files_failed[:3])
-        raise DataError(f"{source}: no usable episode ({reasons or failed or 'no episode events'})")
+def _no_usable(source: Path, quality: Quality) -> str:
+    failed = [f["error"] for f in quality.files_failed[:3]]
+    reasons = [f"episode {s['episode']}: {s['reason']}" for s in quality.episodes_skipped[:5]]
+    return f"{source}: no usable episode ({'; '.join(reasons + failed) or 'no episode events'})"
 
-    kept.sort(key=lambda e: e["episode_index"])
-    ids = [e["episode_index"] for e in kept]
-    n_test = min(cfg.n_test_episodes, max(0, len(ids) - 1))
-    split = {"train": ids[: len(ids) - n_test], "test": ids[len(ids) - n_test :]}
-    lengths = np.array([e["length"] for e in kept])
-    rate = float(1e9 / np.median(np.diff(rate_stamps))) if len(rate_stamps) > 2 else None
-    info = {
+
+def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConfig, material: str) -> dict[str, Any]:
+    """Ingest every log under ``source`` into ``out_dir`` (episodes, meta, quality), swapped in only on success."""
+    t_wall = time.perf_counter()
+    out_dir = Path(out_dir)
+    quality = Quality()
+    try:
+        sources = find_log_sources(Path(source))
+        if not sources:
+            raise DataError(f"{source}: no MCAP files or rosbag2 folders found")
+        with staged_output(out_dir) as staging:
+            scan = EpisodeScan(log_cfg.topics, cfg, quality, staging / "pending")
+            for src in sources:
+                scan.read(src)
+            scan.finish()
+            if not scan.kept:
+                raise DataError(_no_usable(Path(source), quality))
+            indexed, quality.renumbered = assign_indices(scan.kept)
+            split = split_episodes([i for i, _ in indexed], cfg)
+            place_episodes(indexed, staging / "episodes")
+            index_of = {ep.pending: i for i, ep in indexed}
+            quality.episodes_kept = [index_of[ep.pending] for ep in scan.kept]
+            info = _info(indexed, split, scan, quality, log_cfg, cfg, material)
+            atomic_write_json(staging / "meta" / "info.json", info)
+            atomic_write_json(staging / "quality.json", quality.report())
+    except OSError as exc:
+        raise DataError(f"{exc.filename or out_dir}: {exc.strerror or exc}") from exc
+    wall = time.perf_counter() - t_wall
+    return {"info": info, "quality": quality, "wall_s": wall, "n_messages": scan.n_messages, "n_bytes": scan.n_bytes}
+
+
+def _info(
+    indexed: list[tuple[int, KeptEpisode]],
+    split: dict[str, list[int]],
+    scan: EpisodeScan,
+    quality: Quality,
+    log_cfg: LogConfig,
+    cfg: IngestConfig,
+    material: str,
+) -> dict[str, Any]:
+    """The content of ``meta/info.json`` (LeRobot-style dataset metadata)."""
+    lengths = np.array([ep.length for _, ep in indexed])
+    rate = float(1e9 / np.median(np.diff(scan.rate_stamps))) if len(scan.rate_stamps) > 2 else None
+    return {
         "codebase_version": "dlo-offline-gcrl/1",
         "material": material,
         "fps": cfg.fps,
         "source_rate_hz": rate,
-        "total_episodes": len(kept),
+        "total_episodes": len(indexed),
         "total_frames": int(lengths.sum()),
         "episode_length": {
             "mean": float(lengths.mean()),
@@ -476,7 +358,7 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
             "max": int(lengths.max()),
         },
         "split": split,
-        "camera": camera.__dict__,
+        "camera": scan.camera.__dict__,
         "features": FEATURES,
         "alignment": {
             "grid": f"t_k = t_start + k/{cfg.fps:g} s on header stamps",
@@ -486,30 +368,7 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
             "ground_truth": "nearest sample, resampled to 18 points by arc length",
         },
         "topics": log_cfg.topics.__dict__,
-        "sources": {str(p): file_digest(p) for p in files if str(p) in quality.files_read},
-        "episodes": kept,
+        "sources": {f: file_digest(Path(f)) for f in quality.files_read},
+        "episodes": [ep.meta(i) for i, ep in indexed],
+        "renumbered": quality.renumbered,
     }
-    atomic_write_json(out_dir / "meta" / "info.json", info)
-    atomic_write_json(
-        out_dir / "quality.json",
-        {**quality.__dict__, "n_episodes_kept": len(quality.episodes_kept), "n_episodes_skipped": len(quality.episodes_skipped)},
-    )
-    wall = time.perf_counter() - t_wall
-    return {"info": info, "quality": quality, "wall_s": wall, "n_messages": n_messages, "n_bytes": n_bytes}
-
-
-FEATURES: dict[str, dict[str, Any]] = {
-    "episode_index": {"dtype": "int64", "shape": [1], "unit": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "unit": None},
-    "timestamp": {"dtype": "float64", "shape": [1], "unit": "s since episode start"},
-    "pose_left": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
-    "pose_right": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
-    "cmd_left": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
-    "cmd_right": {"dtype": "float64", "shape": [3], "names": ["x", "y", "yaw"], "unit": ["m", "m", "rad"]},
-    "log_time_ns": {"dtype": "int64", "shape": [1], "unit": "ns"},
-    "state_interpolated": {"dtype": "bool", "shape": [1], "unit": None},
-    "color_jpeg": {"dtype": "binary", "shape": ["H", "W", 3], "unit": "JPEG RGB"},
-    "depth_mm": {"dtype": "binary", "shape": ["H", "W"], "unit": "raw little-endian uint16, mm (aligned to colour)"},
-    "camera_age_s": {"dtype": "float64", "shape": [1], "unit": "s"},
-    "gt_shape": {"dtype": "float64", "shape": [SHAPE_DIM], "names": "x0,y0,...,x17,y17", "unit": "m", "nullable": True},
-}

@@ -73,6 +73,7 @@ from pipeline.experiment import StageRun
 from pipeline.files import atomic_write, atomic_write_bytes, atomic_write_json, staged_dir
 from pipeline.layout import ACTION_DIM, OBS_DIM
 from pipeline.networks import D2RLEncoderFactory
+from pipeline.progress import progress_bar
 from pipeline.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, POLICY_FILE, RunSpec
 from pipeline.workspace import Workspace
 
@@ -468,12 +469,14 @@ def train_policy(
     losses: dict[str, float] = {}
     t0 = time.perf_counter()
     epoch_t0, epoch_step0 = t0, step
+    bar = progress_bar(cfg.n_steps, f"train {spec.run}", "step", initial=step)
     while step < cfg.n_steps:
         with logger.measure_time("step"):
             loss = algo.update(sampler.sample(cfg.batch_size, rng))
         for name, value in loss.items():
             logger.add_metric(name, value)
         step += 1
+        bar.update(1)
         if step % cfg.n_steps_per_epoch == 0 or step == cfg.n_steps:
             now = time.perf_counter()
             logger.add_metric("time_steps_per_s", (step - epoch_step0) / max(now - epoch_t0, 1e-9))
@@ -486,6 +489,7 @@ def train_policy(
         if after_step is not None:
             after_step(step)
     elapsed = time.perf_counter() - t0
+    bar.close()
     logger.close()
     return TrainResult(
         algo=algo,

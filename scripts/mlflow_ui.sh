@@ -93,4 +93,5 @@ if [[ $HOST != 127.0.0.1 && $HOST != localhost && $HOST != ::1 && -z $ALLOWED_HO
   echo "mlflow_ui: warning: binding $HOST; MLflow still rejects non-local Host headers unless --allowed-hosts is given" >&2
 fi
 echo "mlflow_ui: store $STORE, artifacts $ARTIFACTS -> http://$HOST:$PORT" >&2
+echo "mlflow_ui: open http://$HOST:$PORT/#/experiments?workflowType=machine_learning (the model-training view)" >&2
 exec mlflow server "${ARGS[@]}" "${EXTRA[@]}"

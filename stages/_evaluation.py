@@ -98,10 +98,13 @@ def record_evaluation(
     out_json: Path,
     train_run: str | None = None,
 ) -> None:
-    """MLflow: an own run in the study's experiment, key metrics onto the training run."""
+    """MLflow: an own run in the study's experiment, nested under the training run (one row
+    per policy in the runs table), and the key metrics copied onto the training run (so the
+    compare view lines up ratio or α against ``eval_sim/rmse_mean``)."""
     prefix = f"eval_{metrics['mode']}"
     scalars = mlflow_metrics(metrics, prefix)
-    with experiment.stage_run(stage, study, run_name, params, inputs=[p for p in inputs if p is not None]) as run:
+    tags = {"mlflow.parentRunId": train_run} if train_run else None
+    with experiment.stage_run(stage, study, run_name, params, tags=tags, inputs=[p for p in inputs if p is not None]) as run:
         run.log_metrics(scalars)
         for i, v in enumerate(metrics.get("rmse_per_shape", [])):
             run.log_metrics({f"{prefix}/rmse_per_shape": v}, step=i)

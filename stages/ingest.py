@@ -2,6 +2,10 @@
 
 ``--source`` defaults to ``raw/sim/<material>``; point it at a folder of a real
 rig's recordings (bare MCAP files or ``ros2 bag record -s mcap`` folders).
+
+Console: one line of what was ingested (stdout); on stderr, one line of the
+files skipped (counts by reason), one if episodes were renumbered, and one per
+skipped episode. Details are in ``<out>/quality.json``.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from pathlib import Path
 from pipeline import experiment
 from pipeline.config import Params, check_material, flatten
 from pipeline.ingest import IngestConfig, ingest_logs
+from pipeline.ingest_quality import summary_lines
 from pipeline.logs import LogConfig
 from pipeline.stage import make_parser, run_stage
 
@@ -50,6 +55,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"{len(quality.episodes_skipped)} skipped) in {wall:.1f} s; split {len(info['split']['train'])} train / "
         f"{len(info['split']['test'])} test"
     )
+    for line in summary_lines(quality, args.out):
+        print(line, file=sys.stderr)
     for skip in quality.episodes_skipped:
         print(f"  skipped episode {skip['episode']} ({skip['file']}): {skip['reason']}", file=sys.stderr)
 

@@ -167,6 +167,8 @@ def write_log(
     gap_episode: int | None = None,
     rosbags_dir: Path | None = None,
     no_rope_episodes: tuple[int, ...] = (),
+    start_ns: int = 1_000_000_000,
+    bad_event_episode: int | None = None,
 ) -> Path:
     """Write ``episodes`` (ids) as one MCAP file at 20 Hz, camera at 10 Hz.
 
@@ -174,6 +176,8 @@ def write_log(
     sample ``{"t_ns", "left", "right"}``; ``gap_episode`` removes 0.8 s of
     robot state from that episode. With ``rosbags_dir`` the same stream is
     written as a rosbag2 (MCAP storage) folder by the ``rosbags`` package.
+    The recording starts at ``start_ns`` (another session, another day); the
+    start event of ``bad_event_episode`` is written as malformed JSON (our writer only).
     """
     log_cfg = log_cfg or LogConfig()
     if chunk_size is not None:
@@ -184,12 +188,15 @@ def write_log(
     cam = CameraConfig()
     K = cam.intrinsics()
     rot, trans = cam.optical_pose()
-    t_ns = 1_000_000_000
+    t_ns = start_ns
     sink = RosbagsSink(rosbags_dir, topics) if rosbags_dir is not None else LogWriter(path, log_cfg)
     with sink as w:
         w.write_tf_static(t_ns, rot, trans)
         for ep in episodes:
-            w.write_event(t_ns, {"type": "start", "episode": ep, "mode": "both"})
+            if ep == bad_event_episode:
+                w.write(topics.events, {"data": '{"type": "start", "episode": '}, t_ns)
+            else:
+                w.write_event(t_ns, {"type": "start", "episode": ep, "mode": "both"})
             target_l = np.array([0.45, 0.2, 0.1 * (ep % 3)])
             target_r = np.array([0.5, -0.2, -0.1])
             w.write_event(t_ns, {"type": "target", "episode": ep, "left": target_l.tolist(), "right": target_r.tolist()})
@@ -218,4 +225,28 @@ def write_log(
                 t_ns += STEP_NS
             w.write_event(t_ns - STEP_NS, {"type": "end", "episode": ep})
         w.commit()
+    return path
+
+
+def write_wrong_schema_log(path: Path, episodes: list[int], log_cfg: LogConfig | None = None) -> Path:
+    """A recording whose episode events are fine but whose left-arm pose topic
+    carries another rig's message type (``acme_msgs/msg/GripperPose``)."""
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    from pipeline.logs import STRING, msgdefs
+
+    topics = (log_cfg or LogConfig()).topics
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t_ns = 1_000_000_000
+    with open(path, "wb") as f:
+        w = Ros2Writer(f)
+        event_schema = w.register_msgdef(STRING, msgdefs()[STRING])
+        pose_schema = w.register_msgdef("acme_msgs/msg/GripperPose", "float64 x\nfloat64 y\n")
+        for ep in episodes:
+            w.write_message(topics.events, event_schema, {"data": f'{{"type": "start", "episode": {ep}}}'}, log_time=t_ns)
+            for k in range(20):
+                w.write_message(topics.left_pose, pose_schema, {"x": 0.4 + 0.001 * k, "y": 0.2}, log_time=t_ns)
+                t_ns += STEP_NS
+            w.write_message(topics.events, event_schema, {"data": f'{{"type": "end", "episode": {ep}}}'}, log_time=t_ns)
+        w.finish()
     return path

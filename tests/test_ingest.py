@@ -2,26 +2,39 @@
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import hashlib
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import yaml
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from pipeline.config import ConfigError, from_mapping
 from pipeline.episodes import RAW_EPISODE_SCHEMA, column_array, list_episodes, read_table
 from pipeline.ingest import IngestConfig, ingest_logs
+from pipeline.ingest_output import STAGING_PREFIX
+from pipeline.ingest_quality import summary_lines
 from pipeline.logs import LogConfig
 from pipeline.stage import DataError
-from tests.logfixtures import write_log
+from tests.logfixtures import write_log, write_wrong_schema_log
 
 REPO = Path(__file__).resolve().parents[1]
 LOGS = LogConfig()
-CFG = IngestConfig(n_test_episodes=1, min_episode_frames=5)
+CFG = IngestConfig(n_test_episodes=1, min_episode_frames=5, min_train_episodes=1)
+DAY_NS = 86_400 * 10**9
 
 
 def ingest(src: Path, out: Path, cfg: IngestConfig = CFG) -> dict:
@@ -30,6 +43,92 @@ def ingest(src: Path, out: Path, cfg: IngestConfig = CFG) -> dict:
 
 def quality(out: Path) -> dict:
     return json.loads((out / "quality.json").read_text())
+
+
+def digests(folder: Path) -> dict[str, str]:
+    """Every file under ``folder``, hidden ones included -> its sha256."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+def assert_consistent(out: Path) -> None:
+    """episodes/, meta/info.json and quality.json describe the same episodes."""
+    info = json.loads((out / "meta" / "info.json").read_text())
+    files = [int(p.stem.split("_")[1]) for p in list_episodes(out / "episodes")]
+    assert [e["episode_index"] for e in info["episodes"]] == files
+    assert sorted(quality(out)["episodes_kept"]) == files
+    assert sorted(info["split"]["train"] + info["split"]["test"]) == files
+
+
+def plant_neighbours(out: Path) -> None:
+    """What shares ingest's folder: the track stage's outputs and DVC's .gitignore."""
+    (out / "tracked").mkdir()
+    (out / "tracked" / "episode_000000.parquet").write_bytes(b"tracked by the track stage")
+    (out / "tracking_metrics.json").write_text("{}\n")
+    (out / ".gitignore").write_text("/episodes\n/meta\n/quality.json\n")
+
+
+@pytest.fixture(scope="module")
+def mlflow_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """One MLflow store for every stage run of this module (created once)."""
+    root = tmp_path_factory.mktemp("mlflow")
+    return {"MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
+
+
+def write_params(path: Path, **ingest_keys: object) -> Path:
+    ingest_section = {"n_test_episodes": 1, "min_episode_frames": 5, "min_train_episodes": 1, **ingest_keys}
+    path.write_text(yaml.safe_dump({"logs": {}, "ingest": ingest_section}))
+    return path
+
+
+def cli(src: Path, out: Path, params: Path, material: str = "soft") -> list[str]:
+    args = ["-m", "stages.ingest", "--params", str(params), "--material", material]
+    return [sys.executable, *args, "--source", str(src), "--out", str(out)]
+
+
+def run_cli(
+    env: dict[str, str], src: Path, out: Path, params: Path, material: str = "soft", prefix: Sequence[str] = ()
+) -> subprocess.CompletedProcess[str]:
+    command = [*prefix, *cli(src, out, params, material)]
+    return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+
+
+def one_error_line(proc: subprocess.CompletedProcess[str]) -> str:
+    assert "Traceback" not in proc.stderr, proc.stderr
+    err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(err) == 1, proc.stderr
+    return err[0]
+
+
+@contextmanager
+def read_only(folder: Path) -> Iterator[tuple[list[str], str]]:
+    """Make ``folder`` read-only for a command; yields ``(command prefix, mechanism)``.
+
+    As root, permissions do not stop writes: the command runs in a private
+    mount namespace with ``folder`` bind-mounted read-only over itself (the
+    mount dies with the command). Failing that, ``chattr +i``; as another user,
+    plain permissions.
+    """
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        try:
+            yield [], "permissions"
+        finally:
+            folder.chmod(0o755)
+        return
+    wrap = ["unshare", "--mount", "sh", "-c", 'mount -o bind,ro "$0" "$0" && exec "$@"', str(folder)]
+    probe = subprocess.run([*wrap, "touch", str(folder / ".probe")], capture_output=True, text=True)
+    (folder / ".probe").unlink(missing_ok=True)
+    if probe.returncode != 0 and "Read-only file system" in probe.stderr:
+        yield wrap, "read-only bind mount"
+        return
+    if subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0:
+        try:
+            yield [], "chattr +i"
+        finally:
+            subprocess.run(["chattr", "-i", str(folder)], check=True)
+        return
+    pytest.skip("no read-only mount, immutable flag or unprivileged user available")
 
 
 def test_ingest_aligns_20hz_to_10hz(tmp_path: Path) -> None:
@@ -118,7 +217,7 @@ def test_missing_required_topic_names_it(tmp_path: Path) -> None:
         ingest(src, tmp_path / "out")
 
 
-def test_unknown_schema_on_contract_topic_is_an_error(tmp_path: Path) -> None:
+def test_unknown_schema_on_contract_topic_alone_is_an_error(tmp_path: Path) -> None:
     src = tmp_path / "raw"
     src.mkdir()
     with open(src / "a.mcap", "wb") as f:
@@ -126,9 +225,9 @@ def test_unknown_schema_on_contract_topic_is_an_error(tmp_path: Path) -> None:
         schema = w.register_msgdef("acme_msgs/msg/GripperPose", "float64 x\nfloat64 y\n")
         w.write_message("/yumi/left/pose", schema, {"x": 1.0, "y": 2.0}, log_time=1)
         w.finish()
-    with pytest.raises(DataError, match="topic /yumi/left/pose has schema 'acme_msgs/msg/GripperPose'"):
+    with pytest.raises(DataError, match="no usable episode.*topic /yumi/left/pose has schema 'acme_msgs/msg/GripperPose'"):
         ingest(src, tmp_path / "out")
-    assert not list((tmp_path / "out" / "episodes").glob("*.tmp"))
+    assert not (tmp_path / "out").exists()  # a failed first run leaves no output folder
 
 
 def test_nonfinite_and_disordered_samples_are_dropped_and_counted(tmp_path: Path) -> None:
@@ -185,36 +284,16 @@ def test_rosbags_written_bag_ingests_to_the_same_episodes(tmp_path: Path) -> Non
         assert pq.read_table(pa_).equals(pq.read_table(pb_))
 
 
-def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path: Path) -> None:
+def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path: Path, mlflow_env: dict) -> None:
     src = tmp_path / "raw"
     src.mkdir()
     (src / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x01" * 10)
-    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
     out = tmp_path / "out"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "stages.ingest",
-            "--params",
-            str(REPO / "params.yaml"),
-            "--material",
-            "soft",
-            "--source",
-            str(src),
-            "--out",
-            str(out),
-        ],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = run_cli(mlflow_env, src, out, params=REPO / "params.yaml")
     assert proc.returncode == 2
-    err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(err) == 1 and "no usable episode" in err[0] and str(src) in err[0]
-    assert not list(out.rglob("*.parquet")) and not list(out.rglob("*.tmp"))
+    err = one_error_line(proc)
+    assert "no usable episode" in err and str(src) in err
+    assert not out.exists()
 
 
 def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
@@ -243,3 +322,284 @@ def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
                 want = np.array([[p.position.x, p.position.y, p.position.z] for p in ref.poses])
                 assert np.array_equal(got.positions, want)
     assert seen == set(FAST_DECODERS)
+
+
+# -- item 4: staging; a failed or killed run leaves the old output intact ---------------------------
+
+
+def test_failed_reingest_leaves_the_old_output_intact_and_consistent(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    write_log(tmp_path / "good" / "a.mcap", [0, 1, 2])
+    ingest(tmp_path / "good", out)
+    plant_neighbours(out)
+    before = digests(out)
+    # Every episode of the new source is too short: no usable episode.
+    write_log(tmp_path / "bad" / "a.mcap", [0, 1], frames_per_episode=6)
+    with pytest.raises(DataError, match="no usable episode"):
+        ingest(tmp_path / "bad", out)
+    assert digests(out) == before
+    assert_consistent(out)
+
+
+def test_sigkilled_reingest_of_another_material_leaves_the_old_output_and_a_rerun_replaces_it_whole(
+    tmp_path: Path, mlflow_env: dict[str, str]
+) -> None:
+    out = tmp_path / "out"
+    write_log(tmp_path / "soft" / "a.mcap", [0, 1, 2, 3])
+    ingest(tmp_path / "soft", out)
+    plant_neighbours(out)
+    # A temporary that an earlier version's killed run left among the episodes.
+    (out / "episodes" / ".episode_000001.parquet.k1lled.tmp.parquet").write_bytes(b"half-written")
+    before = digests(out)
+    elastic = tmp_path / "elastic"
+    write_log(elastic / "a.mcap", list(range(40)), frames_per_episode=24)
+    params = write_params(tmp_path / "params.yaml")
+
+    log = tmp_path / "killed_run.log"
+    with open(log, "w") as log_file:
+        proc = subprocess.Popen(cli(elastic, out, params, "elastic"), cwd=REPO, env=mlflow_env, stdout=log_file, stderr=log_file)
+    deadline = time.monotonic() + 240
+    while len(list(out.glob(f"{STAGING_PREFIX}*/pending/[0-9]*.parquet"))) < 3:
+        assert proc.poll() is None, f"ingest ended before it could be killed: {log.read_text()}"
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    proc.kill()
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    after = digests(out)
+    staged = {k for k in after if k.startswith(STAGING_PREFIX)}
+    assert staged  # the killed run's half-built, hidden staging folder
+    assert {k: v for k, v in after.items() if k not in staged} == before  # no elastic episode under the soft info.json
+
+    done = run_cli(mlflow_env, elastic, out, params, "elastic")
+    assert done.returncode == 0, done.stderr
+    now = digests(out)
+    neighbours = {"tracked/episode_000000.parquet", "tracking_metrics.json", ".gitignore"}
+    episodes = {f"episodes/episode_{i:06d}.parquet" for i in range(40)}
+    assert set(now) == episodes | {"meta/info.json", "quality.json"} | neighbours
+    assert all(now[k] == before[k] for k in neighbours)
+    assert not [p for p in out.iterdir() if p.name.startswith(".ingest")]
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["material"] == "elastic" and info["total_episodes"] == 40
+    assert_consistent(out)
+
+
+def test_a_failure_part_way_through_the_swap_puts_the_old_outputs_back(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "out"
+    write_log(tmp_path / "old" / "a.mcap", [0, 1, 2])
+    ingest(tmp_path / "old", out)
+    before = digests(out)
+    write_log(tmp_path / "new" / "a.mcap", [0, 1, 2, 3, 4])
+    real_replace = os.replace
+
+    def replace(src: str | Path, dst: str | Path) -> None:
+        # The new episodes going in (the new quality.json is in already, the old outputs are out).
+        if Path(dst) == out / "episodes" and Path(src).parent.name.startswith(STAGING_PREFIX):
+            raise OSError(errno.EIO, "Input/output error", str(dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(DataError, match=f"{out / 'episodes'}: Input/output error"):
+        ingest(tmp_path / "new", out)
+    monkeypatch.undo()
+    assert digests(out) == before
+    assert_consistent(out)
+
+
+def test_a_killed_runs_staging_folder_is_removed_but_a_live_runs_is_not(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    dead, live = out / f"{STAGING_PREFIX}dead", out / f"{STAGING_PREFIX}live"
+    for folder in (dead, live):
+        (folder / "pending").mkdir(parents=True)
+        (folder / "pending" / "000000.parquet").write_bytes(b"half")
+    write_log(tmp_path / "raw" / "a.mcap", [0, 1])
+    fd = os.open(live, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        ingest(tmp_path / "raw", out)
+        assert not dead.exists() and live.exists()
+    finally:
+        os.close(fd)
+
+
+# -- item 6: sessions with the same indices are all kept, renumbered -----------------------------
+
+
+def test_sessions_with_the_same_indices_are_all_kept_and_renumbered_by_start_time(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    # Day 2 is a bare file that sorts first by name; day 1 a rosbag2 folder (rosbags' own writer).
+    write_log(src / "a_day2.mcap", [0, 1, 2], start_ns=2 * DAY_NS)
+    write_log(src / "unused.mcap", [0, 1, 2], rosbags_dir=src / "b_day1", start_ns=DAY_NS)
+    result = ingest(src, out, IngestConfig(n_test_episodes=2, min_episode_frames=5))
+    info = result["info"]
+    bag, bare = str(src / "b_day1"), str(src / "a_day2.mcap")
+    assert [(e["session"], e["source_index"]) for e in info["episodes"]] == [(bag, i) for i in range(3)] + [
+        (bare, i) for i in range(3)
+    ]
+    assert [e["episode_index"] for e in info["episodes"]] == list(range(6))
+    assert info["split"] == {"train": [0, 1, 2, 3], "test": [4, 5]}  # the last recorded are held out
+    paths = list_episodes(out / "episodes")
+    assert [p.name for p in paths] == [f"episode_{i:06d}.parquet" for i in range(6)]
+    for entry, path in zip(info["episodes"], paths, strict=True):
+        table = read_table(path, RAW_EPISODE_SCHEMA)
+        assert set(table.column("episode_index").to_pylist()) == {entry["episode_index"]}
+        assert table.column("log_time_ns")[0].as_py() == entry["start_stamp_ns"]
+    # Renumbering rewrote the index and nothing else: day 2's episode 0 is day 1's, a day later.
+    same = ["episode_index", "log_time_ns"]
+    assert pq.read_table(paths[3]).drop(same).equals(pq.read_table(paths[0]).drop(same))
+    q = quality(out)
+    assert q["episodes_skipped"] == [] and sorted(q["episodes_kept"]) == list(range(6))
+    assert q["renumbered"] == info["renumbered"]
+    assert q["renumbered"]["n_episodes"] == 6 and q["renumbered"]["n_repeated_indices"] == 3
+    assert q["renumbered"]["sessions"] == [bag, bare]
+    assert summary_lines(result["quality"], out) == [
+        f"renumbered 6 episodes to 0..5: 3 recorded indices repeat in 2 session(s) ({bag}, {bare}); ordered by start stamp, "
+        f"then source file, then recorded index; each episode's recorded (session, index) is in {out}/meta/info.json"
+    ]
+
+
+def test_sessions_on_the_same_clock_are_ordered_by_source_file_at_equal_stamps(tmp_path: Path) -> None:
+    src = tmp_path / "raw"
+    write_log(src / "b.mcap", [0, 1])
+    write_log(src / "a.mcap", [0, 1])
+    info = ingest(src, tmp_path / "out")["info"]
+    order = [(Path(e["source_file"]).name, e["source_index"]) for e in info["episodes"]]
+    assert order == [("a.mcap", 0), ("b.mcap", 0), ("a.mcap", 1), ("b.mcap", 1)]
+
+
+# -- item 7: one bad file is skipped and counted, not fatal ----------------------------------------
+
+
+def test_a_file_with_a_wrong_contract_schema_is_skipped_and_counted_beside_good_ones(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1, 2])
+    bad = write_wrong_schema_log(src / "b.mcap", [3, 4])
+    info = ingest(src, out)["info"]
+    q = quality(out)
+    assert q["episodes_kept"] == [0, 1, 2] and q["files_read"] == [str(src / "a.mcap")]
+    assert list(info["sources"]) == [str(src / "a.mcap")]
+    (failed,) = q["files_failed"]
+    assert failed["file"] == str(bad) and failed["reason"] == "breaks the topic contract"
+    assert "topic /yumi/left/pose has schema 'acme_msgs/msg/GripperPose'" in failed["error"]
+    assert q["files_failed_by_reason"] == {"breaks the topic contract": 1}
+    assert q["episodes_skipped"] == [
+        {"episode": 3, "file": str(bad), "reason": f"has data in skipped file {bad} (breaks the topic contract)"}
+    ]
+
+
+def test_a_malformed_event_skips_its_whole_file_with_every_episode_that_has_data_in_it(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1])
+    bad = write_log(src / "b.mcap", [2, 3, 4], bad_event_episode=4)  # 2 and 3 were complete before the bad event
+    write_log(src / "c.mcap", [5, 6])
+    ingest(src, out)
+    q = quality(out)
+    assert q["episodes_kept"] == [0, 1, 5, 6]
+    assert [p.name for p in list_episodes(out / "episodes")] == [f"episode_{i:06d}.parquet" for i in (0, 1, 5, 6)]
+    reasons = {s["episode"]: s["reason"] for s in q["episodes_skipped"]}
+    assert reasons[2] == reasons[3] == f"has data in skipped file {bad} (malformed episode event)"
+    assert reasons[4].startswith("episode events lost")
+    assert q["files_failed_by_reason"] == {"malformed episode event": 1}
+    assert "malformed event on /episode/event" in q["files_failed"][0]["error"]
+    assert q["files_read"] == [str(src / "a.mcap"), str(src / "c.mcap")]
+    assert_consistent(out)
+
+
+def test_empty_and_non_mcap_files_are_counted_and_summarised_in_one_line(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1])
+    (src / "empty.mcap").write_bytes(b"")
+    (src / "notes.mcap").write_text("not a recording\n")
+    result = ingest(src, out)
+    q = quality(out)
+    assert q["episodes_kept"] == [0, 1]
+    assert q["files_failed_by_reason"] == {"empty (0 bytes)": 1, "not an MCAP file": 1}
+    assert {Path(f["file"]).name: f["reason"] for f in q["files_failed"]} == {
+        "empty.mcap": "empty (0 bytes)",
+        "notes.mcap": "not an MCAP file",
+    }
+    assert summary_lines(result["quality"], out) == [
+        f"skipped 2 of 3 files: 1 empty (0 bytes), 1 not an MCAP file; per-file errors in {out}/quality.json"
+    ]
+
+
+def test_stage_cli_tells_what_was_skipped_and_renumbered(tmp_path: Path, mlflow_env: dict[str, str]) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "day1.mcap", [0, 1], start_ns=DAY_NS)
+    write_log(src / "day2.mcap", [0, 1], start_ns=2 * DAY_NS)
+    (src / "empty.mcap").write_bytes(b"")
+    (src / "notes.mcap").write_text("not a recording\n")
+    proc = run_cli(mlflow_env, src, out, write_params(tmp_path / "params.yaml"))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("ingested 4 soft episodes")
+    lines = proc.stderr.splitlines()
+    assert f"skipped 2 of 4 files: 1 empty (0 bytes), 1 not an MCAP file; per-file errors in {out}/quality.json" in lines
+    assert [line for line in lines if line.startswith("renumbered 4 episodes to 0..3: 2 recorded indices repeat in 2 session(s)")]
+
+
+# -- item 8: input and environment problems are one line naming the path ---------------------------
+
+
+def test_rosbag2_metadata_naming_a_missing_file_is_one_line_naming_it(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "unused.mcap", [0, 1], rosbags_dir=src / "bag")
+    meta = yaml.safe_load((src / "bag" / "metadata.yaml").read_text())
+    (name,) = meta["rosbag2_bagfile_information"]["relative_file_paths"]
+    (src / "bag" / name).unlink()
+    with pytest.raises(DataError) as exc:
+        ingest(src, out)
+    msg = str(exc.value)
+    assert "\n" not in msg and msg.startswith(f"{src / 'bag' / 'metadata.yaml'}: ")
+    assert f"{src / 'bag' / name} is missing" in msg
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("case", ["bag file missing", "output is a file", "output read-only"])
+def test_stage_cli_input_and_environment_problems_are_one_line_naming_the_path(
+    tmp_path: Path, mlflow_env: dict[str, str], case: str
+) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    params = write_params(tmp_path / "params.yaml")
+    if case == "bag file missing":
+        write_log(src / "unused.mcap", [0, 1], rosbags_dir=src / "bag")
+        for mcap in (src / "bag").glob("*.mcap"):
+            mcap.unlink()
+        err = one_error_line(run_cli(mlflow_env, src, out, params))
+        assert f"{src / 'bag' / 'metadata.yaml'}: relative_file_paths names" in err and "is missing" in err
+        return
+    write_log(src / "a.mcap", [0, 1, 2])
+    if case == "output is a file":
+        out.write_text("my notes\n")
+        err = one_error_line(run_cli(mlflow_env, src, out, params))
+        assert err == f"error: {out}: the output folder is an existing file"
+        assert out.read_text() == "my notes\n"
+        return
+    ingest(src, out)
+    before = digests(out)
+    with read_only(out) as (prefix, mechanism):
+        proc = run_cli(mlflow_env, src, out, params, prefix=prefix)
+    strerror = {"read-only bind mount": "Read-only file system", "chattr +i": "Operation not permitted"}
+    err = one_error_line(proc)
+    assert err == f"error: {out}: cannot write the output folder ({strerror.get(mechanism, 'Permission denied')})"
+    assert digests(out) == before
+
+
+# -- item 11: a split that leaves too few training episodes is refused -----------------------------
+
+
+def test_a_split_that_leaves_too_few_training_episodes_is_refused_naming_both_keys(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1, 2])
+    ingest(src, out)
+    before = digests(out)
+    for n_test, n_train in ((2, 1), (40, 0)):
+        cfg = IngestConfig(n_test_episodes=n_test, min_episode_frames=5, min_train_episodes=2)
+        with pytest.raises(ConfigError) as exc:
+            ingest(src, out, cfg)
+        assert str(exc.value) == (
+            f"ingest.n_test_episodes={n_test} leaves {n_train} of the 3 usable episodes for training, fewer than "
+            "ingest.min_train_episodes=2; lower one of them or record more episodes"
+        )
+    assert digests(out) == before
+    with pytest.raises(ConfigError, match=r"^ingest\.min_train_episodes: must be >= 1, got 0$"):
+        from_mapping(IngestConfig, {"min_train_episodes": 0}, "ingest")

@@ -84,6 +84,8 @@ def free_port() -> int:
 
 @pytest.fixture
 def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
+    from stages._evaluation import record_evaluation
+
     uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     runs = []
@@ -93,8 +95,12 @@ def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
         with experiment.stage_run("train", STUDY, name, params) as run:
             pass
         assert run.run_id is not None
-        # evaluate_sim adds its scalars onto the train run (stages._evaluation.record_evaluation).
-        assert experiment.log_metrics_to_run(run.run_id, {"eval_sim/rmse_mean": mean, "eval_sim/rmse_std": std})
+        # What evaluate_sim records: its own run, nested under the train run, and the
+        # scalars copied onto the train run.
+        out_json = tmp_path / f"{name}.json"
+        metrics = {"mode": "sim", "rmse_mean": mean, "rmse_std": std}
+        out_json.write_text(json.dumps(metrics))
+        record_evaluation(metrics, "evaluate_sim", STUDY, f"evaluate_sim-{name}", {"run": name}, [], out_json, run.run_id)
         runs.append(SweepRun(name, run.run_id, ratio, 2.5, mean, std))
     exp = experiment.make_client().get_experiment_by_name(STUDY)
     return SweepStore(uri, str(exp.experiment_id), tuple(runs))
@@ -174,9 +180,15 @@ def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(
                 "localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');"
             )
             page = context.new_page()
-            page.goto(f"{ui_url}/#/experiments/{sweep_store.experiment_id}/runs")
+            # As a user opens it: the experiment's own URL lands on its runs table (the
+            # experiments are tagged as model training), not on the GenAI onboarding page.
+            page.goto(f"{ui_url}/#/experiments/{sweep_store.experiment_id}?workflowType=machine_learning")
             for run in sweep_store.runs:
                 expect(page.get_by_text(run.name, exact=True)).to_be_visible(timeout=PAGE_TIMEOUT_MS)
+            expect(page.get_by_text("Send your first trace")).to_have_count(0)
+            # One row per policy: the evaluation runs are nested under their training run.
+            for run in sweep_store.runs:
+                expect(page.get_by_text(f"evaluate_sim-{run.name}", exact=True)).to_have_count(0)
 
             # A user's way to see the sweep axes and results: tick them in the Columns menu.
             page.get_by_role("button", name="Columns").click()
@@ -198,7 +210,10 @@ def test_mlflow_ui_lists_sweep_runs_with_params_and_metrics(
                     cell = row.locator(f'[col-id="{col_id}"]')
                     expect(cell).to_be_visible()
                     expect(cell).to_have_text(text)
-            expect(page.get_by_text(f"{len(sweep_store.runs)} matching runs")).to_be_visible()
+            # Exactly one row per policy (the nested evaluation runs stay folded under it); the grid
+            # renders each row once per column block, so compare the distinct row ids.
+            row_ids = page.eval_on_selector_all("[row-id]", "els => [...new Set(els.map(e => e.getAttribute('row-id')))]")
+            assert sorted(row_ids) == sorted(r.run_id for r in sweep_store.runs)
             page.screenshot(path=str(screenshots / "mlflow_runs.png"))
 
             ids = json.dumps([r.run_id for r in sweep_store.runs])

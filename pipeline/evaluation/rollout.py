@@ -56,6 +56,7 @@ from pipeline.evaluation.protocol import SequenceSpec, check_shape
 from pipeline.files import staged_dir
 from pipeline.layout import ACTION_DIM, make_observation
 from pipeline.logs import LogConfig, LogWriter
+from pipeline.progress import progress_bar
 from pipeline.rig import RobotObservation
 from pipeline.sim import CameraConfig, SimUnstableError
 from pipeline.workspace import Workspace, action_to_poses
@@ -336,10 +337,11 @@ def run_sequences(
     previous logs (and the metrics scored from them) as they were.
     """
     log_dir = Path(log_dir)
-    with staged_dir(log_dir) as tmp:
+    with staged_dir(log_dir) as tmp, progress_bar(len(sequences), f"evaluate {log_dir.name}", "seq") as bar:
         for spec in sequences:
             t0 = time.perf_counter()
             run_sequence(robot, policy, spec, source, ctx, tmp / f"{spec.name}.mcap")
+            bar.update(1)
             if progress is not None:
                 progress(f"{spec.name}: {time.perf_counter() - t0:.1f} s")
     return [log_dir / f"{spec.name}.mcap" for spec in sequences]

@@ -22,6 +22,8 @@ Params: ``track`` (:class:`~pipeline.tracking.config.TrackConfig`) and
 
 from __future__ import annotations
 
+import multiprocessing
+import queue
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -49,6 +51,7 @@ from pipeline.episodes import (
     write_table,
 )
 from pipeline.files import atomic_write_json, staged_dir
+from pipeline.progress import progress_bar
 from pipeline.shape import N_POINTS
 from pipeline.stage import DataError
 from pipeline.tracking.config import CameraModel, TrackConfig, TrackerConfig
@@ -99,9 +102,10 @@ class EpisodeTrack:
     seconds: float  # tracking wall time
 
 
-def _track_block(args: tuple[list[str], dict[str, Any], TrackerConfig, str, bool]) -> list[EpisodeTrack]:
-    """Track a contiguous block of episodes with one carried tracker."""
-    paths, info, cfg, material, first_block = args
+def _track_block(args: tuple[list[str], dict[str, Any], TrackerConfig, str, bool, Any]) -> list[EpisodeTrack]:
+    """Track a contiguous block of episodes with one carried tracker; ``done`` (a queue or
+    None) gets one item per finished episode, for the progress bar."""
+    paths, info, cfg, material, first_block, done = args
     camera, width, height = camera_from_info(info, Path(paths[0]).parent.parent)
     tracker = OnlineTracker(cfg, material, camera)
     out: list[EpisodeTrack] = []
@@ -117,6 +121,8 @@ def _track_block(args: tuple[list[str], dict[str, Any], TrackerConfig, str, bool
         t0 = time.perf_counter()
         shapes, quality = track_episode(tracker, episode_frames(table, width, height, p), left, right)
         out.append(EpisodeTrack(ep, shapes, quality, time.perf_counter() - t0))
+        if done is not None:
+            done.put(1)
     return out
 
 
@@ -142,11 +148,40 @@ def _track_all(
     tracker_cfg.hsv_for(material)
     n_blocks = min(cfg.workers, len(paths))
     blocks = [list(map(str, b)) for b in np.array_split(np.array(paths, dtype=object), n_blocks) if len(b)]
-    jobs = [(b, info, tracker_cfg, material, i == 0) for i, b in enumerate(blocks)]
-    if len(jobs) == 1:
-        return _track_block(jobs[0])
-    with ProcessPoolExecutor(len(jobs)) as pool:
-        return [r for block in pool.map(_track_block, jobs) for r in block]
+    with progress_bar(len(paths), f"track {material}", "ep") as bar:
+        if len(blocks) == 1:
+            return _track_block((blocks[0], info, tracker_cfg, material, True, _BarSink(bar)))
+        return _track_blocks_in_workers(blocks, info, tracker_cfg, material, bar)
+
+
+class _BarSink:
+    """Queue-like ``put`` that advances a bar: the in-process block's progress sink."""
+
+    def __init__(self, bar: Any):
+        self.bar = bar
+
+    def put(self, n: int) -> None:
+        self.bar.update(n)
+
+
+def _track_blocks_in_workers(
+    blocks: list[list[str]], info: dict[str, Any], tracker_cfg: TrackerConfig, material: str, bar: Any
+) -> list[EpisodeTrack]:
+    """One worker process per block; the workers report each finished episode through a queue."""
+    with multiprocessing.Manager() as manager:
+        done = manager.Queue()
+        jobs = [(b, info, tracker_cfg, material, i == 0, done) for i, b in enumerate(blocks)]
+        with ProcessPoolExecutor(len(jobs)) as pool:
+            futures = [pool.submit(_track_block, job) for job in jobs]
+            while not all(f.done() for f in futures):
+                try:
+                    done.get(timeout=0.2)
+                    bar.update(1)
+                except queue.Empty:
+                    pass
+            while not done.empty():  # the last episodes' reports can arrive after their block returned
+                bar.update(done.get())
+            return [r for f in futures for r in f.result()]
 
 
 def tracked_table(raw: pa.Table, shapes: np.ndarray, quality: np.ndarray) -> pa.Table:
