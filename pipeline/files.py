@@ -81,21 +81,49 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json_text(obj))
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_staging(target: Path) -> list[Path]:
+    """Delete the staging/old folders of ``target`` left by a process that was killed.
+
+    Their names carry the creating pid (``.<name>.staging.<pid>.<random>``), so a
+    folder of a process still running (another stage on the same output) is kept.
+    """
+    removed = []
+    for kind in ("staging", "old"):
+        for leftover in Path(target).parent.glob(f".{Path(target).name}.{kind}.*"):
+            pid = leftover.name.split(".")[-2] if leftover.name.count(".") >= 4 else ""
+            if not pid.isdigit() or not _pid_alive(int(pid)):
+                shutil.rmtree(leftover, ignore_errors=True)
+                removed.append(leftover)
+    return removed
+
+
 @contextmanager
 def staged_dir(target: Path) -> Iterator[Path]:
     """Build a folder aside and swap it in for ``target`` only when the block succeeds.
 
     On any exception the staging folder is removed and ``target`` is left as it was.
+    Staging folders of killed earlier runs are removed first.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.staging."))
+    remove_stale_staging(target)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.staging.{os.getpid()}."))
     try:
         yield tmp
         os.chmod(tmp, 0o777 & ~_umask())
         old = None
         if target.exists():
-            old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old."))
+            old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old.{os.getpid()}."))
             os.replace(target, old / target.name)
         os.replace(tmp, target)
         if old is not None:

@@ -79,3 +79,38 @@ def test_digests_are_content_digests(tmp_path: Path) -> None:
     (tmp_path / "b" / "x").write_bytes(b"2")
     assert tree_digest(tmp_path / "a") != tree_digest(tmp_path / "b")
     assert file_digest(tmp_path / "a" / "x") == "6b86b273ff34fce19d6b804eff5a3f5747ada4eaa22f1d49c01e52ddb7875b4b"  # sha256("1")
+
+
+def test_a_killed_runs_staging_folder_is_removed_by_the_next_run_but_a_live_one_is_kept(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import sys, time\nfrom pathlib import Path\nfrom pipeline.files import staged_dir\n"
+        "with staged_dir(Path(sys.argv[1])) as tmp:\n"
+        "    (tmp / 'half.parquet').write_bytes(b'x')\n    print('staged', flush=True)\n    time.sleep(600)\n"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    target = tmp_path / "tracked"
+    procs = [
+        subprocess.Popen([sys.executable, "-c", script, str(target)], cwd=repo, stdout=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    try:
+        for p in procs:
+            assert p.stdout is not None and p.stdout.readline().strip() == "staged"
+        procs[0].send_signal(signal.SIGKILL)
+        procs[0].wait(timeout=30)
+        time.sleep(0.1)
+        assert len(list(tmp_path.glob(".tracked.staging.*"))) == 2
+        with staged_dir(target) as tmp:
+            (tmp / "episode_000000.parquet").write_bytes(b"new")
+        left = list(tmp_path.glob(".tracked.staging.*"))
+        assert [p.name.split(".")[3] for p in left] == [str(procs[1].pid)]  # only the live run's folder
+        assert [p.name for p in target.iterdir()] == ["episode_000000.parquet"]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(timeout=30)
