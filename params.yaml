@@ -137,6 +137,7 @@ augment:                      # pipeline/augment.py AugmentConfig (paper §III-C
   seed: 0
   min_cut_frames: 3
   max_future_episodes: 3
+  relabel_actions: recorded   # recorded (paper, HER: goals and rewards only) | cut_pose (actions of a cut episode = pose at the cut)
 
 train:                        # pipeline/train.py TrainConfig, shared by every train@<run>
   n_steps: 3000               # paper: 1e6 (profiles/paper.yaml)

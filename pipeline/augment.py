@@ -37,17 +37,23 @@ training episodes: the N originals plus (r-1) x N relabelled ones. Starting
 episodes are drawn as shuffled passes over the eligible episodes, so every
 episode seeds about r-1 relabels. Deterministic given ``seed``.
 
-* ``intra``: goal = shape at an intermediate frame k of the same episode. The
-  episode is cut at k, a single point-to-point motion towards that shape.
-  The commanded pose of the original episode is the target of the *whole*
-  motion and does not produce the shape at k, so the action is relabelled to
-  the gripper pose measured at k, the pose that did produce it.
+* ``intra``: goal = shape at an intermediate frame k of the same episode; the
+  episode is cut at k.
 * ``inter``: goal = final shape of a future episode m (at most
   ``max_future_episodes`` ahead, all in between in the train split); the
   episodes in between are concatenated and keep their own commanded actions.
 * ``mixed``: goal = an intermediate shape at frame k of a future episode; the
-  chain is cut at k and, as for ``intra``, the rows of the cut episode get
-  the pose measured at k as their action.
+  chain is cut at k.
+
+Actions of a cut episode (``relabel_actions``):
+
+* ``recorded`` (default; the paper's method, as HER): goals and rewards are
+  recomputed, the recorded commanded actions are kept.
+* ``cut_pose``: every row of the cut episode gets the gripper pose measured at
+  k as its action (the commanded pose is the target of the *whole* motion and
+  does not produce the shape at k; the measured one does). This rewrites the
+  manoeuvre of an inversion episode cut in its compress phase (its stretch
+  rows get the compressed pose), which is why it is not the default.
 
 Params: the ``augment`` section (:class:`AugmentConfig`); the per-dataset
 ``ratio`` comes from the stage's command line (dvc.yaml foreach).
@@ -85,6 +91,7 @@ DATASET_FILE = "dataset.npz"
 STATS_FILE = "stats.json"
 CONFIG_FILE = "config.json"
 ORIGINAL = "original"
+RELABEL_ACTIONS = ("recorded", "cut_pose")
 
 # Arrays of dataset.npz: name -> (dtype, trailing shape); T rows or E episodes.
 ROW_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -112,6 +119,7 @@ class AugmentConfig:
     seed: int = 0  # relabelling RNG seed
     min_cut_frames: int = 3  # fewest transitions in an intra/mixed cut (k >= this)
     max_future_episodes: int = 3  # inter/mixed: goal episode at most this many ahead
+    relabel_actions: str = "recorded"  # recorded (paper, HER) | cut_pose: actions of a cut episode
 
     def validate(self, prefix: str = "augment") -> None:
         check(
@@ -120,6 +128,11 @@ class AugmentConfig:
             f"must be one of {list(STRATEGIES)}, got {self.strategy!r}",
         )
         check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
+        check(
+            self.relabel_actions in RELABEL_ACTIONS,
+            f"{prefix}.relabel_actions",
+            f"must be one of {list(RELABEL_ACTIONS)}, got {self.relabel_actions!r}",
+        )
         check(self.min_cut_frames >= 1, f"{prefix}.min_cut_frames", f"must be >= 1, got {self.min_cut_frames}")
         check(
             self.max_future_episodes >= 1,
@@ -256,9 +269,9 @@ def original_plan(ep: TrackedEpisode) -> EpisodePlan:
     return EpisodePlan(ORIGINAL, (Segment(ep.index, last),), ep.index, last)
 
 
-def plan_intra(ep: TrackedEpisode, k: int) -> EpisodePlan:
-    """Cut ``ep`` at frame ``k``; goal = shape_k, action = pose measured at k."""
-    return EpisodePlan("intra", (Segment(ep.index, k, action_frame=k),), ep.index, k)
+def plan_intra(ep: TrackedEpisode, k: int, cut_pose: bool = False) -> EpisodePlan:
+    """Cut ``ep`` at frame ``k``; goal = shape_k; actions recorded, or (``cut_pose``) the pose measured at k."""
+    return EpisodePlan("intra", (Segment(ep.index, k, action_frame=k if cut_pose else None),), ep.index, k)
 
 
 def plan_inter(chain: Sequence[TrackedEpisode]) -> EpisodePlan:
@@ -267,10 +280,11 @@ def plan_inter(chain: Sequence[TrackedEpisode]) -> EpisodePlan:
     return EpisodePlan("inter", segments, chain[-1].index, chain[-1].n_frames - 1)
 
 
-def plan_mixed(chain: Sequence[TrackedEpisode], k: int) -> EpisodePlan:
-    """Concatenate ``chain`` cut at frame ``k`` of its last episode (relabelled as intra)."""
+def plan_mixed(chain: Sequence[TrackedEpisode], k: int, cut_pose: bool = False) -> EpisodePlan:
+    """Concatenate ``chain`` cut at frame ``k`` of its last episode (its actions as in :func:`plan_intra`)."""
     head = tuple(Segment(ep.index, ep.n_frames - 1) for ep in chain[:-1])
-    return EpisodePlan("mixed", (*head, Segment(chain[-1].index, k, action_frame=k)), chain[-1].index, k)
+    cut = Segment(chain[-1].index, k, action_frame=k if cut_pose else None)
+    return EpisodePlan("mixed", (*head, cut), chain[-1].index, k)
 
 
 def _cut_frames(ep: TrackedEpisode, cfg: AugmentConfig) -> range:
@@ -295,7 +309,7 @@ Sampler = Callable[[TrackedSet, int, AugmentConfig, np.random.Generator], Episod
 def sample_intra(tracked: TrackedSet, start: int, cfg: AugmentConfig, rng: np.random.Generator) -> EpisodePlan | None:
     ep = tracked.episodes[start]
     ks = _cut_frames(ep, cfg)
-    return plan_intra(ep, int(rng.choice(ks))) if len(ks) else None
+    return plan_intra(ep, int(rng.choice(ks)), cfg.relabel_actions == "cut_pose") if len(ks) else None
 
 
 def sample_inter(tracked: TrackedSet, start: int, cfg: AugmentConfig, rng: np.random.Generator) -> EpisodePlan | None:
@@ -308,7 +322,7 @@ def sample_mixed(tracked: TrackedSet, start: int, cfg: AugmentConfig, rng: np.ra
     if not chains:
         return None
     chain = chains[int(rng.integers(len(chains)))]
-    return plan_mixed(chain, int(rng.choice(_cut_frames(chain[-1], cfg))))
+    return plan_mixed(chain, int(rng.choice(_cut_frames(chain[-1], cfg))), cfg.relabel_actions == "cut_pose")
 
 
 SAMPLERS: dict[str, Sampler] = {"intra": sample_intra, "inter": sample_inter, "mixed": sample_mixed}

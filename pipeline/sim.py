@@ -132,7 +132,11 @@ def make_model_xml(cfg: SimConfig, material: str) -> str:
     cam = cfg.camera
     rgba = " ".join(f"{c:g}" for c in mat.rgba)
     # Rope geoms collide with the table only (contype/conaffinity bits), which
-    # keeps the contact count at n_segments and the sim fast.
+    # keeps the contact count at n_segments and the sim fast. MuJoCo combines two
+    # geoms' friction by taking the larger value, so the rope's geoms carry the
+    # table's friction too: left at MuJoCo's default (1.0) they would override
+    # sim.table_friction in every rope-table contact.
+    friction = f"{cfg.table_friction} 0.005 0.0001"
     return f"""
 <mujoco model="dlo_rig_{material}">
   <extension><plugin plugin="mujoco.elasticity.cable"/></extension>
@@ -148,7 +152,7 @@ def make_model_xml(cfg: SimConfig, material: str) -> str:
   </asset>
   <worldbody>
     <geom name="table" type="plane" size="1.5 1.5 0.01" material="table"
-          friction="{cfg.table_friction} 0.005 0.0001" contype="1" conaffinity="2"/>
+          friction="{friction}" contype="1" conaffinity="2"/>
     <camera name="top" pos="{cam.position[0]} {cam.position[1]} {cam.position[2]}"
             xyaxes="0 -1 0 1 0 0" fovy="{cam.fovy_deg}"/>
     <composite prefix="dlo" type="cable" curve="s" count="{cfg.n_segments + 1} 1 1" size="{cfg.length_m}"
@@ -160,7 +164,7 @@ def make_model_xml(cfg: SimConfig, material: str) -> str:
       </plugin>
       <joint kind="main" damping="{mat.damping:g}"/>
       <geom type="capsule" size="{r}" rgba="{rgba}" condim="3" density="{mat.density_kg_m3:g}"
-            contype="2" conaffinity="1"/>
+            friction="{friction}" contype="2" conaffinity="1"/>
     </composite>
     <body name="gripper_left" mocap="true" pos="0.5 {half} {r}">
       <geom type="box" size="0.012 0.01 0.012" pos="0 0.006 0.016" material="gripper" contype="0" conaffinity="0"/>

@@ -65,9 +65,17 @@ def test_originals_follow_the_mdp_formulation(tracked_dir: Path) -> None:
     assert set(ds.episodes["episode_strategy"]) == {"original"}
 
 
-def test_intra_cuts_at_k_and_relabels_action_to_measured_pose(tracked_dir: Path) -> None:
+def _expected_cut_actions(ep, k: int, relabel_actions: str) -> np.ndarray:  # noqa: ANN001
+    """``recorded``: the commanded actions of rows 0..k-1; ``cut_pose``: the pose measured at k on every row."""
+    if relabel_actions == "recorded":
+        return poses_to_action(ep.cmd_left[:k], ep.cmd_right[:k])
+    return np.repeat(poses_to_action(ep.pose_left[k], ep.pose_right[k])[None], k, 0)
+
+
+@pytest.mark.parametrize("relabel_actions", ["recorded", "cut_pose"])
+def test_intra_cuts_at_k_with_recorded_or_cut_pose_actions(tracked_dir: Path, relabel_actions: str) -> None:
     tracked = read_tracked(tracked_dir)
-    cfg = AugmentConfig(strategy="intra", seed=1, min_cut_frames=2)
+    cfg = AugmentConfig(strategy="intra", seed=1, min_cut_frames=2, relabel_actions=relabel_actions)
     ds = augment_tracked(tracked, 3, cfg)
     assert ds.n_episodes == 3 * 8
     assert int(np.sum(ds.episodes["episode_strategy"] == "intra")) == 16
@@ -79,8 +87,7 @@ def test_intra_cuts_at_k_and_relabels_action_to_measured_pose(tracked_dir: Path)
         assert np.all(ds.rows["source_ids"][sel] == src)
         assert 2 <= k < ep.n_frames - 1 and sel.sum() == k
         np.testing.assert_allclose(ds.rows["observations"][sel, :36], np.repeat(ep.shape[k : k + 1], k, 0), atol=1e-6)
-        pose_k = poses_to_action(ep.pose_left[k], ep.pose_right[k])
-        np.testing.assert_allclose(ds.rows["actions"][sel], np.repeat(pose_k[None], k, 0), atol=1e-6)
+        np.testing.assert_allclose(ds.rows["actions"][sel], _expected_cut_actions(ep, k, relabel_actions), atol=1e-6)
         assert ds.rows["rewards"][sel][-1] == pytest.approx(0.0, abs=1e-6)
     # Every training episode seeds two relabels (shuffled passes).
     intra = ds.episodes["episode_strategy"] == "intra"
@@ -110,9 +117,10 @@ def test_inter_concatenates_future_episodes_with_their_own_actions(tracked_dir: 
         assert ds.rows["rewards"][sel][-1] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_mixed_cuts_a_future_episode(tracked_dir: Path) -> None:
+@pytest.mark.parametrize("relabel_actions", ["recorded", "cut_pose"])
+def test_mixed_cuts_a_future_episode(tracked_dir: Path, relabel_actions: str) -> None:
     tracked = read_tracked(tracked_dir)
-    ds = augment_tracked(tracked, 2, AugmentConfig(strategy="mixed", min_cut_frames=2))
+    ds = augment_tracked(tracked, 2, AugmentConfig(strategy="mixed", min_cut_frames=2, relabel_actions=relabel_actions))
     _check_rewards_match_next_rows(ds.rows)
     for e in np.flatnonzero(ds.episodes["episode_strategy"] == "mixed"):
         sel = ds.rows["episode_ids"] == e
@@ -121,8 +129,9 @@ def test_mixed_cuts_a_future_episode(tracked_dir: Path) -> None:
         assert srcs[0] < goal_src == srcs[-1]
         ep = tracked.episodes[goal_src]
         assert int(np.sum(srcs == goal_src)) == k < ep.n_frames - 1
-        pose_k = poses_to_action(ep.pose_left[k], ep.pose_right[k])
-        np.testing.assert_allclose(ds.rows["actions"][sel][srcs == goal_src], np.repeat(pose_k[None], k, 0), atol=1e-6)
+        np.testing.assert_allclose(
+            ds.rows["actions"][sel][srcs == goal_src], _expected_cut_actions(ep, k, relabel_actions), atol=1e-6
+        )
         np.testing.assert_allclose(ds.rows["observations"][sel, :36][0], ep.shape[k], atol=1e-6)
 
 
@@ -229,7 +238,7 @@ def test_stage_cli_writes_dataset_stats_config(
     assert stats["reward_min"] <= stats["reward_mean"] <= stats["reward_max"] <= 0.0
     assert stats["mean_episode_length"] == pytest.approx(ds.n_transitions / 32)
     assert stats["source_episodes"] == list(range(8)) and stats["excluded_test_episodes"] == [8, 9]
-    assert config["augment"] == {"strategy": "intra", "seed": 0, "min_cut_frames": 2, "max_future_episodes": 3}
+    assert config["augment"] == {"strategy": "intra", "seed": 0, "min_cut_frames": 2, "max_future_episodes": 3, "relabel_actions": "recorded"}
     assert config["ratio"] == 4 and config["material"] == "soft"
 
     from pipeline.experiment import find_run_id, make_client

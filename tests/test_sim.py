@@ -221,3 +221,17 @@ def test_camera_sees_the_rope_where_the_geometry_says(material: str, channel_ord
     rope_depth = depth[uv[:, 1], uv[:, 0]]
     np.testing.assert_allclose(rope_depth, cam.position[2] - SIM.diameter_m, atol=3e-3)
     rig.sim.close()
+
+
+@pytest.mark.parametrize("friction", [0.6, 0.3])
+def test_live_rope_table_contacts_use_the_configured_friction(friction: float) -> None:
+    """MuJoCo takes the larger of two geoms' friction: with the rope's geoms left at the
+    default 1.0 every contact had mu = 1.0 whatever sim.table_friction said."""
+    cfg = SimConfig(table_friction=friction)
+    rig = _run("soft", [([0.5, 0.2, 0.3], [0.5, -0.2, -0.3])], settle_s=0.3, sim_cfg=cfg)
+    model, data = rig.sim.model, rig.sim.data
+    table = model.geom("table").id
+    contacts = [data.contact[i] for i in range(data.ncon) if table in (data.contact[i].geom1, data.contact[i].geom2)]
+    assert len(contacts) >= cfg.n_segments // 2, "the rope should rest on the table"
+    for c in contacts:
+        assert c.friction[0] == pytest.approx(friction), c.friction
