@@ -1,10 +1,17 @@
-"""The Gymnasium goal-conditioned wrapper drives the real sim."""
+"""The Gymnasium goal-conditioned wrapper drives the real sim; registered, it passes check_env."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
 import numpy as np
+from gymnasium.utils.env_checker import check_env
 
 from pipeline.env import DloShapeEnv
+from pipeline.gym_registration import ENV_ID
 from pipeline.shape import rmse
 
 
@@ -39,3 +46,26 @@ def test_goal_from_options() -> None:
     _, _, _, truncated, _ = env.step(env.action_space.sample())
     assert truncated
     env.close()
+
+
+def test_registered_env_passes_gymnasium_check_env() -> None:
+    env = gym.make(ENV_ID, material="soft")
+    assert isinstance(env.unwrapped, DloShapeEnv) and env.unwrapped.material == "soft"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)  # reset determinism, spaces, step API, rgb_array render
+    # The one recommendation left: actions are gripper poses in metres and radians, not [-1, 1].
+    others = [str(w.message) for w in caught if "symmetric and normalized" not in str(w.message)]
+    assert not others, others
+    env.close()
+
+
+def test_make_by_module_path_in_a_fresh_interpreter() -> None:
+    # gymnasium 1.0 has no entry-point plugins: "module:id" imports the registering module.
+    code = (
+        "import gymnasium as gym; "
+        f"env = gym.make('pipeline.gym_registration:{ENV_ID}', material='elastic'); "
+        "print(type(env.unwrapped).__name__, env.unwrapped.material, env.spec.id)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert out.split() == ["DloShapeEnv", "elastic", ENV_ID]
