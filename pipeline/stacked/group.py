@@ -1,0 +1,214 @@
+"""Train (or resume) a group of K runs in one process, checkpointing the whole group.
+
+Contract: :func:`train_group` takes one :class:`~pipeline.augment.GoalDataset`
+and one :class:`~pipeline.runs.RunSpec` per run, the shared
+:class:`~pipeline.train.TrainConfig` and the :class:`StackedConfig`, and
+returns one :class:`pipeline.train.TrainResult` per run whose ``algo`` is a
+d3rlpy ``TD3PlusBC`` (:func:`pipeline.stacked.bridge.export_run`), so
+:func:`pipeline.train.export_model` writes each run's folder as today.
+
+Each run is the run :func:`pipeline.train.train_policy` would train: the same
+initial weights (``d3rlpy.seed(seed)`` then ``make_algo``), the same sampler
+(:class:`~pipeline.train.TransitionSampler` with
+``np.random.default_rng(seed)``), and, in fp32, the same random stream and
+the same bits (tests/test_stacked.py). Losses are averaged per epoch and per
+run as d3rlpy's logger does (the actor's over the steps it updated).
+
+Resumability, with ``train_policy``'s own checkpoint functions
+(:func:`pipeline.train.save_checkpoint` / :func:`~pipeline.train.load_checkpoint`,
+so the same checks and warnings): every ``checkpoint_every_steps`` one
+weights-only file holds every run's networks, targets, batch-norm
+statistics, Adam states, torch generator and sampler RNG states and loss
+history; then ``latest.json`` (naming a ``step_<n>.pt`` in its own folder
+only) is replaced atomically. A group whose fingerprint (every run's
+:func:`~pipeline.train.run_fingerprint` in order, the precision, device
+kind and ``compile``) matches continues from there and ends bit-identical
+to an uninterrupted one; anything unusable is reported with a warning and
+the group starts over.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, cast
+
+import numpy as np
+import torch
+from d3rlpy.algos import TD3PlusBC
+
+from pipeline.augment import GoalDataset
+from pipeline.runs import RunSpec
+from pipeline.stacked.bridge import export_run, init_trainer
+from pipeline.stacked.options import StackedConfig, resolve_threads
+from pipeline.stacked.trainer import LOSS_NAMES, StackedTD3PlusBC
+from pipeline.train import (
+    StepHook,
+    TrainConfig,
+    TrainResult,
+    TransitionSampler,
+    dataset_fingerprint,
+    load_checkpoint,
+    observation_stats,
+    run_fingerprint,
+    save_checkpoint,
+)
+from pipeline.workspace import Workspace
+
+EpochHook = Callable[[int, int, Mapping[str, float]], None]  # (run index, step, that run's epoch means)
+
+
+def group_fingerprint(
+    cfg: TrainConfig, specs: Sequence[RunSpec], workspace: Workspace, dataset_digests: Sequence[str], trainer: StackedTD3PlusBC
+) -> str:
+    """What a group checkpoint must match: every run's fingerprint, in order, and the numerics."""
+    what = {
+        "runs": [run_fingerprint(cfg, s, workspace, d) for s, d in zip(specs, dataset_digests, strict=True)],
+        "precision": trainer.precision,
+        "device": trainer.device.type,
+        "compile": trainer.options.compile,  # inductor may reorder float operations
+    }
+    return hashlib.md5(json.dumps(what, sort_keys=True).encode()).hexdigest()
+
+
+class _Checkpointable:
+    """A group in the shape ``pipeline.train``'s checkpoint functions read and write of a d3rlpy algo.
+
+    :func:`pipeline.train.save_checkpoint` stores
+    ``{k: m.state_dict() for k, m in algo.impl._checkpointer.modules.items()}``
+    and :func:`pipeline.train.load_checkpoint` loads them back and calls
+    ``algo.set_grad_step``; here the one module is the whole group. So a
+    group checkpoint is written, checked (fingerprint, file name, weights-only
+    unpickling, step) and reported exactly as a single run's.
+    """
+
+    def __init__(self, trainer: StackedTD3PlusBC):
+        self.trainer = trainer
+        self.impl = SimpleNamespace(_checkpointer=SimpleNamespace(modules={"group": self}))
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.trainer.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.trainer.load_state_dict(state)
+
+    def set_grad_step(self, step: int) -> None:
+        self.trainer.grad_step = step
+
+
+def save_group_checkpoint(folder: Path, trainer: StackedTD3PlusBC, state: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
+    """One weights-only file for the whole group (:func:`pipeline.train.save_checkpoint`), then ``latest.json``."""
+    save_checkpoint(folder, cast(TD3PlusBC, _Checkpointable(trainer)), trainer.grad_step, state, meta)
+
+
+def load_group_checkpoint(folder: Path, fingerprint: str, trainer: StackedTD3PlusBC) -> dict[str, Any] | None:
+    """Load the latest group checkpoint into ``trainer`` if it matches ``fingerprint``; its ``state``
+    (sampler RNGs, history, wall time), or ``None`` with a warning saying why it was not used."""
+    ckpt = load_checkpoint(folder, fingerprint, cast(TD3PlusBC, _Checkpointable(trainer)), str(trainer.device))
+    if ckpt is None:
+        return None
+    if len(ckpt.state.get("samplers", ())) != trainer.n_runs:
+        warnings.warn(f"{folder}: unusable checkpoint (it holds another number of runs); starting over", stacklevel=2)
+        return None
+    return ckpt.state
+
+
+def _epoch_means(losses: list[torch.Tensor]) -> list[dict[str, float]]:
+    """Per run: the mean of each loss over the epoch's steps that have it (NaN marks no actor update)."""
+    means = torch.nanmean(torch.stack(losses), dim=0).tolist()  # (K, 3)
+    return [{n: float(v) for n, v in zip(LOSS_NAMES, row, strict=True) if not math.isnan(v)} for row in means]
+
+
+def train_group(
+    datasets: Sequence[GoalDataset],
+    specs: Sequence[RunSpec],
+    cfg: TrainConfig,
+    workspace: Workspace,
+    checkpoints: Path,
+    options: StackedConfig | None = None,
+    checkpoint_meta: Mapping[str, Any] | None = None,
+    on_epoch: EpochHook | None = None,
+    after_step: StepHook | None = None,
+) -> list[TrainResult]:
+    """Train (or resume) every run for ``cfg.n_steps`` gradient steps in total; one result per run, in order.
+
+    ``on_epoch(k, step, means)`` is called for every run at every committed
+    epoch (the stage logs MLflow metrics there); ``checkpoint_meta`` goes
+    into ``latest.json``; ``after_step(step)`` runs after every step and
+    any checkpoint of it (tests inject failures through it).
+    """
+    options = options or StackedConfig()
+    options.validate()
+    if len(datasets) != len(specs) or not specs:
+        raise ValueError(f"need one dataset per run, got {len(datasets)} datasets for {len(specs)} runs")
+    if options.device == "cpu":
+        torch.set_num_threads(resolve_threads(options))
+    samplers = [TransitionSampler(ds, workspace) for ds in datasets]
+    stats = [observation_stats(s.observations) for s in samplers]
+    obs_mean, obs_std = np.stack([m for m, _ in stats]), np.stack([s for _, s in stats])
+
+    def fresh() -> StackedTD3PlusBC:
+        return init_trainer(cfg, specs, workspace, obs_mean, obs_std, options)
+
+    trainer = fresh()
+    fingerprint = group_fingerprint(cfg, specs, workspace, [dataset_fingerprint(ds) for ds in datasets], trainer)
+    rngs = [np.random.default_rng(spec.seed) for spec in specs]
+    state = load_group_checkpoint(checkpoints, fingerprint, trainer)
+    if state is None:
+        if any(Path(checkpoints).glob("step_*")):
+            trainer = fresh()  # a failed load may have filled part of it
+        history: list[list[dict[str, float]]] = [[] for _ in specs]
+        wall_before = 0.0
+    else:
+        for rng, s in zip(rngs, state["samplers"], strict=True):
+            rng.bit_generator.state = s
+        history = [list(h) for h in state["history"]]
+        wall_before = float(state.get("wall_s", 0.0))
+    meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+    step = start_step = trainer.grad_step
+    epoch: list[torch.Tensor] = []
+    last: list[dict[str, float]] = [{} for _ in specs]
+    t0 = time.perf_counter()
+    epoch_t0, epoch_step0 = t0, step
+    while step < cfg.n_steps:
+        epoch.append(trainer.update([s.sample(cfg.batch_size, r) for s, r in zip(samplers, rngs, strict=True)]))
+        step = trainer.grad_step
+        if step % cfg.n_steps_per_epoch == 0 or step == cfg.n_steps:
+            now = time.perf_counter()
+            rate = (step - epoch_step0) / max(now - epoch_t0, 1e-9)
+            last = _epoch_means(epoch)
+            for k, means in enumerate(last):
+                history[k].append({"step": step, **means, "time_steps_per_s": rate})
+                if on_epoch is not None:
+                    on_epoch(k, step, history[k][-1])
+            epoch, epoch_t0, epoch_step0 = [], now, step
+        if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
+            state = {
+                "samplers": [r.bit_generator.state for r in rngs],
+                "history": history,
+                "wall_s": wall_before + time.perf_counter() - t0,
+            }
+            save_group_checkpoint(checkpoints, trainer, state, meta)
+        if after_step is not None:
+            after_step(step)
+    elapsed = time.perf_counter() - t0
+    rate = (step - start_step) / elapsed if elapsed > 0 and step > start_step else 0.0
+    return [
+        TrainResult(
+            algo=export_run(trainer, k, spec, workspace),
+            total_steps=step,
+            resumed_from_step=start_step,
+            losses=dict(last[k]),
+            history=history[k],
+            steps_per_s=rate,  # gradient steps of each run per second (all K advance together)
+            wall_s=wall_before + elapsed,
+            n_clipped_actions=samplers[k].n_clipped,
+        )
+        for k, spec in enumerate(specs)
+    ]
