@@ -1,0 +1,117 @@
+#!/usr/bin/env bash
+# A two-node Ray cluster on this machine's loopback, for a one-machine sweep trial:
+# a head node and one worker node, each its own raylet with its own CPUs.
+#
+#   bash scripts/ray_local_cluster.sh start              # head + worker, 1 CPU each
+#   bash scripts/ray_local_cluster.sh start --num-cpus 2 --port 6390 --dir /tmp/myray
+#   bash scripts/ray_local_cluster.sh status
+#   bash scripts/ray_local_cluster.sh stop
+#
+# `start` prints `export RAY_ADDRESS=<ip>:<port>` (python -m stages.sweep submit
+# reads RAY_ADDRESS) and writes <dir>/cluster.env with the address and each
+# node's node-manager port (the raylet's --node_manager_port).
+#
+# Address: 127.0.0.2 by default, not 127.0.0.1. On Linux Ray rewrites the
+# literal 127.0.0.1/localhost to the machine's routable address
+# (ray/_private/services.py resolve_ip_for_localhost), so a "127.0.0.1"
+# cluster would talk over the network interface; any other 127.x address
+# stays on loopback. Ray's gRPC servers still listen on all interfaces
+# (Ray has no bind option); on a shared network, firewall the ports or use
+# Ray's token authentication (RAY_AUTH_MODE=token).
+#
+# Every port is pinned (head from --port up, the worker from --port+20 up,
+# worker processes in --port+100.. and --port+200..), and each node has its
+# own temp dir under --dir (keep it short: Ray's sockets live there and
+# AF_UNIX paths end at 107 bytes), so two trials with different --port/--dir
+# do not collide. `stop` ends exactly the process groups `start` made (recorded in
+# <dir>/*.pgid): unlike `ray stop`, it never touches another Ray on the machine.
+set -euo pipefail
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+
+usage() { sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; }
+
+CMD=${1:-}; shift || true
+IP=127.0.0.2
+PORT=6380
+NUM_CPUS=1
+OBJECT_STORE_BYTES=200000000   # a trial moves no large objects; Ray's default is 30% of RAM per node
+DIR=${TMPDIR:-/tmp}/dlo-ray-$(id -u)
+while (($#)); do
+  case "$1" in
+    --ip) IP=$2; shift 2 ;;
+    --port) PORT=$2; shift 2 ;;
+    --num-cpus) NUM_CPUS=$2; shift 2 ;;
+    --object-store-bytes) OBJECT_STORE_BYTES=$2; shift 2 ;;
+    --dir) DIR=$2; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "ray_local_cluster: unknown argument $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
+[[ $PORT =~ ^[0-9]+$ ]] && ((PORT >= 1024 && PORT + 300 < 65536)) || { echo "ray_local_cluster: --port must be 1024-65235, got $PORT" >&2; exit 2; }
+
+RAY=$REPO/.venv/bin/ray
+[[ -x $RAY ]] || RAY=$(command -v ray || true)
+[[ -n $RAY ]] || { echo "ray_local_cluster: ray is not installed; run: bash scripts/setup.sh (or pip install -e '.[cluster]')" >&2; exit 2; }
+export RAY_USAGE_STATS_ENABLED=0
+
+node_ports() {  # $1: first port of the node -> its pinned ports
+  local p=$1
+  echo "--node-manager-port $((p + 1)) --object-manager-port $((p + 2)) --dashboard-agent-listen-port $((p + 3))" \
+       "--dashboard-agent-grpc-port $((p + 4)) --runtime-env-agent-port $((p + 5)) --metrics-export-port $((p + 6))"
+}
+
+start_node() {  # $1: name, rest: ray start arguments; the node's processes form one process group
+  local name=$1; shift
+  mkdir -p "$DIR/$name"
+  # setsid: `ray start` leads a new process group that its raylet, GCS and agents stay in.
+  setsid -w bash -c 'echo $$ > "$0"; exec "$@"' "$DIR/$name.pgid" "$RAY" start --disable-usage-stats --temp-dir "$DIR/$name" \
+    --num-cpus "$NUM_CPUS" --object-store-memory "$OBJECT_STORE_BYTES" --node-ip-address "$IP" "$@" >"$DIR/$name.log" 2>&1 \
+    || { echo "ray_local_cluster: $name failed to start:" >&2; tail -20 "$DIR/$name.log" >&2; return 1; }
+}
+
+stop_all() {
+  local files=("$DIR"/*.pgid) f pgid
+  [[ -e ${files[0]} ]] || { echo "ray_local_cluster: nothing started in $DIR"; return 0; }
+  for sig in TERM KILL; do
+    for f in "${files[@]}"; do
+      pgid=$(cat "$f" 2>/dev/null || true)
+      [[ $pgid =~ ^[0-9]+$ ]] && kill -"$sig" -- "-$pgid" 2>/dev/null || true
+    done
+    [[ $sig == TERM ]] && sleep 3
+  done
+  rm -f "${files[@]}"
+  echo "ray_local_cluster: stopped the nodes in $DIR"
+}
+
+case "$CMD" in
+  start)
+    if compgen -G "$DIR/*.pgid" >/dev/null; then
+      echo "ray_local_cluster: $DIR already has a cluster (stop it first: $0 stop --dir $DIR)" >&2; exit 2
+    fi
+    mkdir -p "$DIR"
+    # shellcheck disable=SC2046
+    start_node head --head --port "$PORT" --include-dashboard false \
+      --min-worker-port $((PORT + 100)) --max-worker-port $((PORT + 199)) $(node_ports "$PORT") || { stop_all; exit 1; }
+    # shellcheck disable=SC2046
+    start_node worker --address "$IP:$PORT" \
+      --min-worker-port $((PORT + 200)) --max-worker-port $((PORT + 299)) $(node_ports $((PORT + 20))) || { stop_all; exit 1; }
+    cat >"$DIR/cluster.env" <<EOF
+RAY_ADDRESS=$IP:$PORT
+HEAD_NODE_MANAGER_PORT=$((PORT + 1))
+WORKER_NODE_MANAGER_PORT=$((PORT + 21))
+EOF
+    echo "ray_local_cluster: head + worker on $IP ($NUM_CPUS CPU each), logs in $DIR"
+    echo "export RAY_ADDRESS=$IP:$PORT"
+    ;;
+  stop) stop_all ;;
+  status)
+    [[ -f $DIR/cluster.env ]] || { echo "ray_local_cluster: no cluster in $DIR" >&2; exit 1; }
+    # One line per node, from the GCS (`ray status` needs the autoscaler, which a manual cluster has not).
+    RAY_ADDRESS=$(sed -n 's/^RAY_ADDRESS=//p' "$DIR/cluster.env") "$(dirname "$RAY")/python" -c '
+import logging, ray
+ray.init(logging_level=logging.WARNING, log_to_driver=False)
+for n in ray.nodes():
+    print(n["NodeID"], n["NodeManagerAddress"], n["NodeManagerPort"], "alive" if n["Alive"] else "dead", n["Resources"].get("CPU", 0), "CPU")
+' ;;
+  *) usage; exit 2 ;;
+esac

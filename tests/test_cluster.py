@@ -1,0 +1,566 @@
+"""Sweeps on a Ray cluster (issue 14), for real: two raylets on loopback, a bare
+git remote, a local DVC remote and an MLflow server, all started here and all
+stopped at the end, even when a test fails.
+
+The cluster tests (slow) share one tiny-profile baseline, built like
+tests/test_pipeline_e2e.py builds its copy, reproduced once and pushed. Then:
+a 2-experiment sweep runs one experiment per node and both come back to
+`dvc exp show` and MLflow; a worker raylet SIGKILLed mid-experiment costs a
+retry on the other node and leaves nothing half-pushed; and the retried
+experiment's metrics equal those of the same `dvc exp run` on this machine.
+
+Loopback is 127.0.0.2: Ray rewrites a literal 127.0.0.1 to the machine's
+routable address (see scripts/ray_local_cluster.sh), and this machine's
+tests send nothing off loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from pipeline.cluster.board import ProgressBoard, ProgressView
+from pipeline.cluster.remotes import DvcRemote, exp_ref
+from pipeline.cluster.spec import SweepEntry, SweepFile, expand_sweep, load_sweep_file
+from pipeline.cluster.task import ExperimentJob, NodeInfo, run_experiment
+from pipeline.cluster.watchdog import alive, group_alive, process_start_ticks
+from pipeline.config import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+LOOPBACK = "127.0.0.2"
+RUN = "soft-2x-a3p0-s0"  # the tiny profile's Table I run for soft: its alpha changes Table I
+ALPHA = f"experiments.{RUN}.alpha"
+TIMING = re.compile(r"wall|^fps")  # metric keys that measure time, not results
+
+
+# --------------------------------------------------------------------------- sweep spec (fast)
+
+
+def test_minus_s_sweeps_expand_like_dvc_queue() -> None:
+    specs = expand_sweep([f"{ALPHA}=2.5,3.5", "train.n_steps=20"])
+    assert [s.name for s in specs] == [f"{RUN}-alpha2p5", f"{RUN}-alpha3p5"]
+    assert specs[1].overrides == (f"{ALPHA}=3.5", "train.n_steps=20")
+    assert specs[0].resources.num_cpus == 1 and specs[0].resources.num_gpus == 0
+
+
+def test_sweep_file_grid_entries_and_resources(tmp_path: Path) -> None:
+    path = tmp_path / "sweep.yaml"
+    path.write_text(
+        "name: al\nresources: {num_cpus: 2}\nset: {train.n_steps: 100}\n"
+        f"grid: {{{ALPHA}: [1.0, 2.0]}}\n"
+        "experiments:\n  - {name: gpu, set: {train.device: 'cuda:0'}, resources: {num_cpus: 4, num_gpus: 1}}\n"
+        "  - {set: {augment.strategy: inter}}\n"
+    )
+    specs = {s.name: s for s in expand_sweep([], load_sweep_file(path))}
+    assert set(specs) == {f"gpu-{RUN}-alpha1p0", f"gpu-{RUN}-alpha2p0", f"al-{RUN}-alpha1p0", f"al-{RUN}-alpha2p0"}
+    gpu = specs[f"gpu-{RUN}-alpha2p0"]
+    assert gpu.overrides == ("train.n_steps=100", f"{ALPHA}=2.0", "train.device='cuda:0'")
+    assert (gpu.resources.num_cpus, gpu.resources.num_gpus) == (4.0, 1.0)
+    assert specs[f"al-{RUN}-alpha1p0"].resources.num_cpus == 2.0
+
+
+def test_bad_sweeps_are_named_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("resources: {num_cpu: 1}\n")
+    with pytest.raises(ConfigError, match=r"resources\.num_cpu: unknown key"):
+        load_sweep_file(bad)
+    with pytest.raises(ConfigError, match="-S"):
+        expand_sweep(["train.n_steps=[1"])
+    twins = SweepFile(experiments=(SweepEntry(name="a"), SweepEntry(name="a")))
+    with pytest.raises(ConfigError, match="'a' is given to two experiments"):
+        expand_sweep([], twins)
+
+
+def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:
+    board = ProgressBoard(["a", "b"])
+    assert board.start("a", "ff" * 28) == 1 and board.start("a", "ee" * 28) == 2
+    board.update("a", "run")
+    out = tmp_path / "out.txt"
+    with open(out, "w") as fh:
+        view = ProgressView(["a", "b"], fh, interactive=False)
+        view.show(board.snapshot())
+        view.show(board.snapshot())  # no change, no line
+    assert out.read_text().splitlines() == ["sweep: a: run on node eeeeeeee (attempt 2)", "sweep: b: queued"]
+
+
+def test_watchdog_takes_the_group_down_with_its_starter() -> None:
+    """The starter (standing in for a Ray worker) dies without cleaning up; its command's group goes too."""
+    code = (
+        "import subprocess, sys, time\n"
+        "from pipeline.cluster.procs import _start_watchdog\n"
+        "p = subprocess.Popen(['bash', '-c', 'sleep 300 & sleep 300'], start_new_session=True)\n"
+        "_start_watchdog(p.pid)\n"
+        "print(p.pid, flush=True)\n"
+        "time.sleep(300)\n"
+    )
+    starter = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    assert starter.stdout is not None
+    pgid = int(starter.stdout.readline())
+    try:
+        assert group_alive(pgid)
+        ticks = process_start_ticks(starter.pid)
+        starter.kill()
+        starter.wait()
+        assert ticks is not None and not alive(starter.pid, ticks)
+        deadline = time.monotonic() + 15
+        while group_alive(pgid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not group_alive(pgid), "the orphaned command outlived its starter"
+    finally:
+        if group_alive(pgid):
+            os.killpg(pgid, signal.SIGKILL)
+
+
+def test_plan_refuses_what_the_nodes_could_not_run(tmp_path: Path) -> None:
+    from pipeline.cluster.driver import SweepOptions, plan_sweep
+
+    env = {
+        **os.environ,
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
+    }
+    repo, bare, store = tmp_path / "repo", tmp_path / "remote.git", tmp_path / "store"
+    for cmd, cwd in (
+        (["git", "init", "-q", "-b", "main", str(repo)], tmp_path),
+        (["git", "init", "-q", "--bare", str(bare)], tmp_path),
+        ([str(VENV_BIN / "dvc"), "init", "-q"], repo),
+        ([str(VENV_BIN / "dvc"), "remote", "add", "-d", "store", "../store"], repo),
+        (["git", "remote", "add", "origin", str(bare)], repo),
+        (["git", "commit", "-qm", "init"], repo),
+    ):
+        subprocess.run(cmd, cwd=cwd, env=env, check=True, capture_output=True)
+    options = SweepOptions(address="127.0.0.2:1", overrides=(f"{ALPHA}=2.5,3.5",))
+    uri = {"MLFLOW_TRACKING_URI": "http://127.0.0.1:1"}
+    with pytest.raises(ConfigError, match="not in the git remote"):
+        plan_sweep(repo, options, uri)
+    subprocess.run(["git", "push", "-q", "origin", "main"], cwd=repo, env=env, check=True, capture_output=True)
+    with pytest.raises(ConfigError, match="MLFLOW_TRACKING_URI"):
+        plan_sweep(repo, options, {})
+    plan = plan_sweep(repo, options, uri)
+    assert [j.experiment.name for j in plan.jobs] == [f"{RUN}-alpha2p5", f"{RUN}-alpha3p5"]
+    job = plan.jobs[0]
+    assert (job.git_url, job.dvc.url, job.dvc.name) == (str(bare), str(store.resolve()), "store")
+    assert job.env == uri and job.commit == plan.commit and len({j.sweep_id for j in plan.jobs}) == 1
+
+
+# --------------------------------------------------------------------------- the cluster (slow)
+
+
+def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: int = 600, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def ports_free(base: int, offsets: range) -> bool:
+    for off in offsets:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("", base + off))
+            except OSError:
+                return False
+    return True
+
+
+def free_base(span: int) -> int:
+    """A port with ``span`` free ports from it (Ray's servers bind every interface)."""
+    for base in range(20000 + (os.getpid() * 97) % 30000, 60000, 337):
+        if ports_free(base, range(span)):
+            return base
+    raise RuntimeError("no free port block")
+
+
+def pids_matching(pattern: str) -> list[int]:
+    """Processes whose command line contains ``pattern``."""
+    out = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if pattern in cmdline:
+                out.append(int(proc.name))
+    return out
+
+
+def children_of(pids: set[int]) -> set[int]:
+    out = set()
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                ppid = int((proc / "stat").read_text().rpartition(")")[2].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid in pids:
+                out.add(int(proc.name))
+    return out
+
+
+def kill_pids(pids: set[int]) -> None:
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@dataclass
+class World:
+    repo: Path  # the tiny baseline: origin = git_remote, default DVC remote = dvc_remote
+    env: dict[str, str]
+    git_remote: Path
+    dvc_remote: Path
+    address: str
+    mlflow_uri: str
+    head_id: str
+    worker_id: str
+    worker_raylet_port: int
+    workdir: Path
+    commit: str
+    tmp: Path
+
+
+def wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"{url}: the server exited ({proc.returncode})")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as resp:  # noqa: S310 - a loopback URL built here
+                if resp.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.5)
+    raise AssertionError(f"{url}: no answer in {timeout_s:.0f} s")
+
+
+def build_tiny_repo(root: Path, env: dict[str, str]) -> None:
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.split()
+    for rel in files:
+        src = REPO / rel
+        if src.is_file():
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, root / rel)
+    run(["git", "init", "-q", "-b", "main"], root, env)
+    run([sys.executable, "-m", "pipeline.profile", "tiny"], root, env)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
+    tmp = tmp_path_factory.mktemp("cluster")
+    base = free_base(320)
+    mlflow_port = base + 310
+    env = {
+        **os.environ,
+        "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
+        "MUJOCO_GL": "osmesa",
+        "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}",
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
+    }
+    # Short: Ray's sockets live under it, and AF_UNIX paths end at 107 bytes.
+    ray_dir = Path(tempfile.mkdtemp(prefix="dlo-ray-"))
+    raylets: set[int] = set()
+    mlflow = subprocess.Popen(
+        [
+            "bash",
+            str(REPO / "scripts/mlflow_server.sh"),
+            "--dir",
+            str(tmp / "mlflow"),
+            "--port",
+            str(mlflow_port),
+            "--workers",
+            "1",
+        ],
+        env=env,
+        stdout=open(tmp / "mlflow.log", "w"),  # noqa: SIM115 - closed with the process
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+
+    def stop_everything() -> None:
+        workers = children_of(raylets)  # Ray worker processes: their own groups, children of a raylet
+        subprocess.run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "stop", "--dir", str(ray_dir)], env=env, timeout=60)
+        kill_pids(raylets | workers)
+        kill_pids(set(pids_matching(str(tmp)) + pids_matching(str(ray_dir))))  # anything else started with our folders
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(mlflow.pid, sig)
+            except ProcessLookupError:
+                break
+            time.sleep(2)
+        mlflow.wait(timeout=30)
+        shutil.rmtree(ray_dir, ignore_errors=True)
+
+    try:
+        started = run(
+            [
+                "bash",
+                str(REPO / "scripts/ray_local_cluster.sh"),
+                "start",
+                "--dir",
+                str(ray_dir),
+                "--port",
+                str(base),
+                "--ip",
+                LOOPBACK,
+            ],
+            REPO,
+            env,
+            timeout=120,
+        )
+        address = re.search(r"export RAY_ADDRESS=(\S+)", started.stdout).group(1)  # type: ignore[union-attr]
+        raylets = set(pids_matching(f"--node_manager_port={base + 1}") + pids_matching(f"--node_manager_port={base + 21}"))
+        status = run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "status", "--dir", str(ray_dir)], REPO, env).stdout
+        nodes = {
+            int(port): node for node, _, port, state, *_ in (line.split() for line in status.splitlines()) if state == "alive"
+        }
+        assert set(nodes) == {base + 1, base + 21}, status
+
+        repo = tmp / "repo"
+        git_remote = tmp / "remote.git"
+        dvc_remote = tmp / "dvc-remote"
+        build_tiny_repo(repo, env)
+        run(["git", "init", "-q", "--bare", "-b", "main", str(git_remote)], tmp, env)
+        run(["git", "remote", "add", "origin", str(git_remote)], repo, env)
+        run([str(VENV_BIN / "dvc"), "remote", "add", "-d", "store", str(dvc_remote)], repo, env)
+        run(["git", "add", "-A"], repo, env)
+        run(["git", "commit", "-qm", "tiny"], repo, env)
+        # The baseline's stage runs go to a store of their own: the server holds only the sweeps'.
+        run([str(VENV_BIN / "dvc"), "repro"], repo, {**env, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/baseline.db"}, timeout=1200)
+        run(["git", "add", "-A"], repo, env)
+        run(["git", "commit", "-qm", "tiny baseline"], repo, env)
+        run(["git", "push", "-q", "origin", "main"], repo, env)
+        run([str(VENV_BIN / "dvc"), "push"], repo, env)
+        commit = run(["git", "rev-parse", "HEAD"], repo, env).stdout.strip()
+        wait_http(f"http://127.0.0.1:{mlflow_port}/health", 120, mlflow)
+        yield World(
+            repo, env, git_remote, dvc_remote, address, env["MLFLOW_TRACKING_URI"],
+            nodes[base + 1], nodes[base + 21], base + 21, tmp / "work", commit, tmp,
+        )  # fmt: skip
+    finally:
+        stop_everything()
+    assert not pids_matching(f"--node_manager_port={base + 1}") and not pids_matching(f"--node_manager_port={base + 21}")
+
+
+def sweep_cmd(world: World, *args: str) -> list[str]:
+    return [sys.executable, "-m", "stages.sweep", "submit", "--address", world.address, "--workdir", str(world.workdir), *args]
+
+
+def exp_show(world: World) -> dict[str, dict[str, Any]]:
+    """name -> data of every experiment on the baseline, as `dvc exp show --json` has it here."""
+    rows = json.loads(run([str(VENV_BIN / "dvc"), "exp", "show", "--json"], world.repo, world.env).stdout)
+    base = next(r for r in rows if r["rev"] == world.commit)
+    return {e["name"]: e["revs"][0]["data"] for e in base.get("experiments") or []}
+
+
+def record(data: dict[str, Any]) -> dict[str, Any]:
+    return data["params"]["params.yaml"]["data"]["cluster"]
+
+
+def metrics(data: dict[str, Any]) -> dict[str, Any]:
+    return {path: m["data"] for path, m in data["metrics"].items()}
+
+
+def untimed(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: untimed(v) for k, v in obj.items() if not TIMING.search(k)}
+    if isinstance(obj, list):
+        return [untimed(v) for v in obj]
+    return obj
+
+
+def mlflow_train_runs(world: World) -> dict[str, Any]:
+    """dvc.exp_name -> the train run tagged with it, in the study of RUN (alpha_sweep)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(world.mlflow_uri)
+    exp = client.get_experiment_by_name("alpha_sweep")
+    assert exp is not None
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.stage = 'train' and attributes.run_name = '{RUN}'")
+    return {r.data.tags["dvc.exp_name"]: r for r in runs if "dvc.exp_name" in r.data.tags}
+
+
+@pytest.fixture(scope="module")
+def first_sweep(world: World) -> tuple[subprocess.CompletedProcess, dict[str, dict[str, Any]]]:
+    proc = run(sweep_cmd(world, "-S", f"{ALPHA}=3.5,4.0"), world.repo, world.env, timeout=900, check=False)
+    return proc, exp_show(world)
+
+
+@pytest.mark.slow
+def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, first_sweep: tuple) -> None:
+    proc, shown = first_sweep
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    names = [f"{RUN}-alpha3p5", f"{RUN}-alpha4p0"]
+    for name in names:
+        assert re.search(rf"^{name}\s+done\s+node [0-9a-f]{{8}}", proc.stdout, re.M), proc.stdout
+        assert name in shown, f"{name} not in dvc exp show: {sorted(shown)}"
+    nodes = {name: record(shown[name])["node_id"] for name in names}
+    assert set(nodes.values()) == {world.head_id, world.worker_id}, "the two experiments did not run on one node each"
+    table = {name: metrics(shown[name])["reports/table1.json"] for name in names}
+    rl = {name: table[name]["soft"]["rl"]["mean"] for name in names}
+    assert all(0.0 < v < 0.5 for v in rl.values()) and rl[names[0]] != rl[names[1]], rl
+    for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
+        assert shown[name]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"] == float(alpha)
+    runs = mlflow_train_runs(world)
+    for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
+        assert runs[name].data.params["alpha"] == alpha
+        assert runs[name].data.tags["cluster.node_id"] == nodes[name]
+        assert runs[name].info.status == "FINISHED"
+    # `dvc plots diff` compares them here.
+    plots = json.loads(run([str(VENV_BIN / "dvc"), "plots", "diff", *names, "--json"], world.repo, world.env).stdout)
+    revisions = {rev for figures in plots["data"].values() for fig in figures for rev in fig.get("revisions", [])}
+    assert set(names) <= revisions, revisions
+
+
+@pytest.mark.slow
+def test_rerun_of_a_pushed_experiment_does_nothing(world: World, first_sweep: tuple) -> None:
+    _, shown = first_sweep
+    name = f"{RUN}-alpha3p5"
+    spec = expand_sweep([f"{ALPHA}=3.5"])[0]
+    job = ExperimentJob(
+        spec, record(shown[name])["sweep"], world.commit, str(world.git_remote), DvcRemote(str(world.dvc_remote)),
+        env={"MLFLOW_TRACKING_URI": world.mlflow_uri}, workdir=str(world.tmp / "rerun"),
+    )  # fmt: skip
+    again = run_experiment(job, NodeInfo("test", "127.0.0.1"))
+    assert (again.state, again.reused, again.exp_rev) == ("done", True, shown[name]["rev"])
+    other = run_experiment(replace(job, sweep_id="another"), NodeInfo("test", "127.0.0.1"))
+    assert other.state == "failed" and "another sweep" in (other.error or "")
+    refused = run(sweep_cmd(world, "-S", f"{ALPHA}=3.5"), world.repo, world.env, check=False)
+    assert refused.returncode == 2 and "already exist" in refused.stderr, refused.stderr
+
+
+class Lines:
+    """A process's stdout, read as it comes."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        assert proc.stdout is not None
+        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream: Any) -> None:
+        for line in stream:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, pattern: str, timeout_s: float) -> re.Match[str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if m := re.search(pattern, line):
+                    return m
+            time.sleep(0.2)
+        raise AssertionError(f"no line matching {pattern!r} in {timeout_s:.0f} s:\n" + "\n".join(self.lines[-30:]))
+
+    def text(self) -> str:
+        self._thread.join(timeout=10)
+        return "\n".join(self.lines)
+
+
+def start_local_reference(world: World, override: str) -> tuple[subprocess.Popen, Path]:
+    """The same experiment with plain `dvc exp run` in a fresh clone of the same commit, in the background."""
+    clone = world.tmp / "local"
+    env = {**world.env, "MLFLOW_TRACKING_URI": f"sqlite:///{world.tmp}/local.db"}
+    run(["git", "clone", "-q", str(world.git_remote), str(clone)], world.tmp, env)
+    run(["git", "checkout", "-q", "--detach", world.commit], clone, env)
+    script = f"{VENV_BIN / 'dvc'} pull -q && {VENV_BIN / 'dvc'} exp run -S '{override}' && {VENV_BIN / 'dvc'} metrics show --json > metrics.json"
+    proc = subprocess.Popen(
+        ["bash", "-c", script], cwd=clone, env=env, stdout=subprocess.DEVNULL, stderr=open(clone / "err.log", "w")
+    )  # noqa: SIM115
+    return proc, clone
+
+
+@pytest.mark.slow
+def test_lost_worker_is_retried_on_the_other_node_and_matches_local_run(world: World, first_sweep: tuple) -> None:
+    env = {**world.env, "PYTHONUNBUFFERED": "1"}
+    sweep = subprocess.Popen(
+        sweep_cmd(world, "-S", f"{ALPHA}=4.5,5.0"),
+        cwd=world.repo,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    reference = None
+    try:
+        out = Lines(sweep)
+        victim = out.wait_for(rf"^sweep: (\S+): run on node {world.worker_id[:8]}", 300).group(1)
+        time.sleep(3)  # well inside its dvc exp run: stages running, nothing pushed
+        raylet = pids_matching(f"--node_manager_port={world.worker_raylet_port}")
+        assert raylet, "worker raylet not found"
+        kill_pids(set(raylet))
+        override = next(o for o in expand_sweep([f"{ALPHA}=4.5,5.0"]) if o.name == victim).overrides[0]
+        reference = start_local_reference(world, override)  # on the core the dead node freed
+        sweep.wait(timeout=600)
+        stdout = out.text()
+        assert sweep.returncode == 0, stdout + (sweep.stderr.read() if sweep.stderr else "")
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+    shown = exp_show(world)
+    assert record(shown[victim])["node_id"] == world.head_id and record(shown[victim])["attempt"] == 2
+    assert re.search(rf"^sweep: {victim}: \w+ on node {world.head_id[:8]} \(attempt 2\)", stdout, re.M), stdout
+    assert re.search(rf"^{victim}\s+done\s+node {world.head_id[:8]}.*attempt 2", stdout, re.M), stdout
+    assert not pids_matching(f"--name {victim}"), "the killed attempt's dvc exp run outlived its node"
+    tagged = mlflow_train_runs(world)[victim]
+    assert tagged.data.tags["cluster.node_id"] == world.head_id and tagged.data.tags["cluster.attempt"] == "2"
+    from mlflow import MlflowClient
+
+    alpha = shown[victim]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"]
+    client = MlflowClient(world.mlflow_uri)
+    study = client.get_experiment_by_name("alpha_sweep")
+    assert study is not None
+    attempts = client.search_runs([study.experiment_id], filter_string=f"tags.stage = 'train' and params.alpha = '{alpha}'")
+    # The killed attempt's train run, if it had opened one, was closed as KILLED by the retry's (same host).
+    assert sorted(r.info.status for r in attempts) in (["FINISHED"], ["FINISHED", "KILLED"]), [r.info.status for r in attempts]
+
+    # Nothing half-pushed: every experiment ref in the git remote has all its outputs in the DVC remote.
+    check = world.tmp / "check"
+    run(["git", "clone", "-q", str(world.git_remote), str(check)], world.tmp, world.env)
+    run(["git", "fetch", "-q", "origin", "+refs/exps/*:refs/exps/*"], check, world.env)
+    refs = run(["git", "for-each-ref", "--format=%(refname) %(objectname)", "refs/exps"], check, world.env).stdout.split("\n")
+    pushed = dict(line.split() for line in refs if line.strip())
+    assert exp_ref(world.commit, victim) in pushed and len(pushed) == 4, pushed
+    for ref, sha in pushed.items():
+        run(["git", "checkout", "-q", "--detach", sha], check, world.env)
+        status = json.loads(run([str(VENV_BIN / "dvc"), "status", "--cloud", "--json"], check, world.env).stdout or "{}")
+        gaps = {p: s for p, s in status.items() if s != "deleted"}  # deleted = in the remote, not in this empty cache
+        assert not gaps, f"{ref}: outputs not in the DVC remote: {gaps}"
+
+    # Same seeds, same code: the cluster's (retried) experiment equals `dvc exp run` here, wall times aside.
+    assert reference is not None
+    proc, clone = reference
+    assert proc.wait(timeout=600) == 0, (clone / "err.log").read_text()[-3000:]
+    (workspace,) = json.loads((clone / "metrics.json").read_text()).values()
+    local = {path: m["data"] for path, m in workspace["data"].items()}
+    cluster = metrics(shown[victim])
+    assert set(local) == set(cluster)
+    assert untimed(cluster) == untimed(local)
+    assert cluster["reports/table1.json"]["soft"]["rl"] == local["reports/table1.json"]["soft"]["rl"]
