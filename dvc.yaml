@@ -172,10 +172,12 @@ stages:
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
+      - pipeline/evaluation/tuning.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/layout.py
@@ -231,6 +233,7 @@ stages:
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -286,6 +289,7 @@ stages:
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -342,6 +346,9 @@ stages:
     - pipeline/report/html.py
     - pipeline/report/inputs.py
     - pipeline/report/outputs.py
+    - pipeline/report/selection.py
+    - pipeline/report/stats.py
+    - pipeline/report/table1.py
     - pipeline/report/tables.py
     - pipeline/runs.py
     - pipeline/shape.py

@@ -20,9 +20,16 @@ saturated per gripper at ``max_speed_mps`` / ``max_yaw_rate_rps``,
 integrated over one policy period (``1 / evaluate.policy_rate_hz``) from the
 measured poses, kept from overstretching (grippers at most
 ``max_gripper_distance_m`` apart, Berenson's stretching constraint) and
-clipped to the safe workspace. The paper uses ``k = 1`` after a
-non-exhaustive tuning; the other values here were set once from the
-geometry (they are not tuned on the test shapes).
+clipped to the safe workspace.
+
+Units: ``k`` is per metre, as ``d`` is in metres. The paper uses ``k = 1``
+after a non-exhaustive tuning, but with d in metres exp(-1 * 0.55) = 0.58 at
+the far end of our 0.55 m rope, so k = 1 models a nearly rigid rope (on the
+soft rope k = 10 /m gave 0.050 m instead of 0.084 m on the same sequence).
+``k`` and ``gain`` are therefore tuned on the grid ``tuning`` over training
+goals only (:mod:`pipeline.evaluation.tuning`, ``stages/select.py``); the
+values of this section are the defaults when no selection is given. The
+other values were set once from the geometry (never tuned on test shapes).
 
 This module is the math and its config; :func:`servo_step` is one policy
 period of it. :class:`pipeline.evaluation.policies.DiminishingRigidityPolicy`
@@ -33,23 +40,52 @@ limits serve both.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.config import check_range
+from pipeline.config import check, check_range
+
+
+@dataclass(frozen=True)
+class BaselineGrid:
+    """``baseline.tuning``: the (k, gain) grid tuned on training goals (every pair is evaluated).
+
+    k spans a rope that bends within ~3 cm (30 /m) to a nearly rigid one
+    (1 /m, the paper's value in our units); the gain halves or doubles the
+    default rate of correction."""
+
+    k_per_m: tuple[float, ...] = (1.0, 3.0, 10.0, 30.0)
+    gain: tuple[float, ...] = (0.5, 1.0, 2.0)
+
+    def validate(self, prefix: str) -> None:
+        for name, hi in (("k_per_m", 100.0), ("gain", 100.0)):
+            values = getattr(self, name)
+            check(len(values) > 0, f"{prefix}.{name}", "must list at least one value")
+            check(len(set(values)) == len(values), f"{prefix}.{name}", f"lists a value twice: {list(values)}")
+            for i, v in enumerate(values):
+                check_range(v, f"{prefix}.{name}[{i}]", lo=0.0, hi=hi)
+
+    def points(self) -> list[tuple[float, float]]:
+        """Every (k, gain) pair, k-major, in the order listed."""
+        return [(k, g) for k in self.k_per_m for g in self.gain]
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
     """The ``baseline`` section of params.yaml."""
 
-    k: float = 1.0  # diminishing-rigidity constant (1/m); paper: k = 1
+    k: float = 1.0  # diminishing-rigidity constant (1/m) without a selection; paper: k = 1
     gain: float = 1.0  # servo gain (1/s): fraction of the shape error corrected per second
     damping: float = 0.05  # damped least-squares lambda (m): regularises the near-collinear translation columns
     max_speed_mps: float = 0.05  # per-gripper translational speed limit of the servo command
     max_yaw_rate_rps: float = 0.3  # per-gripper yaw-rate limit of the servo command
     max_gripper_distance_m: float = 0.53  # stretching constraint (below the 0.55 m DLO length)
+    tuning: BaselineGrid = BaselineGrid()  # the grid stages/select.py tunes k and gain on, over training goals
+
+    def with_gains(self, k: float, gain: float) -> BaselineConfig:
+        """This config with another (k, gain), e.g. a grid point or the selected one."""
+        return replace(self, k=float(k), gain=float(gain))
 
     def validate(self, prefix: str) -> None:
         check_range(self.k, f"{prefix}.k", lo=0.0, hi=100.0)

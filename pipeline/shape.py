@@ -2,6 +2,9 @@
 
 A *shape* is the paper's state q in R^{18x2}: the DLO centreline resampled at
 N points evenly spaced by arc length, in the table's xy plane (§IV-A).
+Classes: :func:`curvature_class` (the sign of the mean bow, used by
+collection's bookkeeping) and :func:`shape_class` (the test protocol's:
+straight only when near the chord everywhere, S-shapes apart).
 """
 
 from __future__ import annotations
@@ -40,17 +43,7 @@ def signed_bow(shape: np.ndarray) -> float:
     *convex*; negative is *concave*. The sign follows the chord's left normal
     when walking from the left gripper (first point) to the right one.
     """
-    shape = np.asarray(shape, dtype=np.float64).reshape(-1, 2)
-    a, b = shape[0], shape[-1]
-    chord = b - a
-    length = np.linalg.norm(chord)
-    if length < 1e-9:
-        return 0.0
-    # Walking from +y (left) to -y (right), the normal (chord_y, -chord_x)
-    # points to +x when the chord is along -y.
-    normal = np.array([-chord[1], chord[0]]) / length
-    normal = -normal if normal[0] < 0 else normal
-    return float(np.mean((shape - a) @ normal))
+    return float(np.mean(chord_deviations(shape)))
 
 
 def curvature_class(shape: np.ndarray, straight_tol_m: float) -> str:
@@ -59,3 +52,50 @@ def curvature_class(shape: np.ndarray, straight_tol_m: float) -> str:
     if abs(bow) < straight_tol_m:
         return "straight"
     return "convex" if bow > 0 else "concave"
+
+
+def chord_deviations(shape: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of every point from the chord between the shape's ends.
+
+    Same sign convention as :func:`signed_bow` (positive towards +x, *convex*),
+    whose value is the mean of these."""
+    shape = np.asarray(shape, dtype=np.float64).reshape(-1, 2)
+    a, b = shape[0], shape[-1]
+    chord = b - a
+    length = np.linalg.norm(chord)
+    if length < 1e-9:
+        return np.zeros(len(shape))
+    # Walking from +y (left) to -y (right), the normal (chord_y, -chord_x)
+    # points to +x when the chord is along -y.
+    normal = np.array([-chord[1], chord[0]]) / length
+    normal = -normal if normal[0] < 0 else normal
+    return (shape - a) @ normal
+
+
+SHAPE_CLASSES = ("straight", "convex", "concave", "s_shape")
+S_SHAPE_RATIO = 0.25  # the smaller excursion of an S is at least this share of the larger
+
+
+def chord_excursions(shape: np.ndarray) -> tuple[float, float]:
+    """How far (m, >= 0) the shape leaves its chord towards +x (convex side) and towards -x."""
+    dev = chord_deviations(shape)
+    return float(max(dev.max(), 0.0)), float(max(-dev.min(), 0.0))
+
+
+def shape_class(shape: np.ndarray, straight_tol_m: float, s_ratio: float = S_SHAPE_RATIO) -> str:
+    """``straight`` | ``convex`` | ``concave`` | ``s_shape`` from the excursions from the chord.
+
+    *Straight* means near the chord everywhere: every point within
+    ``straight_tol_m`` of it (a mean signed bow near zero is not enough: an S
+    has one). An *S-shape* leaves the chord to both sides, the smaller
+    excursion at least ``straight_tol_m`` and at least ``s_ratio`` of the
+    larger: neither convex nor concave. Otherwise the larger excursion names
+    it, +x convex and -x concave (as :func:`signed_bow`); a bow with a small
+    reverse hook at a gripper (a yawed end) keeps its bow's class.
+    """
+    above, below = chord_excursions(shape)
+    if max(above, below) < straight_tol_m:
+        return "straight"
+    if min(above, below) >= max(straight_tol_m, s_ratio * max(above, below)):
+        return "s_shape"
+    return "convex" if above > below else "concave"

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +27,9 @@ from pipeline import experiment
 from pipeline.config import Params, flatten
 from pipeline.evaluation.config import GOAL_SPLITS
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy, rescore_logs
+from pipeline.evaluation.metrics import mlflow_metrics
 from pipeline.evaluation.policies import PolicySource, read_model_info, train_info, train_run_id, trained_source
 from pipeline.evaluation.rollout import load_online_tracker
-from pipeline.evaluation.scoring import mlflow_metrics
 from pipeline.runs import CONFIG_FILE, check_name
 from pipeline.stage import DataError, make_parser
 from pipeline.viz import write_evaluation_rrd
@@ -66,6 +66,19 @@ class EvaluationRequest:
 
     def run_name(self, name: str) -> str:
         return name if self.reported else f"{name}-{self.goal_split}-goals"
+
+    def for_policy(self, policy: str) -> EvaluationRequest:
+        """This request with ``{policy}`` in its output and log paths replaced by ``policy``."""
+
+        def fill(path: Path | None) -> Path | None:
+            return None if path is None else Path(str(path).replace(POLICY_FIELD, policy))
+
+        p = self.paths
+        paths = EvaluationPaths(p.tracked, fill(p.out_json), fill(p.rrd), fill(p.log_dir))  # type: ignore[arg-type]
+        return replace(self, paths=paths)
+
+
+POLICY_FIELD = "{policy}"  # stands for the policy's name in the paths of a several-policy invocation
 
 
 def parse_request(parser: argparse.ArgumentParser, args: argparse.Namespace) -> EvaluationRequest:
@@ -116,10 +129,13 @@ def record_evaluation(
 def summary_line(metrics: Mapping[str, Any]) -> str:
     m, rand = metrics, metrics["random"]
     random_mean = rand["rmse_mean"] if rand["rmse_mean"] is None else round(rand["rmse_mean"], 4)
+    protocols = ", ".join(
+        f"{name} {p['mean']:.4f}" for name, p in (m.get("protocols") or {}).items() if p.get("mean") is not None
+    )
     return (
         f"{m['policy']} ({m['material']}, {m['mode']}): paper RMSE {m['rmse_mean']:.4f} ± {m['rmse_std']:.4f} m "
         f"[{m['rmse_min']:.4f}, {m['rmse_max']:.4f}], inversion {m['inversion_success']}; "
-        f"{rand['n_sequences']} random: {random_mean} m; wall {m['wall_s']:.1f} s"
+        f"{rand['n_sequences']} random: {random_mean} m; protocols (m): {protocols}; wall {m['wall_s']:.1f} s"
     )
 
 

@@ -1,5 +1,6 @@
 """Fixtures of the evaluation tests: real tracked goal folders (Parquet), real
-TorchScript policies, tiny protocol budgets (1 s holds, 2 random sequences)."""
+TorchScript policies, tiny protocol budgets (1 s holds, 2 random sequences,
+2 single goals held 2 s)."""
 
 from __future__ import annotations
 
@@ -20,13 +21,21 @@ from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths
 from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
-from pipeline.shape import N_POINTS
+from pipeline.shape import N_POINTS, polyline_length, resample_polyline
 from pipeline.sim import SimConfig
 
 # Ten test goals: 2 straight, 4 convex, 4 concave (mean signed bow, m); ids 20..29.
 BOWS = (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02)
 TEST_IDS = tuple(range(20, 30))
-TINY = {"hold_s": 1.0, "n_random_sequences": 2, "n_random_sequences_robot": 2, "orders_per_set": 2}
+TINY = {
+    "hold_s": 1.0,
+    "n_random_sequences": 2,
+    "n_random_sequences_robot": 2,
+    "orders_per_set": 2,
+    "single_hold_s": 2.0,
+    "n_single_goals": 2,
+    "n_single_goals_robot": 1,
+}
 REPO = Path(__file__).resolve().parents[1]
 START_LEFT = np.array([0.5, 0.23, 0.0])
 START_RIGHT = np.array([0.5, -0.23, 0.0])
@@ -47,6 +56,26 @@ def arc(bow_m: float, chord_m: float = 0.46, x_m: float = 0.5) -> np.ndarray:
     s = np.linspace(0.0, 1.0, N_POINTS)
     amp = bow_m / np.mean(np.sin(np.pi * s))
     return np.stack([x_m + amp * np.sin(np.pi * s), 0.5 * chord_m - chord_m * s], axis=1)
+
+
+def rope_arc(chord_m: float, sign: float, length_m: float = 0.55, x_m: float = 0.5) -> np.ndarray:
+    """(18, 2) arc of the rope's own length (0.55 m) over ``chord_m``: a goal the sim can reach."""
+    s = np.linspace(0.0, 1.0, 400)
+
+    def shape(amp: float) -> np.ndarray:
+        return np.stack([x_m + sign * amp * np.sin(np.pi * s), 0.5 * chord_m - chord_m * s], axis=1)
+
+    lo, hi = 0.0, 0.5
+    for _ in range(60):  # bisection on the amplitude: length grows with it
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if polyline_length(shape(mid)) < length_m else (lo, mid)
+    return resample_polyline(shape(lo), N_POINTS)
+
+
+def s_curve(amplitude_m: float, chord_m: float = 0.46, x_m: float = 0.5) -> np.ndarray:
+    """(18, 2) S-curve: one full sine period across the chord (mean signed bow 0)."""
+    s = np.linspace(0.0, 1.0, N_POINTS)
+    return np.stack([x_m + amplitude_m * np.sin(2 * np.pi * s), 0.5 * chord_m - chord_m * s], axis=1)
 
 
 def end_poses(k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -76,13 +105,23 @@ def episode_table(k: int, goal: np.ndarray, n: int = 3, goal_width: int = 36) ->
     )
 
 
-def write_goal_folder(folder: Path, bows: tuple[float, ...] = BOWS, ids: tuple[int, ...] = TEST_IDS) -> Path:
-    """A tracked folder whose split.test episodes end in the given arcs (two train episodes too)."""
-    for k in (0, 1):
-        write_table(episode_path(folder, k), episode_table(k, arc(0.01)), TRACKED_EPISODE_SCHEMA)
-    for k, bow in zip(ids, bows, strict=True):
-        write_table(episode_path(folder, k), episode_table(k, arc(bow)), TRACKED_EPISODE_SCHEMA)
-    atomic_write_json(folder / "meta" / "info.json", {"fps": 10, "split": {"train": [0, 1], "test": list(ids)}})
+def write_goal_folder(
+    folder: Path,
+    bows: tuple[float, ...] = BOWS,
+    ids: tuple[int, ...] = TEST_IDS,
+    shapes: list[np.ndarray] | None = None,
+    train: dict[int, np.ndarray] | None = None,
+) -> Path:
+    """A tracked folder whose split.test episodes end in the given arcs (or ``shapes``), and
+    its train episodes (``train``: id -> goal; default two, ids 0 and 1)."""
+    train = train if train is not None else {0: arc(0.01), 1: arc(0.01)}
+    for k, goal in train.items():
+        write_table(episode_path(folder, k), episode_table(k, goal), TRACKED_EPISODE_SCHEMA)
+    goals = shapes if shapes is not None else [arc(b) for b in bows]
+    for k, goal in zip(ids, goals, strict=True):
+        write_table(episode_path(folder, k), episode_table(k, goal), TRACKED_EPISODE_SCHEMA)
+    split = {"train": sorted(train), "test": list(ids)}
+    atomic_write_json(folder / "meta" / "info.json", {"fps": 10, "split": split})
     return folder
 
 

@@ -23,7 +23,7 @@ from pipeline.evaluation.policies import DiminishingRigidityPolicy
 from pipeline.layout import make_observation
 from pipeline.stage import run_stage
 from pipeline.workspace import Workspace
-from tests.evalfixtures import TINY, arc, write_goal_folder, write_params
+from tests.evalfixtures import TINY, arc, rope_arc, write_goal_folder, write_params
 
 LEFT = np.array([0.5, 0.23, 0.0])
 RIGHT = np.array([0.5, -0.23, 0.0])
@@ -144,15 +144,53 @@ def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytes
     assert run_stage(baseline.main, argv) == 0
     m = json.loads(out.read_text())
     assert (m["policy"], m["mode"], m["material"]) == ("baseline-soft", "sim", "soft")
-    assert m["baseline"]["k"] == 1.0
+    assert m["baseline"]["k"] == 1.0 and "selection" not in m
     per = np.array(m["rmse_per_shape"])
     assert per.shape == (8,) and np.isfinite(per).all() and (per < 0.2).all()
-    # the servo makes progress: the reached shapes are closer to the goals than the straight start
-    start = np.array([[0.5, y] for y in np.linspace(0.275, -0.275, 18)])
-    from_start = [float(np.sqrt(np.mean(np.sum((np.array(f["goal"]) - start) ** 2, axis=1)))) for f in m["final_shapes"]]
-    assert np.mean(per) < np.mean(from_start)
+    assert list(m["protocols"]) == ["paper", "inversion", "single"]
     assert rrd_entities(rrd)["/paper/current"] == 8 * 20 + 1
     client = experiment.make_client()
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
     assert runs[0].info.run_name == "baseline-soft-sim"
     assert runs[0].data.metrics["eval_sim/rmse_mean"] == pytest.approx(m["rmse_mean"])
+
+
+def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--policy baseline,do_nothing,pose_oracle``: one invocation per mode, ``{policy}`` in the paths."""
+    from pipeline import experiment
+    from stages import baseline
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    # goals of the rope's own length (reachable), one bow each way at two chords
+    shapes = [rope_arc(chord, sign) for chord in (0.5, 0.45) for sign in (1.0, -1.0)]
+    tracked = write_goal_folder(tmp_path / "soft" / "tracked", shapes=shapes, ids=(20, 21, 22, 23))
+    evaluate = {"n_shapes": 2, "sequence_pattern": ["convex", "concave"], "single_hold_s": 4.0, "n_single_goals": 4}
+    params = write_params(tmp_path, {"evaluate": {**TINY, **evaluate, "n_random_sequences": 0, "protocols": ["paper", "single"]}})
+    out = tmp_path / "reports" / "eval" / "sim" / "{policy}-soft.json"
+    argv = ["--params", str(params), "--material", "soft", "--mode", "sim", "--tracked", str(tracked)]
+    argv += ["--out", str(out), "--log-dir", str(tmp_path / "logs" / "{policy}-soft")]
+    assert run_stage(baseline.main, [*argv, "--policy", "baseline,do_nothing,pose_oracle"]) == 0
+    folder = out.parent
+    assert sorted(p.name for p in folder.iterdir()) == ["baseline-soft.json", "do_nothing-soft.json", "pose_oracle-soft.json"]
+    m = {name: json.loads((folder / f"{name}-soft.json").read_text()) for name in ("baseline", "do_nothing", "pose_oracle")}
+    for name, metrics in m.items():
+        assert (metrics["policy"], metrics["mode"], list(metrics["protocols"])) == (f"{name}-soft", "sim", ["paper", "single"])
+        assert [g["episode"] for g in metrics["protocols"]["paper"]["goals"]] == [20, 21]
+        assert (tmp_path / "logs" / f"{name}-soft" / "paper.mcap").exists()
+    assert m["do_nothing"]["reference"] == "do_nothing" and "baseline" not in m["do_nothing"]
+    reach = m["pose_oracle"]["reachability"]
+    assert reach["protocol"] == "single" and [g["episode"] for g in reach["goals"]] == [20, 21, 22, 23]
+    assert all(g["reachable"] == (g["rmse_m"] <= reach["tol_m"]) for g in reach["goals"])
+    # do-nothing holds the start, so its error is each goal's distance from there; the servo removes part of it
+    single = {name: np.array([g["rmse_m"] for g in m[name]["protocols"]["single"]["goals"]]) for name in m}
+    assert (single["baseline"] < single["do_nothing"]).all()
+    client = experiment.make_client()
+    runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
+    assert {r.info.run_name for r in runs} == {"baseline-soft-sim", "do_nothing-soft-sim", "pose_oracle-soft-sim"}
+
+    # several policies need {policy} in every output path; unknown names are refused
+    flat = [a.replace("{policy}-soft", "all") for a in argv]
+    assert run_stage(baseline.main, [*flat, "--policy", "baseline,do_nothing"]) == 2
+    assert run_stage(baseline.main, [*argv, "--policy", "baseline,oracle"]) == 2

@@ -1,7 +1,7 @@
-"""pipeline.evaluation.evaluate + stages.evaluate_sim/robot: the paper's test protocol
-on the real MuJoCo rig with tiny budgets (1 s holds, 2 random sequences), scored
-from real MCAP logs, with real broken inputs (a missing policy, an unstable sim,
-a non-finite action)."""
+"""pipeline.evaluation.evaluate + stages.evaluate_sim/robot: the four test protocols
+on the real MuJoCo rig with tiny budgets (1 s holds, 2 random sequences, 2 single
+goals), scored from real MCAP logs, with real broken inputs (a missing policy, an
+unstable sim, a non-finite action)."""
 
 from __future__ import annotations
 
@@ -77,19 +77,46 @@ def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Pat
     assert written["rmse_mean"] == pytest.approx(per.mean()) and written["rmse_std"] == pytest.approx(per.std())
     assert written["rmse_min"] == pytest.approx(per.min()) and written["rmse_max"] == pytest.approx(per.max())
     assert 0.0 <= written["inversion_success"] <= 1.0
-    assert [s["episode"] for s in written["paper_sequence"]] == [21, 22, 20, 24, 25, 23, 26, 27]
+    assert [s["episode"] for s in written["paper_sequence"]] == [20, 21, 22, 23, 24, 25, 26, 27]
     finals = written["final_shapes"]
     assert len(finals) == 8 and np.array(finals[0]["goal"]).shape == (18, 2) and np.array(finals[0]["reached"]).shape == (18, 2)
     rand = written["random"]
     assert rand["n_sequences"] == 2 and rand["n_sets"] == 1 and len(rand["sequence_rmse_mean"]) == 2
     for key in ("rmse_mean", "rmse_std", "rmse_min", "rmse_max", "order_sensitivity", "order_sensitivity_sequence"):
         assert math.isfinite(rand[key]) and rand[key] >= 0.0
-    assert written["sim_time_s"] == pytest.approx(3 * 8 * 1.0)
+    assert written["sim_time_s"] == pytest.approx(4 * 8 * 1.0 + 2 * 2.0)
     assert written["config"]["evaluate"]["hold_s"] == 1.0
+
+    # Every protocol, per goal: the test episode, its class, where it was scored and its RMSE.
+    protocols = written["protocols"]
+    assert list(protocols) == ["paper", "inversion", "random", "single"]
+    assert [(g["episode"], g["sequence"], g["position"]) for g in protocols["paper"]["goals"]] == [
+        (k, "paper", j) for j, k in enumerate(range(20, 28))
+    ]
+    assert [g["rmse_m"] for g in protocols["paper"]["goals"]] == written["rmse_per_shape"]
+    assert [g["episode"] for g in protocols["inversion"]["goals"]] == [21, 22, 20, 24, 25, 23, 26, 27]
+    assert [g["class"] for g in protocols["inversion"]["goals"]] == list(cfg.sequence_pattern)
+    assert protocols["random"]["n_goals"] == 16 and protocols["random"]["n_sequences"] == 2
+    assert protocols["random"]["mean"] == pytest.approx(rand["rmse_mean"])
+    assert [(g["episode"], g["sequence"], g["position"]) for g in protocols["single"]["goals"]] == [
+        (20, "single_000", 0),
+        (21, "single_001", 0),
+    ]
+    for entry in protocols.values():
+        values = [g["rmse_m"] for g in entry["goals"]]
+        assert entry["mean"] == pytest.approx(np.mean(values)) and entry["std"] == pytest.approx(np.std(values))
+    assert written["selection_rmse_m"] == pytest.approx(np.mean([e["mean"] for e in protocols.values()]))
+    assert written["goal_episodes"] == list(range(20, 30)) and written["stand_ins"] == []
 
     # The log decodes with the stock mcap readers, follows the topic contract and carries the goals.
     logs = sorted(paths.log_dir.glob("*.mcap"))
-    assert [p.name for p in logs] == ["paper.mcap", "random_000.mcap", "random_001.mcap"]
+    names = ["inversion.mcap", "paper.mcap", "random_000.mcap", "random_001.mcap", "single_000.mcap", "single_001.mcap"]
+    assert [p.name for p in logs] == names
+    single = [json.loads(m.data) for _, m in decode(paths.log_dir / "single_001.mcap")[LogConfig().topics.events]]
+    assert single[0]["sequence"] == "single" and single[0]["hold_s"] == 2.0
+    assert sum(e["type"] == "target" for e in single) == 2 * 2 and [
+        e["source_episode"] for e in single if e["type"] == "goal"
+    ] == [21]
     msgs = decode(paths.log_dir / "paper.mcap")
     topics = LogConfig().topics
     for topic in (topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd, topics.ground_truth, topics.tf_static):
@@ -98,7 +125,7 @@ def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Pat
     assert len(msgs[topics.left_pose]) == 8 * 20 + 1  # 20 Hz over 8 x 1 s, plus the start
     events = [(t, json.loads(m.data)) for t, m in msgs[topics.events]]
     goals = [(t, e) for t, e in events if e["type"] == "goal"]
-    assert [e["source_episode"] for _, e in goals] == [21, 22, 20, 24, 25, 23, 26, 27]
+    assert [e["source_episode"] for _, e in goals] == [20, 21, 22, 23, 24, 25, 26, 27]
     assert len(goals[0][1]["shape"]) == 36
     assert sum(e["type"] == "target" for _, e in events) == 8 * 2  # 2 Hz policy queries
     assert events[0][1]["type"] == "start" and events[-1][1]["type"] == "end"
@@ -117,12 +144,12 @@ def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Pat
     # --score-logs path: the same numbers from the same logs.
     again = rescore_logs(EvaluationPaths(None, tmp_path / "rescored.json", None, paths.log_dir), LogConfig(), cfg)
     assert again["rmse_per_shape"] == written["rmse_per_shape"]
-    assert again["random"] == written["random"]
+    assert again["random"] == written["random"] and again["protocols"] == written["protocols"]
     assert (again["policy"], again["material"], again["mode"]) == ("soft-aug8-s0", "soft", "sim")
 
     # The Rerun recording loads and has every stream of every sequence.
     rows = rrd_entities(paths.rrd)
-    for seq in ("paper", "random_000", "random_001"):
+    for seq in ("paper", "inversion", "random_000", "random_001"):
         assert rows[f"/{seq}/goal"] == 8
         assert rows[f"/{seq}/current"] == 8 * 20 + 1
         assert rows[f"/{seq}/grippers"] == 8 * 20 + 1
@@ -133,7 +160,7 @@ def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Pat
 
 def test_robot_mode_tracks_camera_frames_and_scores_the_tracked_shape(tmp_path: Path, tracked: Path, model: Path) -> None:
     """Fig. 2 loop plumbing with an injected tracker (the simulator's state, offset 2 mm in x)."""
-    cfg = tiny_cfg(n_random_sequences_robot=0)
+    cfg = tiny_cfg(protocols=["paper"])
     sim_cfg, rig_cfg = SimConfig(), RigConfig()
     rig = SimRig(sim_cfg, rig_cfg, "soft")
     calls = {"reset": 0, "update": 0}
@@ -185,7 +212,7 @@ def test_robot_mode_with_the_project_tracker(tmp_path: Path, tracked: Path, mode
     sim_cfg = SimConfig()
     tracker = load_online_tracker(Params.read(REPO / "params.yaml"), "soft", sim_cfg.camera)
     paths = out_paths(tmp_path, tracked, "robot")
-    m = evaluate_policy(trained(model), "robot", paths, tiny_configs(sim_cfg, n_random_sequences_robot=0), tracker=tracker)
+    m = evaluate_policy(trained(model), "robot", paths, tiny_configs(sim_cfg, protocols=["paper"]), tracker=tracker)
     assert m["shape_source"] == "tracked"
     assert max(m["ground_truth"]["tracking_rmse_at_window_end_m"]) < 0.01  # tracking error at the scored instants
     assert np.isfinite(m["rmse_per_shape"]).all()
@@ -215,7 +242,7 @@ def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
     model = save_policy(
         tmp_path / "models" / "soft-aug8-s0", GoalSeekingPolicy(), {"run": spec, "mlflow_run_id": train_run.run_id}
     )
-    params = write_params(tmp_path, {"evaluate": {**TINY, "n_random_sequences": 0}})
+    params = write_params(tmp_path, {"evaluate": {**TINY, "n_random_sequences": 0, "protocols": ["paper", "single"]}})
     paths = out_paths(tmp_path, tracked)
     argv = ["--params", str(params), "--run", "soft-aug8-s0", "--model", str(model), "--tracked", str(tracked)]
     argv += ["--out", str(paths.out_json), "--rrd", str(paths.rrd), "--log-dir", str(paths.log_dir)]
@@ -271,7 +298,7 @@ def test_unstable_sim_stops_with_the_step_and_writes_no_metrics(
     paths.log_dir.mkdir(parents=True)
     (paths.log_dir / "paper.mcap").write_bytes(b"the previous evaluation's log")
     with pytest.raises(
-        EvaluationError, match=r"paper sequence, policy step 0 \(goal 0, test episode 21, t=0.00 s\): simulation became unstable"
+        EvaluationError, match=r"paper sequence, policy step 0 \(goal 0, test episode 20, t=0.00 s\): simulation became unstable"
     ):
         evaluate_policy(trained(model, "p"), "sim", paths, tiny_configs(sim_cfg), write_rrd=write_evaluation_rrd)
     assert not paths.out_json.exists() and not paths.rrd.exists()
@@ -293,7 +320,7 @@ def test_non_finite_action_names_the_policy_step(tmp_path: Path, tracked: Path) 
 
     paths = out_paths(tmp_path, tracked)
     with pytest.raises(
-        PolicyError, match=r"policy step 2 \(goal 1, test episode 22, t=1.00 s\): policy returned a non-finite action"
+        PolicyError, match=r"policy step 2 \(goal 1, test episode 21, t=1.00 s\): policy returned a non-finite action"
     ):
         evaluate_policy(policy_source("p", "soft", NanAfterTwo()), "sim", paths, tiny_configs())
     assert not paths.out_json.exists()

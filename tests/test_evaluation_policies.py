@@ -137,3 +137,11 @@ def test_reference_policies_on_the_protocol(tmp_path: Path, tracked: Path) -> No
             n_targets += 1
     assert n_targets == 8 * 2
     assert oracle["rmse_per_shape"] != held["rmse_per_shape"]
+
+    # Its RMSE per goal, from the straight start with the long hold, is the goal's reachability.
+    reach, tol = oracle["reachability"], cfgs.evaluate.reachable_tol_m
+    single = {g["episode"]: g["rmse_m"] for g in oracle["protocols"]["single"]["goals"]}
+    assert (reach["protocol"], reach["tol_m"], reach["n_goals"]) == ("single", tol, 2)
+    assert {g["episode"]: g["rmse_m"] for g in reach["goals"]} == single
+    assert reach["unreachable"] == [k for k, v in single.items() if v > tol]
+    assert "reachability" not in held

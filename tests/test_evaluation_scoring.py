@@ -1,5 +1,6 @@
-"""pipeline.evaluation.scoring: real MCAP evaluation logs written with the
-contract's writer, decoded and scored; the statistics on hand-made scores."""
+"""pipeline.evaluation.scoring + metrics: real MCAP evaluation logs written with the
+contract's writer, decoded and scored; the statistics, the protocols section and
+the reachability on hand-made scores."""
 
 from __future__ import annotations
 
@@ -9,18 +10,15 @@ import numpy as np
 import pytest
 
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError
-from pipeline.evaluation.scoring import (
-    GoalScore,
-    SequenceScore,
+from pipeline.evaluation.metrics import (
     build_metrics,
-    find_sequence_logs,
     inversion_metrics,
     mlflow_metrics,
     order_sensitivity,
-    read_sequence_log,
+    reachability,
     rmse_stats,
-    score_sequence,
 )
+from pipeline.evaluation.scoring import GoalScore, SequenceScore, find_sequence_logs, read_sequence_log, score_sequence
 from pipeline.logs import LogConfig, LogWriter
 from pipeline.shape import N_POINTS, resample_polyline, rmse
 from pipeline.stage import DataError
@@ -31,7 +29,14 @@ SEC = 1_000_000_000
 
 
 def write_sequence_log(
-    path: Path, kind: str, index: int, goals: list[tuple[int, float]], bows_at: dict[int, float], end_s: int, **start: object
+    path: Path,
+    kind: str,
+    index: int,
+    goals: list[tuple[int, float]],
+    bows_at: dict[int, float],
+    end_s: int,
+    stand_ins: tuple[int, ...] = (),
+    **start: object,
 ) -> Path:
     """A log whose ground-truth centreline is ``arc(bows_at[t])`` at each whole second t,
     with goal j (source episode, bow) active from second j to j + 1."""
@@ -44,7 +49,14 @@ def write_sequence_log(
             w.write_pose(LOGS.topics.right_pose, t * SEC, np.array([0.5, -0.23, 0.0]))
             if t < len(goals):
                 episode, bow = goals[t]
-                w.write_event(t * SEC, {"type": "goal", "episode": index, "index": t, "source_episode": episode, "shape": arc(bow).ravel().tolist()})  # fmt: skip
+                event = {
+                    "type": "goal",
+                    "episode": index,
+                    "index": t,
+                    "source_episode": episode,
+                    "shape": arc(bow).ravel().tolist(),
+                }
+                w.write_event(t * SEC, event | ({"stands_for": "straight"} if episode in stand_ins else {}))
         w.write_event(end_s * SEC, {"type": "end", "episode": index})
         w.commit()
     return path
@@ -99,6 +111,53 @@ def test_metrics_from_a_paper_and_two_random_logs(tmp_path: Path) -> None:
     flat = mlflow_metrics({**metrics, "wall_s": 3.0}, "eval_sim")
     assert flat["eval_sim/rmse_mean"] == metrics["rmse_mean"] and flat["eval_sim/rmse_shape_1"] == paper[1]
     assert flat["eval_sim/random_order_sensitivity"] == rand["order_sensitivity"] and flat["eval_sim/wall_s"] == 3.0
+
+
+def test_protocols_section_per_goal_and_the_oracles_reachability(tmp_path: Path) -> None:
+    cfg = EvaluateConfig(n_shapes=2, sequence_pattern=("convex", "concave"))
+    goals = [(21, 0.03), (22, -0.03)]
+    paths = [
+        write_sequence_log(tmp_path / "paper.mcap", "paper", 0, goals, {0: 0.0, 1: 0.03, 2: 0.0}, 2, stand_ins=(22,)),
+        write_sequence_log(tmp_path / "inversion.mcap", "inversion", 0, goals[::-1], {0: 0.0, 1: -0.03, 2: 0.02}, 2),
+        write_sequence_log(tmp_path / "single_000.mcap", "single", 1, goals[:1], {0: 0.0, 1: 0.029}, 1),
+        write_sequence_log(tmp_path / "single_001.mcap", "single", 2, goals[1:], {0: 0.0, 1: 0.03}, 1),
+    ]
+    metrics, scores = build_metrics([read_sequence_log(p, LOGS) for p in paths], cfg, "sim", "p", "soft")
+    protocols = metrics["protocols"]
+    assert list(protocols) == ["paper", "inversion", "single"]  # in protocol order, whatever the file order
+    paper = protocols["paper"]
+    assert [(g["episode"], g["class"], g["sequence"], g["position"]) for g in paper["goals"]] == [
+        (21, "convex", "paper", 0),
+        (22, "concave", "paper", 1),
+    ]
+    assert [g["rmse_m"] for g in paper["goals"]] == metrics["rmse_per_shape"]
+    assert paper["goals"][1]["stands_for"] == "straight" and "stands_for" not in paper["goals"][0]
+    assert [(g["episode"], g["sequence"]) for g in protocols["single"]["goals"]] == [(21, "single_000"), (22, "single_001")]
+    assert protocols["inversion"]["n_goals"] == 2 and protocols["inversion"]["n_sequences"] == 1
+    assert metrics["selection_rmse_m"] == pytest.approx(np.mean([p["mean"] for p in protocols.values()]))
+    flat = mlflow_metrics(metrics, "eval_sim")
+    assert flat["eval_sim/single_rmse_mean"] == protocols["single"]["mean"]
+
+    # Reachability: the single protocol's RMSE per goal, flagged against the threshold.
+    single = {g["episode"]: g["rmse_m"] for g in protocols["single"]["goals"]}
+    assert single[21] < 0.01 < single[22]  # goal 22 (concave) ended convex
+    reach = reachability(protocols, 0.01)
+    assert (reach["protocol"], reach["tol_m"], reach["n_goals"], reach["n_reachable"]) == ("single", 0.01, 2, 1)
+    assert reach["unreachable"] == [22]
+    assert [(g["episode"], g["class"], g["rmse_m"], g["reachable"]) for g in reach["goals"]] == [
+        (21, "convex", single[21], True),
+        (22, "concave", single[22], False),
+    ]
+    without_single = reachability({k: v for k, v in protocols.items() if k != "single"}, 0.01)
+    assert without_single["protocol"] == "paper" and without_single["n_goals"] == 2
+    assert reachability({}, 0.01) == {
+        "protocol": None,
+        "tol_m": 0.01,
+        "n_goals": 0,
+        "n_reachable": 0,
+        "unreachable": [],
+        "goals": [],
+    }
 
 
 def test_statistics_of_empty_and_single_order_sets() -> None:

@@ -1,11 +1,11 @@
 """pipeline/report/ + stages/report.py on real metric files in tmp_path.
 
-The evaluation files are made by pipeline.evaluation.scoring's own summary
+The evaluation files are made by pipeline.evaluation.metrics' own summary
 (``summarise`` over GoalScore/SequenceScore) and writer (``write_outputs``),
-so they have exactly the format the evaluate stages write; the tracking and
-training files follow stages/track.py and pipeline/train.py (file names from
-pipeline.runs). Broken inputs are real broken files (absent, truncated JSON,
-keys missing).
+so they have exactly the format the evaluate stages write (every protocol);
+the tracking and training files follow stages/track.py and pipeline/train.py
+(file names from pipeline.runs). Broken inputs are real broken files (absent,
+truncated JSON, keys missing).
 """
 
 from __future__ import annotations
@@ -28,9 +28,13 @@ import yaml
 
 from pipeline import experiment
 from pipeline.config import ConfigError, Params
-from pipeline.evaluation.scoring import EvaluationResult, GoalScore, SequenceScore, summarise, write_outputs
+from pipeline.evaluation.config import EvaluateConfig
+from pipeline.evaluation.metrics import EvaluationResult, summarise, write_outputs
+from pipeline.evaluation.policies import oracle_reachability
+from pipeline.evaluation.scoring import GoalScore, SequenceScore
 from pipeline.report.config import load_report_params
 from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation
+from pipeline.report.table1 import table1
 from pipeline.runs import LOSSES_FILE, METRICS_FILE
 from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
 from pipeline.stage import run_stage
@@ -40,7 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 TOL_M = 0.01
 PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
 
-# The paper's runs plus a second seed of 4x (seeds of a setting are pooled).
+# The paper's runs plus a second seed of 4x and of Table I's soft setting (seeds of a setting are pooled).
 EXPERIMENTS = {
     "soft-1x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 1, "alpha": 2.5, "seed": 0, "strategy": "intra"},
     "soft-2x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"},
@@ -49,6 +53,7 @@ EXPERIMENTS = {
     "soft-8x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 8, "alpha": 2.5, "seed": 0, "strategy": "intra"},
     "soft-8x-a1p0-s0": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 1.0, "seed": 0, "strategy": "intra"},
     "soft-8x-a3p0-s0": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
+    "soft-8x-a3p0-s1": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 3.0, "seed": 1, "strategy": "intra"},
     "elastic-8x-a3p0-s0": {"study": "elastic", "material": "elastic", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
 }
 REPORT = {"rl_runs": {"soft": "soft-8x-a3p0-s0", "elastic": "elastic-8x-a3p0-s0"}, "mode": "sim"}
@@ -89,15 +94,40 @@ def goal_scores(errors: list[float], offset: int = 0) -> tuple[GoalScore, ...]:
     return tuple(out)
 
 
-def write_evaluation(path: Path, material: str, policy: str, paper_errors: list[float], random_errors: list[list[float]]) -> dict:
-    """An evaluation metrics file as pipeline.evaluation.scoring writes it (summarise + write_outputs)."""
-    scores = [SequenceScore("paper", 0, None, None, "ground_truth", Path("paper.mcap"), goal_scores(paper_errors))]
+PROTOCOL_SEQUENCES = {"paper": 1, "inversion": 1, "random": 4, "single": 8}  # sequences per protocol
+N_GOALS = {"paper": 8, "inversion": 8, "random": 8, "single": 8}  # distinct goals per protocol
+
+
+def write_evaluation(
+    path: Path,
+    material: str,
+    policy: str,
+    paper_errors: list[float],
+    random_errors: list[list[float]],
+    single_errors: list[float] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict:
+    """An evaluation metrics file as pipeline.evaluation.metrics writes it (summarise + write_outputs).
+
+    Inversion scores the paper goals in reverse with the paper errors plus 0.01 m; single scores
+    the paper goals alone (``single_errors``, default the paper errors minus a tenth)."""
+    inv = [e + 0.01 for e in paper_errors[::-1]]
+    scores = [
+        SequenceScore("paper", 0, None, None, "ground_truth", Path("paper.mcap"), goal_scores(paper_errors)),
+        SequenceScore("inversion", 0, None, None, "ground_truth", Path("inversion.mcap"), goal_scores(inv)),
+    ]
     for i, errs in enumerate(random_errors):
         scores.append(
             SequenceScore("random", i + 1, i // 2, i % 2, "ground_truth", Path(f"random_{i:03d}.mcap"), goal_scores(errs, 7))
         )
+    singles = single_errors if single_errors is not None else [0.9 * e for e in paper_errors]
+    for j, err in enumerate(singles):
+        (g,) = goal_scores([err], j)
+        scores.append(SequenceScore("single", j + 1, None, None, "ground_truth", Path(f"single_{j:03d}.mcap"), (g,)))
     metrics = {"material": material, "policy": policy, "mode": "sim", "shape_source": "ground_truth", **summarise(scores, TOL_M)}
-    return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0})
+    if policy.startswith("pose_oracle"):
+        metrics |= oracle_reachability(metrics, EvaluateConfig())
+    return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0, **(extra or {})})
 
 
 @dataclass
@@ -124,10 +154,11 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
     params = write_params(root, {"experiments": EXPERIMENTS, "report": REPORT})
     eval_dir, tracking_dir, models_dir = root / "reports" / "eval", root / "processed", root / "processed" / "models"
     paper, random, finals = {}, {}, {}
-    names = [f"baseline-{m}" for m in ("soft", "elastic")] + list(EXPERIMENTS)
+    names = [f"{p}-{m}" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "pose_oracle")] + list(EXPERIMENTS)
+    scales = {"baseline": 0.044, "do_nothing": 0.09, "pose_oracle": 0.025}
     for i, name in enumerate(names):
         material = "elastic" if "elastic" in name else "soft"
-        scale = 0.044 if name.startswith("baseline") else 0.04 - 0.002 * i
+        scale = scales.get(name.rpartition("-")[0], 0.04 - 0.002 * i)
         paper[name] = [float(v) for v in rng.uniform(0.3, 1.7, 8) * scale]
         random[name] = [[float(v) for v in rng.uniform(0.3, 1.7, 8) * scale] for _ in range(4)]
         write_evaluation(eval_dir / "sim" / f"{name}.json", material, name, paper[name], random[name])
@@ -212,23 +243,66 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert run_stage(report_stage.main, inputs.argv()) == 0
     out = inputs.out
 
-    # Table I: exactly {material: {baseline: {mean, std, min, max}, rl: {...}}} + sibling keys, in metres.
+    # Table I: per material, four methods x four protocols, each a cell with a CI; RL pools its seeds.
     table = json.loads((out / "table1.json").read_text())
     assert set(table) == {"soft", "elastic"}
     for material, rl_run in REPORT["rl_runs"].items():
-        for side, run in (("baseline", f"baseline-{material}"), ("rl", rl_run)):
-            assert set(table[material][side]) == {"mean", "std", "min", "max"}
-            assert table[material][side] == pytest.approx(stats(inputs.paper[run]), abs=1e-12)
-            pooled = [v for seq in inputs.random[run] for v in seq]
-            rand = table[material]["random"][side]
-            assert rand["mean"] == pytest.approx(np.mean(pooled)) and rand["std"] == pytest.approx(np.std(pooled))
-            assert rand["n_sequences"] == 4
-        assert table[material]["runs"] == {"baseline": f"baseline-{material}", "rl": rl_run}
-        assert table[material]["missing"] == {}
+        e = table[material]
+        assert set(e) == {
+            "runs", "rl_selection", "rl", "baseline", "do_nothing", "pose_oracle",
+            "rl_minus_baseline", "reachability", "stand_ins", "missing",
+        }  # fmt: skip
+        rl_runs = ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1"] if material == "soft" else [rl_run]
+        assert e["runs"] == {
+            "rl": rl_runs,
+            "baseline": f"baseline-{material}",
+            "do_nothing": f"do_nothing-{material}",
+            "pose_oracle": f"pose_oracle-{material}",
+        }
+        assert e["rl_selection"]["source"] == "report.rl_runs" and e["rl_selection"]["alpha"] == 3.0
+        assert e["missing"] == {}
+        for method in ("rl", "baseline", "do_nothing", "pose_oracle"):
+            assert set(e[method]) == {"paper", "inversion", "random", "single"}
+            for protocol, cell in e[method].items():
+                assert set(cell) == {"mean", "std", "min", "max", "ci95", "n_seeds", "n_goals", "share_of_do_nothing_removed"}
+                assert cell["n_seeds"] == (len(rl_runs) if method == "rl" else 1)
+                assert cell["n_goals"] == N_GOALS[protocol]
+                lo, hi = cell["ci95"]
+                assert lo <= cell["mean"] <= hi and cell["min"] <= lo and hi <= cell["max"]
+        # paper cell = the per-shape RMSEs of the paper protocol, pooled over the seeds
+        for method, runs in (("rl", rl_runs), ("baseline", [f"baseline-{material}"])):
+            pooled = [v for r in runs for v in inputs.paper[r]]
+            assert e[method]["paper"]["mean"] == pytest.approx(np.mean(pooled))
+            assert e[method]["paper"]["std"] == pytest.approx(np.std(pooled))
+            # random: each goal's mean over its four sequences first, then over goals and seeds
+            per_goal = [np.mean([seq[j] for seq in inputs.random[r]]) for r in runs for j in range(8)]
+            assert e[method]["random"]["mean"] == pytest.approx(np.mean(per_goal))
+        nothing = e["do_nothing"]["paper"]["mean"]
+        assert e["rl"]["paper"]["share_of_do_nothing_removed"] == pytest.approx(1 - e["rl"]["paper"]["mean"] / nothing)
+        assert e["do_nothing"]["paper"]["share_of_do_nothing_removed"] == pytest.approx(0.0)
+        for protocol, diff in e["rl_minus_baseline"].items():
+            assert diff["mean"] == pytest.approx(e["rl"][protocol]["mean"] - e["baseline"][protocol]["mean"])
+            assert diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1]
+            assert diff["n_goals"] == N_GOALS[protocol] and diff["n_seeds"] == [len(rl_runs), 1]
+        reach = e["reachability"]
+        oracle_single = [0.9 * v for v in inputs.paper[f"pose_oracle-{material}"]]
+        assert reach["protocol"] == "single" and reach["tol_m"] == 0.03 and reach["n_goals"] == 8
+        assert reach["unreachable"] == [100 + j for j, v in enumerate(oracle_single) if v > 0.03]
+        assert reach["n_reachable"] == 8 - len(reach["unreachable"]) and (material == "elastic" or reach["unreachable"])
+        assert reach["per_protocol"]["paper"] == {"n_goals": 8, "n_unreachable": len(reach["unreachable"])}
     md = (out / "table1.md").read_text()
-    soft_rl = stats(inputs.paper["soft-8x-a3p0-s0"])
-    assert f"{soft_rl['mean']:.3f} ± {soft_rl['std']:.3f}" in md and f"[{soft_rl['min']:.3f}, {soft_rl['max']:.3f}]" in md
+    soft_rl = table["soft"]["rl"]["paper"]
+    assert (
+        f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}] (2 seeds × 8 goals, removes" in md
+        and "(1 seed × 8 goals, removes" in md
+    )
+    assert "RL − baseline (paired)" in md and "reachability (single protocol" in md
     assert "missing" not in md
+    # deterministic: Table I of the same inputs again is the same, intervals included
+    data = collect_inputs(
+        load_report_params(Params.read(inputs.params)), InputPaths(inputs.eval_dir, inputs.tracking_dir, inputs.models_dir)
+    )
+    assert json.loads(json.dumps(table1(data))) == table
 
     for name in FIGURES:
         w, h = png_size(out / name)
@@ -270,7 +344,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert kind == "commit" and isinstance(dirty, bool)
     assert f"{sha} ({'dirty working tree' if dirty else 'clean'})" in page
     assert page.count("data:image/png;base64,") == len(FIGURES) and 'src="http' not in page
-    assert f"{soft_rl['mean']:.3f} ± {soft_rl['std']:.3f}" in page
+    assert f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}]" in page
     assert all(run in page for run in EXPERIMENTS)
     params_text = page.split('<pre id="params">', 1)[1].split("</pre>", 1)[0]
     assert yaml.safe_load(_unescape(params_text)) == yaml.safe_load(inputs.params.read_text())
@@ -286,6 +360,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert run.info.status == "FINISHED" and run.data.tags["git_commit"] == sha
     assert run.info.run_id in page
     assert run.data.metrics["table1/soft/rl_mean"] == pytest.approx(soft_rl["mean"])
+    assert run.data.metrics["table1/soft/rl_single_ci_lo"] == pytest.approx(table["soft"]["rl"]["single"]["ci95"][0])
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"index.html", "table1.json", "table1.md", "tracking.json", "plots", *FIGURES} <= artifacts
     assert "Table I soft" in capsys.readouterr().out
@@ -318,9 +393,10 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
     assert run_stage(report_stage.main, inputs.argv()) == 0
     out = inputs.out
     table = json.loads((out / "table1.json").read_text())
-    assert table["elastic"]["rl"] == {"mean": None, "std": None, "min": None, "max": None}
+    assert all(cell["mean"] is None and cell["n_seeds"] == 0 for cell in table["elastic"]["rl"].values())
+    assert table["elastic"]["rl_minus_baseline"]["paper"]["mean"] is None
     assert "missing key 'rmse_per_shape'" in table["elastic"]["missing"]["rl"]
-    assert table["elastic"]["baseline"] == pytest.approx(stats(inputs.paper["baseline-elastic"]))
+    assert table["elastic"]["baseline"]["paper"]["mean"] == pytest.approx(np.mean(inputs.paper["baseline-elastic"]))
     assert table["soft"]["missing"] == {}
     md = (out / "table1.md").read_text()
     assert "| missing | missing |" in md and "elastic rl:" in md
@@ -363,7 +439,8 @@ def test_nothing_reportable_exits_2_without_outputs(tmp_path: Path, write_params
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: nothing to report: none of the 28 inputs is usable")
+    n_inputs = 2 * 3 + 3 * len(EXPERIMENTS) + 2  # evaluations (3 per material + runs), training metrics, curves, tracking
+    assert len(lines) == 1 and lines[0].startswith(f"error: nothing to report: none of the {n_inputs} inputs is usable")
     assert "baseline-soft.json: not valid JSON" in lines[0]
     assert not out.exists()
 
@@ -397,6 +474,15 @@ def test_read_evaluation_checks_contents(tmp_path: Path) -> None:
     ev = read_evaluation(path, "p", "soft", "sim")
     assert not isinstance(ev, Missing) and ev.stats()["mean"] == pytest.approx(0.02) and len(ev.final_shapes) == 3
     assert ev.final_shapes[1].goal.shape == (N_POINTS, 2) and ev.notes == ()
+    assert list(ev.protocols) == ["paper", "inversion", "random", "single"]
+    assert [(g.episode, g.sequence, g.position, g.rmse_m) for g in ev.protocols["paper"]] == [
+        (100 + j, "paper", j, pytest.approx(v)) for j, v in enumerate([0.01, 0.03, 0.02])
+    ]
+    older = {k: v for k, v in good.items() if k != "protocols"}  # written before protocols had names
+    path.write_text(json.dumps(older))
+    old = read_evaluation(path, "p", "soft", "sim")
+    assert list(old.protocols) == ["paper"] and [g.episode for g in old.protocols["paper"]] == [100, 101, 102]
+    assert "no protocols section" in old.notes[-1]
 
     def variant(**change: Any) -> Missing | Any:
         path.write_text(json.dumps({**good, **change}))
@@ -461,3 +547,60 @@ def test_experiment_with_alpha_zero_is_refused_naming_the_key(
     experiments["soft-8x-a0-s0"]["alpha"] = 0.5
     loaded = load_report_params(Params.read(write_params(tmp_path, {"experiments": experiments, "report": REPORT})))
     assert loaded.experiments["soft-8x-a0-s0"].alpha == 0.5
+
+
+# --------------------------------------------------------------------------- alpha chosen on train goals
+
+
+def test_alpha_of_table1_is_chosen_on_train_goals_and_reads_no_test_goal(
+    inputs: Inputs, store: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On the test goals alpha 3 is best (build_inputs); on the train goals alpha 1 is, and the
+    report must follow the train goals, reading nothing else to choose."""
+    from pipeline.report import inputs as report_inputs
+    from pipeline.report.selection import choose_rl
+
+    train_dir = inputs.root / "reports" / "eval" / "sim-train"
+    train_errors = {"soft-8x-a1p0-s0": 0.01, "soft-8x-a2p5-s0": 0.02, "soft-8x-a3p0-s0": 0.03, "soft-8x-a3p0-s1": 0.05}
+    for run, err in train_errors.items():
+        write_evaluation(train_dir / f"{run}.json", "soft", run, [err] * 8, [[err] * 8] * 4, extra={"goal_split": "train"})
+    # a test-goal file put where train-goal ones belong is refused, not used
+    shutil.copy(inputs.eval_dir / "sim" / "soft-4x-a2p5-s0.json", train_dir / "soft-4x-a2p5-s0.json")
+    test_means = {r: np.mean(inputs.paper[r]) for r in train_errors}
+    assert min(test_means, key=test_means.get).startswith("soft-8x-a3p0")  # the test goals would pick alpha 3
+
+    params = load_report_params(Params.read(inputs.params))
+    opened: list[Path] = []
+    read_json = report_inputs.read_json
+    monkeypatch.setattr(report_inputs, "read_json", lambda path: opened.append(Path(path)) or read_json(path))
+    scores = report_inputs.read_train_scores(params, train_dir)
+    assert opened and all(p.parent == train_dir for p in opened)  # the selection's only reads
+    assert isinstance(scores["soft-4x-a2p5-s0"], Missing) and "not 'train'" in scores["soft-4x-a2p5-s0"].reason
+    monkeypatch.setattr(report_inputs, "read_json", read_json)
+    # the choice sees the params and these scores only: with every test-goal file gone it is the same
+    shutil.rmtree(inputs.eval_dir / "sim")
+    choice = choose_rl(params, "soft", scores)
+    assert (choice.alpha, choice.runs, choice.source) == (1.0, ("soft-8x-a1p0-s0",), "train-goal evaluations")
+    by_alpha = {c["alpha"]: c["train_rmse_mean"] for c in choice.candidates}
+    assert list(by_alpha) == [1.0, 2.5, 3.0] and by_alpha[1.0] < by_alpha[2.5] < by_alpha[3.0]
+
+    # The report with --train-eval uses the chosen alpha's test-goal runs for Table I.
+    fresh = build_inputs(inputs.root / "fresh", lambda folder, sections: _params(folder, inputs.params))
+    argv = [*fresh.argv(), "--train-eval", str(train_dir)]
+    assert run_stage(report_stage.main, argv) == 0
+    table = json.loads((fresh.out / "table1.json").read_text())
+    soft = table["soft"]
+    assert soft["rl_selection"]["alpha"] == 1.0 and soft["runs"]["rl"] == ["soft-8x-a1p0-s0"]
+    assert soft["rl"]["paper"]["mean"] == pytest.approx(np.mean(fresh.paper["soft-8x-a1p0-s0"]))
+    assert soft["rl"]["paper"]["n_seeds"] == 1
+    elastic = table["elastic"]["rl_selection"]
+    assert elastic["source"] == "report.rl_runs" and "no candidate run has a usable train-goal evaluation" in elastic["notes"][0]
+    manifest = json.loads((fresh.out / "report_manifest.json").read_text())
+    assert manifest["table1"]["rl_selection"]["soft"]["alpha"] == 1.0
+    assert manifest["inputs"]["train_goal_evaluations"]["soft-8x-a1p0-s0"] == "ok"
+
+
+def _params(folder: Path, source: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(source, folder / "params.yaml")
+    return folder / "params.yaml"

@@ -1,10 +1,13 @@
 """The ``evaluate`` section of params.yaml and the evaluation's names and errors.
 
 :class:`EvaluateConfig` holds the knobs of the paper's testing procedure
-(§IV-A): goals per sequence and their curvature pattern, hold time, policy
-rate, the random sequences beyond the paper and the straight tolerance that
-classifies goals. :func:`check_against_logs` checks it against the ``logs``
-and ``sim`` sections (the policy, camera and log clocks must share ticks).
+(§IV-A): goals per sequence and their curvature pattern, hold times, policy
+rate, the named protocols a test-goal (``protocols``) and a train-goal
+(``selection_protocols``) evaluation runs, the random and single-goal
+sequences beyond the paper, the straight tolerance that classifies goals and
+the reachability threshold. :func:`check_against_logs` checks it against the
+``logs`` and ``sim`` sections (the policy, camera and log clocks must share
+ticks).
 
 Light on purpose (no MuJoCo, OpenCV, torch or MCAP): the report imports
 :data:`MODES` from here.
@@ -21,9 +24,15 @@ from pipeline.stage import DataError
 if TYPE_CHECKING:
     from pipeline.logs import LogConfig
 
-CLASSES = ("straight", "convex", "concave")  # curvature classes (pipeline.shape.curvature_class)
-PAPER = "paper"  # the deterministic sequence (its log is paper.mcap)
-RANDOM = "random"  # the seeded random sequences (random_000.mcap, ...)
+CLASSES = ("straight", "convex", "concave")  # the balanced classes of the sequences (pipeline.shape.shape_class)
+S_SHAPE = "s_shape"  # neither straight, convex nor concave: left out of the balanced sequences
+GOAL_CLASSES = (*CLASSES, S_SHAPE)
+PAPER = "paper"  # the first held-out goals in collection order (its log is paper.mcap): Table I
+INVERSION = "inversion"  # the same class counts in sequence_pattern's alternating order (inversion.mcap)
+RANDOM = "random"  # the seeded random balanced sequences (random_000.mcap, ...)
+SINGLE = "single"  # every goal alone from the straight start, held single_hold_s (single_000.mcap, ...)
+PROTOCOLS = (PAPER, INVERSION, RANDOM, SINGLE)
+SHORTFALLS = ("error", "s_shape_stand_in")  # what a balanced class short of goals does (EvaluateConfig.class_shortfall)
 MODES = ("sim", "robot")  # sim: ground-truth state; robot: camera + online tracker (Fig. 2)
 GOAL_SPLITS = ("test", "train")  # train goals exist for tuning only
 
@@ -42,17 +51,25 @@ class PolicyError(EvaluationError):
 class EvaluateConfig:
     """The ``evaluate`` section of params.yaml (paper §IV-A testing procedure)."""
 
-    hold_s: float = 5.0  # each goal is held this long (paper: 5 s, 40 s for 8 goals)
+    hold_s: float = 5.0  # each goal of a sequence is held this long (paper: 5 s, 40 s for 8 goals)
     n_shapes: int = 8  # goals per sequence; must equal len(sequence_pattern)
-    sequence_pattern: tuple[str, ...] = DEFAULT_PATTERN  # curvature class of each position (paper: 2 straight, 3+3 curved)
+    sequence_pattern: tuple[str, ...] = DEFAULT_PATTERN  # class of each inversion position; its counts make every sequence
     policy_rate_hz: float = 2.0  # policy queries per second (paper: 2 Hz)
     n_random_sequences: int = 20  # random balanced sequences in sim mode (beyond the paper)
     n_random_sequences_robot: int = 2  # the same in robot mode (renders + tracks: ~4x slower)
     orders_per_set: int = 2  # random sequences share a goal set in groups of this many orders
     seed: int = 0  # seed of the random sequences (same for every policy)
-    straight_tol_m: float = 0.01  # |mean signed bow| below this is "straight"
+    straight_tol_m: float = 0.01  # every point within this of the chord is "straight" (pipeline.shape.shape_class)
+    s_shape_ratio: float = 0.25  # both excursions >= straight_tol_m and the smaller >= this share of the larger: "s_shape"
+    class_shortfall: str = "s_shape_stand_in"  # a class short of goals: "error", or the S-shapes nearest to it stand in
     start_x_m: float = 0.5  # the DLO starts straight along this x line (paper: 0.5 m)
     sim_log_camera: bool = False  # also render and log camera frames in sim mode (slow)
+    protocols: tuple[str, ...] = PROTOCOLS  # what a test-goal evaluation runs (paper always)
+    selection_protocols: tuple[str, ...] = (PAPER, INVERSION)  # what a train-goal (tuning) evaluation runs and averages
+    single_hold_s: float = 15.0  # hold of the single protocol: long enough for the timing law to arrive
+    n_single_goals: int = 0  # single protocol in sim mode: the first N goals in collection order (0: every goal)
+    n_single_goals_robot: int = 2  # the same in robot mode (0: none)
+    reachable_tol_m: float = 0.03  # a goal the pose oracle ends farther from than this is flagged unreachable
 
     def validate(self, prefix: str) -> None:
         check_range(self.hold_s, f"{prefix}.hold_s", lo=0.1, hi=600.0)
@@ -65,12 +82,15 @@ class EvaluateConfig:
         for i, c in enumerate(self.sequence_pattern):
             check(c in CLASSES, f"{prefix}.sequence_pattern[{i}]", f"must be one of {list(CLASSES)}, got {c!r}")
         check_range(self.policy_rate_hz, f"{prefix}.policy_rate_hz", lo=0.1, hi=50.0)
-        queries = self.hold_s * self.policy_rate_hz
-        check(
-            abs(queries - round(queries)) < 1e-6,
-            f"{prefix}.hold_s",
-            f"{self.hold_s} s is not a whole number of {self.policy_rate_hz} Hz policy steps",
-        )
+        check_range(self.single_hold_s, f"{prefix}.single_hold_s", lo=0.1, hi=600.0)
+        for name in ("hold_s", "single_hold_s"):
+            value = getattr(self, name)
+            queries = value * self.policy_rate_hz
+            check(
+                abs(queries - round(queries)) < 1e-6,
+                f"{prefix}.{name}",
+                f"{value} s is not a whole number of {self.policy_rate_hz} Hz policy steps",
+            )
         check_range(self.orders_per_set, f"{prefix}.orders_per_set", lo=1, hi=100)
         for name in ("n_random_sequences", "n_random_sequences_robot"):
             value = getattr(self, name)
@@ -82,17 +102,48 @@ class EvaluateConfig:
             )
         check_range(self.seed, f"{prefix}.seed", lo=0)
         check_range(self.straight_tol_m, f"{prefix}.straight_tol_m", lo=0.0, hi=0.2)
+        check_range(self.s_shape_ratio, f"{prefix}.s_shape_ratio", lo=0.0, hi=1.0)
+        check(
+            self.class_shortfall in SHORTFALLS,
+            f"{prefix}.class_shortfall",
+            f"must be one of {list(SHORTFALLS)}, got {self.class_shortfall!r}",
+        )
         check_range(self.start_x_m, f"{prefix}.start_x_m", lo=0.0, hi=2.0)
+        for name in ("protocols", "selection_protocols"):
+            _check_protocols(getattr(self, name), f"{prefix}.{name}")
+        for name in ("n_single_goals", "n_single_goals_robot"):
+            check_range(getattr(self, name), f"{prefix}.{name}", lo=0, hi=100_000)
+        check_range(self.reachable_tol_m, f"{prefix}.reachable_tol_m", lo=1e-4, hi=1.0)
 
     @property
     def queries_per_goal(self) -> int:
         return int(round(self.hold_s * self.policy_rate_hz))
+
+    def queries(self, hold_s: float) -> int:
+        """Policy queries in a hold of ``hold_s``."""
+        return int(round(hold_s * self.policy_rate_hz))
 
     def class_counts(self) -> dict[str, int]:
         return {c: self.sequence_pattern.count(c) for c in CLASSES}
 
     def n_random(self, mode: str) -> int:
         return self.n_random_sequences_robot if mode == "robot" else self.n_random_sequences
+
+    def n_single(self, mode: str, n_pool: int) -> int:
+        """Goals the single protocol runs in ``mode`` out of a pool of ``n_pool``."""
+        n = self.n_single_goals_robot if mode == "robot" else (self.n_single_goals or n_pool)
+        return min(n, n_pool)
+
+    def protocols_for(self, goal_split: str) -> tuple[str, ...]:
+        """A test-goal evaluation runs ``protocols``; a train-goal (tuning) one ``selection_protocols``."""
+        return self.protocols if goal_split == "test" else self.selection_protocols
+
+
+def _check_protocols(names: tuple[str, ...], key: str) -> None:
+    for i, name in enumerate(names):
+        check(name in PROTOCOLS, f"{key}[{i}]", f"must be one of {list(PROTOCOLS)}, got {name!r}")
+    check(len(set(names)) == len(names), key, f"lists a protocol twice: {list(names)}")
+    check(PAPER in names, key, f"must include {PAPER!r} (the metrics' headline numbers are its)")
 
 
 def check_against_logs(cfg: EvaluateConfig, log_cfg: LogConfig, timestep_s: float) -> None:

@@ -14,11 +14,18 @@ parses arguments (``stages/_evaluation.py`` does). :class:`EvaluationConfigs`
 holds the params sections an evaluation reads, loaded once from a
 :class:`~pipeline.config.Params`.
 
-Metrics file: the scores of :func:`~pipeline.evaluation.scoring.build_metrics`,
-then ``wall_s``, ``rollout_wall_s`` and ``sim_time_s``, the goal split and
-pool (``goal_split``, ``n_goals``, ``goal_classes``), the resolved
-``config``, what the policy source records about itself (a run's ``run``,
-``model`` and ``train``; the baseline's ``baseline``), ``logs`` and ``rrd``.
+A test-goal evaluation runs ``evaluate.protocols`` (paper, inversion, random,
+single); a train-goal one (``goal_split="train"``, for tuning only) runs
+``evaluate.selection_protocols``.
+
+Metrics file: the scores of :func:`~pipeline.evaluation.metrics.build_metrics`
+(the paper protocol's headline numbers, ``random``, ``protocols``,
+``selection_rmse_m``), then ``wall_s``, ``rollout_wall_s`` and
+``sim_time_s``, the goal split and pool (``goal_split``, ``goal_episodes``,
+``n_goals``, ``goal_classes``, ``stand_ins``), the resolved ``config``, what the policy
+source records about itself (a run's ``run``, ``model`` and ``train``; the
+baseline's ``baseline``; a reference policy's ``reference``, and the pose
+oracle's ``reachability``), ``logs`` and ``rrd``.
 """
 
 from __future__ import annotations
@@ -31,8 +38,9 @@ from typing import Any
 
 from pipeline.config import Params, check_material
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, check_against_logs, check_mode, resolved_config
+from pipeline.evaluation.metrics import EvaluationResult, score_logs, write_outputs
 from pipeline.evaluation.policies import PolicySource
-from pipeline.evaluation.protocol import goal_classes, load_goal_pool, make_sequences
+from pipeline.evaluation.protocol import goal_classes, load_goal_pool, make_sequences, stand_ins
 from pipeline.evaluation.rollout import (
     EvalRobot,
     GroundTruthSource,
@@ -43,7 +51,7 @@ from pipeline.evaluation.rollout import (
     TrackedSource,
     run_sequences,
 )
-from pipeline.evaluation.scoring import RrdWriter, find_sequence_logs, score_logs, write_outputs
+from pipeline.evaluation.scoring import RrdWriter, find_sequence_logs
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig, SimRig
 from pipeline.sim import SimConfig
@@ -95,7 +103,7 @@ def evaluate_policy(
     write_rrd: RrdWriter | None = None,
     goal_split: str = "test",
 ) -> dict[str, Any]:
-    """Roll out the paper + random sequences, score them from their logs, write the outputs.
+    """Roll out the protocols' sequences, score them from their logs, write the outputs.
 
     The robot is ``robot`` if given, else the simulated ``rig`` (a new
     :class:`~pipeline.rig.SimRig` of the source's material when neither is
@@ -109,8 +117,8 @@ def evaluate_policy(
     check_against_logs(cfg, cfgs.logs, sim_cfg.timestep_s)
     if paths.tracked is None:
         raise EvaluationError("evaluation needs a tracked folder (--tracked) for its test goals")
-    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split)
-    sequences = make_sequences(pool, cfg, mode)
+    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split, cfg.s_shape_ratio)
+    sequences = make_sequences(pool, cfg, mode, cfg.protocols_for(goal_split))
     policy = source.make(pool)
     t0 = time.perf_counter()
     owns_rig = rig is None and robot is None
@@ -147,14 +155,22 @@ def evaluate_policy(
     info = {
         "wall_s": time.perf_counter() - t0,
         "rollout_wall_s": rollout_s,
-        "sim_time_s": len(sequences) * cfg.n_shapes * cfg.hold_s,
+        "sim_time_s": sum(len(s.goals) * s.hold_s for s in sequences),
         "goal_split": goal_split,
+        "goal_episodes": [g.episode for g in pool],
         "n_goals": len(pool),
         "goal_classes": goal_classes(pool),
+        "stand_ins": stand_ins(sequences),
         "config": resolved_config(cfg),
-        **source.info,
+        **source_info(source, result, cfg),
     }
     return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)
+
+
+def source_info(source: PolicySource, result: EvaluationResult, cfg: EvaluateConfig) -> dict[str, Any]:
+    """What the source records about itself, and what it adds from its own scores."""
+    extra = source.results_info(result.metrics, cfg) if source.results_info is not None else {}
+    return {**source.info, **extra}
 
 
 def rescore_logs(
@@ -176,6 +192,6 @@ def rescore_logs(
         "wall_s": time.perf_counter() - t0,
         "scored_from": str(paths.log_dir),
         "config": resolved_config(cfg),
-        **(source.info if source is not None else {}),
+        **(source_info(source, result, cfg) if source is not None else {}),
     }
     return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)

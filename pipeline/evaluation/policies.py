@@ -20,8 +20,9 @@ rollout loop, controller and set of limits serve them all:
 
 A :class:`PolicySource` is a policy to evaluate together with its name (the
 ``policy`` of the logs and metrics), material and what the metrics file
-records about it; ``make(pool)`` builds the policy only when a rollout needs
-it (re-scoring logs loads nothing). :func:`trained_source`,
+records about it (``info``, and ``results_info`` computed from its own
+scores: the pose oracle's per-goal ``reachability``); ``make(pool)`` builds
+the policy only when a rollout needs it (re-scoring logs loads nothing). :func:`trained_source`,
 :func:`baseline_source` and :func:`reference_source` make the sources of the
 evaluation stages.
 
@@ -41,7 +42,8 @@ import numpy as np
 
 from pipeline.baseline import BaselineConfig, servo_step
 from pipeline.config import to_dict
-from pipeline.evaluation.config import EvaluationError, PolicyError
+from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
+from pipeline.evaluation.metrics import reachability
 from pipeline.evaluation.protocol import Goal
 from pipeline.layout import ACTION_DIM, OBS_DIM, SHAPE_DIM, split_observation
 from pipeline.runs import CONFIG_FILE, POLICY_FILE
@@ -49,6 +51,8 @@ from pipeline.workspace import Workspace, poses_to_action
 
 TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
 REFERENCE_POLICIES = ("do_nothing", "pose_oracle")
+BASELINE = "baseline"
+NON_LEARNED = (BASELINE, *REFERENCE_POLICIES)  # what the baseline stage evaluates: <name>-<material>
 
 
 class Policy(Protocol):
@@ -209,6 +213,10 @@ class PoseOracle:
         return self._actions[self.goal_index(goals.reshape(len(goals), SHAPE_DIM))].copy()
 
 
+# What a source adds to its metrics from its own scores: (metrics, evaluate section) -> entries.
+ResultsInfo = Callable[[Mapping[str, Any], EvaluateConfig], Mapping[str, Any]]
+
+
 @dataclass(frozen=True)
 class PolicySource:
     """A policy to evaluate: its name in logs and metrics, its material, how to build it
@@ -218,6 +226,12 @@ class PolicySource:
     material: str
     make: Callable[[Sequence[Goal]], Policy]
     info: Mapping[str, Any] = field(default_factory=dict)
+    results_info: ResultsInfo | None = None
+
+
+def oracle_reachability(metrics: Mapping[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
+    """The pose oracle's RMSE per goal is that goal's reachability (threshold ``evaluate.reachable_tol_m``)."""
+    return {"reachability": reachability(metrics.get("protocols") or {}, cfg.reachable_tol_m)}
 
 
 def policy_source(name: str, material: str, policy: Policy, info: Mapping[str, Any] | None = None) -> PolicySource:
@@ -249,4 +263,5 @@ def reference_source(name: str, material: str) -> PolicySource:
     }
     if name not in makers:
         raise PolicyError(f"unknown reference policy {name!r} (known: {', '.join(REFERENCE_POLICIES)})")
-    return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name})
+    results = oracle_reachability if name == "pose_oracle" else None
+    return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name}, results)

@@ -1,32 +1,53 @@
-"""The test protocol's goals and sequences (paper §IV-A "Testing Procedure").
+"""The test protocols' goals and sequences (paper §IV-A "Testing Procedure", §IV-E).
 
 Goals
 -----
-Goals come only from the held-out ``split.test`` episodes of a tracked folder
-(:func:`load_goal_pool`): each episode's goal (its final shape) becomes a
-:class:`Goal`, classified by :func:`pipeline.shape.curvature_class` with
-``straight_tol_m``: |mean signed bow| below it is *straight*, else *convex*
-(+x) or *concave*. Nothing is tuned to them. A goal also carries the gripper
-poses measured at the last frame of its source episode (``pose_left`` /
-``pose_right``), which the pose-oracle reference policy commands.
+Goals come only from one split of a tracked folder (:func:`load_goal_pool`):
+``split.test`` for every reported number, ``split.train`` for tuning. Each
+episode's goal (its final shape) becomes a :class:`Goal`, classified by
+:func:`pipeline.shape.shape_class` with ``straight_tol_m``: *straight* when
+every point is within the tolerance of the chord, *s_shape* when the shape
+leaves the chord by the tolerance on both sides, else *convex* (+x) or
+*concave*. S-shapes are in the pool (the single protocol runs them) but in no
+balanced sequence. A goal also carries the gripper poses measured at the last
+frame of its source episode (``end_left`` / ``end_right``), which the
+pose-oracle reference policy commands. Episode ids are the collection order
+(ingest numbers episodes as they were recorded).
 
-Sequences
----------
-* **Paper sequence** (deterministic): the goals are taken per class in
-  episode-id order (the first 2 straight, first 3 convex, first 3 concave
-  test episodes) and placed in the order of ``sequence_pattern``: the j-th
-  occurrence of a class in the pattern gets that class's j-th goal. The paper
-  does not publish its interleaving; the default pattern alternates the
-  curvature so that the sequence asks for curvature inversions, which the
-  paper's Fig. 5 highlights (``convex, concave, straight, convex, concave,
-  straight, convex, concave``).
-* **Random sequences** (beyond the paper, the order sensitivity its §IV-E
-  mentions): ``n_random_sequences`` sequences in sets of ``orders_per_set``.
-  Set ``s`` draws, with ``rng = default_rng([seed, s])``, the pattern's class
-  counts from the pool without replacement; each of its sequences is a random
-  permutation of that set. Sequences depend only on the pool and ``seed``,
-  so every policy and the baseline face the same ones; robot mode runs the
-  first ``n_random_sequences_robot`` of them.
+A balanced class with fewer goals than the pattern needs is an error, or,
+with ``class_shortfall: s_shape_stand_in`` (the default), the S-shapes
+nearest to that class stand in for it (:func:`class_distance`; for
+*straight*, the smallest largest excursion from the chord), each marked
+``stands_for`` in the logs and metrics. Why: the default collection never
+ends straight (the grippers stay <= 0.545 m apart on a 0.55 m rope, so the
+rope sags >= 3 cm from its chord), and a pool without straight goals would
+otherwise stop every evaluation.
+
+Protocols (names in :data:`~pipeline.evaluation.config.PROTOCOLS`)
+------------------------------------------------------------------
+* ``paper`` (:func:`make_paper_sequence`, Table I): the first goals in
+  collection order that make the class counts of ``sequence_pattern`` (2
+  straight, 3 convex, 3 concave), kept in collection order, as the paper's
+  "first 8 of the 10 test shapes"; ``hold_s`` each, no reset.
+* ``inversion`` (:func:`make_inversion_sequence`): the same first goals of
+  each class placed in the order of ``sequence_pattern`` (the j-th occurrence
+  of a class gets that class's j-th goal). The default pattern alternates the
+  curvature, so the sequence asks for the curvature inversions of the
+  paper's Fig. 5.
+* ``random`` (:func:`make_random_sequences`, the order sensitivity of §IV-E):
+  ``n_random_sequences`` sequences in sets of ``orders_per_set``. Set ``s``
+  draws, with ``rng = default_rng([seed, s])``, the pattern's class counts
+  from the pool without replacement; each of its sequences is a random
+  permutation of that set. Robot mode runs the first
+  ``n_random_sequences_robot`` of the same sequences.
+* ``single`` (:func:`make_single_sequences`): every goal of the pool (S-shapes
+  too) alone from the straight start, in collection order, held
+  ``single_hold_s`` (15 s: the timing law's 0.02 m/s restarts at every 2 Hz
+  query, so a 5 s hold ends short of a far goal). It separates reachability
+  from sequencing; robot mode runs the first ``n_single_goals_robot``.
+
+Sequences depend only on the pool and the config, so every policy, the
+baseline and the reference policies face the same ones.
 
 Light on purpose (numpy and pyarrow): scoring, viz and the report import it.
 """
@@ -34,7 +55,7 @@ Light on purpose (numpy and pyarrow): scoring, viz and the report import it.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,9 +70,20 @@ from pipeline.episodes import (
     read_info,
     read_table,
 )
-from pipeline.evaluation.config import CLASSES, GOAL_SPLITS, PAPER, RANDOM, EvaluateConfig, EvaluationError
+from pipeline.evaluation.config import (
+    CLASSES,
+    GOAL_CLASSES,
+    GOAL_SPLITS,
+    INVERSION,
+    PAPER,
+    PROTOCOLS,
+    RANDOM,
+    SINGLE,
+    EvaluateConfig,
+    EvaluationError,
+)
 from pipeline.layout import SHAPE_DIM
-from pipeline.shape import N_POINTS, curvature_class, signed_bow
+from pipeline.shape import N_POINTS, S_SHAPE_RATIO, chord_excursions, shape_class, signed_bow
 
 
 @dataclass(frozen=True)
@@ -60,10 +92,11 @@ class Goal:
 
     episode: int
     shape: np.ndarray  # (18, 2)
-    curvature: str
+    curvature: str  # one of GOAL_CLASSES (pipeline.shape.shape_class)
     bow_m: float
     end_left: np.ndarray | None = None  # (x, y, yaw) measured at the episode's last frame
     end_right: np.ndarray | None = None
+    stands_for: str | None = None  # the balanced class an S-shape stands in for (class_shortfall)
 
 
 def check_shape(values: Any, what: str) -> np.ndarray:
@@ -83,12 +116,15 @@ def make_goal(
     what: str,
     end_left: np.ndarray | None = None,
     end_right: np.ndarray | None = None,
+    s_shape_ratio: float = S_SHAPE_RATIO,
 ) -> Goal:
     q = check_shape(shape, what)
-    return Goal(episode, q, curvature_class(q, straight_tol_m), signed_bow(q), end_left, end_right)
+    return Goal(episode, q, shape_class(q, straight_tol_m, s_shape_ratio), signed_bow(q), end_left, end_right)
 
 
-def load_goal_pool(tracked_dir: Path, straight_tol_m: float, split: str = "test") -> list[Goal]:
+def load_goal_pool(
+    tracked_dir: Path, straight_tol_m: float, split: str = "test", s_shape_ratio: float = S_SHAPE_RATIO
+) -> list[Goal]:
     """The goals of a split's episodes of a tracked folder, by episode id.
 
     ``split`` is ``test`` for every reported number; ``train`` exists so that
@@ -127,53 +163,86 @@ def load_goal_pool(tracked_dir: Path, straight_tol_m: float, split: str = "test"
                 f"{path} (goal of {split} episode {k})",
                 column_array(table, "pose_left")[-1],
                 column_array(table, "pose_right")[-1],
+                s_shape_ratio,
             )
         )
     return goals
 
 
 def sequence_name(kind: str, index: int) -> str:
-    """``paper`` or ``random_000`` (random sequence indices start at 1)."""
-    return PAPER if kind == PAPER else f"{RANDOM}_{index - 1:03d}"
+    """``paper``, ``inversion``, or ``random_000`` / ``single_000`` (their indices start at 1)."""
+    return kind if kind in (PAPER, INVERSION) else f"{kind}_{index - 1:03d}"
 
 
 @dataclass(frozen=True)
 class SequenceSpec:
-    """One test sequence: goals in order, with where it came from."""
+    """One test sequence: goals in order, their hold, and the protocol it belongs to."""
 
-    kind: str  # "paper" | "random"
-    index: int  # 0 for the paper sequence, 1.. for random ones (the log's episode id)
+    kind: str  # the protocol: "paper" | "inversion" | "random" | "single"
+    index: int  # 0 for paper and inversion, 1.. within random and single (the log's episode id)
     goals: tuple[Goal, ...]
     set_index: int | None = None
     order_index: int | None = None
+    hold_s: float = 5.0  # each goal is held this long
 
     @property
     def name(self) -> str:
         return sequence_name(self.kind, self.index)
 
 
+def class_distance(goal: Goal, cls: str) -> float:
+    """How far a goal is from a balanced class (lower is nearer): the largest excursion from the
+    chord for ``straight``, the excursion to the wrong side minus the right one for a bow."""
+    above, below = chord_excursions(goal.shape)
+    return {"straight": max(above, below), "convex": below - above, "concave": above - below}[cls]
+
+
 def pool_by_class(pool: Sequence[Goal], cfg: EvaluateConfig) -> dict[str, list[Goal]]:
-    """Goals per curvature class, by episode id; error if a class has too few."""
+    """Goals per balanced class, in collection order; a class short of goals is an error, or
+    (``class_shortfall: s_shape_stand_in``) gets the S-shapes nearest to it, marked ``stands_for``."""
     by_class = {c: sorted((g for g in pool if g.curvature == c), key=lambda g: g.episode) for c in CLASSES}
     need = cfg.class_counts()
+    if cfg.class_shortfall == "s_shape_stand_in":
+        spare = sorted((g for g in pool if g.curvature not in CLASSES), key=lambda g: g.episode)
+        for c in CLASSES:
+            n = need[c] - len(by_class[c])
+            if n > 0:
+                nearest = sorted(spare, key=lambda g: (class_distance(g, c), g.episode))[:n]
+                by_class[c] += [replace(g, stands_for=c) for g in nearest]
+                taken = {g.episode for g in nearest}
+                spare = [g for g in spare if g.episode not in taken]
     short = [c for c in CLASSES if len(by_class[c]) < need[c]]
     if short:
         have = ", ".join(f"{c}: {len(by_class[c])}/{need[c]}" for c in CLASSES)
+        n_s = sum(g.curvature not in CLASSES for g in pool)
         raise EvaluationError(
             f"goal pool: too few {', '.join(short)} shapes for evaluate.sequence_pattern ({have} available/needed "
-            f"with evaluate.straight_tol_m={cfg.straight_tol_m} m among {len(pool)} episodes)"
+            f"with evaluate.straight_tol_m={cfg.straight_tol_m} m among {len(pool)} episodes, {n_s} of them S-shapes, "
+            f"evaluate.class_shortfall={cfg.class_shortfall})"
         )
     return by_class
 
 
+def _first_per_class(pool: Sequence[Goal], cfg: EvaluateConfig) -> dict[str, list[Goal]]:
+    need = cfg.class_counts()
+    return {c: goals[: need[c]] for c, goals in pool_by_class(pool, cfg).items()}
+
+
 def make_paper_sequence(pool: Sequence[Goal], cfg: EvaluateConfig) -> SequenceSpec:
-    by_class = pool_by_class(pool, cfg)
+    """The first goals in collection order that make the pattern's class counts, in that order."""
+    chosen = [g for goals in _first_per_class(pool, cfg).values() for g in goals]
+    return SequenceSpec(PAPER, 0, tuple(sorted(chosen, key=lambda g: g.episode)), hold_s=cfg.hold_s)
+
+
+def make_inversion_sequence(pool: Sequence[Goal], cfg: EvaluateConfig) -> SequenceSpec:
+    """The same goals as the paper sequence, placed in ``sequence_pattern``'s order."""
+    first = _first_per_class(pool, cfg)
     used = {c: 0 for c in CLASSES}
     goals = []
     for c in cfg.sequence_pattern:
-        goals.append(by_class[c][used[c]])
+        goals.append(first[c][used[c]])
         used[c] += 1
-    return SequenceSpec(PAPER, 0, tuple(goals))
+    return SequenceSpec(INVERSION, 0, tuple(goals), hold_s=cfg.hold_s)
 
 
 def make_random_sequences(pool: Sequence[Goal], cfg: EvaluateConfig, n_sequences: int) -> list[SequenceSpec]:
@@ -188,15 +257,39 @@ def make_random_sequences(pool: Sequence[Goal], cfg: EvaluateConfig, n_sequences
             chosen.extend(by_class[c][int(i)] for i in sorted(idx))
         for o in range(cfg.orders_per_set):
             perm = rng.permutation(len(chosen))
-            out.append(SequenceSpec(RANDOM, len(out) + 1, tuple(chosen[int(i)] for i in perm), s, o))
+            out.append(SequenceSpec(RANDOM, len(out) + 1, tuple(chosen[int(i)] for i in perm), s, o, cfg.hold_s))
     return out
 
 
-def make_sequences(pool: Sequence[Goal], cfg: EvaluateConfig, mode: str) -> list[SequenceSpec]:
-    """The paper sequence followed by the mode's random sequences."""
-    return [make_paper_sequence(pool, cfg), *make_random_sequences(pool, cfg, cfg.n_random(mode))]
+def make_single_sequences(pool: Sequence[Goal], cfg: EvaluateConfig, n_goals: int) -> list[SequenceSpec]:
+    """The first ``n_goals`` goals in collection order, each alone, held ``single_hold_s``."""
+    ordered = sorted(pool, key=lambda g: g.episode)[:n_goals]
+    return [SequenceSpec(SINGLE, i + 1, (g,), hold_s=cfg.single_hold_s) for i, g in enumerate(ordered)]
+
+
+def make_sequences(
+    pool: Sequence[Goal], cfg: EvaluateConfig, mode: str, protocols: Sequence[str] | None = None
+) -> list[SequenceSpec]:
+    """The sequences of ``protocols`` (default: ``cfg.protocols``), in :data:`PROTOCOLS` order."""
+    wanted = cfg.protocols if protocols is None else tuple(protocols)
+    unknown = [p for p in wanted if p not in PROTOCOLS]
+    if unknown:
+        raise ConfigError(f"unknown protocol(s) {unknown} (known: {', '.join(PROTOCOLS)})")
+    makers = {
+        PAPER: lambda: [make_paper_sequence(pool, cfg)],
+        INVERSION: lambda: [make_inversion_sequence(pool, cfg)],
+        RANDOM: lambda: make_random_sequences(pool, cfg, cfg.n_random(mode)),
+        SINGLE: lambda: make_single_sequences(pool, cfg, cfg.n_single(mode, len(pool))),
+    }
+    return [spec for p in PROTOCOLS if p in wanted for spec in makers[p]()]
+
+
+def stand_ins(sequences: Sequence[SequenceSpec]) -> list[dict[str, Any]]:
+    """Every S-shape that stands in for a balanced class, once: ``{episode, stands_for}``."""
+    seen = {(g.episode, g.stands_for) for s in sequences for g in s.goals if g.stands_for}
+    return [{"episode": k, "stands_for": c} for k, c in sorted(seen)]
 
 
 def goal_classes(pool: Sequence[Goal]) -> dict[str, int]:
-    """How many goals of each curvature class the pool holds."""
-    return {c: sum(g.curvature == c for g in pool) for c in CLASSES}
+    """How many goals of each class (S-shapes included) the pool holds."""
+    return {c: sum(g.curvature == c for g in pool) for c in GOAL_CLASSES}

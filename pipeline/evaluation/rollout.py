@@ -2,7 +2,8 @@
 
 Each sequence starts with the DLO stretched along the ``x = start_x_m``
 (0.5 m) line (:meth:`EvalRobot.reset_straight`), where tracking is
-initialised. Its goals follow without a reset, each held ``hold_s`` (5 s).
+initialised. Its goals follow without a reset, each held the sequence's
+``hold_s`` (5 s; ``single_hold_s`` for the single protocol).
 The policy is queried at ``policy_rate_hz`` (2 Hz); its 6-D action
 ``[xl, yl, xr, yr, yaw_l, yaw_r]`` becomes the new desired gripper poses
 (:meth:`EvalRobot.send_desired`), which the 50 Hz trajectory generator +
@@ -23,10 +24,12 @@ frames (``camera_rate_hz``) when the shape source needs them or
 ``sim_log_camera`` is set. Events on the events topic (JSON, each with
 ``episode`` = sequence index):
 
-* ``{"type": "start", "sequence": "paper"|"random", "set": s, "order": o,
-  "policy": ..., "material": ..., "eval_mode": "sim"|"robot", "mode": "evaluate"}``
+* ``{"type": "start", "sequence": "paper"|"inversion"|"random"|"single",
+  "set": s, "order": o, "policy": ..., "material": ..., "eval_mode":
+  "sim"|"robot", "mode": "evaluate", "hold_s": ..., "policy_rate_hz": ...}``
 * ``{"type": "goal", "index": j, "source_episode": k, "curvature": c,
-  "shape": [36 values]}`` when goal j becomes active;
+  "shape": [36 values]}`` when goal j becomes active (plus ``"stands_for":
+  class`` for an S-shape standing in for a class the pool lacks);
 * ``{"type": "target", "left": [x, y, yaw], "right": [...]}`` at every
   policy query (the collection contract's target event);
 * ``{"type": "shape", "source": "tracked", "shape": [36]}`` at every tracker
@@ -263,7 +266,7 @@ class SequenceLogger:
                 "policy": ctx.policy_name,
                 "material": ctx.material,
                 "eval_mode": ctx.mode,
-                "hold_s": cfg.hold_s,
+                "hold_s": spec.hold_s,
                 "policy_rate_hz": cfg.policy_rate_hz,
             },
         )
@@ -297,9 +300,10 @@ def run_sequence(
                     "source_episode": goal.episode,
                     "curvature": goal.curvature,
                     "shape": goal.shape.ravel().tolist(),
+                    **({"stands_for": goal.stands_for} if goal.stands_for else {}),
                 },
             )
-            for _ in range(cfg.queries_per_goal):
+            for _ in range(cfg.queries(spec.hold_s)):
                 where = f"{spec.name} sequence, policy step {step} (goal {j}, test episode {goal.episode}, t={obs.time_s:.2f} s)"
                 observation = make_observation(goal.shape, source.current(), obs.left_pose, obs.right_pose)
                 action = _check_action(policy(observation[None]), where)
@@ -330,7 +334,7 @@ def run_sequences(
     log_dir: Path,
     progress: Callable[[str], None] | None = None,
 ) -> list[Path]:
-    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``random_000.mcap``, ...).
+    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``inversion.mcap``, ``random_000.mcap``, ``single_000.mcap``...).
 
     The logs are recorded into a staging folder that replaces ``log_dir`` only
     when every sequence finished: a failed or killed evaluation leaves the

@@ -1,8 +1,10 @@
-"""Scoring evaluations from their logs: decode, score each goal, summarise.
+"""Scoring evaluations from their logs: decode each log, score each goal.
 
 The score is computed **from the log** (:func:`read_sequence_log`,
 :func:`score_sequence`), so logs recorded elsewhere (a real rig, the
-``--score-logs`` path) are scored the same way as this pipeline's.
+``--score-logs`` path) are scored the same way as this pipeline's. Classes
+(the goal's when its event lacks one, the reached shape's, the start's) are
+:func:`pipeline.shape.shape_class` with ``straight_tol_m``, as the goals'.
 
 Goal j's window ends at the next goal event (the ``end`` event for the last
 one); its score uses the last shape sample at or before that time. The
@@ -10,19 +12,7 @@ scored shape is the tracked one when the log has it (what a real rig can
 measure, as in the paper), else the ground truth; robot-mode metrics also
 carry the ground-truth score under ``ground_truth`` when the log has it.
 
-Outputs (:func:`build_metrics`): ``rmse_per_shape`` (paper sequence),
-``rmse_mean/std/min/max`` over it (metres, population std as Table I),
-``inversion_success`` (share of curved goals whose curvature class was
-reached), ``inversion_success_required`` (the same over goals whose window
-started with the opposite curvature), ``final_shapes`` (goal vs reached,
-18x2 each), and ``random`` with the same statistics over all random
-sequences plus ``order_sensitivity`` (mean over sets and goals of the std of
-a goal's RMSE across the orders of its set) and
-``order_sensitivity_sequence`` (mean over sets of the std of the sequence
-mean across orders). :func:`mlflow_metrics` flattens the scalars for MLflow
-under ``eval_<mode>/``; :func:`write_outputs` writes the metrics file
-(atomically, after :func:`check_finite`) and calls the Rerun writer it is
-given.
+The metrics built from these scores are in :mod:`~pipeline.evaluation.metrics`.
 
 Light enough for :mod:`pipeline.viz` and the report: MCAP and numpy, no
 MuJoCo, OpenCV or torch.
@@ -31,19 +21,17 @@ MuJoCo, OpenCV or torch.
 from __future__ import annotations
 
 import json
-import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline.evaluation.config import CLASSES, PAPER, RANDOM, EvaluateConfig, EvaluationError
+from pipeline.evaluation.config import GOAL_CLASSES, PAPER, RANDOM, EvaluationError
 from pipeline.evaluation.protocol import check_shape, sequence_name
-from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig, LogReader, pose_from_msg
-from pipeline.shape import N_POINTS, curvature_class, resample_polyline, rmse, signed_bow
+from pipeline.shape import N_POINTS, S_SHAPE_RATIO, resample_polyline, rmse, shape_class, signed_bow
 from pipeline.stage import DataError
 
 
@@ -55,6 +43,7 @@ class GoalWindow:
     shape: np.ndarray  # (18, 2)
     start_ns: int
     end_ns: int = -1
+    stands_for: str | None = None  # the balanced class this goal stands in for (EvaluateConfig.class_shortfall)
 
 
 @dataclass
@@ -134,7 +123,12 @@ def read_sequence_log(path: Path, log_cfg: LogConfig, with_images: bool = False)
                     shape = check_shape(event.get("shape", []), what)
                     if goals:
                         goals[-1].end_ns = m.stamp_ns
-                    goals.append(GoalWindow(j, int(event.get("source_episode", -1)), event.get("curvature"), shape, m.stamp_ns))
+                    episode, curvature, stands_for = (
+                        int(event.get("source_episode", -1)),
+                        event.get("curvature"),
+                        event.get("stands_for"),
+                    )
+                    goals.append(GoalWindow(j, episode, curvature, shape, m.stamp_ns, stands_for=stands_for))
                 elif etype == "shape":
                     tracked.append((m.stamp_ns, check_shape(event.get("shape", []), f"{path}: tracked shape at {m.stamp_ns} ns")))
                 elif etype == "end":
@@ -218,15 +212,18 @@ class GoalScore:
     goal_bow_m: float
     reached_bow_m: float
     reached_curvature: str
+    start_curvature: str | None = None  # the class of start_shape (None: classify with the tolerance given)
+    stands_for: str | None = None  # the balanced class this goal stands in for, when it is not its own
 
     @property
     def sign_reached(self) -> bool | None:
-        """For a curved goal: was its curvature class reached? ``None`` for straight goals."""
-        return None if self.curvature == "straight" else self.reached_curvature == self.curvature
+        """For a convex or concave goal: was its class reached? ``None`` for straight and S goals."""
+        return self.reached_curvature == self.curvature if self.curvature in ("convex", "concave") else None
 
     def inversion_required(self, straight_tol_m: float) -> bool:
         opposite = {"convex": "concave", "concave": "convex"}.get(self.curvature)
-        return opposite is not None and curvature_class(self.start_shape, straight_tol_m) == opposite
+        start = self.start_curvature or shape_class(self.start_shape, straight_tol_m)
+        return opposite is not None and start == opposite
 
 
 @dataclass(frozen=True)
@@ -251,8 +248,14 @@ def _sample_at(times_ns: np.ndarray, shapes: np.ndarray, t_ns: int, what: str) -
     return np.asarray(shapes[i])
 
 
-def score_sequence(log: SequenceLog, straight_tol_m: float, source: str | None = None) -> SequenceScore:
+def score_sequence(
+    log: SequenceLog, straight_tol_m: float, source: str | None = None, s_shape_ratio: float = S_SHAPE_RATIO
+) -> SequenceScore:
     """Eq. (2) RMSE of each goal against the last shape at or before its window's end."""
+
+    def classify(shape: np.ndarray) -> str:
+        return shape_class(shape, straight_tol_m, s_shape_ratio)
+
     source = source or log.default_source
     series = log.shapes(source)
     if series is None:
@@ -263,7 +266,7 @@ def score_sequence(log: SequenceLog, straight_tol_m: float, source: str | None =
         what = f"{log.path}: goal {w.index} (test episode {w.episode})"
         reached = _sample_at(times, shapes, w.end_ns, what)
         start = _sample_at(times, shapes, w.start_ns, what)
-        curvature = w.curvature if w.curvature in CLASSES else curvature_class(w.shape, straight_tol_m)
+        curvature = w.curvature if w.curvature in GOAL_CLASSES else classify(w.shape)
         scores.append(
             GoalScore(
                 index=w.index,
@@ -275,225 +278,13 @@ def score_sequence(log: SequenceLog, straight_tol_m: float, source: str | None =
                 rmse_m=float(rmse(w.shape, reached)),
                 goal_bow_m=signed_bow(w.shape),
                 reached_bow_m=signed_bow(reached),
-                reached_curvature=curvature_class(reached, straight_tol_m),
+                reached_curvature=classify(reached),
+                start_curvature=classify(start),
+                stands_for=w.stands_for,
             )
         )
     return SequenceScore(log.kind, log.index, log.set_index, log.order_index, source, log.path, tuple(scores))
 
 
-def rmse_stats(values: Iterable[float]) -> dict[str, float | None]:
-    """mean / population std / min / max (Table I), ``None`` when empty."""
-    arr = np.asarray(list(values), dtype=np.float64)
-    if arr.size == 0:
-        return {"rmse_mean": None, "rmse_std": None, "rmse_min": None, "rmse_max": None}
-    return {
-        "rmse_mean": float(arr.mean()),
-        "rmse_std": float(arr.std()),
-        "rmse_min": float(arr.min()),
-        "rmse_max": float(arr.max()),
-    }
-
-
-def _share(flags: Iterable[bool | None]) -> float | None:
-    vals = [bool(f) for f in flags if f is not None]
-    return float(np.mean(vals)) if vals else None
-
-
-def inversion_metrics(goals: Sequence[GoalScore], straight_tol_m: float) -> dict[str, float | None]:
-    required = [g.sign_reached for g in goals if g.inversion_required(straight_tol_m)]
-    return {
-        "inversion_success": _share(g.sign_reached for g in goals),
-        "inversion_success_required": _share(required),
-        "n_inversions_required": float(len(required)),
-    }
-
-
-def order_sensitivity(scores: Sequence[SequenceScore]) -> dict[str, float | None]:
-    """Std across the orders of one goal set, of each goal's RMSE and of the sequence mean."""
-    by_set: dict[int, list[SequenceScore]] = {}
-    for s in scores:
-        if s.set_index is not None:
-            by_set.setdefault(int(s.set_index), []).append(s)
-    per_goal, per_seq = [], []
-    for seqs in by_set.values():
-        if len(seqs) < 2:
-            continue
-        by_goal: dict[int, list[float]] = {}
-        for s in seqs:
-            for g in s.goals:
-                by_goal.setdefault(g.episode, []).append(g.rmse_m)
-        per_goal.append(float(np.mean([np.std(v) for v in by_goal.values() if len(v) >= 2])))
-        per_seq.append(float(np.std([s.rmse.mean() for s in seqs])))
-    return {
-        "order_sensitivity": float(np.mean(per_goal)) if per_goal else None,
-        "order_sensitivity_sequence": float(np.mean(per_seq)) if per_seq else None,
-    }
-
-
-def summarise(scores: Sequence[SequenceScore], straight_tol_m: float) -> dict[str, Any]:
-    """Paper-sequence and random-sequence statistics of one shape source."""
-    paper = [s for s in scores if s.kind == PAPER]
-    if len(paper) != 1:
-        raise EvaluationError(f"expected exactly one paper-sequence log, got {len(paper)}")
-    p = paper[0]
-    rand = sorted((s for s in scores if s.kind == RANDOM), key=lambda s: s.index)
-    out: dict[str, Any] = {
-        "rmse_per_shape": p.rmse.tolist(),
-        **rmse_stats(p.rmse),
-        **inversion_metrics(p.goals, straight_tol_m),
-        "paper_sequence": [
-            {
-                "index": g.index,
-                "episode": g.episode,
-                "curvature": g.curvature,
-                "rmse_m": g.rmse_m,
-                "goal_bow_m": g.goal_bow_m,
-                "reached_bow_m": g.reached_bow_m,
-                "reached_curvature": g.reached_curvature,
-                "sign_reached": g.sign_reached,
-                "inversion_required": g.inversion_required(straight_tol_m),
-            }
-            for g in p.goals
-        ],
-        "final_shapes": [
-            {
-                "index": g.index,
-                "episode": g.episode,
-                "curvature": g.curvature,
-                "goal": g.goal.tolist(),
-                "reached": g.reached.tolist(),
-            }
-            for g in p.goals
-        ],
-    }
-    all_goals = [g for s in rand for g in s.goals]
-    out["random"] = {
-        "n_sequences": len(rand),
-        "n_sets": len({s.set_index for s in rand}),
-        **rmse_stats(g.rmse_m for g in all_goals),
-        "sequence_rmse_mean": [float(s.rmse.mean()) for s in rand],
-        **inversion_metrics(all_goals, straight_tol_m),
-        **order_sensitivity(rand),
-    }
-    return out
-
-
-def build_metrics(
-    logs: Sequence[SequenceLog], cfg: EvaluateConfig, mode: str, policy: str, material: str
-) -> tuple[dict[str, Any], list[SequenceScore]]:
-    """Metrics JSON content of one evaluation, computed from its logs."""
-    scores = [score_sequence(log, cfg.straight_tol_m) for log in logs]
-    sources = {s.source for s in scores}
-    if len(sources) != 1:
-        raise EvaluationError(f"evaluation logs mix shape sources {sorted(sources)}")
-    metrics: dict[str, Any] = {
-        "material": material,
-        "policy": policy,
-        "mode": mode,
-        "shape_source": scores[0].source,
-        **summarise(scores, cfg.straight_tol_m),
-    }
-    if scores[0].source == "tracked" and all(log.gt_shapes is not None for log in logs):
-        gt_scores = [score_sequence(log, cfg.straight_tol_m, "ground_truth") for log in logs]
-        gt = summarise(gt_scores, cfg.straight_tol_m)
-        gt.pop("final_shapes")
-        paper_tr = next(s for s in scores if s.kind == PAPER)
-        paper_gt = next(s for s in gt_scores if s.kind == PAPER)
-        gt["tracking_rmse_at_window_end_m"] = [
-            float(rmse(a.reached, b.reached)) for a, b in zip(paper_tr.goals, paper_gt.goals, strict=True)
-        ]
-        gt["reached_ground_truth"] = [g.reached.tolist() for g in paper_gt.goals]
-        metrics["ground_truth"] = gt
-    return metrics, scores
-
-
-@dataclass(frozen=True)
-class EvaluationResult:
-    """One evaluation's metrics and the logs and scores they came from."""
-
-    metrics: dict[str, Any]
-    logs: list[SequenceLog]
-    scores: list[SequenceScore]
-
-
 # What the stage passes in to draw an evaluation (pipeline.viz.write_evaluation_rrd).
 RrdWriter = Callable[[Sequence[SequenceLog], Sequence[SequenceScore], Path], Path]
-
-
-def score_logs(
-    paths: Sequence[Path],
-    cfg: EvaluateConfig,
-    log_cfg: LogConfig,
-    mode: str | None,
-    policy: str | None,
-    material: str | None,
-    with_images: bool,
-) -> EvaluationResult:
-    """Read and score evaluation logs (this evaluation's or recorded elsewhere).
-
-    ``mode``, ``policy`` and ``material`` default to what the first log's
-    start event says."""
-    logs = [read_sequence_log(p, log_cfg, with_images=with_images) for p in paths]
-    first = logs[0]
-    metrics, scores = build_metrics(
-        logs,
-        cfg,
-        mode or first.eval_mode or "unknown",
-        policy or first.policy or "unknown",
-        material or first.material or "unknown",
-    )
-    return EvaluationResult(metrics, logs, scores)
-
-
-def check_finite(metrics: Mapping[str, Any]) -> None:
-    """The headline statistics must be numbers before a metric file is written."""
-    for key in ("rmse_mean", "rmse_std", "rmse_min", "rmse_max"):
-        v = metrics.get(key)
-        if v is None or not math.isfinite(v):
-            raise EvaluationError(f"metric {key} is {v!r}; not writing the metric file")
-
-
-def write_outputs(
-    result: EvaluationResult,
-    out_json: Path,
-    rrd: Path | None,
-    write_rrd: RrdWriter | None,
-    extra: Mapping[str, Any],
-) -> dict[str, Any]:
-    """The metric file (atomically) and the Rerun recording; returns the metrics written."""
-    metrics = {**result.metrics, **extra, "logs": [str(log.path) for log in result.logs]}
-    if rrd is not None and write_rrd is not None:
-        metrics["rrd"] = str(write_rrd(result.logs, result.scores, Path(rrd)))
-    check_finite(metrics)
-    atomic_write_json(Path(out_json), metrics)
-    return metrics
-
-
-def mlflow_metrics(metrics: Mapping[str, Any], prefix: str) -> dict[str, float]:
-    """Scalar metrics for MLflow, grouped under ``prefix/`` (e.g. ``eval_sim/rmse_mean``)."""
-    out: dict[str, float] = {}
-    for key in ("rmse_mean", "rmse_std", "rmse_min", "rmse_max", "inversion_success", "inversion_success_required"):
-        if metrics.get(key) is not None:
-            out[f"{prefix}/{key}"] = float(metrics[key])
-    for i, v in enumerate(metrics.get("rmse_per_shape", [])):
-        out[f"{prefix}/rmse_shape_{i}"] = float(v)
-    rand = metrics.get("random", {})
-    for key in (
-        "rmse_mean",
-        "rmse_std",
-        "rmse_min",
-        "rmse_max",
-        "inversion_success",
-        "order_sensitivity",
-        "order_sensitivity_sequence",
-    ):
-        if rand.get(key) is not None:
-            out[f"{prefix}/random_{key}"] = float(rand[key])
-    gt = metrics.get("ground_truth")
-    if isinstance(gt, Mapping):
-        for key in ("rmse_mean", "rmse_std"):
-            if gt.get(key) is not None:
-                out[f"{prefix}/gt_{key}"] = float(gt[key])
-    if metrics.get("wall_s") is not None:
-        out[f"{prefix}/wall_s"] = float(metrics["wall_s"])
-    return out

@@ -6,10 +6,15 @@ Inputs (paths from ``dvc.yaml``, all of them files DVC tracks; nothing here
 is tuned or re-run):
 
 * ``<eval>/<mode>/<run>.json`` for every training run in params.yaml
-  ``experiments`` and ``<eval>/<mode>/baseline-<material>.json``: the metric
-  files of the evaluation stages (``rmse_per_shape`` over the paper test
-  sequence, its ``rmse_mean/std/min/max``, ``random`` statistics,
-  ``inversion_success``, ``final_shapes`` with goal and reached 18x2 shapes);
+  ``experiments`` and ``<eval>/<mode>/<policy>-<material>.json`` for
+  ``baseline``, ``do_nothing`` and ``pose_oracle``: the metric files of the
+  evaluation stages (``rmse_per_shape`` over the paper protocol, its
+  ``rmse_mean/std/min/max``, ``random`` statistics, ``inversion_success``,
+  ``final_shapes`` with goal and reached 18x2 shapes, ``protocols`` with
+  every protocol's per-goal RMSE, the pose oracle's ``reachability``);
+* with ``--train-eval`` (``reports/eval/sim-train``), ``<run>.json`` of every
+  run scored on training goals: only their ``selection_rmse_m``, to choose
+  Table I's α (:mod:`~pipeline.report.selection`);
 * ``<tracking>/<material>/tracking_metrics.json`` (``mean_mm``, ``p95_mm``,
   ``max_mm``, ``fps``) of the track stage;
 * ``<models>/<run>/metrics.json`` (final losses, steps, wall time) and
@@ -17,12 +22,15 @@ is tuned or re-run):
   of the train stage (file names from :mod:`pipeline.runs`).
 
 Outputs (:func:`write_report`, every file written atomically) under ``<out>``:
-``table1.md`` / ``table1.json`` (Table I: per material, baseline vs the RL run
-``report.rl_runs`` names, mean, population std, min and max of the RMSE over
-the paper sequence's shapes, in metres, plus the random-sequence statistics
-under ``random``), ``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (Fig. 5:
-boxes over the per-shape RMSEs, seeds of a setting pooled, means as black
-dots, the baseline first), ``fig6_final_shapes.png`` (Fig. 6: goal, RL and
+``table1.md`` / ``table1.json`` (Table I, :mod:`~pipeline.report.table1`:
+per material the methods ``rl`` (seeds of the chosen setting pooled),
+``baseline``, ``do_nothing`` and ``pose_oracle`` on the protocols
+``paper``, ``inversion``, ``random`` and ``single``: mean, std, 95%
+bootstrap CI over seeds x goals, the share of the do-nothing error removed,
+and ``rl_minus_baseline`` paired per goal, in metres),
+``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (Fig. 5: boxes over the
+per-shape RMSEs, seeds of a setting pooled, means as black dots, the
+baseline and the reference policies first), ``fig6_final_shapes.png`` (Fig. 6: goal, RL and
 baseline final shapes of every paper-sequence goal, both materials),
 ``tracking_error.png`` / ``tracking.json``, ``training_curves.png``,
 ``plots/`` (CSV files for ``dvc plots``), ``index.html`` (all of it, images
@@ -43,7 +51,10 @@ Modules, in import order (each imports only those above it):
 
 * :mod:`~pipeline.report.config`: ReportConfig, SweepConfig, the params loader, Provenance;
 * :mod:`~pipeline.report.inputs`: reading the metric files, Missing markers, ReportData;
-* :mod:`~pipeline.report.tables`: Table I, the Fig. 5 sweep points, tracking summary, per-run rows, Markdown;
+* :mod:`~pipeline.report.stats`: seeds x goals matrices, bootstrap intervals, paired differences;
+* :mod:`~pipeline.report.selection`: Table I's RL runs, at the α chosen on training goals;
+* :mod:`~pipeline.report.table1`: Table I as JSON and Markdown;
+* :mod:`~pipeline.report.tables`: the Fig. 5 sweep points, tracking summary, per-run rows;
 * :mod:`~pipeline.report.figures`: the matplotlib figures as PNG bytes;
 * :mod:`~pipeline.report.html`: the self-contained HTML page;
 * :mod:`~pipeline.report.outputs`: writing every file, the manifest, Table I as MLflow metrics.
@@ -56,7 +67,7 @@ from pipeline.report.config import Provenance, load_report_params, now_utc
 from pipeline.report.figures import FIGURE_FILES
 from pipeline.report.inputs import TRACKING_FILE, InputPaths, check_reportable, collect_inputs
 from pipeline.report.outputs import table1_metrics, write_report
-from pipeline.report.tables import table1
+from pipeline.report.table1 import table1
 
 __all__ = [
     "FIGURE_FILES",

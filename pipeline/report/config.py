@@ -52,16 +52,22 @@ class SweepConfig:
 class ReportConfig:
     """The ``report`` section of params.yaml."""
 
-    rl_runs: dict[str, str]  # material -> the run Table I and Fig. 6 show (paper: 8x, alpha 3.0 for both)
+    # material -> a run naming Table I's RL setting (material, ratio, strategy); its alpha is the
+    # fallback when no train-goal evaluations choose one, and every seed of the setting is pooled
+    rl_runs: dict[str, str]
     mode: str = "sim"  # which evaluations: <eval>/<mode>/ (one of pipeline.evaluation.config.MODES)
     # Fig. 5 left: soft at alpha 2.5 over the augmentation ratios.
     aug_sweep: SweepConfig = SweepConfig(studies=("aug_sweep",), material="soft", alpha=2.5)
     # Fig. 5 right: soft 8x over alpha; the paper's 2.5 point is the aug sweep's 8x run.
     alpha_sweep: SweepConfig = SweepConfig(studies=("alpha_sweep", "aug_sweep"), material="soft", ratio=8.0)
     experiment: str = "report"  # MLflow experiment of the report's own run
+    n_bootstrap: int = 2000  # bootstrap replicates of every Table I interval (pipeline.report.stats)
+    bootstrap_seed: int = 0  # their RNG seed: the report is a function of its inputs
 
     def validate(self, prefix: str) -> None:
         check(self.mode in MODES, f"{prefix}.mode", f"must be one of {list(MODES)}, got {self.mode!r}")
+        check_range(self.n_bootstrap, f"{prefix}.n_bootstrap", lo=100, hi=1_000_000)
+        check_range(self.bootstrap_seed, f"{prefix}.bootstrap_seed", lo=0)
         check(len(self.rl_runs) > 0, f"{prefix}.rl_runs", "must name the RL run of at least one material")
         for material, run in self.rl_runs.items():
             check(material in MATERIALS, f"{prefix}.rl_runs.{material}", f"unknown material (known: {', '.join(MATERIALS)})")

@@ -4,10 +4,12 @@
 :class:`~pipeline.report.inputs.ReportData`:
 
 * ``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (:func:`plot_sweep`,
-  Fig. 5): boxes over the per-shape RMSEs, seeds of a setting pooled, means
-  as black dots, the baseline first;
+  Fig. 5): boxes over the per-shape RMSEs of the paper protocol, seeds of a
+  setting pooled, means as black dots; first the baseline and the two
+  reference policies (do nothing, pose oracle), which bound the numbers;
 * ``fig6_final_shapes.png`` (:func:`plot_final_shapes`, Fig. 6): goal, RL
-  and baseline final shapes of every paper-sequence goal, both materials;
+  (the first seed of Table I's RL runs) and baseline final shapes of every
+  paper-protocol goal, both materials;
 * ``tracking_error.png`` (:func:`plot_tracking`) and ``training_curves.png``
   (:func:`plot_training_curves`).
 
@@ -26,8 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.report.inputs import Evaluation, Missing, ReportData, baseline_name
+from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
+from pipeline.report.selection import choose_rl
 from pipeline.report.tables import SweepPoint, axis_label, sweep_points
+
+REFERENCE_LABELS = {"baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
 
 
 def _figure(width_in: float, height_in: float) -> Any:
@@ -49,15 +54,16 @@ def _placeholder(ax: Any, text: str) -> None:
     ax.set_yticks([])
 
 
-def plot_sweep(points: Sequence[SweepPoint], baseline: Evaluation | Missing, axis: str, title: str) -> bytes:
-    """Fig. 5 panel: the baseline then one box per setting over the per-shape RMSEs; means as black dots."""
-    fig = _figure(1.1 * (len(points) + 1) + 1.8, 4.0)
+def plot_sweep(
+    points: Sequence[SweepPoint], references: Sequence[tuple[str, Evaluation | Missing]], axis: str, title: str
+) -> bytes:
+    """Fig. 5 panel: the baseline and reference policies, then one box per setting over the
+    per-shape RMSEs; means as black dots."""
+    fig = _figure(1.1 * (len(points) + len(references)) + 1.8, 4.0)
     ax = fig.add_subplot()
     columns: list[tuple[str, tuple[float, ...]]] = [
-        (
-            "Baseline" + ("\n(missing)" if isinstance(baseline, Missing) else ""),
-            () if isinstance(baseline, Missing) else baseline.rmse_per_shape,
-        )
+        (label + ("\n(missing)" if isinstance(ev, Missing) else ""), () if isinstance(ev, Missing) else ev.rmse_per_shape)
+        for label, ev in references
     ]
     columns += [(axis_label(axis, p.value) + p.label_suffix, p.rmse) for p in points]
     have = [(i + 1, np.asarray(v)) for i, (_, v) in enumerate(columns) if v]
@@ -92,7 +98,11 @@ def plot_final_shapes(data: ReportData, max_cols: int = 4) -> bytes:
     goals and materials as they are on the table.
     """
     materials = list(data.cfg.rl_runs)
-    evals = {m: (data.evaluation(data.cfg.rl_runs[m]), data.evaluation(baseline_name(m))) for m in materials}
+    rl_runs = {m: choose_rl(data.params, m, data.train_scores).runs for m in materials}
+    evals = {
+        m: (data.evaluation(rl_runs[m][0] if rl_runs[m] else data.cfg.rl_runs[m]), data.evaluation(baseline_name(m)))
+        for m in materials
+    }
     usable = [e for pair in evals.values() for e in pair if isinstance(e, Evaluation)]
     n_goals = max([len(e.final_shapes) for e in usable] or [1])
     n_cols = min(max_cols, n_goals)
@@ -234,10 +244,16 @@ FIGURE_FILES = {
 }
 
 
+def sweep_references(data: ReportData, material: str) -> list[tuple[str, Evaluation | Missing]]:
+    """The baseline and reference-policy columns of a Fig. 5 panel."""
+    names = {"baseline": baseline_name(material), **{r: reference_name(r, material) for r in REFERENCES}}
+    return [(REFERENCE_LABELS[k], data.evaluation(name)) for k, name in names.items()]
+
+
 def make_figures(data: ReportData) -> Figures:
     cfg = data.cfg
-    sweep_base = data.evaluation(baseline_name(cfg.aug_sweep.material))
-    alpha_base = data.evaluation(baseline_name(cfg.alpha_sweep.material))
+    sweep_base = sweep_references(data, cfg.aug_sweep.material)
+    alpha_base = sweep_references(data, cfg.alpha_sweep.material)
     aug = sweep_points(data, cfg.aug_sweep, "ratio")
     alpha = sweep_points(data, cfg.alpha_sweep, "alpha")
     return Figures(

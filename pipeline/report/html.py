@@ -21,7 +21,8 @@ from pipeline.config import to_dict
 from pipeline.report.config import Provenance
 from pipeline.report.figures import FIGURE_FILES, Figures
 from pipeline.report.inputs import TRACKING_KEYS, Missing, ReportData
-from pipeline.report.tables import TABLE1_HEADER, fmt, mean_std, run_rows, table1_rows, value_range
+from pipeline.report.table1 import TABLE1_HEADER, reachability_text, table1_rows
+from pipeline.report.tables import fmt, mean_std, run_rows, value_range
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -107,6 +108,19 @@ code{background:#f3f3f3;padding:0 .2em}
 """
 
 
+def _table1_blocks(table: Mapping[str, Any]) -> list[str]:
+    out = []
+    for material, e in table.items():
+        sel = e["rl_selection"]
+        out += [
+            f"<h3>{html.escape(material)}</h3>",
+            f"<p>RL runs: <code>{html.escape(', '.join(sel['runs']) or 'none')}</code> "
+            f"(α = {sel['alpha']:g}, chosen by {html.escape(sel['source'])}); {html.escape(reachability_text(e))}</p>",
+            _table(TABLE1_HEADER, table1_rows(e)),
+        ]
+    return out
+
+
 def render_html(data: ReportData, table: Mapping[str, Any], figures: Figures, prov: Provenance) -> str:
     """The self-contained report page (images inline as base64)."""
     cfg = data.cfg
@@ -135,10 +149,11 @@ def render_html(data: ReportData, table: Mapping[str, Any], figures: Figures, pr
             f'<div class="warn"><b>{len(missing)} input(s) missing or unusable</b> (shown as "missing" below):<ul>{items}</ul></div>'
         )
     parts += [
-        "<h2>Table I: baseline vs RL policy</h2>",
-        "<p>RMSE (m) over the paper test sequence's shapes (mean ± population σ, [min, max]); "
-        "random: over every goal of the random sequences (same sequences for every policy).</p>",
-        _table(TABLE1_HEADER, table1_rows(table)),
+        "<h2>Table I: RL vs baseline, with the reference policies</h2>",
+        "<p>RMSE (m) per protocol: mean [95% bootstrap CI over seeds × goals] (seeds × goals, share of the "
+        "do-nothing error removed). RL − baseline: the mean paired difference per goal and its 95% CI "
+        "(below 0: RL is better). Every policy faces the same goals and sequences.</p>",
+        *_table1_blocks(table),
         "<h2>Fig. 5: augmentation and BC regularisation</h2>",
         "<p>Boxes over the per-shape RMSEs of the paper sequence (seeds of a setting pooled); black dots: means.</p>",
         _img(figures.png["fig5_aug_sweep.png"], FIGURE_FILES["fig5_aug_sweep.png"]),

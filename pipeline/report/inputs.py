@@ -5,8 +5,14 @@ Contract
 :func:`collect_inputs` reads, under the folders of :class:`InputPaths`:
 
 * ``<eval>/<mode>/<run>.json`` for every run in ``experiments`` and
-  ``<eval>/<mode>/baseline-<material>.json`` (:func:`read_evaluation`: the
-  evaluation stages' metric files);
+  ``<eval>/<mode>/<policy>-<material>.json`` for the baseline and the
+  reference policies ``do_nothing`` and ``pose_oracle``
+  (:func:`read_evaluation`: the evaluation stages' metric files, their
+  per-protocol, per-goal RMSEs and the pose oracle's reachability);
+* when given (``--train-eval``), ``<train_eval>/<run>.json`` for every run:
+  the train-goal evaluations the α of Table I is chosen from
+  (:func:`read_train_score`, which reads their ``selection_rmse_m`` only,
+  and refuses a file that was not scored on train goals);
 * ``<tracking>/<material>/tracking_metrics.json`` (:func:`read_tracking`);
 * ``<models>/<run>/metrics.json`` (:func:`read_train_metrics`) and
   ``<models>/<run>/losses.csv`` (:func:`read_loss_csv`), file names from
@@ -27,7 +33,7 @@ import csv
 import json
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -69,10 +75,21 @@ class FinalShape:
 
 
 @dataclass(frozen=True)
+class GoalResult:
+    """One scored goal of a protocol: the test episode it came from and its RMSE (m)."""
+
+    episode: int
+    cls: str
+    sequence: str
+    position: int
+    rmse_m: float
+
+
+@dataclass(frozen=True)
 class Evaluation:
     """The parts of one evaluation metric file the report uses."""
 
-    name: str  # training run name or baseline-<material>
+    name: str  # training run name or <policy>-<material>
     path: Path
     material: str
     rmse_per_shape: tuple[float, ...]
@@ -80,6 +97,9 @@ class Evaluation:
     inversion_success: float | None
     final_shapes: tuple[FinalShape, ...]
     notes: tuple[str, ...] = ()  # what was unusable without making the file unusable
+    protocols: dict[str, tuple[GoalResult, ...]] = field(default_factory=dict)  # protocol -> its scored goals
+    reachability: dict[str, Any] | None = None  # the pose oracle's (pipeline.evaluation.metrics.reachability)
+    stand_ins: tuple[dict[str, Any], ...] = ()  # S-shapes that stood in for a class the pool lacks
 
     def stats(self) -> dict[str, float]:
         """Table I statistics: mean, population std (as the evaluation's scoring), min, max."""
@@ -151,6 +171,42 @@ def _random_stats(value: Any, notes: list[str]) -> dict[str, float | None] | Non
     return out
 
 
+def _goal_results(value: Any) -> tuple[GoalResult, ...] | None:
+    if not isinstance(value, list):
+        return None
+    out = []
+    for g in value:
+        v = number(g.get("rmse_m")) if isinstance(g, dict) else None
+        if v is None or not isinstance(g.get("episode"), int):
+            return None
+        out.append(
+            GoalResult(int(g["episode"]), str(g.get("class", "?")), str(g.get("sequence", "?")), int(g.get("position", 0)), v)
+        )
+    return tuple(out)
+
+
+def _protocols(data: dict[str, Any], per_shape: tuple[float, ...], notes: list[str]) -> dict[str, tuple[GoalResult, ...]]:
+    """The ``protocols`` section; a file written before it existed gives its paper sequence only."""
+    section = data.get("protocols")
+    if isinstance(section, dict):
+        out = {}
+        for name, entry in section.items():
+            goals = _goal_results(entry.get("goals") if isinstance(entry, dict) else None)
+            if goals is None:
+                notes.append(f"protocols.{name} has no usable goals list")
+            else:
+                out[str(name)] = goals
+        return out
+    notes.append("no protocols section (paper sequence only)")
+    seq = data.get("paper_sequence")
+    episodes = [e.get("episode") for e in seq] if isinstance(seq, list) and len(seq) == len(per_shape) else []
+    if not all(isinstance(k, int) for k in episodes) or not episodes:
+        episodes = list(range(len(per_shape)))  # unknown goals: paired by position
+    return {
+        "paper": tuple(GoalResult(int(k), "?", "paper", j, v) for j, (k, v) in enumerate(zip(episodes, per_shape, strict=True)))
+    }
+
+
 def read_evaluation(path: Path, name: str, material: str, mode: str) -> Evaluation | Missing:
     """One evaluation metric file (the evaluation stages' format), checked, or why it is unusable.
 
@@ -178,16 +234,38 @@ def read_evaluation(path: Path, name: str, material: str, mode: str) -> Evaluati
         if got is None or not math.isclose(got, float(expected), rel_tol=1e-6, abs_tol=1e-9):
             return Missing(Path(path), f"{key} {data[key]!r} disagrees with rmse_per_shape ({float(expected):.6g})")
     notes: list[str] = []
+    per = tuple(float(v) for v in arr)
+    reach = data.get("reachability")
+    stand_ins = data.get("stand_ins")
     return Evaluation(
         name=name,
         path=Path(path),
         material=material,
-        rmse_per_shape=tuple(float(v) for v in arr),
+        rmse_per_shape=per,
         random=_random_stats(data.get("random"), notes),
         inversion_success=number(data.get("inversion_success")),
         final_shapes=_final_shapes(data.get("final_shapes"), notes),
+        protocols=_protocols(data, per, notes),
+        reachability=reach if isinstance(reach, dict) else None,
+        stand_ins=tuple(x for x in stand_ins if isinstance(x, dict)) if isinstance(stand_ins, list) else (),
         notes=tuple(notes),
     )
+
+
+def read_train_score(path: Path, material: str) -> float | Missing:
+    """The ``selection_rmse_m`` of a train-goal evaluation (for choosing α), or why it is unusable.
+
+    Only train-goal files qualify: a file scored on test goals is refused, so
+    no test goal can steer the choice."""
+    data = read_json(path)
+    if isinstance(data, Missing):
+        return data
+    if data.get("goal_split") != "train":
+        return Missing(Path(path), f"goal_split is {data.get('goal_split')!r}, not 'train': not usable for selection")
+    if data.get("material") != material:
+        return Missing(Path(path), f"material is {data.get('material')!r}, expected {material!r}")
+    score = number(data.get("selection_rmse_m"))
+    return score if score is not None else Missing(Path(path), "no finite selection_rmse_m")
 
 
 def read_tracking(path: Path) -> dict[str, float | None] | Missing:
@@ -242,6 +320,7 @@ class InputPaths:
     eval_dir: Path  # reports/eval (the mode's folder below it)
     tracking_dir: Path  # processed (<material>/tracking_metrics.json below it)
     models_dir: Path  # processed/models
+    train_eval_dir: Path | None = None  # reports/eval/sim-train: train-goal evaluations, for choosing alpha
 
 
 @dataclass(frozen=True)
@@ -249,10 +328,11 @@ class ReportData:
     """Every input of the report, each loaded or :class:`Missing`."""
 
     params: ReportParams
-    evaluations: dict[str, Evaluation | Missing]  # run name / baseline-<material>
+    evaluations: dict[str, Evaluation | Missing]  # run name / <policy>-<material>
     train: dict[str, dict[str, Any] | Missing]
     curves: dict[str, LossHistory | Missing]
     tracking: dict[str, dict[str, float | None] | Missing]
+    train_scores: dict[str, float | Missing] | None = None  # run -> train-goal selection_rmse_m (None: not given)
 
     @property
     def cfg(self) -> ReportConfig:
@@ -265,22 +345,34 @@ class ReportData:
     def missing(self) -> list[tuple[str, Missing]]:
         """(what, why) of every unusable input."""
         out: list[tuple[str, Missing]] = []
-        for kind, items in (
+        for kind, items in self._groups():
+            out.extend((f"{kind} {name}", v) for name, v in items.items() if isinstance(v, Missing))
+        return out
+
+    def _groups(self) -> list[tuple[str, Mapping[str, Any]]]:
+        groups: list[tuple[str, Mapping[str, Any]]] = [
             ("evaluation", self.evaluations),
             ("training metrics", self.train),
             ("training curve", self.curves),
             ("tracking", self.tracking),
-        ):
-            out.extend((f"{kind} {name}", v) for name, v in items.items() if isinstance(v, Missing))
-        return out
+        ]
+        return groups + ([("train-goal evaluation", self.train_scores)] if self.train_scores is not None else [])
 
     def n_usable(self) -> int:
-        groups: Iterable[Mapping[str, Any]] = (self.evaluations, self.train, self.curves, self.tracking)
+        groups: Iterable[Mapping[str, Any]] = (g for _, g in self._groups())
         return sum(not isinstance(v, Missing) for g in groups for v in g.values())
+
+
+REFERENCES = ("do_nothing", "pose_oracle")  # pipeline.evaluation.policies.REFERENCE_POLICIES
 
 
 def baseline_name(material: str) -> str:
     return f"baseline-{material}"
+
+
+def reference_name(policy: str, material: str) -> str:
+    """``do_nothing-soft``: a reference policy's evaluation (the baseline stage's ``--policy``)."""
+    return f"{policy}-{material}"
 
 
 def collect_inputs(params: ReportParams, paths: InputPaths) -> ReportData:
@@ -288,8 +380,8 @@ def collect_inputs(params: ReportParams, paths: InputPaths) -> ReportData:
     mode = params.report.mode
     evals: dict[str, Evaluation | Missing] = {}
     for material in params.materials:
-        name = baseline_name(material)
-        evals[name] = read_evaluation(paths.eval_dir / mode / f"{name}.json", name, material, mode)
+        for name in (baseline_name(material), *(reference_name(r, material) for r in REFERENCES)):
+            evals[name] = read_evaluation(paths.eval_dir / mode / f"{name}.json", name, material, mode)
     for run in params.experiments.values():
         evals[run.run] = read_evaluation(paths.eval_dir / mode / f"{run.run}.json", run.run, run.material, mode)
     train: dict[str, dict[str, Any] | Missing] = {}
@@ -299,7 +391,14 @@ def collect_inputs(params: ReportParams, paths: InputPaths) -> ReportData:
         train[run.run] = read_train_metrics(model_dir / METRICS_FILE)
         curves[run.run] = read_loss_csv(model_dir / LOSSES_FILE)
     tracking = {m: read_tracking(paths.tracking_dir / m / TRACKING_FILE) for m in params.materials}
-    return ReportData(params, evals, train, curves, tracking)
+    return ReportData(params, evals, train, curves, tracking, read_train_scores(params, paths.train_eval_dir))
+
+
+def read_train_scores(params: ReportParams, train_eval_dir: Path | None) -> dict[str, float | Missing] | None:
+    """Every run's train-goal score from ``train_eval_dir`` (nothing else is opened); None without a folder."""
+    if train_eval_dir is None:
+        return None
+    return {r.run: read_train_score(Path(train_eval_dir) / f"{r.run}.json", r.material) for r in params.experiments.values()}
 
 
 def check_reportable(data: ReportData) -> None:

@@ -24,16 +24,10 @@ from pipeline.files import atomic_write_bytes, atomic_write_json, atomic_write_t
 from pipeline.report.config import Provenance, SweepConfig
 from pipeline.report.figures import make_figures
 from pipeline.report.html import render_html
-from pipeline.report.inputs import STAT_KEYS, LossHistory, Missing, ReportData, baseline_name, missing_text
-from pipeline.report.tables import (
-    SweepAxis,
-    render_table1_md,
-    sweep_points,
-    sweep_shape_rows,
-    sweep_summary_rows,
-    table1,
-    tracking_summary,
-)
+from pipeline.report.inputs import LossHistory, Missing, ReportData, baseline_name, missing_text
+from pipeline.report.stats import CI_LEVEL
+from pipeline.report.table1 import METHODS, render_table1_md, table1
+from pipeline.report.tables import SweepAxis, sweep_points, sweep_shape_rows, sweep_summary_rows, tracking_summary
 
 
 def _csv_bytes(rows: Sequence[Mapping[str, Any]], header: Sequence[str]) -> bytes:
@@ -80,16 +74,27 @@ def plot_files(data: ReportData) -> dict[str, bytes]:
     return files
 
 
-def manifest(data: ReportData, prov: Provenance) -> dict[str, Any]:
-    """Resolved config, provenance and the status of every input (``reports/report_manifest.json``)."""
+BOOTSTRAP = (
+    "two-way percentile bootstrap of the mean over seeds x goals: each replicate resamples the seeds and, "
+    "independently, the goals with replacement (a goal scored several times within a seed is averaged first); "
+    "RL - baseline pairs goals by test episode id, resampling the goals once for both and each method's seeds apart"
+)
+
+
+def manifest(data: ReportData, prov: Provenance, table: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Resolved config, provenance, the status of every input and how Table I was computed."""
     inputs: dict[str, Any] = {}
-    for kind, items in (
+    groups: list[tuple[str, Mapping[str, Any]]] = [
         ("evaluations", data.evaluations),
         ("training", data.train),
         ("curves", data.curves),
         ("tracking", data.tracking),
-    ):
+    ]
+    if data.train_scores is not None:
+        groups.append(("train_goal_evaluations", data.train_scores))
+    for kind, items in groups:
         inputs[kind] = {name: (f"{missing_text(v)} ({v.path})" if isinstance(v, Missing) else "ok") for name, v in items.items()}
+    table = table if table is not None else table1(data)
     return {
         "report": to_dict(data.cfg),
         "experiments": {k: to_dict(v) for k, v in data.params.experiments.items()},
@@ -100,6 +105,15 @@ def manifest(data: ReportData, prov: Provenance) -> dict[str, Any]:
         "mlflow_run_id": prov.mlflow_run_id,
         "inputs": inputs,
         "n_missing": len(data.missing()),
+        "table1": {
+            "bootstrap": {
+                "scheme": BOOTSTRAP,
+                "level": CI_LEVEL,
+                "n_resamples": data.cfg.n_bootstrap,
+                "seed": data.cfg.bootstrap_seed,
+            },
+            "rl_selection": {m: e["rl_selection"] for m, e in table.items()},
+        },
     }
 
 
@@ -121,21 +135,30 @@ def write_report(data: ReportData, out_dir: Path, prov: Provenance) -> list[Path
     for name, png in figures.png.items():
         put(name, atomic_write_bytes, png)
     put("plots", replace_dir, plot_files(data))
-    put("report_manifest.json", atomic_write_json, manifest(data, prov))
+    put("report_manifest.json", atomic_write_json, manifest(data, prov, table))
     # Last: an index.html on disk means every file it describes is written.
     put("index.html", atomic_write_text, render_html(data, table, figures, prov))
     return written
 
 
 def table1_metrics(table: Mapping[str, Any]) -> dict[str, float]:
-    """Table I as flat MLflow metrics (``table1/soft/rl_mean``...), usable values only."""
+    """Table I as flat MLflow metrics (``table1/soft/rl_paper_mean``, ``..._ci_lo``...), usable values only.
+
+    ``table1/<material>/<method>_mean`` repeats the paper protocol's mean."""
     out = {}
     for material, e in table.items():
-        for side in ("baseline", "rl"):
-            for k in STAT_KEYS:
-                if e[side][k] is not None:
-                    out[f"table1/{material}/{side}_{k}"] = float(e[side][k])
-            rand = e["random"].get(side) or {}
-            if rand.get("mean") is not None:
-                out[f"table1/{material}/{side}_random_mean"] = float(rand["mean"])
+        prefix = f"table1/{material}"
+        for method in METHODS:
+            for protocol, cell in e[method].items():
+                if cell.get("mean") is None:
+                    continue
+                out[f"{prefix}/{method}_{protocol}_mean"] = float(cell["mean"])
+                out[f"{prefix}/{method}_{protocol}_ci_lo"], out[f"{prefix}/{method}_{protocol}_ci_hi"] = map(float, cell["ci95"])
+                if protocol == "paper":
+                    out[f"{prefix}/{method}_mean"] = float(cell["mean"])
+        for protocol, diff in e["rl_minus_baseline"].items():
+            if diff.get("mean") is not None:
+                out[f"{prefix}/rl_minus_baseline_{protocol}_mean"] = float(diff["mean"])
+                out[f"{prefix}/rl_minus_baseline_{protocol}_ci_hi"] = float(diff["ci95"][1])
+        out[f"{prefix}/rl_alpha"] = float(e["rl_selection"]["alpha"])
     return out

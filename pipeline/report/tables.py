@@ -1,12 +1,11 @@
-"""The report's tables, derived from :class:`~pipeline.report.inputs.ReportData` (paper Table I, Fig. 5 data).
+"""The report's other tables, derived from :class:`~pipeline.report.inputs.ReportData` (Fig. 5 data).
 
-* :func:`table1`: Table I as JSON, per material the baseline and the RL run
-  ``report.rl_runs`` names: mean, population std, min and max of the RMSE
-  over the paper sequence's shapes (m), the random-sequence statistics under
-  ``random``, and why a side is missing; :func:`render_table1_md` renders it.
+Table I is :mod:`pipeline.report.table1`.
+
 * :func:`sweep_points`: the settings of one Fig. 5 sweep, seeds pooled, with
   :func:`sweep_summary_rows` / :func:`sweep_shape_rows` for ``dvc plots``.
-* :func:`tracking_summary` and :func:`run_rows` (the per-run metrics table).
+* :func:`tracking_summary` and :func:`run_rows` (the per-run metrics table:
+  baseline, reference policies, then every training run).
 
 Pure functions of their arguments; formatting helpers (:func:`fmt`,
 :func:`mean_std`, :func:`value_range`) write "missing" for absent values.
@@ -22,39 +21,16 @@ import numpy as np
 
 from pipeline.report.config import SweepConfig
 from pipeline.report.inputs import (
-    STAT_KEYS,
+    REFERENCES,
     Evaluation,
     Missing,
     ReportData,
     baseline_name,
     missing_text,
     number,
+    reference_name,
 )
 from pipeline.runs import RunSpec
-
-
-def table1(data: ReportData) -> dict[str, Any]:
-    """Table I as JSON: ``{material: {baseline: {mean, std, min, max}, rl: {...}, random: {...}, ...}}`` (m).
-
-    An unusable side has ``None`` values, and its reason under ``missing``.
-    """
-    out: dict[str, Any] = {}
-    for material, rl_run in data.cfg.rl_runs.items():
-        entry: dict[str, Any] = {"random": {}, "runs": {}, "n_shapes": {}, "missing": {}}
-        for side, name in (("baseline", baseline_name(material)), ("rl", rl_run)):
-            ev = data.evaluation(name)
-            entry["runs"][side] = name
-            if isinstance(ev, Missing):
-                entry[side] = dict.fromkeys(STAT_KEYS)
-                entry["random"][side] = None
-                entry["n_shapes"][side] = None
-                entry["missing"][side] = str(ev)
-            else:
-                entry[side] = ev.stats()
-                entry["random"][side] = ev.random
-                entry["n_shapes"][side] = len(ev.rmse_per_shape)
-        out[material] = {"baseline": entry.pop("baseline"), "rl": entry.pop("rl"), **entry}
-    return out
 
 
 def fmt(value: float | None, digits: int = 3) -> str:
@@ -72,52 +48,6 @@ def value_range(stats: Mapping[str, Any] | None, digits: int = 3) -> str:
     if not stats or stats.get("min") is None or stats.get("max") is None:
         return "missing"
     return f"[{stats['min']:.{digits}f}, {stats['max']:.{digits}f}]"
-
-
-TABLE1_HEADER = (
-    "DLO",
-    "Baseline mean ± σ",
-    "Baseline [min, max]",
-    "RL mean ± σ",
-    "RL [min, max]",
-    "Baseline random mean ± σ",
-    "RL random mean ± σ",
-)
-
-
-def table1_rows(table: Mapping[str, Any]) -> list[list[str]]:
-    rows = []
-    for material, e in table.items():
-        rows.append(
-            [
-                f"{material} (RL: {e['runs']['rl']})",
-                mean_std(e["baseline"]),
-                value_range(e["baseline"]),
-                mean_std(e["rl"]),
-                value_range(e["rl"]),
-                mean_std(e["random"].get("baseline")),
-                mean_std(e["random"].get("rl")),
-            ]
-        )
-    return rows
-
-
-def render_table1_md(table: Mapping[str, Any], mode: str) -> str:
-    """Table I as Markdown, with the reasons of missing entries below it."""
-    lines = [
-        f"# Table I ({mode} evaluation)",
-        "",
-        "RMSE (m) over the paper test sequence's shapes: mean ± population σ and [min, max]; "
-        "random: over all goals of the random sequences.",
-        "",
-        "| " + " | ".join(TABLE1_HEADER) + " |",
-        "|" + "---|" * len(TABLE1_HEADER),
-    ]
-    lines += ["| " + " | ".join(row) + " |" for row in table1_rows(table)]
-    notes = [f"- {material} {side}: {why}" for material, e in table.items() for side, why in e["missing"].items()]
-    if notes:
-        lines += ["", "Missing:", *notes]
-    return "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)
@@ -201,10 +131,11 @@ def tracking_summary(data: ReportData) -> dict[str, Any]:
 
 
 def run_rows(data: ReportData) -> list[dict[str, Any]]:
-    """The per-run metrics table: baselines, then every training run."""
+    """The per-run metrics table: baselines and reference policies, then every training run."""
     rows = []
     for material in data.params.materials:
         rows.append(_run_row(data, baseline_name(material), None))
+        rows.extend(_run_row(data, reference_name(r, material), None) for r in REFERENCES)
     for run in data.params.experiments.values():
         rows.append(_run_row(data, run.run, run))
     return rows
@@ -212,10 +143,11 @@ def run_rows(data: ReportData) -> list[dict[str, Any]]:
 
 def _run_row(data: ReportData, name: str, run: RunSpec | None) -> dict[str, Any]:
     ev = data.evaluation(name)
+    policy, _, material = name.rpartition("-")
     row: dict[str, Any] = {
         "run": name,
-        "study": run.study if run else "baseline",
-        "material": run.material if run else name.removeprefix("baseline-"),
+        "study": run.study if run else ("baseline" if policy == "baseline" else "reference"),
+        "material": run.material if run else material,
         "ratio": run.ratio if run else None,
         "alpha": run.alpha if run else None,
         "seed": run.seed if run else None,

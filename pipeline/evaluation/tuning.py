@@ -1,0 +1,127 @@
+"""Tuning the baseline on training goals only: never on a test goal (issue 10, "fair tuning").
+
+Berenson's servo has two knobs that matter (:mod:`pipeline.baseline`): the
+rigidity constant ``k`` (per metre) and the servo ``gain``. The paper sets
+k = 1 "after a non-exhaustive tuning" without saying on which goals; here
+every point of the documented grid ``baseline.tuning`` (k in {1, 3, 10, 30}
+/m x gain in {0.5, 1, 2} by default) is evaluated in the sim on **training**
+goals (``split.train`` of the tracked folder, ``goal_split="train"``), with
+the protocols ``evaluate.selection_protocols`` (paper and inversion by
+default: 16 goal windows, ~10 s of CPU per point). The point with the
+lowest ``selection_rmse_m`` (the mean over those protocols of their mean
+RMSE) is selected; a tie goes to the earlier grid point. The test
+evaluation (``stages/baseline.py --selection``) then runs the selected
+(k, gain) on the test goals.
+
+Input: a tracked folder (only its ``meta/info.json`` and its train
+episodes are read, through :func:`~pipeline.evaluation.protocol.load_goal_pool`),
+the ``baseline`` section and the evaluation sections. Output
+(:func:`tune_baseline`, written by the stage as
+``reports/selection/<material>.json``): the grid, every point's train-goal
+RMSE per protocol, the choice and the resolved config; a pure function of
+its inputs (no wall times), so DVC sees an unchanged file as unchanged.
+:func:`apply_selection` reads such a file back into a
+:class:`~pipeline.baseline.BaselineConfig`.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from pipeline.baseline import BaselineConfig
+from pipeline.config import to_dict
+from pipeline.evaluation.config import EvaluationError, resolved_config
+from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy
+from pipeline.evaluation.policies import baseline_source
+
+SELECTION_MODE = "sim"  # tuning observes the simulator's state: no tracker in the loop
+
+Evaluate = Callable[..., dict[str, Any]]  # evaluate_policy's signature
+
+
+def point_name(k: float, gain: float) -> str:
+    """``k10-g0p5``: a grid point as a file name."""
+    return f"k{k:g}-g{gain:g}".replace(".", "p")
+
+
+def tune_baseline(
+    cfg: BaselineConfig,
+    material: str,
+    tracked: Path,
+    cfgs: EvaluationConfigs,
+    work_dir: Path | None = None,
+    evaluate: Evaluate = evaluate_policy,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate every grid point on the training goals and select the lowest mean RMSE.
+
+    Each point's logs and metrics go under ``work_dir/<point>/`` (a
+    temporary folder, removed afterwards, when ``work_dir`` is None)."""
+    with tempfile.TemporaryDirectory(prefix="baseline-tuning-") as scratch:
+        root = Path(work_dir) if work_dir is not None else Path(scratch)
+        points: list[dict[str, Any]] = []
+        episodes: list[int] = []
+        for k, gain in cfg.tuning.points():
+            name = point_name(k, gain)
+            source = baseline_source(cfg.with_gains(k, gain), cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz, material)
+            paths = EvaluationPaths(Path(tracked), root / name / "metrics.json", None, root / name / "logs")
+            metrics = evaluate(source, SELECTION_MODE, paths, cfgs, goal_split="train")
+            episodes = list(metrics.get("goal_episodes", []))
+            protocols = metrics["protocols"]
+            points.append(
+                {
+                    "k_per_m": k,
+                    "gain": gain,
+                    "selection_rmse_m": metrics["selection_rmse_m"],
+                    "protocols": {p: protocols[p]["mean"] for p in protocols},
+                    "n_goals": sum(protocols[p]["n_goals"] for p in protocols),
+                }
+            )
+            if progress is not None:
+                progress(f"{name}: train-goal RMSE {metrics['selection_rmse_m']:.4f} m")
+    usable = [p for p in points if p["selection_rmse_m"] is not None]
+    if not usable:
+        raise EvaluationError(f"baseline tuning ({material}): no grid point has a train-goal RMSE")
+    best = min(usable, key=lambda p: p["selection_rmse_m"])  # min keeps the first of equal scores
+    return {
+        "material": material,
+        "mode": SELECTION_MODE,
+        "goal_split": "train",
+        "train_episodes": episodes,
+        "protocols": list(cfgs.evaluate.selection_protocols),
+        "criterion": "lowest selection_rmse_m: mean over the protocols of their mean RMSE on train goals",
+        "grid": {"k_per_m": list(cfg.tuning.k_per_m), "gain": list(cfg.tuning.gain)},
+        "points": points,
+        "selected": {"k_per_m": best["k_per_m"], "gain": best["gain"], "selection_rmse_m": best["selection_rmse_m"]},
+        "baseline": to_dict(cfg.with_gains(best["k_per_m"], best["gain"])),
+        "config": resolved_config(cfgs.evaluate),
+    }
+
+
+def read_selection(path: Path, material: str) -> dict[str, Any]:
+    """A selection file of :func:`tune_baseline` for ``material``; EvaluationError names the file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise EvaluationError(f"{path}: baseline selection not found (run stages/select.py first)") from exc
+    except (OSError, ValueError) as exc:
+        raise EvaluationError(f"{path}: unreadable baseline selection ({exc})") from exc
+    selected = data.get("selected") if isinstance(data, Mapping) else None
+    if not isinstance(selected, Mapping) or not {"k_per_m", "gain"} <= set(selected):
+        raise EvaluationError(f"{path}: no selected k_per_m and gain")
+    if data.get("material") != material:
+        raise EvaluationError(f"{path}: a selection for {data.get('material')!r}, not {material!r}")
+    if data.get("goal_split") != "train":
+        raise EvaluationError(f"{path}: selected on {data.get('goal_split')!r} goals; only train goals may tune")
+    return dict(data)
+
+
+def apply_selection(cfg: BaselineConfig, selection: Mapping[str, Any]) -> BaselineConfig:
+    """``cfg`` with the selection's (k, gain)."""
+    chosen = selection["selected"]
+    return cfg.with_gains(float(chosen["k_per_m"]), float(chosen["gain"]))

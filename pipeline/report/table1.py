@@ -1,0 +1,212 @@
+"""Table I (paper §IV-C/D) with seeds, confidence intervals and reference policies.
+
+:func:`table1` returns, per material (``report.rl_runs``)::
+
+    {
+      "runs": {"rl": [run, ...], "baseline": "baseline-soft", "do_nothing": ..., "pose_oracle": ...},
+      "rl_selection": {"alpha", "ratio", "strategy", "runs", "source", "candidates", "notes"},
+      "rl" | "baseline" | "do_nothing" | "pose_oracle": {
+          <protocol>: {"mean", "std", "min", "max", "ci95": [lo, hi], "n_seeds", "n_goals",
+                       "share_of_do_nothing_removed"}},
+      "rl_minus_baseline": {<protocol>: {"mean", "ci95", "n_goals", "n_seeds", "share_of_goals_better"}},
+      "reachability": {"tol_m", "protocol", "n_goals", "n_reachable", "unreachable", "goals",
+                       "per_protocol": {<protocol>: {"n_goals", "n_unreachable"}}},
+      "stand_ins": [{"episode", "stands_for"}],
+      "missing": {<method>: why}
+    }
+
+for the protocols ``paper``, ``inversion``, ``random`` and ``single``, all in
+metres. A cell pools seeds x goals (:mod:`pipeline.report.stats`): ``mean``
+over every (seed, goal) value (a goal scored several times within a seed,
+as in the random sequences, is averaged first), population ``std`` of those
+values, ``ci95`` the two-way percentile bootstrap (seeds and goals
+resampled, ``report.n_bootstrap`` replicates, ``report.bootstrap_seed``).
+``share_of_do_nothing_removed`` is 1 - mean / (do-nothing mean) over the
+goals both scored: 0 is no better than holding the start, 1 reaches every
+goal. ``rl_minus_baseline`` pairs the two by goal id (hierarchical
+bootstrap); a ``ci95`` below zero means RL's error is lower. The RL method
+pools the runs :func:`~pipeline.report.selection.choose_rl` chose; the
+baseline and the reference policies are deterministic (one seed).
+:func:`table1_rows` and :func:`render_table1_md` show the same.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from pipeline.evaluation.config import PROTOCOLS
+from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
+from pipeline.report.selection import RlChoice, choose_rl
+from pipeline.report.stats import GoalMatrix, cell_stats, goal_matrix, paired_difference
+
+METHODS = ("rl", "baseline", "do_nothing", "pose_oracle")
+METHOD_LABELS = {"rl": "RL", "baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
+
+
+def method_runs(data: ReportData, material: str, choice: RlChoice) -> dict[str, list[str]]:
+    """The evaluation names behind each method of a material."""
+    refs = {r: [reference_name(r, material)] for r in REFERENCES}
+    return {"rl": list(choice.runs), "baseline": [baseline_name(material)], **refs}
+
+
+def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, GoalMatrix | None], list[Evaluation], list[str]]:
+    """Per protocol, the seeds x goals matrix of the usable evaluations among ``names``; and why some are not."""
+    usable: list[Evaluation] = []
+    missing: list[str] = []
+    for name in names:
+        ev = data.evaluation(name)
+        if isinstance(ev, Missing):
+            missing.append(str(ev))
+        else:
+            usable.append(ev)
+    matrices = {
+        p: goal_matrix({ev.name: [(g.episode, g.rmse_m) for g in ev.protocols[p]] for ev in usable if p in ev.protocols})
+        for p in PROTOCOLS
+    }
+    return matrices, usable, missing
+
+
+def _share_removed(x: GoalMatrix | None, nothing: GoalMatrix | None) -> float | None:
+    if x is None or nothing is None:
+        return None
+    goals = [g for g in x.goals if g in nothing.goals]
+    base = float(nothing.restrict(goals).values.mean()) if goals else 0.0
+    return 1.0 - float(x.restrict(goals).values.mean()) / base if base > 0 else None
+
+
+def _reachability(oracle: list[Evaluation], matrices: Mapping[str, Mapping[str, GoalMatrix | None]]) -> dict[str, Any] | None:
+    reach = oracle[0].reachability if oracle else None
+    if not reach:
+        return None
+    unreachable = set(reach.get("unreachable") or [])
+    per_protocol = {}
+    for p in PROTOCOLS:
+        x = matrices["pose_oracle"].get(p)
+        if x is not None:
+            per_protocol[p] = {"n_goals": x.n_goals, "n_unreachable": sum(g in unreachable for g in x.goals)}
+    keys = ("tol_m", "protocol", "n_goals", "n_reachable", "unreachable", "goals")
+    return {**{k: reach.get(k) for k in keys}, "per_protocol": per_protocol}
+
+
+def material_table(data: ReportData, material: str) -> dict[str, Any]:
+    """Table I of one material (see the module docstring)."""
+    cfg = data.cfg
+    choice = choose_rl(data.params, material, data.train_scores)
+    names = method_runs(data, material, choice)
+    matrices: dict[str, dict[str, GoalMatrix | None]] = {}
+    entry: dict[str, Any] = {
+        "runs": {m: (n if m == "rl" else n[0]) for m, n in names.items()},
+        "rl_selection": choice.as_json(),
+        "missing": {},
+    }
+    usable: dict[str, list[Evaluation]] = {}
+    for method in METHODS:
+        matrices[method], usable[method], why = method_matrices(data, names[method])
+        if why:
+            entry["missing"][method] = "; ".join(why)
+    for method in METHODS:
+        entry[method] = {}
+        for p in PROTOCOLS:
+            x = matrices[method][p]
+            cell = cell_stats(x, cfg.n_bootstrap, cfg.bootstrap_seed)
+            cell["share_of_do_nothing_removed"] = _share_removed(x, matrices["do_nothing"][p])
+            entry[method][p] = cell
+    entry["rl_minus_baseline"] = {}
+    for p in PROTOCOLS:
+        rl, base = matrices["rl"][p], matrices["baseline"][p]
+        if rl is None or base is None:
+            entry["rl_minus_baseline"][p] = {"mean": None, "ci95": None, "n_goals": 0, "n_seeds": None}
+        else:
+            entry["rl_minus_baseline"][p] = paired_difference(rl, base, cfg.n_bootstrap, cfg.bootstrap_seed)
+    entry["reachability"] = _reachability(usable["pose_oracle"], matrices)
+    stand_ins = {(s.get("episode"), s.get("stands_for")) for evs in usable.values() for ev in evs for s in ev.stand_ins}
+    entry["stand_ins"] = [{"episode": k, "stands_for": c} for k, c in sorted(stand_ins, key=str)]
+    order = ("runs", "rl_selection", *METHODS, "rl_minus_baseline", "reachability", "stand_ins", "missing")
+    return {k: entry[k] for k in order}
+
+
+def table1(data: ReportData) -> dict[str, Any]:
+    """Table I as JSON, per material of ``report.rl_runs``."""
+    return {material: material_table(data, material) for material in data.cfg.rl_runs}
+
+
+def ci_text(cell: Mapping[str, Any] | None, digits: int = 3) -> str:
+    """``0.050 [0.041, 0.060]``, or "missing"."""
+    if not cell or cell.get("mean") is None:
+        return "missing"
+    ci = cell.get("ci95")
+    return f"{cell['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+
+
+def cell_text(cell: Mapping[str, Any] | None) -> str:
+    """A method's cell: mean [CI], the share of the do-nothing error it removes, seeds x goals."""
+    text = ci_text(cell)
+    if text == "missing" or cell is None:
+        return text
+    share = cell.get("share_of_do_nothing_removed")
+    removed = "" if share is None else f", removes {100 * share:.0f}%"
+    return f"{text} ({plural(cell['n_seeds'], 'seed')} × {plural(cell['n_goals'], 'goal')}{removed})"
+
+
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+TABLE1_HEADER = ("method", *PROTOCOLS)
+
+
+def table1_rows(e: Mapping[str, Any]) -> list[list[str]]:
+    """One material's rows: each method, then RL - baseline."""
+    rows = []
+    for method in METHODS:
+        label = METHOD_LABELS[method]
+        if method == "rl":
+            sel = e["rl_selection"]
+            label += f" ({sel['ratio']:g}x, α={sel['alpha']:g}, {plural(len(sel['runs']), 'seed')})"
+        rows.append([label, *(cell_text(e[method].get(p)) for p in PROTOCOLS)])
+    rows.append(["RL − baseline (paired)", *(ci_text(e["rl_minus_baseline"].get(p)) for p in PROTOCOLS)])
+    return rows
+
+
+def reachability_text(e: Mapping[str, Any]) -> str:
+    reach = e.get("reachability")
+    if not reach:
+        return "reachability: missing (no pose-oracle evaluation)"
+    per = ", ".join(f"{p} {v['n_unreachable']}/{v['n_goals']}" for p, v in reach["per_protocol"].items())
+    return (
+        f"reachability ({reach['protocol']} protocol, pose oracle within {reach['tol_m']} m): "
+        f"{reach['n_reachable']}/{reach['n_goals']} goals reachable; unreachable per protocol: {per or 'n/a'}"
+    )
+
+
+def render_table1_md(table: Mapping[str, Any], mode: str) -> str:
+    """Table I as Markdown, one block per material, with the reasons of missing entries."""
+    lines = [
+        f"# Table I ({mode} evaluation)",
+        "",
+        "RMSE (m): mean [95% bootstrap CI over seeds × goals] (seeds × goals, share of the do-nothing error removed).",
+        "RL − baseline: mean paired difference per goal with its 95% CI (below 0: RL is better).",
+    ]
+    for material, e in table.items():
+        sel = e["rl_selection"]
+        lines += [
+            "",
+            f"## {material}",
+            "",
+            f"RL runs: {', '.join(sel['runs']) or 'none'} (α chosen by {sel['source']})",
+            "",
+            "| " + " | ".join(TABLE1_HEADER) + " |",
+            "|" + "---|" * len(TABLE1_HEADER),
+            *("| " + " | ".join(row) + " |" for row in table1_rows(e)),
+            "",
+            reachability_text(e),
+        ]
+        if e.get("stand_ins"):
+            lines.append("stand-ins: " + ", ".join(f"episode {s['episode']} for {s['stands_for']}" for s in e["stand_ins"]))
+        missing = [f"- {material} {method}: {why}" for method, why in e["missing"].items()]
+        if missing:
+            lines += ["", "Missing:", *missing]
+        if sel["notes"]:
+            lines += ["", "Notes:", *(f"- {material} rl: {n}" for n in sel["notes"])]
+    return "\n".join(lines) + "\n"
