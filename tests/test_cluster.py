@@ -425,7 +425,7 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, firs
     nodes = {name: record(shown[name])["node_id"] for name in names}
     assert set(nodes.values()) == {world.head_id, world.worker_id}, "the two experiments did not run on one node each"
     table = {name: metrics(shown[name])["reports/table1.json"] for name in names}
-    rl = {name: table[name]["soft"]["rl"]["mean"] for name in names}
+    rl = {name: table[name]["soft"]["rl"]["paper"]["mean"] for name in names}
     assert all(0.0 < v < 0.5 for v in rl.values()) and rl[names[0]] != rl[names[1]], rl
     for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
         assert shown[name]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"] == float(alpha)
