@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import yaml
 
 from pipeline.config import flatten
-from pipeline.files import tree_digest
+from pipeline.files import pid_alive, tree_digest
 from pipeline.runs import check_name
 
 if TYPE_CHECKING:
@@ -464,16 +464,6 @@ def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: Retr
         return StageRun(None, None, policy)
 
 
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def close_stale_runs(client: MlflowClient, experiment_id: str, stage: str, policy: RetryPolicy = DEFAULT_RETRY) -> list[str]:
     """Mark KILLED the RUNNING runs of ``stage`` started on this host by a process that is gone."""
     if not stage:
@@ -488,7 +478,7 @@ def close_stale_runs(client: MlflowClient, experiment_id: str, stage: str, polic
     closed = []
     for r in runs:
         pid = r.data.tags.get("pid") or ""
-        if r.data.tags.get("host") != host or not pid.isdigit() or _process_alive(int(pid)):
+        if r.data.tags.get("host") != host or not pid.isdigit() or pid_alive(int(pid)):
             continue
         run = StageRun(client, r.info.run_id, policy)
         run.set_tags({"error": f"stale: process {pid} on {host} ended without closing the run (killed?)"})

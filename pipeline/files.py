@@ -81,7 +81,8 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json_text(obj))
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid exists on this machine."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -101,7 +102,7 @@ def remove_stale_staging(target: Path) -> list[Path]:
     for kind in ("staging", "old"):
         for leftover in Path(target).parent.glob(f".{Path(target).name}.{kind}.*"):
             pid = leftover.name.split(".")[-2] if leftover.name.count(".") >= 4 else ""
-            if not pid.isdigit() or not _pid_alive(int(pid)):
+            if not pid.isdigit() or not pid_alive(int(pid)):
                 shutil.rmtree(leftover, ignore_errors=True)
                 removed.append(leftover)
     return removed
