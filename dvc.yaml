@@ -121,49 +121,81 @@ stages:
     - processed/datasets/${item.material}-${item.ratio}
 
   train:
-    foreach: ${experiments}
+    foreach: ${train_groups}
     do:
       cmd: >-
-        python -m stages.train --run ${key}
-        --dataset processed/datasets/${item.material}-${item.ratio}
+        python -m stages.train --group ${key}
+        --dataset processed/datasets/${key} --tracked processed/${item.material}/tracked
         --out processed/models/${key} --checkpoints processed/checkpoints/${key}
       deps:
       - stages/train.py
       - pipeline/__init__.py
       - pipeline/augment.py
+      - pipeline/baseline.py
       - pipeline/config.py
+      - pipeline/control.py
       - pipeline/episodes.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/config.py
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/policies.py
+      - pipeline/evaluation/protocol.py
+      - pipeline/evaluation/rollout.py
+      - pipeline/evaluation/scoring.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/layout.py
+      - pipeline/logs.py
       - pipeline/networks.py
       - pipeline/progress.py
+      - pipeline/rig.py
+      - pipeline/ros2_msgdefs.json
       - pipeline/runs.py
       - pipeline/shape.py
+      - pipeline/sim.py
+      - pipeline/stacked/__init__.py
+      - pipeline/stacked/bridge.py
+      - pipeline/stacked/group.py
+      - pipeline/stacked/nets.py
+      - pipeline/stacked/options.py
+      - pipeline/stacked/trainer.py
       - pipeline/stage.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
       - pipeline/train.py
+      - pipeline/train_group.py
       - pipeline/workspace.py
-      - processed/datasets/${item.material}-${item.ratio}
+      - processed/datasets/${key}
+      - processed/${item.material}/tracked
       params:
       - train
-      - rig.workspace
-      - experiments.${key}
+      - rig
+      - sim
+      - logs
+      - evaluate
+      - experiments
+      - train_groups
       outs:
-      - processed/models/${key}
-
+      - processed/models/${key}:
+          persist: true
   baseline:
     foreach: ${materials}
     do:
       cmd: >-
-        python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
-        --out reports/eval/sim/baseline-${item}.json --rrd reports/rerun/sim/baseline-${item}.rrd
-        --log-dir processed/eval_logs/sim/baseline-${item} &&
-        python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked
-        --out reports/eval/robot/baseline-${item}.json --rrd reports/rerun/robot/baseline-${item}.rrd
-        --log-dir processed/eval_logs/robot/baseline-${item}
+        python -m stages.select --material ${item} --tracked processed/${item}/tracked --out reports/selection/${item}.json && python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
+        --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/sim/{policy}-${item}.json --rrd reports/rerun/sim/{policy}-${item}.rrd --log-dir processed/eval_logs/sim/{policy}-${item}
+        && python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/robot/{policy}-${item}.json
+        --rrd reports/rerun/robot/{policy}-${item}.rrd --log-dir processed/eval_logs/robot/{policy}-${item}
       deps:
       - stages/_evaluation.py
       - stages/baseline.py
+      - stages/select.py
       - pipeline/__init__.py
       - pipeline/baseline.py
       - pipeline/config.py
@@ -208,20 +240,31 @@ stages:
       - tracker
       outs:
       - processed/eval_logs/sim/baseline-${item}
+      - processed/eval_logs/sim/do_nothing-${item}
+      - processed/eval_logs/sim/pose_oracle-${item}
       - processed/eval_logs/robot/baseline-${item}
+      - processed/eval_logs/robot/do_nothing-${item}
+      - processed/eval_logs/robot/pose_oracle-${item}
       - reports/rerun/sim/baseline-${item}.rrd
+      - reports/rerun/sim/do_nothing-${item}.rrd
+      - reports/rerun/sim/pose_oracle-${item}.rrd
       - reports/rerun/robot/baseline-${item}.rrd
+      - reports/rerun/robot/do_nothing-${item}.rrd
+      - reports/rerun/robot/pose_oracle-${item}.rrd
       metrics:
+      - reports/selection/${item}.json
       - reports/eval/sim/baseline-${item}.json
+      - reports/eval/sim/do_nothing-${item}.json
+      - reports/eval/sim/pose_oracle-${item}.json
       - reports/eval/robot/baseline-${item}.json
-
+      - reports/eval/robot/do_nothing-${item}.json
+      - reports/eval/robot/pose_oracle-${item}.json
   evaluate_sim:
     foreach: ${experiments}
     do:
       cmd: >-
-        python -m stages.evaluate_sim --run ${key} --model processed/models/${key}
-        --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json
-        --rrd reports/rerun/sim/${key}.rrd --log-dir processed/eval_logs/sim/${key}
+        python -m stages.evaluate_sim --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json --rrd reports/rerun/sim/${key}.rrd
+        --log-dir processed/eval_logs/sim/${key}
       deps:
       - stages/_evaluation.py
       - stages/evaluate_sim.py
@@ -258,7 +301,7 @@ stages:
       - pipeline/tracking/tracker.py
       - pipeline/viz.py
       - pipeline/workspace.py
-      - processed/models/${key}
+      - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
       params:
       - sim
@@ -275,9 +318,8 @@ stages:
     foreach: ${robot_runs}
     do:
       cmd: >-
-        python -m stages.evaluate_robot --run ${key} --model processed/models/${key}
-        --tracked processed/${item}/tracked --out reports/eval/robot/${key}.json
-        --rrd reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
+        python -m stages.evaluate_robot --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/robot/${key}.json --rrd
+        reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
       deps:
       - stages/_evaluation.py
       - stages/evaluate_robot.py
@@ -314,8 +356,8 @@ stages:
       - pipeline/tracking/tracker.py
       - pipeline/viz.py
       - pipeline/workspace.py
-      - processed/models/${key}
-      - processed/${item}/tracked
+      - processed/models/${item.material}-${item.ratio}/${key}
+      - processed/${item.material}/tracked
       params:
       - sim
       - rig

@@ -3,7 +3,7 @@
 # dataclasses in pipeline/ before any work starts; an unknown key is an error.
 
 materials: [soft, elastic]
-ratios: [1, 2, 4, 6, 8]       # augmentation ratios: dvc.yaml matrix augment@<material>-<ratio>
+ratios: [1, 4, 8]             # augmentation ratios: dvc.yaml matrix augment@<material>-<ratio> (paper: 1 2 4 6 8, profiles/paper.yaml)
 
 sim:                          # pipeline/sim.py SimConfig
   length_m: 0.55
@@ -139,7 +139,7 @@ augment:                      # pipeline/augment.py AugmentConfig (paper §III-C
   max_future_episodes: 3
   relabel_actions: recorded   # recorded (paper, HER: goals and rewards only) | cut_pose (actions of a cut episode = pose at the cut)
 
-train:                        # pipeline/train.py TrainConfig, shared by every train@<run>
+train:                        # pipeline/train.py TrainConfig, shared by every train@<group>
   n_steps: 3000               # paper: 1e6 (profiles/paper.yaml)
   n_steps_per_epoch: 500
   checkpoint_every_steps: 1000
@@ -159,41 +159,71 @@ train:                        # pipeline/train.py TrainConfig, shared by every t
   target_smoothing_clip: 0.5
   update_actor_interval: 2
   device: cpu
-  torch_threads: 1
+  torch_threads: 0            # 0: every core (the stacked backend uses both); d3rlpy is fastest at 1
   keep_checkpoints: false
+  backend: stacked            # stacked: a group's runs in one process (pipeline/stacked); d3rlpy: one by one
+  precision: auto             # stacked: auto = bf16 where the CPU/GPU multiplies bf16 natively (AMX here), else fp32
 
-# The paper's experiments, one train@<key> stage each (dvc.yaml foreach).
-# Keys are free-form run names without dots (DVC's `-S` splits keys on dots:
-# `p` stands for the decimal point); the values are what the run trains with.
-# 1. augmentation sweep on soft at alpha 2.5; 2. alpha sweep on soft at 8x
-# (its 2.5 point is soft-8x-a2p5-s0); 3. elastic at the best setting.
+# The runs, one evaluate_sim@<key> stage each, trained by train@<material>-<ratio>
+# (train_groups). Keys are free-form run names without dots (DVC's `-S` splits
+# keys on dots: `p` stands for the decimal point). `alpha: select`: the alpha
+# its group chooses on TRAINING goals among the group's numeric-alpha runs
+# (processed/models/<group>/selection.json); Table I pools, per material, the
+# runs at that alpha, one per seed (seed 0 from the sweep, seeds 1-2 here).
+# 1. augmentation sweep on soft at alpha 2.5 (Fig. 5 left); 2. alpha sweep on
+# soft 8x (Fig. 5 right; its 2.5 point is soft-8x-a2p5-s0), with the low
+# values the 3000-step budget favours; 3. the same alpha grid on elastic 8x.
 experiments:
   soft-1x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
-  soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
   soft-4x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
-  soft-6x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 6, alpha: 2.5, seed: 0, strategy: intra}
   soft-8x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  soft-8x-a0p1-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 0.1, seed: 0, strategy: intra}
+  soft-8x-a0p3-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 0.3, seed: 0, strategy: intra}
   soft-8x-a1p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
-  soft-8x-a2p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 2.0, seed: 0, strategy: intra}
-  soft-8x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
-  elastic-8x-a3p0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 3.0, seed: 0, strategy: intra}
+  soft-8x-sel-s1: {study: table1, material: soft, ratio: 8, alpha: select, seed: 1, strategy: intra}
+  soft-8x-sel-s2: {study: table1, material: soft, ratio: 8, alpha: select, seed: 2, strategy: intra}
+  elastic-8x-a0p1-s0: {study: elastic, material: elastic, ratio: 8, alpha: 0.1, seed: 0, strategy: intra}
+  elastic-8x-a0p3-s0: {study: elastic, material: elastic, ratio: 8, alpha: 0.3, seed: 0, strategy: intra}
+  elastic-8x-a1p0-s0: {study: elastic, material: elastic, ratio: 8, alpha: 1.0, seed: 0, strategy: intra}
+  elastic-8x-a2p5-s0: {study: elastic, material: elastic, ratio: 8, alpha: 2.5, seed: 0, strategy: intra}
+  elastic-8x-sel-s1: {study: table1, material: elastic, ratio: 8, alpha: select, seed: 1, strategy: intra}
+  elastic-8x-sel-s2: {study: table1, material: elastic, ratio: 8, alpha: select, seed: 2, strategy: intra}
+
+# train@<group>: every run on one dataset, in one process (pipeline/train_group.py).
+# The key must be the dataset's name, <material>-<ratio>.
+train_groups:
+  soft-1: {material: soft, ratio: 1}
+  soft-4: {material: soft, ratio: 4}
+  soft-8: {material: soft, ratio: 8}
+  elastic-8: {material: elastic, ratio: 8}
 
 evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (paper §IV-A testing procedure)
   hold_s: 5.0                 # each goal held 5 s; 8 goals = 40 s without reset
   n_shapes: 8                 # 2 straight, 3 convex, 3 concave
   sequence_pattern: [convex, concave, straight, convex, concave, straight, convex, concave]
   policy_rate_hz: 2.0         # policy queried at 2 Hz; the controller runs at 50 Hz
-  n_random_sequences: 20      # sim mode, beyond the paper: random balanced sequences and orders
-  n_random_sequences_robot: 2 # robot mode renders and tracks online: fewer sequences
+  n_random_sequences: 6       # sim mode, beyond the paper: random balanced sequences and orders
+  n_random_sequences_robot: 0 # robot mode renders and tracks online: paper, inversion and single only
   orders_per_set: 2           # each random goal set is run in this many random orders
   seed: 0
-  straight_tol_m: 0.01        # |mean signed bow| below this is "straight"
+  straight_tol_m: 0.01        # every point within this of the chord: "straight" (pipeline/shape.py shape_class)
+  s_shape_ratio: 0.25         # both excursions >= straight_tol_m, the smaller >= this share of the larger: "s_shape"
+  class_shortfall: s_shape_stand_in   # a balanced class short of goals (no straight goal in the default pool): nearest S-shapes stand in
+  protocols: [paper, inversion, random, single]   # test-goal evaluations (Table I has every one)
+  selection_protocols: [paper, inversion]         # train-goal evaluations that tune k/gain and choose alpha
+  single_hold_s: 15.0         # single protocol: each goal alone from the straight start, long enough for the timing law
+  n_single_goals: 12          # single protocol in sim mode: the first N test goals in collection order (0: all 40)
+  n_single_goals_robot: 2
+  reachable_tol_m: 0.03       # a goal the pose oracle ends farther from than this is flagged unreachable
   start_x_m: 0.5              # the DLO starts straight along x = 0.5 m
   sim_log_camera: false
 
 baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 2013 diminishing rigidity)
-  k: 1.0
+  k: 1.0                      # per metre (paper: 1); baseline@<material> uses the (k, gain) tuned below
   gain: 1.0                   # 1/s
+  tuning:                     # grid tuned on TRAINING goals by baseline@<material> (reports/selection/<material>.json)
+    k_per_m: [1.0, 3.0, 10.0, 30.0]
+    gain: [0.5, 1.0, 2.0]
   damping: 0.05
   max_speed_mps: 0.05
   max_yaw_rate_rps: 0.3
@@ -201,14 +231,16 @@ baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 20
 
 # evaluate_robot@<run>: the full Fig. 2 loop (camera -> tracker -> policy) for these runs.
 robot_runs:
-  soft-8x-a3p0-s0: soft
-  elastic-8x-a3p0-s0: elastic
+  soft-8x-sel-s1: {material: soft, ratio: 8}
+  elastic-8x-sel-s1: {material: elastic, ratio: 8}
 
 report:                       # pipeline/report/config.py ReportConfig (Table I, Fig. 5, Fig. 6)
   mode: sim                   # evaluations from reports/eval/<mode>/
-  rl_runs:                    # RL run of Table I / Fig. 6 (paper: 8x, alpha 3.0 for both)
-    soft: soft-8x-a3p0-s0
-    elastic: elastic-8x-a3p0-s0
+  rl_groups:                  # Table I's RL per material: the runs its train group selected (paper: 8x, alpha 3.0)
+    soft: soft-8
+    elastic: elastic-8
   aug_sweep: {studies: [aug_sweep], material: soft, alpha: 2.5}                # Fig. 5 left, by ratio
   alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 8}   # Fig. 5 right, by alpha
   experiment: report          # MLflow experiment of the report run
+  n_bootstrap: 2000           # bootstrap replicates of every Table I interval (seeds x goals)
+  bootstrap_seed: 0

@@ -20,7 +20,7 @@ import yaml
 from pipeline.config import ConfigError, read_params
 
 # Sections a profile replaces whole: its run list is the profile's own.
-REPLACED = frozenset({"experiments", "robot_runs"})
+REPLACED = frozenset({"experiments", "robot_runs", "train_groups"})
 
 
 def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any], top: bool = True) -> dict[str, Any]:

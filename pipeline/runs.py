@@ -1,10 +1,15 @@
 """A training run's spec and its model folder's file names, defined once.
 
 A *run* is one params.yaml ``experiments`` entry: its key is the run name
-(the ``train@<run>`` stage and the ``processed/models/<run>`` folder), its
-value the settings it trains with. Train, evaluation and the report all
-read runs through :func:`load_experiments` / :class:`RunSpec`, so they agree
-on what a valid run is (α > 0, ratio ≥ 1, a known material and strategy).
+(the ``evaluate_sim@<run>`` stage and the ``processed/models/<group>/<run>``
+folder), its value the settings it trains with. Runs on the same dataset
+form a *train group* (:attr:`RunSpec.group`, ``<material>-<ratio>``), which
+``train@<group>`` trains together (:mod:`pipeline.train_group`). A run's α
+is a number, or ``select``: the α its group chooses on TRAINING goals among
+the group's numeric-α runs. Train, evaluation and the report all read runs
+through :func:`load_experiments` / :class:`RunSpec`, so they agree on what
+a valid run is (α > 0 or ``select``, ratio ≥ 1, a known material and
+strategy).
 
 Light on purpose (no torch): the report imports it.
 """
@@ -20,7 +25,11 @@ from pipeline.config import MATERIALS, ConfigError, check, check_range, from_map
 
 STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pipeline.augment
 
-# processed/models/<run>/
+SELECT = "select"  # experiments.<run>.alpha: chosen by train@<group> on training goals
+SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: the group's alpha choice and Table I runs
+NO_SELECTION = "no selection"  # its "source" for a group without select runs
+
+# processed/models/<group>/<run>/
 POLICY_FILE = "policy.pt"  # TorchScript actor with the scalers inside: what evaluation loads
 MODEL_FILE = "model.d3"  # d3rlpy export, for d3rlpy users
 CONFIG_FILE = "config.json"  # resolved config and provenance of the run
@@ -48,7 +57,7 @@ class RunSpec:
     run: str
     material: str
     ratio: float  # augmentation ratio of its dataset (1 = none)
-    alpha: float  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3)
+    alpha: float | None  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3); None: "select"
     seed: int
     strategy: str = "intra"  # must equal the dataset's augment.strategy
     study: str = "train"  # MLflow experiment
@@ -57,16 +66,27 @@ class RunSpec:
         check_name(self.run, f"{prefix}.run")
         check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
         check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
-        check_range(self.alpha, f"{prefix}.alpha")
-        check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0, got {self.alpha!r}")
+        if self.alpha is not None:
+            check_range(self.alpha, f"{prefix}.alpha")
+            check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0 or {SELECT!r}, got {self.alpha!r}")
         check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
         check(self.strategy in STRATEGIES, f"{prefix}.strategy", f"must be one of {list(STRATEGIES)}, got {self.strategy!r}")
         check_name(self.study, f"{prefix}.study")
 
+    @property
+    def group(self) -> str:
+        """Its train group and dataset name: ``soft-8`` (``processed/datasets/<group>``, ``processed/models/<group>``)."""
+        return f"{self.material}-{self.ratio:g}"
+
+    @property
+    def selects_alpha(self) -> bool:
+        return self.alpha is None
+
     def params(self) -> dict[str, Any]:
         """The run's MLflow params (the sweep axes at top level)."""
         ratio = int(self.ratio) if float(self.ratio).is_integer() else self.ratio
-        return {"material": self.material, "ratio": ratio, "alpha": self.alpha, "seed": self.seed, "strategy": self.strategy}
+        alpha = SELECT if self.alpha is None else self.alpha
+        return {"material": self.material, "ratio": ratio, "alpha": alpha, "seed": self.seed, "strategy": self.strategy}
 
 
 def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
@@ -74,7 +94,12 @@ def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
     if not isinstance(entry, Mapping):
         raise ConfigError(f"{prefix}: expected a mapping, got {type(entry).__name__}")
     check("run" not in entry, f"{prefix}.run", "unknown key (the run name is the entry's key)")
-    return from_mapping(RunSpec, {"run": name, **entry}, prefix)
+    values = dict(entry)
+    if values.get("alpha") == SELECT:
+        values["alpha"] = None
+    elif "alpha" in values:
+        check(values["alpha"] is not None, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got null")
+    return from_mapping(RunSpec, {"run": name, **values}, prefix)
 
 
 def load_experiments(raw: Any, key: str = "experiments") -> dict[str, RunSpec]:

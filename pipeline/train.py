@@ -78,6 +78,8 @@ from pipeline.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, PO
 from pipeline.workspace import Workspace
 
 LATEST = "latest.json"
+BACKENDS = ("d3rlpy", "stacked")
+PRECISIONS = ("fp32", "bf16", "auto")  # pipeline.stacked.options.PRECISIONS
 
 
 # --------------------------------------------------------------------------- config
@@ -106,8 +108,10 @@ class TrainConfig:
     target_smoothing_clip: float = 0.5
     update_actor_interval: int = 2  # TD3 delayed policy update
     device: str = "cpu"  # cpu | cuda | cuda:N
-    torch_threads: int = 1  # 0: torch default; >1 oversubscribes 2 shared cores (2-20x slower)
+    torch_threads: int = 1  # 0: every core this process may use (stacked); d3rlpy: torch's default
     keep_checkpoints: bool = False  # keep checkpoints/ after a finished run
+    backend: str = "d3rlpy"  # d3rlpy: one run at a time; stacked: a group's runs in one process (pipeline.stacked)
+    precision: str = "fp32"  # stacked only: fp32 (bit-identical to d3rlpy) | bf16 | auto (bf16 where native)
 
     def validate(self, prefix: str = "train") -> None:
         for name in ("n_steps", "n_steps_per_epoch", "checkpoint_every_steps", "batch_size", "hidden_units"):
@@ -133,6 +137,13 @@ class TrainConfig:
             f"must be cpu, cuda or cuda:N, got {self.device!r}",
         )
         check(self.torch_threads >= 0, f"{prefix}.torch_threads", f"must be >= 0, got {self.torch_threads}")
+        check(self.backend in BACKENDS, f"{prefix}.backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
+        check(self.precision in PRECISIONS, f"{prefix}.precision", f"must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        check(
+            self.backend == "stacked" or self.precision == "fp32",
+            f"{prefix}.precision",
+            f"{self.precision!r} needs backend 'stacked' (d3rlpy trains in fp32)",
+        )
 
 
 # --------------------------------------------------------------------------- algorithm
@@ -145,6 +156,8 @@ def observation_stats(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def make_algo(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, obs_mean: np.ndarray, obs_std: np.ndarray) -> TD3PlusBC:
+    if spec.alpha is None:
+        raise ValueError(f"{spec.run}: alpha 'select' must be resolved (pipeline.train_group.resolve) before training")
     """A built (not yet trained) d3rlpy TD3+BC with D2RL networks and both scalers."""
     encoder = D2RLEncoderFactory(
         hidden_units=cfg.hidden_units,

@@ -16,7 +16,12 @@ train:
 experiments:
   soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
   soft-2x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+  soft-2x-sel-s1: {study: table1, material: soft, ratio: 2, alpha: select, seed: 1, strategy: intra}
   elastic-2x-a3p0-s0: {study: elastic, material: elastic, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}
+  elastic-2x-sel-s1: {study: table1, material: elastic, ratio: 2, alpha: select, seed: 1, strategy: intra}
+train_groups:
+  soft-2: {material: soft, ratio: 2}
+  elastic-2: {material: elastic, ratio: 2}
 evaluate:
   hold_s: 1.0
   n_shapes: 3
@@ -26,10 +31,15 @@ evaluate:
   straight_tol_m: 0.005
   n_random_sequences: 2
   n_random_sequences_robot: 0
+  n_single_goals: 2
+  n_single_goals_robot: 1
+  single_hold_s: 2.0
+baseline:
+  tuning: {k_per_m: [1.0, 10.0], gain: [1.0]}
 robot_runs:
-  soft-2x-a3p0-s0: soft
+  soft-2x-sel-s1: {material: soft, ratio: 2}
 report:
-  rl_runs:
-    soft: soft-2x-a3p0-s0
-    elastic: elastic-2x-a3p0-s0
+  rl_groups:
+    soft: soft-2
+    elastic: elastic-2
   alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 2}

@@ -2,14 +2,16 @@
 an HTML page, regenerated from the stages' metric files (pipeline/report/).
 
 ``python -m stages.report --params params.yaml --eval reports/eval --tracking processed
---models processed/models --out reports [--train-eval reports/eval/sim-train]``
+--models processed/models --out reports``
 
 Reads ``<eval>/<mode>/<run>.json`` (every ``experiments`` run,
 ``baseline-<material>``, ``do_nothing-<material>``, ``pose_oracle-<material>``),
-``<tracking>/<material>/tracking_metrics.json``, ``<models>/<run>/metrics.json``
-and ``losses.csv`` and, with ``--train-eval``, the train-goal evaluations
-``<train-eval>/<run>.json`` that choose Table I's α: files DVC tracks, nothing
-else. A missing or broken input shows as "missing"; the
+``<tracking>/<material>/tracking_metrics.json``,
+``<models>/<group>/<run>/metrics.json`` and ``losses.csv``, and each train
+group's ``<models>/<group>/selection.json``: the runs and α ``train@<group>``
+chose on training goals, which Table I pools (``report.rl_groups``). Files DVC
+tracks, nothing else; the report chooses no α itself. A missing or broken
+input shows as "missing"; the
 stage fails (exit 2) only when none is usable. Records its own MLflow run
 (experiment ``report.experiment``) with the HTML, figures and tables as
 artifacts.
@@ -36,7 +38,7 @@ from pipeline.report import (
     table1_metrics,
     write_report,
 )
-from pipeline.report.table1 import METHODS, ci_text
+from pipeline.report.table1 import METHODS, ci_text, selection_text
 from pipeline.stage import make_parser, run_stage
 
 
@@ -46,20 +48,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--tracking", type=Path, required=True, help="folder of <material>/tracking_metrics.json (processed)")
     parser.add_argument("--models", type=Path, required=True, help="trained models folder (processed/models)")
     parser.add_argument("--out", type=Path, required=True, help="report folder (reports)")
-    parser.add_argument(
-        "--train-eval", type=Path, help="train-goal evaluations (reports/eval/sim-train): Table I's alpha is chosen on them"
-    )
     args = parser.parse_args(argv)
     params = load_report_params(Params.read(args.params))
     cfg = params.report
-    paths = InputPaths(args.eval, args.tracking, args.models, args.train_eval)
+    paths = InputPaths(args.eval, args.tracking, args.models)
     data = collect_inputs(params, paths)
     check_reportable(data)
 
     sha, dirty = experiment.git_commit()
     mlflow_params = {**flatten(cfg, "report"), "mode": cfg.mode, "n_experiments": len(params.experiments)}
     inputs = [args.eval / cfg.mode, args.models, *(args.tracking / m / TRACKING_FILE for m in params.materials)]
-    inputs += [args.train_eval] if args.train_eval is not None else []
     with experiment.stage_run(
         "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
     ) as run:
@@ -75,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"{args.out / 'index.html'}: report of {data.n_usable()} inputs ({len(missing)} missing)")
     for material, e in table.items():
         sel = e["rl_selection"]
-        print(f"  Table I {material} (RL: {', '.join(sel['runs'])}, alpha {sel['alpha']:g} by {sel['source']}):")
+        print(f"  Table I {material} (RL: {', '.join(sel['runs']) or 'none'}; {selection_text(sel)}):")
         for protocol, diff in e["rl_minus_baseline"].items():
             cells = ", ".join(f"{m} {ci_text(e[m][protocol], 4)}" for m in METHODS)
             print(f"    {protocol}: {cells}; RL - baseline {ci_text(diff, 4)} m")

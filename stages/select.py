@@ -1,5 +1,5 @@
-"""Stage ``select@<material>``: tune the baseline's k (per metre) and gain on TRAINING goals
-(pipeline/evaluation/tuning.py), never on a test goal.
+"""First step of DVC stage ``baseline@<material>``: tune the baseline's k (per metre) and gain
+on TRAINING goals (pipeline/evaluation/tuning.py), never on a test goal.
 
 ``python -m stages.select --material soft --tracked processed/soft/tracked
 --out reports/selection/soft.json``

@@ -1,56 +1,75 @@
-"""DVC stage ``train@<run>``: goal-relabelled dataset -> TD3+BC policy.
+"""DVC stage ``train@<group>``: one goal-relabelled dataset -> the TD3+BC policies of every run on it.
 
-``python -m stages.train --params params.yaml --run <name>
---dataset processed/datasets/soft-8 --out processed/models/<name>``
+``python -m stages.train --params params.yaml --group soft-8
+--dataset processed/datasets/soft-8 --tracked processed/soft/tracked
+--out processed/models/soft-8 --checkpoints processed/checkpoints/soft-8``
 
-Shared hyperparameters come from the ``train`` section
-(:class:`pipeline.train.TrainConfig`), the workspace bounds from
-``rig.workspace`` (the paper's W_k when absent), and the run's own values
-(material, ratio, α, seed, strategy, study) from its ``experiments.<name>``
-entry (:class:`pipeline.runs.RunSpec`), the one param dvc.yaml lists per run.
-A run whose ``strategy`` differs from the dataset's ``augment.strategy`` is
-refused, as is a dataset of another material or ratio.
+The group's runs are the ``experiments`` entries on this dataset
+(:mod:`pipeline.train_group`). Shared hyperparameters come from the
+``train`` section (:class:`pipeline.train.TrainConfig`; ``train.backend``
+``stacked`` trains a phase's runs in one process, ``d3rlpy`` one after
+another), the workspace bounds from ``rig.workspace``, each run's own values
+from its ``experiments.<run>`` entry. Runs with ``alpha: select`` are
+trained after the others, at the α chosen on the TRAINING goals of
+``--tracked`` (``selection.json``); ``--tracked`` is read only then, and
+only its ``split.train`` episodes.
 
-Checkpoints go to ``--checkpoints`` (default ``<out>.checkpoints``, beside the
-model folder, which is swapped in whole when the run finishes). DVC deletes a
-stage's outs before running it, so for a killed ``dvc repro`` to resume, the
-folder must be outside the outs (dvc.yaml passes ``processed/checkpoints/<run>``).
-A resumed run logs into the same MLflow run.
+Outputs: ``<out>/<run>/`` per run (policy.pt, model.d3, config.json,
+metrics.json, losses.csv; train_goals.json for a selection candidate) and
+``<out>/selection.json``. A run whose folder already holds its fingerprint
+is kept (the folder is a persistent DVC output), so an edit retrains only
+the runs it changes. Checkpoints go to ``--checkpoints`` (outside the
+outputs, so a killed ``dvc repro`` resumes). MLflow: one run per trained
+policy, named after it, in its study's experiment, with its per-epoch
+losses.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import sys
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from pipeline import experiment
 from pipeline.augment import CONFIG_FILE as DATASET_CONFIG_FILE
-from pipeline.augment import STATS_FILE, read_dataset
+from pipeline.augment import STATS_FILE, GoalDataset, read_dataset
 from pipeline.config import Params, check, to_dict
 from pipeline.episodes import SchemaError
+from pipeline.files import atomic_write_json
 from pipeline.layout import ACTION_LAYOUT, OBSERVATION_LAYOUT
-from pipeline.runs import CONFIG_FILE, METRICS_FILE, POLICY_FILE, RunSpec, load_run
+from pipeline.runs import CONFIG_FILE, METRICS_FILE, POLICY_FILE, RunSpec
 from pipeline.stage import DataError, make_parser, run_stage
 from pipeline.train import (
-    MLflowAdapterFactory,
     TrainConfig,
+    TrainResult,
     clear_checkpoints,
     dataset_fingerprint,
     export_model,
     final_metrics,
-    read_latest,
     run_fingerprint,
     train_policy,
     versions,
 )
+from pipeline.train_group import (
+    SELECTION_FILE,
+    TRAIN_GOALS_FILE,
+    choose_alpha,
+    digest,
+    group_runs,
+    load_groups,
+    read_train_goals,
+    remove_strays,
+    resolve,
+    reusable,
+    selection_record,
+)
 from pipeline.workspace import Workspace
 
-
-def load_run_spec(params: Params, run: str) -> RunSpec:
-    """``experiments.<run>`` of params.yaml, validated."""
-    return load_run(run, params.raw(f"experiments.{run}"), f"experiments.{run}")
+log = logging.getLogger("stages.train")
 
 
 def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
@@ -82,82 +101,187 @@ def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
     )
 
 
+class GroupTrainer:
+    """Trains and exports runs of one group, skipping those whose folder is up to date."""
+
+    def __init__(self, params: Params, dataset: GoalDataset, dataset_dir: Path, out: Path, checkpoints: Path) -> None:
+        self.cfg = params.section(TrainConfig, "train")
+        self.workspace = params.section(Workspace, "rig.workspace", optional=True)
+        self.dataset, self.dataset_dir, self.out, self.checkpoints = dataset, dataset_dir, out, checkpoints
+        self.dataset_digest = dataset_fingerprint(dataset)
+        self.precision = self._precision()
+
+    def _precision(self) -> str:
+        if self.cfg.backend != "stacked":
+            return "fp32"
+        from pipeline.stacked import StackedConfig, resolve_precision
+
+        return resolve_precision(self.options(StackedConfig), "train.precision")
+
+    def options(self, cls: Any) -> Any:
+        return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
+
+    def fingerprint(self, spec: RunSpec) -> str:
+        run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
+        return digest({"run": run, "backend": self.cfg.backend, "precision": self.precision})
+
+    def train(self, specs: Sequence[RunSpec], phase: str) -> None:
+        todo = [s for s in specs if not reusable(self.out / s.run, self.fingerprint(s))]
+        for s in specs:
+            if s not in todo:
+                log.info("%s: up to date, kept", s.run)
+        if not todo:
+            return
+        checkpoints = self.checkpoints / phase
+        if self.cfg.backend == "stacked":
+            from pipeline.stacked import StackedConfig, train_group
+
+            results = train_group(
+                [self.dataset] * len(todo), todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig)
+            )
+        else:
+            results = [train_policy(self.dataset, self.cfg, s, self.workspace, checkpoints / s.run) for s in todo]
+        for spec, result in zip(todo, results, strict=True):
+            self.export(spec, result)
+        if not self.cfg.keep_checkpoints:
+            clear_checkpoints(checkpoints)
+            for s in todo:
+                clear_checkpoints(checkpoints / s.run)
+
+    def export(self, spec: RunSpec, result: TrainResult) -> None:
+        model_dir = self.out / spec.run
+        run_digest, digest_source = experiment.dataset_digest(self.dataset_dir)
+        run_params = {
+            **spec.params(),
+            "train": to_dict(self.cfg),
+            "workspace": to_dict(self.workspace),
+            "precision_resolved": self.precision,
+        }
+        tags = {"model_dir": str(model_dir), "train_group": spec.group}
+        with experiment.stage_run("train", spec.study, spec.run, run_params, tags=tags, inputs=[self.dataset_dir]) as run:
+            for row in result.history:
+                metrics = {f"{'perf' if k.startswith('time_') else 'losses'}/{k}": v for k, v in row.items() if k != "step"}
+                run.log_metrics(metrics, step=int(row["step"]))
+            stats_path = self.dataset_dir / STATS_FILE
+            config = {
+                "train": to_dict(self.cfg),
+                "run": to_dict(spec),
+                "workspace": to_dict(self.workspace),
+                "train_group": spec.group,
+                "precision": self.precision,
+                "fingerprint": self.fingerprint(spec),
+                "dataset": {
+                    "path": str(self.dataset_dir),
+                    "digest": run_digest,
+                    "digest_source": digest_source,
+                    "n_transitions": self.dataset.n_transitions,
+                    "n_episodes": self.dataset.n_episodes,
+                    "stats": str(stats_path) if stats_path.exists() else None,
+                },
+                "observation_layout": OBSERVATION_LAYOUT,
+                "action_layout": ACTION_LAYOUT,
+                "mlflow_run_id": run.run_id,
+                "git_commit": experiment.git_commit()[0],
+                "versions": versions(),
+            }
+            metrics = final_metrics(result)
+            export_model(model_dir, result, config, metrics)
+            run.log_metrics(
+                {
+                    **{f"final/{k}": v for k, v in metrics["losses"].items()},
+                    "perf/steps_per_s": metrics["steps_per_s"],
+                    "perf/wall_s": metrics["wall_s"],
+                },
+                step=result.total_steps,
+            )
+            for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):
+                run.log_artifact(model_dir / name)
+        print(
+            f"{model_dir}: {result.total_steps} steps at alpha {spec.alpha:g}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s"
+        )
+
+
+def selection_configs(params: Params, tracked: Path | None) -> Any:
+    """The evaluation sections the selection runs with, checked before any training starts."""
+    from pipeline.evaluation.evaluate import EvaluationConfigs
+
+    if tracked is None:
+        raise DataError("--tracked: the group has alpha: select runs; their selection needs the tracked folder's train goals")
+    if not (Path(tracked) / "meta" / "info.json").is_file():
+        raise DataError(f"--tracked {tracked}: no meta/info.json (run the track stage)")
+    return EvaluationConfigs.from_params(params)
+
+
+def train_goal_scores(
+    params: Params, fixed: Sequence[RunSpec], out: Path, tracked: Path | None
+) -> tuple[dict[str, float | None], list[int], tuple[str, ...]]:
+    """Every candidate's ``selection_rmse_m`` on TRAINING goals (cached in its folder), the goal episodes, the protocols."""
+    from pipeline.evaluation.config import resolved_config
+    from pipeline.evaluation.evaluate import EvaluationPaths, evaluate_policy
+    from pipeline.evaluation.policies import read_model_info, trained_source
+
+    cfgs = selection_configs(params, tracked)
+    config_digest = digest(
+        {**resolved_config(cfgs.evaluate), "sim": to_dict(cfgs.sim), "rig": to_dict(cfgs.rig), "logs": to_dict(cfgs.logs)}
+    )
+    scores: dict[str, float | None] = {}
+    episodes: list[int] = []
+    for spec in fixed:
+        model_dir = out / spec.run
+        cached = read_train_goals(model_dir, config_digest)
+        if cached is None:
+            with tempfile.TemporaryDirectory(prefix="train-goals-") as tmp:
+                paths = EvaluationPaths(Path(tracked), Path(tmp) / "metrics.json", None, Path(tmp) / "logs")
+                source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
+                metrics = evaluate_policy(source, "sim", paths, cfgs, goal_split="train")
+            cached = {
+                "config_digest": config_digest,
+                "goal_split": "train",
+                "selection_rmse_m": metrics.get("selection_rmse_m"),
+                "protocols": {p: v.get("mean") for p, v in (metrics.get("protocols") or {}).items()},
+                "goal_episodes": metrics.get("goal_episodes", []),
+            }
+            atomic_write_json(model_dir / TRAIN_GOALS_FILE, cached)
+        scores[spec.run] = cached["selection_rmse_m"]
+        episodes = list(cached.get("goal_episodes") or episodes)
+        log.info("%s: train-goal RMSE %s", spec.run, cached["selection_rmse_m"])
+    return scores, episodes, tuple(cfgs.evaluate.selection_protocols)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = make_parser(__doc__)
-    parser.add_argument("--run", required=True, help="run name: its experiments.<run> entry in params.yaml")
-    parser.add_argument("--dataset", type=Path, required=True, help="processed/datasets/<material>-<ratio>")
-    parser.add_argument("--out", type=Path, required=True, help="processed/models/<run>")
-    parser.add_argument("--checkpoints", type=Path, default=None, help="default: <out>.checkpoints, next to the model folder")
+    parser.add_argument("--group", required=True, help="train group: its train_groups.<group> entry in params.yaml")
+    parser.add_argument("--dataset", type=Path, required=True, help="processed/datasets/<group>")
+    parser.add_argument("--tracked", type=Path, help="processed/<material>/tracked: train goals for alpha selection")
+    parser.add_argument("--out", type=Path, required=True, help="processed/models/<group>")
+    parser.add_argument("--checkpoints", type=Path, default=None, help="default: <out>.checkpoints, next to the group folder")
     args = parser.parse_args(argv)
     params = Params.read(args.params)
-    cfg = params.section(TrainConfig, "train")
-    workspace = params.section(Workspace, "rig.workspace", optional=True)
-    spec = load_run_spec(params, args.run)
+    fixed, select = group_runs(params, args.group)  # refuses a group not in train_groups
+    group_cfg = load_groups(params)[args.group]
     checkpoints = args.checkpoints or args.out.with_name(f"{args.out.name}.checkpoints")
     try:
         dataset = read_dataset(args.dataset)
     except SchemaError as exc:
         raise DataError(str(exc)) from exc
-    check_dataset_matches(spec, args.dataset)
-
-    fingerprint = run_fingerprint(cfg, spec, workspace, dataset_fingerprint(dataset))
-    latest = read_latest(checkpoints)
-    resume_id = latest.get("mlflow_run_id") if latest and latest.get("fingerprint") == fingerprint else None
-    digest, digest_source = experiment.dataset_digest(args.dataset)
-    run_params = {**spec.params(), "train": to_dict(cfg), "workspace": to_dict(workspace)}
-    with experiment.stage_run(
-        "train",
-        spec.study,
-        spec.run,
-        run_params,
-        tags={"model_dir": str(args.out)},
-        inputs=[args.dataset],
-        run_id=resume_id,
-    ) as run:
-        result = train_policy(
-            dataset,
-            cfg,
-            spec,
-            workspace,
-            checkpoints,
-            logger_adapter=MLflowAdapterFactory(run),
-            checkpoint_meta={"mlflow_run_id": run.run_id},
-        )
-        stats_path = args.dataset / STATS_FILE
-        config = {
-            "train": to_dict(cfg),
-            "run": to_dict(spec),
-            "workspace": to_dict(workspace),
-            "dataset": {
-                "path": str(args.dataset),
-                "digest": digest,
-                "digest_source": digest_source,
-                "n_transitions": dataset.n_transitions,
-                "n_episodes": dataset.n_episodes,
-                "stats": str(stats_path) if stats_path.exists() else None,
-            },
-            "observation_layout": OBSERVATION_LAYOUT,
-            "action_layout": ACTION_LAYOUT,
-            "mlflow_run_id": run.run_id,
-            "git_commit": experiment.git_commit()[0],
-            "versions": versions(),
-        }
-        metrics = final_metrics(result)
-        export_model(args.out, result, config, metrics)
-        run.log_metrics(
-            {
-                **{f"final/{k}": v for k, v in metrics["losses"].items()},
-                "perf/steps_per_s": metrics["steps_per_s"],
-                "perf/wall_s": metrics["wall_s"],
-            },
-            step=result.total_steps,
-        )
-        for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):
-            run.log_artifact(args.out / name)
-    if not cfg.keep_checkpoints:
-        clear_checkpoints(checkpoints)
-    resumed = f", resumed from step {result.resumed_from_step}" if result.resumed_from_step else ""
-    print(f"{args.out}: {result.total_steps} steps{resumed}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s")
+    for spec in (*fixed, *select):
+        check_dataset_matches(spec, args.dataset)
+    trainer = GroupTrainer(params, dataset, args.dataset, args.out, checkpoints)
+    if select:
+        selection_configs(params, args.tracked)  # fail now, not after the fixed runs have trained
+    trainer.train(fixed, "fixed")
+    remove_strays(args.out, [r.run for r in (*fixed, *select)])
+    choice = None
+    episodes: list[int] = []
+    protocols: tuple[str, ...] = ()
+    if select:
+        scores, episodes, protocols = train_goal_scores(params, fixed, args.out, args.tracked)
+        choice = choose_alpha(fixed, scores)
+        alpha = choice[0]
+        print(f"{args.group}: alpha {alpha:g} chosen on train goals ({', '.join(f'{r.run}: {scores[r.run]}' for r in fixed)})")
+        trainer.train([resolve(s, alpha) for s in select], "select")
+    record: Mapping[str, Any] = selection_record(args.group, group_cfg, fixed, select, protocols, choice, episodes)
+    atomic_write_json(args.out / SELECTION_FILE, record)
 
 
 if __name__ == "__main__":

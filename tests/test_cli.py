@@ -58,13 +58,16 @@ def stage_inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("cli")
     tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
     params = yaml.safe_load((REPO / "params.yaml").read_text())
+    # d3rlpy: the backend that draws a progress bar (the stacked one has none yet).
     params["train"].update(
-        n_steps=60, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=16, n_layers=2, batch_size=32
-    )
+        n_steps=60, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=16, n_layers=2, batch_size=32,
+        backend="d3rlpy", precision="fp32", torch_threads=1,
+    )  # fmt: skip
     params["augment"]["min_cut_frames"] = 2
     params["experiments"] = {
         "soft-2x-a2p5-s0": {"study": "cli", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"}
     }
+    params["train_groups"] = {"soft-2": {"material": "soft", "ratio": 2}}
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return root, tracked
 
@@ -74,7 +77,7 @@ def _commands(root: Path, tracked: Path, tag: str) -> list[list[str]]:
     dataset = root / f"datasets-{tag}" / "soft-2"
     return [
         [sys.executable, "-m", "stages.augment", "--params", params, "--material", "soft", "--ratio", "2", "--tracked", str(tracked), "--out", str(dataset)],
-        [sys.executable, "-m", "stages.train", "--params", params, "--run", "soft-2x-a2p5-s0", "--dataset", str(dataset), "--out", str(root / f"models-{tag}" / "soft-2x-a2p5-s0")],
+        [sys.executable, "-m", "stages.train", "--params", params, "--group", "soft-2", "--dataset", str(dataset), "--out", str(root / f"models-{tag}" / "soft-2")],
     ]  # fmt: skip
 
 
@@ -98,6 +101,7 @@ def test_stages_in_a_pipe_show_no_bar_and_no_gym_banner(stage_inputs: tuple[Path
         assert BANNER not in out
         assert "100%|" not in out and "\r" not in out
     assert "60 steps" in proc.stdout  # the stage's own summary line is still printed
+    assert (root / "models-pipe" / "soft-2" / "soft-2x-a2p5-s0" / "policy.pt").is_file()  # <out>/<run>/
 
 
 def test_other_warnings_still_show(tmp_path: Path) -> None:

@@ -45,7 +45,10 @@ from pipeline.config import ConfigError
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 LOOPBACK = "127.0.0.2"
-RUN = "soft-2x-a3p0-s0"  # the tiny profile's Table I run for soft: its alpha changes Table I
+# The tiny profile's alpha_sweep run on soft: a candidate of train@soft-2's alpha selection,
+# next to soft-2x-a2p5-s0 (alpha 2.5); Table I's soft RL is the runs at the alpha chosen.
+RUN = "soft-2x-a3p0-s0"
+OTHER_ALPHA = 2.5  # soft-2x-a2p5-s0's
 ALPHA = f"experiments.{RUN}.alpha"
 TIMING = re.compile(r"wall|^fps")  # metric keys that measure time, not results
 
@@ -424,9 +427,20 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, firs
         assert name in shown, f"{name} not in dvc exp show: {sorted(shown)}"
     nodes = {name: record(shown[name])["node_id"] for name in names}
     assert set(nodes.values()) == {world.head_id, world.worker_id}, "the two experiments did not run on one node each"
+    # The swept run itself was retrained and re-evaluated at each alpha.
+    own = {name: metrics(shown[name])[f"reports/eval/sim/{RUN}.json"]["protocols"]["paper"]["mean"] for name in names}
+    assert own[names[0]] != own[names[1]], own
     table = {name: metrics(shown[name])["reports/table1.json"] for name in names}
     rl = {name: table[name]["soft"]["rl"]["paper"]["mean"] for name in names}
-    assert all(0.0 < v < 0.5 for v in rl.values()) and rl[names[0]] != rl[names[1]], rl
+    assert all(0.0 < v < 0.5 for v in rl.values()), rl
+    # Table I's RL follows the group's choice on train goals: it moves with RUN's alpha only where that alpha won.
+    chosen = {name: table[name]["soft"]["rl_selection"]["alpha"] for name in names}
+    for name, alpha in zip(names, (3.5, 4.0), strict=True):
+        assert chosen[name] in (OTHER_ALPHA, alpha), chosen
+    if all(a == OTHER_ALPHA for a in chosen.values()):
+        assert rl[names[0]] == rl[names[1]], rl  # the same runs, kept as they were
+    else:
+        assert rl[names[0]] != rl[names[1]], rl
     for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
         assert shown[name]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"] == float(alpha)
     runs = mlflow_train_runs(world)

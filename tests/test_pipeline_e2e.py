@@ -74,11 +74,26 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         assert len(info["split"]["test"]) == params["ingest"]["n_test_episodes"]
         metrics = json.loads((root / "processed" / material / "tracking_metrics.json").read_text())
         assert metrics["mean_mm"] < 3.0 and metrics["p95_mm"] < 10.0
-    for run_name in params["experiments"]:
-        assert (root / "processed/models" / run_name / "policy.pt").stat().st_size > 0
+    for run_name, spec in params["experiments"].items():
+        group = f"{spec['material']}-{spec['ratio']}"
+        assert (root / "processed/models" / group / run_name / "policy.pt").stat().st_size > 0
         result = json.loads((root / "reports/eval/sim" / f"{run_name}.json").read_text())
         assert len(result["rmse_per_shape"]) == params["evaluate"]["n_shapes"]
         assert 0.0 < result["rmse_mean"] < 0.5
+        assert set(result["protocols"]) == set(params["evaluate"]["protocols"])
+    for group in params["train_groups"]:
+        selection = json.loads((root / "processed/models" / group / "selection.json").read_text())
+        select_runs = [r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group]
+        assert selection["selected_runs"] == select_runs
+        for run_name in select_runs:
+            config = json.loads((root / "processed/models" / group / run_name / "config.json").read_text())
+            assert config["run"]["alpha"] == selection["alpha"]
+    for material in params["materials"]:
+        chosen = json.loads((root / "reports/selection" / f"{material}.json").read_text())["selected"]
+        baseline = json.loads((root / "reports/eval/sim" / f"baseline-{material}.json").read_text())
+        assert baseline["selection"]["k_per_m"] == chosen["k_per_m"]
+        for policy in ("do_nothing", "pose_oracle"):
+            assert json.loads((root / "reports/eval/sim" / f"{policy}-{material}.json").read_text())["rmse_mean"] > 0
     for run_name in params["robot_runs"]:
         assert json.loads((root / "reports/eval/robot" / f"{run_name}.json").read_text())["mode"] == "robot"
     assert (root / "reports/index.html").stat().st_size > 0
@@ -100,20 +115,29 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
     params_path.write_text(yaml.safe_dump(params, sort_keys=False))
 
     status = json.loads(run([dvc, "status", "--json"], root, env).stdout)
-    # Stale now: the stage whose command takes that alpha, and the report, which
-    # reads the run's alpha (the alpha-sweep axis). Evaluations follow once the
-    # model changes; nothing else depends on it.
-    assert set(status) == {f"train@{edited}", "report"}
+    # Stale now: every train group (they all read `experiments`; the unchanged
+    # ones keep their model folders, see below) and the report, which reads
+    # the run's alpha (the alpha-sweep axis). Nothing else depends on it.
+    groups = set(params["train_groups"])
+    assert set(status) == {f"train@{g}" for g in groups} | {"report"}
 
+    spec = params["experiments"][edited]
+    group = f"{spec['material']}-{spec['ratio']}"
+    selection_path = root / "processed/models" / group / "selection.json"
+    alpha_before = json.loads(selection_path.read_text())["alpha"]
     output = run([dvc, "repro"], root, env, timeout=900)
     rerun = ran_stages(output.stdout + output.stderr)
-    robot_runs = yaml.safe_load(params_path.read_text())["robot_runs"]
-    expected = {f"train@{edited}", f"evaluate_sim@{edited}"}
-    if edited in robot_runs:
-        expected.add(f"evaluate_robot@{edited}")
-    expected.add("report")
+    alpha_after = json.loads(selection_path.read_text())["alpha"]
+    robot_runs = params["robot_runs"]
+    # Only the edited run is retrained, so only its evaluation reruns; the select
+    # runs of its group follow if the alpha chosen on training goals moved.
+    followers = [edited]
+    if alpha_after != alpha_before:
+        followers += [r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group]
+    expected = {f"train@{g}" for g in groups} | {f"evaluate_sim@{r}" for r in followers} | {"report"}
+    expected |= {f"evaluate_robot@{r}" for r in followers if r in robot_runs}
     assert rerun == expected
-    config = json.loads((root / "processed/models" / edited / "config.json").read_text())
+    config = json.loads((root / "processed/models" / group / edited / "config.json").read_text())
     assert config["run"]["alpha"] == 3.5
     assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}
 
@@ -172,5 +196,5 @@ def test_queued_alpha_experiments_compare_in_dvc_exp_show(tiny_repo: tuple[Path,
         assert data["params"]["params.yaml"]["data"]["experiments"][run_name]["alpha"] == alpha
         table = data["metrics"]["reports/table1.json"]["data"]
         assert set(table) == {"soft", "elastic"}, f"{name}: reports/table1.json missing or an error: {rows[name].get('error')}"
-        rmse[name] = json.dumps(table["soft"], sort_keys=True)
+        rmse[name] = data["metrics"][f"reports/eval/sim/{run_name}.json"]["data"]["rmse_mean"]
     assert rmse["alpha-2"] != rmse["alpha-4"]  # each experiment's own result, not the baseline's

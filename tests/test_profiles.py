@@ -10,16 +10,17 @@ import yaml
 
 from pipeline.augment import AugmentConfig
 from pipeline.collect import CollectConfig, check_against_sim
-from pipeline.config import ConfigError, load_section
+from pipeline.config import ConfigError, Params, load_section
 from pipeline.evaluation.config import EvaluateConfig
 from pipeline.ingest import IngestConfig
 from pipeline.logs import LogConfig
 from pipeline.profile import apply_profile
 from pipeline.rig import RigConfig
-from pipeline.runs import RunSpec
+from pipeline.runs import load_experiments
 from pipeline.sim import SimConfig
 from pipeline.tracking import TrackConfig, TrackerConfig
 from pipeline.train import TrainConfig
+from pipeline.train_group import group_runs, load_groups
 
 REPO = Path(__file__).resolve().parents[1]
 SECTIONS = {
@@ -48,11 +49,24 @@ def test_profile_loads(tmp_path: Path, profile: str | None) -> None:
     cfgs = {name: load_section(cls, name, params) for name, cls in SECTIONS.items()}
     check_against_sim(cfgs["collect"], cfgs["sim"], cfgs["rig"], cfgs["logs"])
     data = yaml.safe_load(params.read_text())
-    for run, spec in data["experiments"].items():
-        assert spec["material"] in data["materials"] and spec["ratio"] in data["ratios"], run
-        RunSpec(run=run, **spec).validate()
-    for run, material in data["robot_runs"].items():
-        assert data["experiments"][run]["material"] == material
+    loaded = Params.read(params)
+    runs = load_experiments(data["experiments"])
+    for run, spec in runs.items():
+        assert spec.material in data["materials"] and spec.ratio in data["ratios"], run
+    # Every run trains in a listed group, whose dataset the augment matrix builds.
+    groups = load_groups(loaded)
+    members = {}
+    for name, group in groups.items():
+        assert group.material in data["materials"] and group.ratio in data["ratios"], name
+        fixed, select = group_runs(loaded, name)
+        members.update({r.run: name for r in (*fixed, *select)})
+    assert set(members) == set(runs)
+    for run, where in data["robot_runs"].items():
+        assert (runs[run].material, runs[run].ratio) == (where["material"], where["ratio"]), run
+    # Table I's RL per material comes from a group of that material that selects alpha.
+    for material, name in data["report"]["rl_groups"].items():
+        assert groups[name].material == material, name
+        assert group_runs(loaded, name)[1], f"{name}: no alpha: select run"
 
 
 def test_unknown_profile_names_the_known_ones(tmp_path: Path) -> None:

@@ -4,8 +4,10 @@ The evaluation files are made by pipeline.evaluation.metrics' own summary
 (``summarise`` over GoalScore/SequenceScore) and writer (``write_outputs``),
 so they have exactly the format the evaluate stages write (every protocol);
 the tracking and training files follow stages/track.py and pipeline/train.py
-(file names from pipeline.runs). Broken inputs are real broken files (absent,
-truncated JSON, keys missing).
+(file names from pipeline.runs), under ``<models>/<group>/<run>/``, with one
+``<models>/<group>/selection.json`` per train group as ``train@<group>``
+writes it. Broken inputs are real broken files (absent, truncated JSON, keys
+missing).
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ from pipeline.evaluation.metrics import EvaluationResult, summarise, write_outpu
 from pipeline.evaluation.policies import oracle_reachability
 from pipeline.evaluation.scoring import GoalScore, SequenceScore
 from pipeline.report.config import load_report_params
-from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation
+from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation, read_rl_choice
+from pipeline.report.selection import SELECTION_FILE, RlChoice
 from pipeline.report.table1 import table1
-from pipeline.runs import LOSSES_FILE, METRICS_FILE
+from pipeline.runs import LOSSES_FILE, METRICS_FILE, load_experiments
 from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
 from pipeline.stage import run_stage
 from stages import report as report_stage
@@ -44,7 +47,8 @@ REPO = Path(__file__).resolve().parents[1]
 TOL_M = 0.01
 PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
 
-# The paper's runs plus a second seed of 4x and of Table I's soft setting (seeds of a setting are pooled).
+# The paper's runs plus a second seed of 4x and of Table I's soft setting (seeds of a setting are pooled),
+# and a "select" run per Table I group: trained at the alpha its group's train stage chose on train goals.
 EXPERIMENTS = {
     "soft-1x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 1, "alpha": 2.5, "seed": 0, "strategy": "intra"},
     "soft-2x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"},
@@ -55,12 +59,66 @@ EXPERIMENTS = {
     "soft-8x-a3p0-s0": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
     "soft-8x-a3p0-s1": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": 3.0, "seed": 1, "strategy": "intra"},
     "elastic-8x-a3p0-s0": {"study": "elastic", "material": "elastic", "ratio": 8, "alpha": 3.0, "seed": 0, "strategy": "intra"},
+    # in the alpha sweep's study on purpose: a select run is never a sweep point
+    "soft-8x-sel-s2": {"study": "alpha_sweep", "material": "soft", "ratio": 8, "alpha": "select", "seed": 2, "strategy": "intra"},
+    "elastic-8x-sel-s1": {
+        "study": "elastic",
+        "material": "elastic",
+        "ratio": 8,
+        "alpha": "select",
+        "seed": 1,
+        "strategy": "intra",
+    },
 }
-REPORT = {"rl_runs": {"soft": "soft-8x-a3p0-s0", "elastic": "elastic-8x-a3p0-s0"}, "mode": "sim"}
+GROUPS = ("soft-1", "soft-2", "soft-4", "soft-8", "elastic-8")  # RunSpec.group of the runs above
+REPORT = {"rl_groups": {"soft": "soft-8", "elastic": "elastic-8"}, "mode": "sim"}
+# What train@<group> chose (on train goals) for the groups with select runs: Table I's RL runs, by seed.
+SELECTIONS = {
+    "soft-8": (3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1", "soft-8x-sel-s2"]),
+    "elastic-8": (3.0, ["elastic-8x-a3p0-s0", "elastic-8x-sel-s1"]),
+}
 TRACKING = {
     "soft": {"material": "soft", "mean_mm": 3.2, "p95_mm": 7.5, "max_mm": 15.1, "fps": 41.0, "fps_per_core": 22.0},
     "elastic": {"material": "elastic", "mean_mm": 2.1, "p95_mm": 5.0, "max_mm": 9.9, "fps": 45.0, "fps_per_core": 23.0},
 }
+
+
+def run_group(run: str) -> str:
+    return load_experiments({run: EXPERIMENTS[run]})[run].group
+
+
+def selection_doc(group: str, alpha: float | None = None, runs: list[str] | None = None) -> dict[str, Any]:
+    """A selection.json as train@<group> writes it: candidates (numeric-alpha runs, made-up train-goal
+    RMSEs lowest at the chosen alpha), the chosen alpha and Table I's runs; "no selection" without alpha."""
+    specs = {k: v for k, v in load_experiments(EXPERIMENTS).items() if v.group == group}
+    first = next(iter(specs.values()))
+    doc: dict[str, Any] = {
+        "group": group, "material": first.material, "ratio": first.ratio, "strategy": first.strategy,
+        "goal_split": "train", "protocols": ["paper", "inversion"],
+    }  # fmt: skip
+    if alpha is None:
+        return {**doc, "candidates": [], "alpha": None, "source": "no selection", "runs": [], "selected_runs": [], "notes": []}
+    candidates = []
+    for a in sorted({r.alpha for r in specs.values() if r.alpha is not None}):
+        names = sorted(r.run for r in specs.values() if r.alpha == a)
+        scores = {n: 0.01 * (1 + abs(a - alpha)) for n in names}
+        candidates.append(
+            {"alpha": a, "runs": names, "train_rmse": scores, "train_rmse_mean": float(np.mean(list(scores.values()))),
+             "n_seeds_scored": len(names)}
+        )  # fmt: skip
+    runs = runs or []
+    selected = [n for n, r in specs.items() if r.alpha is None]  # every select run (trained at alpha)
+    return {
+        **doc, "candidates": candidates, "alpha": alpha, "source": "train-goal evaluations", "runs": runs,
+        "selected_runs": selected, "notes": [],
+    }  # fmt: skip
+
+
+def write_selection(models_dir: Path, group: str, doc: dict[str, Any]) -> Path:
+    path = models_dir / group / SELECTION_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc))
+    return path
 
 
 def goal_shape(curvature: str, k: int) -> np.ndarray:
@@ -167,7 +225,7 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
         path.parent.mkdir(parents=True)
         path.write_text(json.dumps({**m, "frame_quality": {"ok": 10}}))
     for i, name in enumerate(EXPERIMENTS):
-        folder = models_dir / name
+        folder = models_dir / run_group(name) / name
         folder.mkdir(parents=True)
         steps = [20, 40, 60]
         losses = {
@@ -184,6 +242,9 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
             w.writerow(["step", "epoch", *losses])
             for j, s in enumerate(steps):
                 w.writerow([s, j + 1, *(v[j] for v in losses.values())])
+    for group in GROUPS:
+        alpha, runs = SELECTIONS.get(group, (None, []))
+        write_selection(models_dir, group, selection_doc(group, alpha, runs))
     return Inputs(root, params, eval_dir, tracking_dir, models_dir, root / "reports", paper, random, finals)
 
 
@@ -243,23 +304,26 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert run_stage(report_stage.main, inputs.argv()) == 0
     out = inputs.out
 
-    # Table I: per material, four methods x four protocols, each a cell with a CI; RL pools its seeds.
+    # Table I: per material, four methods x four protocols, each a cell with a CI; RL pools the seeds
+    # its group's selection.json names (numeric runs at the chosen alpha plus the select run).
     table = json.loads((out / "table1.json").read_text())
     assert set(table) == {"soft", "elastic"}
-    for material, rl_run in REPORT["rl_runs"].items():
+    for material, group in REPORT["rl_groups"].items():
         e = table[material]
         assert set(e) == {
             "runs", "rl_selection", "rl", "baseline", "do_nothing", "pose_oracle",
             "rl_minus_baseline", "reachability", "stand_ins", "missing",
         }  # fmt: skip
-        rl_runs = ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1"] if material == "soft" else [rl_run]
+        rl_runs = SELECTIONS[group][1]
         assert e["runs"] == {
             "rl": rl_runs,
             "baseline": f"baseline-{material}",
             "do_nothing": f"do_nothing-{material}",
             "pose_oracle": f"pose_oracle-{material}",
         }
-        assert e["rl_selection"]["source"] == "report.rl_runs" and e["rl_selection"]["alpha"] == 3.0
+        sel = e["rl_selection"]
+        assert (sel["group"], sel["source"], sel["alpha"], sel["runs"]) == (group, "train-goal evaluations", 3.0, rl_runs)
+        assert sel["candidates"] == selection_doc(group, *SELECTIONS[group])["candidates"] and sel["notes"] == []
         assert e["missing"] == {}
         for method in ("rl", "baseline", "do_nothing", "pose_oracle"):
             assert set(e[method]) == {"paper", "inversion", "random", "single"}
@@ -293,10 +357,11 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     md = (out / "table1.md").read_text()
     soft_rl = table["soft"]["rl"]["paper"]
     assert (
-        f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}] (2 seeds × 8 goals, removes" in md
+        f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}] (3 seeds × 8 goals, removes" in md
         and "(1 seed × 8 goals, removes" in md
     )
     assert "RL − baseline (paired)" in md and "reachability (single protocol" in md
+    assert "RL runs: soft-8x-a3p0-s0, soft-8x-a3p0-s1, soft-8x-sel-s2 (train group soft-8, α = 3 chosen by train@soft-8" in md
     assert "missing" not in md
     # deterministic: Table I of the same inputs again is the same, intervals included
     data = collect_inputs(
@@ -321,6 +386,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert float(aug[0]["baseline_rmse_mean"]) == pytest.approx(np.mean(inputs.paper["baseline-soft"]))
     alpha = read_csv(out / "plots" / "alpha_sweep.csv")
     assert [r["alpha"] for r in alpha] == ["1", "2.5", "3"]
+    assert alpha[2]["n_runs"] == "2"  # the select run of the alpha_sweep study is not a sweep point
     assert float(alpha[1]["rmse_mean"]) == pytest.approx(np.mean(inputs.paper["soft-8x-a2p5-s0"]))
     assert len(read_csv(out / "plots" / "aug_sweep_shapes.csv")) == 5 * 8
     curves = read_csv(out / "plots" / "training_curves.csv")
@@ -346,12 +412,16 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert page.count("data:image/png;base64,") == len(FIGURES) and 'src="http' not in page
     assert f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}]" in page
     assert all(run in page for run in EXPERIMENTS)
+    # the per-run table: a select run shows the alpha its group chose, marked as chosen
+    assert "<td>soft-8x-sel-s2</td><td>alpha_sweep</td><td>soft</td><td>8x</td><td>3 (selected)</td>" in page
     params_text = page.split('<pre id="params">', 1)[1].split("</pre>", 1)[0]
     assert yaml.safe_load(_unescape(params_text)) == yaml.safe_load(inputs.params.read_text())
     body = re.sub(r"data:image/png;base64,[^\"]+", "", page.split("<body>", 1)[1].split("<h2>Parameters</h2>")[0])
     assert "missing" not in body.lower()
 
-    assert manifest["n_missing"] == 0 and manifest["report"]["rl_runs"] == REPORT["rl_runs"]
+    assert manifest["n_missing"] == 0 and manifest["report"]["rl_groups"] == REPORT["rl_groups"]
+    assert manifest["inputs"]["selections"] == dict.fromkeys(GROUPS, "ok")
+    assert manifest["table1"]["rl_selection"]["soft"]["runs"] == SELECTIONS["soft-8"][1]
 
     # MLflow: the report's own run, with the page, figures and tables as artifacts.
     client = experiment.make_client()
@@ -361,6 +431,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert run.info.run_id in page
     assert run.data.metrics["table1/soft/rl_mean"] == pytest.approx(soft_rl["mean"])
     assert run.data.metrics["table1/soft/rl_single_ci_lo"] == pytest.approx(table["soft"]["rl"]["single"]["ci95"][0])
+    assert run.data.metrics["table1/soft/rl_alpha"] == 3.0
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"index.html", "table1.json", "table1.md", "tracking.json", "plots", *FIGURES} <= artifacts
     assert "Table I soft" in capsys.readouterr().out
@@ -382,13 +453,14 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
     (sim / "soft-1x-a2p5-s0.json").write_text(text[: len(text) // 2])  # a run killed mid-write
     broken = json.loads((sim / "elastic-8x-a3p0-s0.json").read_text())
     del broken["rmse_per_shape"]
-    (sim / "elastic-8x-a3p0-s0.json").write_text(json.dumps(broken))  # the elastic RL run of Table I
+    (sim / "elastic-8x-a3p0-s0.json").write_text(json.dumps(broken))  # the elastic RL runs of Table I: one broken,
+    (sim / "elastic-8x-sel-s1.json").unlink()  # the other never evaluated
     one_seed = json.loads((sim / "soft-4x-a2p5-s1.json").read_text())
     one_seed["rmse_mean"] = "nan"
     (sim / "soft-4x-a2p5-s1.json").write_text(json.dumps(one_seed))  # one of two seeds
     (inputs.tracking_dir / "elastic" / "tracking_metrics.json").unlink()
-    (inputs.models_dir / "soft-8x-a1p0-s0" / "metrics.json").write_text("{not json")
-    (inputs.models_dir / "soft-8x-a1p0-s0" / "losses.csv").write_text("step,critic_loss\n20,abc\n")
+    (inputs.models_dir / "soft-8" / "soft-8x-a1p0-s0" / "metrics.json").write_text("{not json")
+    (inputs.models_dir / "soft-8" / "soft-8x-a1p0-s0" / "losses.csv").write_text("step,critic_loss\n20,abc\n")
 
     assert run_stage(report_stage.main, inputs.argv()) == 0
     out = inputs.out
@@ -396,6 +468,7 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
     assert all(cell["mean"] is None and cell["n_seeds"] == 0 for cell in table["elastic"]["rl"].values())
     assert table["elastic"]["rl_minus_baseline"]["paper"]["mean"] is None
     assert "missing key 'rmse_per_shape'" in table["elastic"]["missing"]["rl"]
+    assert "elastic-8x-sel-s1.json: missing (file not found)" in table["elastic"]["missing"]["rl"]
     assert table["elastic"]["baseline"]["paper"]["mean"] == pytest.approx(np.mean(inputs.paper["baseline-elastic"]))
     assert table["soft"]["missing"] == {}
     md = (out / "table1.md").read_text()
@@ -410,9 +483,10 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
 
     page = (out / "index.html").read_text()
     warn = page.split('<div class="warn">', 1)[1].split("</div>", 1)[0]
-    assert "7 input(s) missing or unusable" in warn
+    assert "8 input(s) missing or unusable" in warn
     for needle in (
         "soft-2x-a2p5-s0.json</code>: missing (file not found)",
+        "elastic-8x-sel-s1.json</code>: missing (file not found)",
         "soft-1x-a2p5-s0.json</code>: not valid JSON",
         "elastic-8x-a3p0-s0.json</code>: missing key &#x27;rmse_per_shape&#x27;",
         "soft-4x-a2p5-s1.json</code>: rmse_mean &#x27;nan&#x27; disagrees",
@@ -423,7 +497,7 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
         assert needle in warn, needle
     assert page.count('<td class="missing">') >= 10
     manifest = json.loads((out / "report_manifest.json").read_text())
-    assert manifest["n_missing"] == 7 and manifest["inputs"]["evaluations"]["soft-2x-a2p5-s0"].startswith("missing")
+    assert manifest["n_missing"] == 8 and manifest["inputs"]["evaluations"]["soft-2x-a2p5-s0"].startswith("missing")
     assert "missing evaluation soft-2x-a2p5-s0" in capsys.readouterr().err
 
 
@@ -439,7 +513,8 @@ def test_nothing_reportable_exits_2_without_outputs(tmp_path: Path, write_params
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    n_inputs = 2 * 3 + 3 * len(EXPERIMENTS) + 2  # evaluations (3 per material + runs), training metrics, curves, tracking
+    # evaluations (3 per material + runs), training metrics, curves, tracking, a selection.json per train group
+    n_inputs = 2 * 3 + 3 * len(EXPERIMENTS) + 2 + len(GROUPS)
     assert len(lines) == 1 and lines[0].startswith(f"error: nothing to report: none of the {n_inputs} inputs is usable")
     assert "baseline-soft.json: not valid JSON" in lines[0]
     assert not out.exists()
@@ -448,14 +523,15 @@ def test_nothing_reportable_exits_2_without_outputs(tmp_path: Path, write_params
 @pytest.mark.parametrize(
     ("report", "message"),
     [
-        (
-            {"rl_runs": {"soft": "elastic-8x-a3p0-s0"}},
-            "report.rl_runs.soft: run 'elastic-8x-a3p0-s0' trains on elastic, not soft",
-        ),
-        ({"rl_runs": {"soft": "soft-9x"}}, "report.rl_runs.soft: run 'soft-9x' is not in experiments"),
-        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "modes": "sim"}, "report.modes: unknown key"),
-        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "mode": "real"}, "report.mode: must be one of ['sim', 'robot']"),
-        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}, "aug_sweep": {"studies": []}}, "report.aug_sweep.studies: must name"),
+        ({"rl_groups": {"soft": "elastic-8"}}, "report.rl_groups.soft: train group 'elastic-8' trains on elastic, not soft"),
+        ({"rl_groups": {"soft": "soft-9"}}, "report.rl_groups.soft: no experiments run is in train group 'soft-9' (groups: "),
+        ({"rl_groups": {"soft": "soft-8/x"}}, "report.rl_groups.soft: must be a plain name"),
+        ({"rl_groups": {"plastic": "soft-8"}}, "report.rl_groups.plastic: unknown material"),
+        ({"rl_groups": {}}, "report.rl_groups: must name the RL train group of at least one material"),
+        ({"rl_runs": {"soft": "soft-8x-a3p0-s0"}}, "report.rl_runs: unknown key"),  # the key before train groups
+        ({"rl_groups": {"soft": "soft-8"}, "modes": "sim"}, "report.modes: unknown key"),
+        ({"rl_groups": {"soft": "soft-8"}, "mode": "real"}, "report.mode: must be one of ['sim', 'robot']"),
+        ({"rl_groups": {"soft": "soft-8"}, "aug_sweep": {"studies": []}}, "report.aug_sweep.studies: must name"),
     ],
 )
 def test_bad_report_params_exit_2_naming_the_key(
@@ -505,7 +581,7 @@ def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
 ) -> None:
     """The report reads only files DVC tracks: an MLflow train run's loss history is not a fallback."""
     run_name = "soft-1x-a2p5-s0"
-    (inputs.models_dir / run_name / LOSSES_FILE).unlink()
+    (inputs.models_dir / "soft-1" / run_name / LOSSES_FILE).unlink()
     with experiment.stage_run("train", "aug_sweep", run_name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
         for step in (20, 40, 60):
             run.log_metrics({"losses/critic_loss": 1.0 / step}, step=step)
@@ -514,7 +590,7 @@ def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
         load_report_params(Params.read(inputs.params)), InputPaths(inputs.eval_dir, inputs.tracking_dir, inputs.models_dir)
     )
     curve = data.curves[run_name]
-    assert isinstance(curve, Missing) and curve.path == inputs.models_dir / run_name / LOSSES_FILE
+    assert isinstance(curve, Missing) and curve.path == inputs.models_dir / "soft-1" / run_name / LOSSES_FILE
     assert curve.reason == "missing (file not found)"
     assert [name for name, v in data.curves.items() if isinstance(v, Missing)] == [run_name]
     assert not isinstance(data.train[run_name], Missing)  # its metrics.json is still read
@@ -526,7 +602,8 @@ def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
     assert not (inputs.out / "plots" / "training" / f"{run_name}.csv").exists()
     manifest = json.loads((inputs.out / "report_manifest.json").read_text())
     assert manifest["n_missing"] == 1
-    assert manifest["inputs"]["curves"][run_name] == f"missing (file not found) ({inputs.models_dir / run_name / LOSSES_FILE})"
+    curve_path = inputs.models_dir / "soft-1" / run_name / LOSSES_FILE
+    assert manifest["inputs"]["curves"][run_name] == f"missing (file not found) ({curve_path})"
     assert f"missing training curve {run_name}" in capsys.readouterr().err
 
 
@@ -536,7 +613,7 @@ def test_experiment_with_alpha_zero_is_refused_naming_the_key(
     """The report loads experiments with pipeline.runs, as train does: TD3+BC needs alpha > 0."""
     experiments = {**EXPERIMENTS, "soft-8x-a0-s0": {**EXPERIMENTS["soft-8x-a3p0-s0"], "alpha": 0}}
     params = write_params(tmp_path, {"experiments": experiments, "report": REPORT})
-    with pytest.raises(ConfigError, match=r"^experiments\.soft-8x-a0-s0\.alpha: must be > 0, got 0"):
+    with pytest.raises(ConfigError, match=r"^experiments\.soft-8x-a0-s0\.alpha: must be > 0 or 'select', got 0"):
         load_report_params(Params.read(params))
 
     argv = ["--params", str(params), "--eval", str(tmp_path), "--tracking", str(tmp_path), "--models", str(tmp_path)]
@@ -549,55 +626,240 @@ def test_experiment_with_alpha_zero_is_refused_naming_the_key(
     assert loaded.experiments["soft-8x-a0-s0"].alpha == 0.5
 
 
-# --------------------------------------------------------------------------- alpha chosen on train goals
+# --------------------------------------------------------------------------- Table I's RL: the train stage's selection
 
 
-def test_alpha_of_table1_is_chosen_on_train_goals_and_reads_no_test_goal(
-    inputs: Inputs, store: str, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """On the test goals alpha 3 is best (build_inputs); on the train goals alpha 1 is, and the
-    report must follow the train goals, reading nothing else to choose."""
-    from pipeline.report import inputs as report_inputs
-    from pipeline.report.selection import choose_rl
+def test_table1_pools_exactly_the_runs_of_selection_json(inputs: Inputs, store: str) -> None:
+    """train@soft-8 chose alpha 1 on train goals; on the test goals alpha 3 is best (build_inputs).
+    The report follows the file: it pools exactly the runs listed there and chooses nothing itself."""
+    runs = ["soft-8x-a1p0-s0", "soft-8x-sel-s2"]
+    doc = selection_doc("soft-8", 1.0, runs)
+    write_selection(inputs.models_dir, "soft-8", doc)
+    test_means = {r: np.mean(inputs.paper[r]) for r in ("soft-8x-a1p0-s0", "soft-8x-a2p5-s0", "soft-8x-a3p0-s0")}
+    assert min(test_means, key=test_means.get) == "soft-8x-a3p0-s0"  # the test goals would pick alpha 3
 
-    train_dir = inputs.root / "reports" / "eval" / "sim-train"
-    train_errors = {"soft-8x-a1p0-s0": 0.01, "soft-8x-a2p5-s0": 0.02, "soft-8x-a3p0-s0": 0.03, "soft-8x-a3p0-s1": 0.05}
-    for run, err in train_errors.items():
-        write_evaluation(train_dir / f"{run}.json", "soft", run, [err] * 8, [[err] * 8] * 4, extra={"goal_split": "train"})
-    # a test-goal file put where train-goal ones belong is refused, not used
-    shutil.copy(inputs.eval_dir / "sim" / "soft-4x-a2p5-s0.json", train_dir / "soft-4x-a2p5-s0.json")
-    test_means = {r: np.mean(inputs.paper[r]) for r in train_errors}
-    assert min(test_means, key=test_means.get).startswith("soft-8x-a3p0")  # the test goals would pick alpha 3
-
-    params = load_report_params(Params.read(inputs.params))
-    opened: list[Path] = []
-    read_json = report_inputs.read_json
-    monkeypatch.setattr(report_inputs, "read_json", lambda path: opened.append(Path(path)) or read_json(path))
-    scores = report_inputs.read_train_scores(params, train_dir)
-    assert opened and all(p.parent == train_dir for p in opened)  # the selection's only reads
-    assert isinstance(scores["soft-4x-a2p5-s0"], Missing) and "not 'train'" in scores["soft-4x-a2p5-s0"].reason
-    monkeypatch.setattr(report_inputs, "read_json", read_json)
-    # the choice sees the params and these scores only: with every test-goal file gone it is the same
-    shutil.rmtree(inputs.eval_dir / "sim")
-    choice = choose_rl(params, "soft", scores)
-    assert (choice.alpha, choice.runs, choice.source) == (1.0, ("soft-8x-a1p0-s0",), "train-goal evaluations")
-    by_alpha = {c["alpha"]: c["train_rmse_mean"] for c in choice.candidates}
-    assert list(by_alpha) == [1.0, 2.5, 3.0] and by_alpha[1.0] < by_alpha[2.5] < by_alpha[3.0]
-
-    # The report with --train-eval uses the chosen alpha's test-goal runs for Table I.
-    fresh = build_inputs(inputs.root / "fresh", lambda folder, sections: _params(folder, inputs.params))
-    argv = [*fresh.argv(), "--train-eval", str(train_dir)]
-    assert run_stage(report_stage.main, argv) == 0
-    table = json.loads((fresh.out / "table1.json").read_text())
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    table = json.loads((inputs.out / "table1.json").read_text())
     soft = table["soft"]
-    assert soft["rl_selection"]["alpha"] == 1.0 and soft["runs"]["rl"] == ["soft-8x-a1p0-s0"]
-    assert soft["rl"]["paper"]["mean"] == pytest.approx(np.mean(fresh.paper["soft-8x-a1p0-s0"]))
-    assert soft["rl"]["paper"]["n_seeds"] == 1
-    elastic = table["elastic"]["rl_selection"]
-    assert elastic["source"] == "report.rl_runs" and "no candidate run has a usable train-goal evaluation" in elastic["notes"][0]
-    manifest = json.loads((fresh.out / "report_manifest.json").read_text())
+    assert soft["runs"]["rl"] == runs and soft["missing"] == {}
+    assert soft["rl_selection"] == {
+        "group": "soft-8",
+        **{k: doc[k] for k in ("alpha", "ratio", "strategy", "runs", "source", "candidates", "notes")},
+    }
+    pooled = [v for r in runs for v in inputs.paper[r]]
+    assert soft["rl"]["paper"]["mean"] == pytest.approx(np.mean(pooled)) and soft["rl"]["paper"]["n_seeds"] == 2
+    assert soft["rl_minus_baseline"]["paper"]["n_seeds"] == [2, 1]
+    assert table["elastic"]["runs"]["rl"] == SELECTIONS["elastic-8"][1]  # the other group's file, unchanged
+    md = (inputs.out / "table1.md").read_text()
+    assert "RL (8x, α=1, 2 seeds)" in md and "RL runs: soft-8x-a1p0-s0, soft-8x-sel-s2 (train group soft-8, α = 1" in md
+    page = (inputs.out / "index.html").read_text()
+    assert "<td>soft-8x-sel-s2</td><td>alpha_sweep</td><td>soft</td><td>8x</td><td>1 (selected)</td>" in page
+    alpha = read_csv(inputs.out / "plots" / "alpha_sweep.csv")
+    assert [(r["alpha"], r["n_runs"]) for r in alpha] == [("1", "1"), ("2.5", "1"), ("3", "2")]  # no select run in it
+    manifest = json.loads((inputs.out / "report_manifest.json").read_text())
     assert manifest["table1"]["rl_selection"]["soft"]["alpha"] == 1.0
-    assert manifest["inputs"]["train_goal_evaluations"]["soft-8x-a1p0-s0"] == "ok"
+
+
+@pytest.mark.parametrize(("damage", "reason"), [("absent", "missing (file not found)"), ("truncated", "not valid JSON")])
+def test_missing_selection_json_renders_a_missing_rl_cell_naming_the_file(
+    damage: str, reason: str, inputs: Inputs, store: str, capsys: pytest.CaptureFixture
+) -> None:
+    path = inputs.models_dir / "soft-8" / SELECTION_FILE
+    if damage == "absent":
+        path.unlink()
+    else:
+        path.write_text(path.read_text()[:40])
+
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    out = inputs.out
+    table = json.loads((out / "table1.json").read_text())
+    soft = table["soft"]
+    assert soft["runs"]["rl"] == [] and all(c["mean"] is None and c["n_seeds"] == 0 for c in soft["rl"].values())
+    assert soft["rl_minus_baseline"]["paper"]["mean"] is None
+    assert soft["rl_selection"]["alpha"] is None and soft["rl_selection"]["group"] == "soft-8"
+    assert set(soft["missing"]) == {"rl"}
+    assert soft["missing"]["rl"].startswith(f"selection of train group soft-8: {path}: {reason}")
+    assert soft["baseline"]["paper"]["mean"] == pytest.approx(np.mean(inputs.paper["baseline-soft"]))
+    assert table["elastic"]["missing"] == {} and table["elastic"]["rl"]["paper"]["n_seeds"] == 2
+    md = (out / "table1.md").read_text()
+    assert "| RL (8x, no α, 0 seeds) | missing | missing | missing | missing |" in md
+    assert f"- soft rl: selection of train group soft-8: {path}: {reason}" in md
+    for name in FIGURES:
+        png_size(out / name)
+    page = (out / "index.html").read_text()
+    warn = page.split('<div class="warn">', 1)[1].split("</div>", 1)[0]
+    assert "1 input(s) missing or unusable" in warn and f"selection soft-8: <code>{path}</code>: {reason}" in warn
+    assert "<td>soft-8x-sel-s2</td><td>alpha_sweep</td><td>soft</td><td>8x</td><td>select</td>" in page
+    manifest = json.loads((out / "report_manifest.json").read_text())
+    assert manifest["n_missing"] == 1 and manifest["inputs"]["selections"]["soft-8"].startswith("missing")
+    client = experiment.make_client()
+    exp_id = client.get_experiment_by_name("report").experiment_id  # the store is shared: this test's run is the last
+    run = client.search_runs([exp_id], "attributes.run_name = 'report-sim'", order_by=["attributes.start_time DESC"])[0]
+    assert "table1/soft/rl_alpha" not in run.data.metrics and run.data.metrics["table1/elastic/rl_alpha"] == 3.0
+    captured = capsys.readouterr()
+    assert "Table I soft (RL: none; train group soft-8: its selection is missing" in captured.out
+    assert f"missing selection soft-8: {path}" in captured.err
+
+
+def test_selection_json_listing_a_run_not_in_experiments_is_reported(inputs: Inputs) -> None:
+    path = write_selection(inputs.models_dir, "soft-8", selection_doc("soft-8", 3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s9"]))
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    soft = json.loads((inputs.out / "table1.json").read_text())["soft"]
+    why = "runs lists run 'soft-8x-a3p0-s9', which is not in experiments (train group soft-8 has: soft-8x-a2p5-s0, "
+    assert soft["missing"]["rl"].startswith(f"selection of train group soft-8: {path}: {why}")
+    assert soft["runs"]["rl"] == [] and soft["rl"]["paper"]["mean"] is None  # not the one listed run that exists
+    page = _unescape((inputs.out / "index.html").read_text())
+    assert f"selection soft-8: <code>{path}</code>: {why}" in page
+
+
+def _variant(doc: dict[str, Any], change: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in {**doc, **change}.items() if v != "DROP"}
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"group": "soft-4"}, "group is 'soft-4', expected 'soft-8'"),
+        ({"material": "elastic"}, "material is 'elastic', expected 'soft'"),
+        ({"ratio": 4}, "ratio is 4, expected 8"),
+        ({"strategy": "inter"}, "strategy is 'inter', expected 'intra'"),
+        ({"goal_split": "test"}, "goal_split is 'test', not 'train': the α must be chosen on training goals"),
+        ({"goal_split": "DROP"}, "goal_split is None, not 'train'"),
+        ({"runs": "DROP"}, "missing key 'runs'"),
+        ({"alpha": 0}, "alpha is 0, not a number > 0"),
+        ({"alpha": "3"}, "alpha is '3', not a number > 0"),
+        ({"alpha": None}, "alpha is null but runs lists soft-8x-a3p0-s0"),
+        (
+            {"alpha": None, "runs": [], "selected_runs": []},
+            "alpha is null (nothing chosen) but experiments has select runs in soft-8: soft-8x-sel-s2",
+        ),
+        ({"runs": []}, "runs is empty although alpha 3 was chosen"),
+        ({"runs": "soft-8x-a3p0-s0"}, "runs is not a list of run names"),
+        (
+            {"runs": ["soft-8x-a3p0-s0", "soft-4x-a2p5-s0"]},
+            "runs lists run 'soft-4x-a2p5-s0', which is in train group soft-4, not soft-8",
+        ),
+        (
+            {"runs": ["soft-8x-a1p0-s0", "soft-8x-sel-s2"]},
+            "runs lists 'soft-8x-a1p0-s0', which trains at α=1, not the chosen α=3",
+        ),
+        (
+            {"runs": ["soft-8x-a3p0-s0", "soft-8x-a3p0-s0"]},
+            "runs lists 'soft-8x-a3p0-s0' and 'soft-8x-a3p0-s0', both seed 0: Table I pools one run per seed",
+        ),
+        ({"selected_runs": ["soft-8x-a3p0-s1"]}, "selected_runs lists 'soft-8x-a3p0-s1', which is not a select run"),
+        (
+            {"selected_runs": ["elastic-8x-sel-s1"]},
+            "selected_runs lists run 'elastic-8x-sel-s1', which is in train group elastic-8",
+        ),
+        ({"candidates": [{"alpha": 3.0, "runs": ["nope"]}]}, "candidates[0].runs lists run 'nope', which is not in experiments"),
+        ({"candidates": {"3.0": []}}, "candidates is not a list of objects"),
+    ],
+)
+def test_read_rl_choice_checks_the_file_against_experiments(
+    change: dict[str, Any], reason: str, tmp_path: Path, write_params: Callable[..., Path]
+) -> None:
+    params = load_report_params(Params.read(write_params(tmp_path, {"experiments": EXPERIMENTS, "report": REPORT})))
+    good = selection_doc("soft-8", *SELECTIONS["soft-8"])
+    path = write_selection(tmp_path / "models", "soft-8", _variant(good, change))
+    got = read_rl_choice(tmp_path / "models", params, "soft-8")
+    assert isinstance(got, Missing) and got.path == path and got.reason.startswith(reason), got
+
+
+def test_read_rl_choice_reads_what_the_train_stage_chose(tmp_path: Path, write_params: Callable[..., Path]) -> None:
+    params = load_report_params(Params.read(write_params(tmp_path, {"experiments": EXPERIMENTS, "report": REPORT})))
+    models = tmp_path / "models"
+    doc = selection_doc("soft-8", *SELECTIONS["soft-8"])
+    write_selection(models, "soft-8", doc)
+    choice = read_rl_choice(models, params, "soft-8")
+    assert choice == RlChoice(
+        "soft", 8.0, "intra", 3.0, tuple(SELECTIONS["soft-8"][1]), "train-goal evaluations", tuple(doc["candidates"])
+    )
+    assert [c["alpha"] for c in choice.candidates] == [1.0, 2.5, 3.0]
+    # a select run left out of runs (its seed taken by a numeric run at alpha) but in selected_runs: fine
+    write_selection(models, "soft-8", selection_doc("soft-8", 3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1"]))
+    fine = read_rl_choice(models, params, "soft-8")
+    assert isinstance(fine, RlChoice) and fine.runs == ("soft-8x-a3p0-s0", "soft-8x-a3p0-s1") and fine.notes == ()
+    # a select run of experiments the file does not list at all (trained before it was added): a note, not an error
+    stale_doc = {**selection_doc("soft-8", 3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1"]), "selected_runs": []}
+    write_selection(models, "soft-8", stale_doc)
+    stale = read_rl_choice(models, params, "soft-8")
+    assert isinstance(stale, RlChoice) and stale.runs == ("soft-8x-a3p0-s0", "soft-8x-a3p0-s1")
+    assert stale.notes == ("select run(s) of experiments not in selection.json: soft-8x-sel-s2 (stale file?)",)
+    # a group without select runs: no alpha, no runs, still a valid file
+    write_selection(models, "soft-4", selection_doc("soft-4"))
+    none = read_rl_choice(models, params, "soft-4")
+    assert isinstance(none, RlChoice) and (none.alpha, none.runs, none.source) == (None, (), "no selection")
+    assert "file not found" in read_rl_choice(models, params, "soft-2").reason
+    (models / "soft-8" / SELECTION_FILE).write_text("[1]")
+    assert "not a JSON object" in read_rl_choice(models, params, "soft-8").reason
+
+
+def test_rl_group_without_select_runs_has_a_missing_rl_cell(inputs: Inputs) -> None:
+    """report.rl_groups naming a group whose train stage selected nothing (no select runs): said so, no crash."""
+    params = yaml.safe_load(inputs.params.read_text())
+    params["report"]["rl_groups"]["soft"] = "soft-4"
+    inputs.params.write_text(yaml.safe_dump(params))
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    soft = json.loads((inputs.out / "table1.json").read_text())["soft"]
+    assert soft["runs"]["rl"] == [] and soft["rl"]["paper"]["mean"] is None
+    assert soft["missing"]["rl"] == "train group soft-4 chose no RL runs (no selection: it has no select runs)"
+    assert soft["rl_selection"]["source"] == "no selection" and soft["rl_selection"]["ratio"] == 4.0
+    assert "(train group soft-4 selected no α (no selection))" in (inputs.out / "table1.md").read_text()
+
+
+def test_report_opens_no_train_goal_evaluation(inputs: Inputs, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Table I's alpha is chosen by train@<group>: the report reads no train-goal evaluation
+    (reports/eval/sim-train is not an input any more, even where such files lie) and no flag names one."""
+    import builtins
+    import pathlib
+
+    decoy = inputs.eval_dir / "sim-train"
+    for run in EXPERIMENTS:  # train-goal files that would choose alpha 1 if they were read
+        err = 0.01 if "a1p0" in run else 0.05
+        write_evaluation(decoy / f"{run}.json", "soft", run, [err] * 8, [[err] * 8] * 4, extra={"goal_split": "train"})
+    opened: list[Path] = []
+    real_open, real_path_open = builtins.open, pathlib.Path.open
+
+    def spy_open(file: Any, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
+        if isinstance(file, str | Path) and not set(mode) & set("wax+"):
+            opened.append(Path(file).resolve())
+        return real_open(file, mode, *args, **kwargs)
+
+    def spy_path_open(self: Path, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
+        if not set(mode) & set("wax+"):
+            opened.append(self.resolve())
+        return real_path_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", spy_open)
+    monkeypatch.setattr(pathlib.Path, "open", spy_path_open)
+    assert run_stage(report_stage.main, inputs.argv()) == 0
+    monkeypatch.undo()
+
+    root = inputs.root.resolve()
+    evals = inputs.eval_dir.resolve()
+
+    def output(p: Path) -> bool:  # reports/<file>: read back only to log it as an MLflow artifact
+        return p.is_relative_to(inputs.out.resolve()) and not p.is_relative_to(evals)
+
+    read = {p for p in opened if p.is_relative_to(root) and not output(p)}
+    models, sim = inputs.models_dir.resolve(), evals / "sim"
+    expected = {inputs.params.resolve()}
+    expected |= {sim / f"{p}-{m}.json" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "pose_oracle")}
+    expected |= {sim / f"{r}.json" for r in EXPERIMENTS}
+    expected |= {models / run_group(r) / r / f for r in EXPERIMENTS for f in (METRICS_FILE, LOSSES_FILE)}
+    expected |= {models / g / SELECTION_FILE for g in GROUPS}
+    expected |= {(inputs.tracking_dir / m / "tracking_metrics.json").resolve() for m in TRACKING}
+    assert read == expected and not any(p.is_relative_to(decoy.resolve()) for p in opened)
+    table = json.loads((inputs.out / "table1.json").read_text())
+    assert table["soft"]["rl_selection"]["alpha"] == 3.0 and table["soft"]["runs"]["rl"] == SELECTIONS["soft-8"][1]
+
+    # The flag that pointed the report at train-goal evaluations is gone.
+    with pytest.raises(SystemExit) as exit_info:
+        run_stage(report_stage.main, [*inputs.argv(), "--train-eval", str(decoy)])
+    assert exit_info.value.code == 2
+    shutil.rmtree(decoy)
+    assert run_stage(report_stage.main, inputs.argv()) == 0  # and nothing misses the folder
 
 
 def _params(folder: Path, source: Path) -> Path:

@@ -272,6 +272,10 @@ def test_corrupt_checkpoint_starts_over_with_a_warning(dataset: GoalDataset, tmp
 def test_config_errors_name_the_key() -> None:
     with pytest.raises(ConfigError, match=r"train\.alpha"):
         from_mapping(RunSpec, {**SPEC.__dict__, "alpha": 0.0}, "train")
+    with pytest.raises(ConfigError, match=r"train\.backend"):
+        from_mapping(TrainConfig, {"backend": "jax"}, "train")
+    with pytest.raises(ConfigError, match=r"train\.precision"):
+        from_mapping(TrainConfig, {"backend": "d3rlpy", "precision": "bf16"}, "train")
     with pytest.raises(ConfigError, match=r"train\.run"):
         from_mapping(RunSpec, {**SPEC.__dict__, "run": ".."}, "train")
     with pytest.raises(ConfigError, match=r"train\.dropout"):
@@ -289,49 +293,65 @@ train:
   hidden_units: 16
   n_layers: 2
   torch_threads: 1
+  backend: {backend}
+  precision: fp32
 experiments:
-  soft-2-a2p5-s0: {{study: unit_train, material: soft, ratio: 2, alpha: {alpha}, seed: 0, strategy: {strategy}}}
+  soft-2-a2p5-s0: {{study: unit_train, material: soft, ratio: {ratio}, alpha: {alpha}, seed: 0, strategy: {strategy}}}
+train_groups:
+  soft-2: {{material: soft, ratio: 2}}
+  soft-4: {{material: soft, ratio: 4}}
 """
+RUN = "soft-2-a2p5-s0"
 
 
-def _params(tmp_path: Path, n_steps: int, alpha: float = 2.5, strategy: str = "intra") -> Path:
+def _params(
+    tmp_path: Path, n_steps: int, alpha: float | str = 2.5, strategy: str = "intra", backend: str = "d3rlpy", ratio: int = 2
+) -> Path:
     params = tmp_path / "params.yaml"
-    params.write_text(PARAMS.format(n_steps=n_steps, alpha=alpha, strategy=strategy))
+    params.write_text(PARAMS.format(n_steps=n_steps, alpha=alpha, strategy=strategy, backend=backend, ratio=ratio))
     return params
 
 
-def _argv(params: Path, dataset_dir: Path, out: Path) -> list[str]:
-    return ["--params", str(params), "--run", "soft-2-a2p5-s0", "--dataset", str(dataset_dir), "--out", str(out)]
+def _argv(params: Path, dataset_dir: Path, out: Path, group: str = "soft-2") -> list[str]:
+    return ["--params", str(params), "--group", group, "--dataset", str(dataset_dir), "--out", str(out)]
 
 
-def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("backend", ["d3rlpy", "stacked"])
+def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, backend: str) -> None:
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
-    params = _params(tmp_path, 300)
-    out = tmp_path / "models" / "soft-2-a2p5-s0"
+    params = _params(tmp_path, 300, backend=backend)
+    out = tmp_path / "models" / "soft-2"
+    model = out / RUN
+    checkpoints = out.with_name(f"{out.name}.checkpoints")
+    # The fixed-alpha phase's checkpoints: one folder per run (d3rlpy), one for the group (stacked).
+    phase = checkpoints / "fixed" / RUN if backend == "d3rlpy" else checkpoints / "fixed"
     env = {**os.environ, "PYTHONPATH": str(REPO), "MLFLOW_TRACKING_URI": store}
     proc = subprocess.Popen(
         [sys.executable, "-m", "stages.train", *_argv(params, dataset_dir, out)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
-    latest = out.with_name(f"{out.name}.checkpoints") / LATEST
+    latest = phase / LATEST
     deadline = time.monotonic() + 90
     while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
-    killed = read_latest(out.with_name(f"{out.name}.checkpoints"))
+    killed = read_latest(phase)
     assert killed is not None and 50 <= killed["step"] < 300
-    assert not (out / "policy.pt").exists()
+    assert not (model / "policy.pt").exists()
 
     assert run_stage(train_stage.main, _argv(params, dataset_dir, out)) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
-    config = json.loads((out / "config.json").read_text())
+    metrics = json.loads((model / "metrics.json").read_text())
+    config = json.loads((model / "config.json").read_text())
     assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 300
     assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300
-    assert config["mlflow_run_id"] == killed["mlflow_run_id"]  # the same MLflow run continues
-    assert not (out.with_name(f"{out.name}.checkpoints")).exists()  # cleared after a finished run
+    assert config["train"]["backend"] == backend and config["train_group"] == "soft-2"
+    leftovers = [p for p in checkpoints.rglob("*") if p.is_file()] if checkpoints.exists() else []
+    assert not leftovers  # cleared after a finished run
+    selection = json.loads((out / "selection.json").read_text())
+    assert selection["group"] == "soft-2" and selection["alpha"] is None and selection["runs"] == []  # no select run
 
     from pipeline.experiment import make_client
 
@@ -340,8 +360,13 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     assert run.info.status == "FINISHED"
     assert run.data.params["alpha"] == "2.5" and run.data.params["ratio"] == "2" and run.data.params["seed"] == "0"
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "losses/critic_loss")]
-    assert steps[-1] == 300 and len(steps) == len(set(steps)) and killed["step"] + 50 in steps
+    # The loss history survives the kill: every epoch once, those before it included.
+    assert steps == list(range(50, 301, 50)) and killed["step"] + 50 in steps
     assert "final/critic_loss" in run.data.metrics
+    # The killed attempt left no half-open MLflow run behind: the run opens when its policy is exported.
+    study = client.get_experiment_by_name("unit_train")
+    assert study is not None
+    assert [r.info.status for r in client.search_runs([study.experiment_id])] == ["FINISHED"]
 
 
 def test_stage_errors_name_key_or_file(
@@ -349,17 +374,23 @@ def test_stage_errors_name_key_or_file(
 ) -> None:
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
     out = tmp_path / "m"
-    for alpha in (0, -1):
+    for alpha in (0, -1, "null", "best"):
         assert run_stage(train_stage.main, _argv(_params(tmp_path, 10, alpha=alpha), dataset_dir, out)) == 2
-        assert "experiments.soft-2-a2p5-s0.alpha" in capsys.readouterr().err
+        assert f"experiments.{RUN}.alpha" in capsys.readouterr().err
     # A run that claims another relabelling strategy than its dataset was built with.
     assert run_stage(train_stage.main, _argv(_params(tmp_path, 10, strategy="mixed"), dataset_dir, out)) == 2
     err = capsys.readouterr().err
-    assert "experiments.soft-2-a2p5-s0.strategy" in err and "'intra'" in err and "config.json" in err
+    assert f"experiments.{RUN}.strategy" in err and "'intra'" in err and "config.json" in err
+    # A group whose dataset was built at another ratio than its runs'.
+    assert run_stage(train_stage.main, _argv(_params(tmp_path, 10, ratio=4), dataset_dir, out, group="soft-4")) == 2
+    err = capsys.readouterr().err
+    assert f"experiments.{RUN}.ratio" in err and "config.json" in err
     params = _params(tmp_path, 10)
-    unknown = ["--params", str(params), "--run", "nope", "--dataset", str(dataset_dir), "--out", str(out)]
-    assert run_stage(train_stage.main, unknown) == 2
-    assert "experiments.nope: missing section" in capsys.readouterr().err
+    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, group="nope")) == 2
+    assert "--group: 'nope' is not in train_groups" in capsys.readouterr().err
+    # A listed group that no run trains on.
+    assert run_stage(train_stage.main, _argv(params, dataset_dir, out, group="soft-4")) == 2
+    assert "train_groups.soft-4" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert run_stage(train_stage.main, _argv(params, empty, out)) == 2

@@ -20,12 +20,13 @@ single); a train-goal one (``goal_split="train"``, for tuning only) runs
 
 Metrics file: the scores of :func:`~pipeline.evaluation.metrics.build_metrics`
 (the paper protocol's headline numbers, ``random``, ``protocols``,
-``selection_rmse_m``), then ``wall_s``, ``rollout_wall_s`` and
-``sim_time_s``, the goal split and pool (``goal_split``, ``goal_episodes``,
+``selection_rmse_m``), then ``sim_time_s``, the goal split and pool (``goal_split``, ``goal_episodes``,
 ``n_goals``, ``goal_classes``, ``stand_ins``), the resolved ``config``, what the policy
 source records about itself (a run's ``run``, ``model`` and ``train``; the
 baseline's ``baseline``; a reference policy's ``reference``, and the pose
-oracle's ``reachability``), ``logs`` and ``rrd``.
+oracle's ``reachability``), ``logs`` and ``rrd``. No wall time: the file is
+a function of its inputs (``wall_s`` and ``rollout_wall_s`` are in the
+returned dict, for MLflow).
 """
 
 from __future__ import annotations
@@ -152,9 +153,8 @@ def evaluate_policy(
             sim_rig.sim.close()
     rollout_s = time.perf_counter() - t0
     result = score_logs(files, cfg, cfgs.logs, mode, source.name, source.material, with_images=mode == "robot")
+    timings = {"wall_s": time.perf_counter() - t0, "rollout_wall_s": rollout_s}
     info = {
-        "wall_s": time.perf_counter() - t0,
-        "rollout_wall_s": rollout_s,
         "sim_time_s": sum(len(s.goals) * s.hold_s for s in sequences),
         "goal_split": goal_split,
         "goal_episodes": [g.episode for g in pool],
@@ -164,7 +164,7 @@ def evaluate_policy(
         "config": resolved_config(cfg),
         **source_info(source, result, cfg),
     }
-    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)
+    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info, timings)
 
 
 def source_info(source: PolicySource, result: EvaluationResult, cfg: EvaluateConfig) -> dict[str, Any]:
@@ -189,9 +189,8 @@ def rescore_logs(
     name, material = (source.name, source.material) if source is not None else (None, None)
     result = score_logs(find_sequence_logs(paths.log_dir), cfg, log_cfg, mode, name, material, with_images=True)
     info = {
-        "wall_s": time.perf_counter() - t0,
         "scored_from": str(paths.log_dir),
         "config": resolved_config(cfg),
         **(source_info(source, result, cfg) if source is not None else {}),
     }
-    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info)
+    return write_outputs(result, paths.out_json, paths.rrd, write_rrd, info, {"wall_s": time.perf_counter() - t0})

@@ -307,14 +307,19 @@ def write_outputs(
     rrd: Path | None,
     write_rrd: RrdWriter | None,
     extra: Mapping[str, Any],
+    timings: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
-    """The metric file (atomically) and the Rerun recording; returns the metrics written."""
+    """The metric file (atomically) and the Rerun recording; returns the metrics written plus ``timings``.
+
+    Wall times (``timings``) go to MLflow only, not into the file: the file is a
+    DVC output and a function of its inputs, so a rerun that computes the same
+    scores writes the same bytes."""
     metrics = {**result.metrics, **extra, "logs": [str(log.path) for log in result.logs]}
     if rrd is not None and write_rrd is not None:
         metrics["rrd"] = str(write_rrd(result.logs, result.scores, Path(rrd)))
     check_finite(metrics)
     atomic_write_json(Path(out_json), metrics)
-    return metrics
+    return {**metrics, **(timings or {})}
 
 
 def mlflow_metrics(metrics: Mapping[str, Any], prefix: str) -> dict[str, float]:

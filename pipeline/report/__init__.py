@@ -12,18 +12,22 @@ is tuned or re-run):
   ``rmse_mean/std/min/max``, ``random`` statistics, ``inversion_success``,
   ``final_shapes`` with goal and reached 18x2 shapes, ``protocols`` with
   every protocol's per-goal RMSE, the pose oracle's ``reachability``);
-* with ``--train-eval`` (``reports/eval/sim-train``), ``<run>.json`` of every
-  run scored on training goals: only their ``selection_rmse_m``, to choose
-  Table I's α (:mod:`~pipeline.report.selection`);
 * ``<tracking>/<material>/tracking_metrics.json`` (``mean_mm``, ``p95_mm``,
   ``max_mm``, ``fps``) of the track stage;
-* ``<models>/<run>/metrics.json`` (final losses, steps, wall time) and
-  ``<models>/<run>/losses.csv`` (``step`` + one column per loss, per epoch)
-  of the train stage (file names from :mod:`pipeline.runs`).
+* ``<models>/<group>/<run>/metrics.json`` (final losses, steps, wall time)
+  and ``<models>/<group>/<run>/losses.csv`` (``step`` + one column per loss,
+  per epoch) of the train stage, ``<group>`` the run's train group
+  (``<material>-<ratio>``; file names from :mod:`pipeline.runs`);
+* ``<models>/<group>/selection.json`` of every train group: the α that
+  ``train@<group>`` chose on TRAINING goals and the runs, one per seed, it
+  names for it (:mod:`~pipeline.report.selection`). Table I's RL for a
+  material pools exactly the runs of its ``report.rl_groups`` group's file.
+  The report chooses nothing itself: it reads no train-goal metric and no
+  test metric to choose.
 
 Outputs (:func:`write_report`, every file written atomically) under ``<out>``:
 ``table1.md`` / ``table1.json`` (Table I, :mod:`~pipeline.report.table1`:
-per material the methods ``rl`` (seeds of the chosen setting pooled),
+per material the methods ``rl`` (the selected runs' seeds pooled),
 ``baseline``, ``do_nothing`` and ``pose_oracle`` on the protocols
 ``paper``, ``inversion``, ``random`` and ``single``: mean, std, 95%
 bootstrap CI over seeds x goals, the share of the do-nothing error removed,
@@ -50,9 +54,9 @@ plus ``experiments`` (:func:`pipeline.runs.load_experiments`) and
 Modules, in import order (each imports only those above it):
 
 * :mod:`~pipeline.report.config`: ReportConfig, SweepConfig, the params loader, Provenance;
+* :mod:`~pipeline.report.selection`: a train group's ``selection.json`` checked into an RlChoice;
 * :mod:`~pipeline.report.inputs`: reading the metric files, Missing markers, ReportData;
 * :mod:`~pipeline.report.stats`: seeds x goals matrices, bootstrap intervals, paired differences;
-* :mod:`~pipeline.report.selection`: Table I's RL runs, at the α chosen on training goals;
 * :mod:`~pipeline.report.table1`: Table I as JSON and Markdown;
 * :mod:`~pipeline.report.tables`: the Fig. 5 sweep points, tracking summary, per-run rows;
 * :mod:`~pipeline.report.figures`: the matplotlib figures as PNG bytes;

@@ -6,8 +6,12 @@ validated :class:`ReportParams`. The ``report`` section is
 :class:`ReportConfig`; the ``experiments`` go through
 :func:`pipeline.runs.load_experiments`, the spec train and evaluation use,
 so a run the train stage would refuse (α = 0, say) is refused here too,
-with ``experiments.<run>.<key>`` in the error. :class:`Provenance` is the
-git commit, time and MLflow run the HTML page and the manifest record.
+with ``experiments.<run>.<key>`` in the error. ``report.rl_groups`` names,
+per material, the train group (:attr:`pipeline.runs.RunSpec.group`) whose
+``selection.json`` gives Table I's RL runs (:mod:`~pipeline.report.selection`);
+each must be the group of some ``experiments`` run of that material.
+:class:`Provenance` is the git commit, time and MLflow run the HTML page and
+the manifest record.
 """
 
 from __future__ import annotations
@@ -40,8 +44,10 @@ class SweepConfig:
             check_range(self.alpha, f"{prefix}.alpha", lo=0.0)
 
     def selects(self, run: RunSpec) -> bool:
+        """Whether ``run`` is one of this panel's points; a ``select`` run (α chosen by its group) never is."""
         return (
-            run.study in self.studies
+            run.alpha is not None
+            and run.study in self.studies
             and run.material == self.material
             and (self.ratio is None or math.isclose(run.ratio, self.ratio))
             and (self.alpha is None or math.isclose(run.alpha, self.alpha))
@@ -52,9 +58,9 @@ class SweepConfig:
 class ReportConfig:
     """The ``report`` section of params.yaml."""
 
-    # material -> a run naming Table I's RL setting (material, ratio, strategy); its alpha is the
-    # fallback when no train-goal evaluations choose one, and every seed of the setting is pooled
-    rl_runs: dict[str, str]
+    # material -> the train group (<material>-<ratio>, pipeline.runs.RunSpec.group) of Table I's RL:
+    # its train stage's selection.json names the runs (one per seed, at the alpha it chose on train goals)
+    rl_groups: dict[str, str]
     mode: str = "sim"  # which evaluations: <eval>/<mode>/ (one of pipeline.evaluation.config.MODES)
     # Fig. 5 left: soft at alpha 2.5 over the augmentation ratios.
     aug_sweep: SweepConfig = SweepConfig(studies=("aug_sweep",), material="soft", alpha=2.5)
@@ -68,10 +74,11 @@ class ReportConfig:
         check(self.mode in MODES, f"{prefix}.mode", f"must be one of {list(MODES)}, got {self.mode!r}")
         check_range(self.n_bootstrap, f"{prefix}.n_bootstrap", lo=100, hi=1_000_000)
         check_range(self.bootstrap_seed, f"{prefix}.bootstrap_seed", lo=0)
-        check(len(self.rl_runs) > 0, f"{prefix}.rl_runs", "must name the RL run of at least one material")
-        for material, run in self.rl_runs.items():
-            check(material in MATERIALS, f"{prefix}.rl_runs.{material}", f"unknown material (known: {', '.join(MATERIALS)})")
-            check(bool(run) and "/" not in run, f"{prefix}.rl_runs.{material}", f"must be a run name, got {run!r}")
+        check(len(self.rl_groups) > 0, f"{prefix}.rl_groups", "must name the RL train group of at least one material")
+        for material, group in self.rl_groups.items():
+            key = f"{prefix}.rl_groups.{material}"
+            check(material in MATERIALS, key, f"unknown material (known: {', '.join(MATERIALS)})")
+            check_name(group, key)
         check_name(self.experiment, f"{prefix}.experiment")
 
 
@@ -95,14 +102,12 @@ def load_report_params(params: Params) -> ReportParams:
         "materials",
         f"must be a list of {list(MATERIALS)}",
     )
-    for material, run in cfg.rl_runs.items():
-        key = f"report.rl_runs.{material}"
-        check(run in experiments, key, f"run {run!r} is not in experiments (known: {', '.join(experiments) or 'none'})")
-        check(
-            experiments[run].material == material,
-            key,
-            f"run {run!r} trains on {experiments[run].material}, not {material}",
-        )
+    groups = sorted({r.group for r in experiments.values()})
+    for material, group in cfg.rl_groups.items():
+        key = f"report.rl_groups.{material}"
+        runs = [r for r in experiments.values() if r.group == group]
+        check(bool(runs), key, f"no experiments run is in train group {group!r} (groups: {', '.join(groups) or 'none'})")
+        check(runs[0].material == material, key, f"train group {group!r} trains on {runs[0].material}, not {material}")
         check(material in materials, key, f"material {material!r} is not in materials {materials}")
     return ReportParams(cfg, experiments, tuple(materials), dict(params.data))
 

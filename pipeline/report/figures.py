@@ -24,12 +24,12 @@ import io
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
-from pipeline.report.selection import choose_rl
 from pipeline.report.tables import SweepPoint, axis_label, sweep_points
 
 REFERENCE_LABELS = {"baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
@@ -91,18 +91,24 @@ def _draw_shape(ax: Any, shape: np.ndarray, **style: Any) -> None:
     ax.plot(shape[:, 1], shape[:, 0], **style)
 
 
+def _first_rl_evaluation(data: ReportData, material: str) -> Evaluation | Missing:
+    """The evaluation of the first of Table I's RL runs (its group's selection.json), or why there is none."""
+    choice = data.rl_choice(material)
+    if isinstance(choice, Missing):
+        return choice
+    if not choice.runs:
+        return Missing(Path(data.cfg.rl_groups[material]), f"no RL runs selected ({choice.source})")
+    return data.evaluation(choice.runs[0])
+
+
 def plot_final_shapes(data: ReportData, max_cols: int = 4) -> bytes:
     """Fig. 6: for each material a block of panels, one per paper-sequence goal: goal vs RL vs baseline final shapes.
 
     Every panel has the same limits and a 1:1 aspect, so bows compare across
     goals and materials as they are on the table.
     """
-    materials = list(data.cfg.rl_runs)
-    rl_runs = {m: choose_rl(data.params, m, data.train_scores).runs for m in materials}
-    evals = {
-        m: (data.evaluation(rl_runs[m][0] if rl_runs[m] else data.cfg.rl_runs[m]), data.evaluation(baseline_name(m)))
-        for m in materials
-    }
+    materials = list(data.cfg.rl_groups)
+    evals = {m: (_first_rl_evaluation(data, m), data.evaluation(baseline_name(m))) for m in materials}
     usable = [e for pair in evals.values() for e in pair if isinstance(e, Evaluation)]
     n_goals = max([len(e.final_shapes) for e in usable] or [1])
     n_cols = min(max_cols, n_goals)

@@ -21,8 +21,9 @@ from pipeline.config import to_dict
 from pipeline.report.config import Provenance
 from pipeline.report.figures import FIGURE_FILES, Figures
 from pipeline.report.inputs import TRACKING_KEYS, Missing, ReportData
-from pipeline.report.table1 import TABLE1_HEADER, reachability_text, table1_rows
+from pipeline.report.table1 import TABLE1_HEADER, reachability_text, selection_text, table1_rows
 from pipeline.report.tables import fmt, mean_std, run_rows, value_range
+from pipeline.runs import SELECT
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -37,6 +38,13 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[Any]], cls: str = "") 
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "\n".join("<tr>" + "".join(cell(v) for v in row) + "</tr>" for row in rows)
     return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>\n{body}\n</tbody></table>'
+
+
+def _alpha_text(row: Mapping[str, Any]) -> str:
+    """A run's α: its own, a ``select`` run's chosen one marked so, or ``select`` while unknown."""
+    if row["alpha"] is None:
+        return SELECT if row["alpha_selected"] else ""
+    return f"{row['alpha']:g}" + (" (selected)" if row["alpha_selected"] else "")
 
 
 def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
@@ -61,7 +69,7 @@ def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
                 r["study"],
                 r["material"],
                 "" if r["ratio"] is None else f"{r['ratio']:g}x",
-                "" if r["alpha"] is None else f"{r['alpha']:g}",
+                _alpha_text(r),
                 "" if r["seed"] is None else str(r["seed"]),
                 r["evaluation"],
                 mean_std(r["rmse"], 4) if evaluated else "missing",
@@ -115,7 +123,7 @@ def _table1_blocks(table: Mapping[str, Any]) -> list[str]:
         out += [
             f"<h3>{html.escape(material)}</h3>",
             f"<p>RL runs: <code>{html.escape(', '.join(sel['runs']) or 'none')}</code> "
-            f"(α = {sel['alpha']:g}, chosen by {html.escape(sel['source'])}); {html.escape(reachability_text(e))}</p>",
+            f"({html.escape(selection_text(sel))}); {html.escape(reachability_text(e))}</p>",
             _table(TABLE1_HEADER, table1_rows(e)),
         ]
     return out

@@ -9,17 +9,20 @@ Contract
   reference policies ``do_nothing`` and ``pose_oracle``
   (:func:`read_evaluation`: the evaluation stages' metric files, their
   per-protocol, per-goal RMSEs and the pose oracle's reachability);
-* when given (``--train-eval``), ``<train_eval>/<run>.json`` for every run:
-  the train-goal evaluations the α of Table I is chosen from
-  (:func:`read_train_score`, which reads their ``selection_rmse_m`` only,
-  and refuses a file that was not scored on train goals);
 * ``<tracking>/<material>/tracking_metrics.json`` (:func:`read_tracking`);
-* ``<models>/<run>/metrics.json`` (:func:`read_train_metrics`) and
-  ``<models>/<run>/losses.csv`` (:func:`read_loss_csv`), file names from
-  :mod:`pipeline.runs`.
+* ``<models>/<group>/<run>/metrics.json`` (:func:`read_train_metrics`) and
+  ``<models>/<group>/<run>/losses.csv`` (:func:`read_loss_csv`) of every
+  run, ``<group>`` its train group (:attr:`pipeline.runs.RunSpec.group`),
+  file names from :mod:`pipeline.runs`;
+* ``<models>/<group>/selection.json`` of every train group
+  (:func:`read_rl_choice`, checked by
+  :func:`~pipeline.report.selection.parse_selection`): the runs and α its
+  ``train@<group>`` chose on training goals, which Table I pools for the
+  groups of ``report.rl_groups``, and the α of its ``select`` runs.
 
 Nothing else: a run without ``losses.csv`` has a missing training curve,
-so the report is a function of files ``dvc.yaml`` lists as its deps.
+and no train-goal evaluation is opened (the α was chosen by the train
+stage), so the report is a function of files ``dvc.yaml`` lists as its deps.
 
 A file that is absent, unreadable, not JSON, of another material or mode, or
 missing keys becomes a :class:`Missing` (path and reason); only
@@ -40,7 +43,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.report.config import ReportConfig, ReportParams
-from pipeline.runs import LOSSES_FILE, METRICS_FILE
+from pipeline.report.selection import SELECTION_FILE, RlChoice, parse_selection, resolved_alpha
+from pipeline.runs import LOSSES_FILE, METRICS_FILE, RunSpec
 from pipeline.shape import N_POINTS
 from pipeline.stage import DataError
 
@@ -252,20 +256,14 @@ def read_evaluation(path: Path, name: str, material: str, mode: str) -> Evaluati
     )
 
 
-def read_train_score(path: Path, material: str) -> float | Missing:
-    """The ``selection_rmse_m`` of a train-goal evaluation (for choosing α), or why it is unusable.
-
-    Only train-goal files qualify: a file scored on test goals is refused, so
-    no test goal can steer the choice."""
+def read_rl_choice(models_dir: Path, params: ReportParams, group: str) -> RlChoice | Missing:
+    """``<models_dir>/<group>/selection.json``, the runs and α ``train@<group>`` chose, or why it is unusable."""
+    path = Path(models_dir) / group / SELECTION_FILE
     data = read_json(path)
     if isinstance(data, Missing):
         return data
-    if data.get("goal_split") != "train":
-        return Missing(Path(path), f"goal_split is {data.get('goal_split')!r}, not 'train': not usable for selection")
-    if data.get("material") != material:
-        return Missing(Path(path), f"material is {data.get('material')!r}, expected {material!r}")
-    score = number(data.get("selection_rmse_m"))
-    return score if score is not None else Missing(Path(path), "no finite selection_rmse_m")
+    choice = parse_selection(data, params, group)
+    return Missing(path, choice) if isinstance(choice, str) else choice
 
 
 def read_tracking(path: Path) -> dict[str, float | None] | Missing:
@@ -319,8 +317,7 @@ def read_loss_csv(path: Path) -> LossHistory | Missing:
 class InputPaths:
     eval_dir: Path  # reports/eval (the mode's folder below it)
     tracking_dir: Path  # processed (<material>/tracking_metrics.json below it)
-    models_dir: Path  # processed/models
-    train_eval_dir: Path | None = None  # reports/eval/sim-train: train-goal evaluations, for choosing alpha
+    models_dir: Path  # processed/models (<group>/<run>/ and <group>/selection.json below it)
 
 
 @dataclass(frozen=True)
@@ -332,11 +329,20 @@ class ReportData:
     train: dict[str, dict[str, Any] | Missing]
     curves: dict[str, LossHistory | Missing]
     tracking: dict[str, dict[str, float | None] | Missing]
-    train_scores: dict[str, float | Missing] | None = None  # run -> train-goal selection_rmse_m (None: not given)
+    selections: dict[str, RlChoice | Missing]  # train group -> what its selection.json records
 
     @property
     def cfg(self) -> ReportConfig:
         return self.params.report
+
+    def rl_choice(self, material: str) -> RlChoice | Missing:
+        """Table I's RL runs of ``material``: the selection of its ``report.rl_groups`` group."""
+        group = self.cfg.rl_groups[material]
+        return self.selections.get(group) or Missing(Path(group) / SELECTION_FILE, "missing (not a train group)")
+
+    def run_alpha(self, run: RunSpec) -> float | None:
+        """The α ``run`` trains at; a ``select`` run's from its group's selection (None while that is missing)."""
+        return resolved_alpha(run, self.selections.get(run.group))
 
     def evaluation(self, name: str) -> Evaluation | Missing:
         """The evaluation of a run or baseline; Missing for a name that is not evaluated at all."""
@@ -350,13 +356,13 @@ class ReportData:
         return out
 
     def _groups(self) -> list[tuple[str, Mapping[str, Any]]]:
-        groups: list[tuple[str, Mapping[str, Any]]] = [
+        return [
             ("evaluation", self.evaluations),
             ("training metrics", self.train),
             ("training curve", self.curves),
             ("tracking", self.tracking),
+            ("selection", self.selections),
         ]
-        return groups + ([("train-goal evaluation", self.train_scores)] if self.train_scores is not None else [])
 
     def n_usable(self) -> int:
         groups: Iterable[Mapping[str, Any]] = (g for _, g in self._groups())
@@ -387,18 +393,13 @@ def collect_inputs(params: ReportParams, paths: InputPaths) -> ReportData:
     train: dict[str, dict[str, Any] | Missing] = {}
     curves: dict[str, LossHistory | Missing] = {}
     for run in params.experiments.values():
-        model_dir = paths.models_dir / run.run
+        model_dir = paths.models_dir / run.group / run.run
         train[run.run] = read_train_metrics(model_dir / METRICS_FILE)
         curves[run.run] = read_loss_csv(model_dir / LOSSES_FILE)
     tracking = {m: read_tracking(paths.tracking_dir / m / TRACKING_FILE) for m in params.materials}
-    return ReportData(params, evals, train, curves, tracking, read_train_scores(params, paths.train_eval_dir))
-
-
-def read_train_scores(params: ReportParams, train_eval_dir: Path | None) -> dict[str, float | Missing] | None:
-    """Every run's train-goal score from ``train_eval_dir`` (nothing else is opened); None without a folder."""
-    if train_eval_dir is None:
-        return None
-    return {r.run: read_train_score(Path(train_eval_dir) / f"{r.run}.json", r.material) for r in params.experiments.values()}
+    groups = dict.fromkeys(r.group for r in params.experiments.values())
+    selections = {g: read_rl_choice(paths.models_dir, params, g) for g in groups}
+    return ReportData(params, evals, train, curves, tracking, selections)
 
 
 def check_reportable(data: ReportData) -> None:

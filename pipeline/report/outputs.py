@@ -4,8 +4,9 @@ Contract: :func:`write_report` writes under ``<out>`` (paths from
 ``dvc.yaml``): ``table1.md`` / ``table1.json`` (Table I), ``tracking.json``,
 the PNGs of :data:`~pipeline.report.figures.FIGURE_FILES`, ``plots/`` (CSV
 files for ``dvc plots``, :func:`plot_files`, swapped in as one folder),
-``report_manifest.json`` (:func:`manifest`: resolved config, provenance and
-the status of every input) and ``index.html``. Each file goes through
+``report_manifest.json`` (:func:`manifest`: resolved config, provenance, the
+status of every input, each train group's ``selection.json`` among them, and
+Table I's RL selection) and ``index.html``. Each file goes through
 :mod:`pipeline.files`, so a killed stage leaves old or new files, never a
 half-written one. :func:`table1_metrics` flattens Table I for the stage's
 MLflow run.
@@ -89,9 +90,8 @@ def manifest(data: ReportData, prov: Provenance, table: Mapping[str, Any] | None
         ("training", data.train),
         ("curves", data.curves),
         ("tracking", data.tracking),
+        ("selections", data.selections),
     ]
-    if data.train_scores is not None:
-        groups.append(("train_goal_evaluations", data.train_scores))
     for kind, items in groups:
         inputs[kind] = {name: (f"{missing_text(v)} ({v.path})" if isinstance(v, Missing) else "ok") for name, v in items.items()}
     table = table if table is not None else table1(data)
@@ -160,5 +160,6 @@ def table1_metrics(table: Mapping[str, Any]) -> dict[str, float]:
             if diff.get("mean") is not None:
                 out[f"{prefix}/rl_minus_baseline_{protocol}_mean"] = float(diff["mean"])
                 out[f"{prefix}/rl_minus_baseline_{protocol}_ci_hi"] = float(diff["ci95"][1])
-        out[f"{prefix}/rl_alpha"] = float(e["rl_selection"]["alpha"])
+        if e["rl_selection"]["alpha"] is not None:
+            out[f"{prefix}/rl_alpha"] = float(e["rl_selection"]["alpha"])
     return out

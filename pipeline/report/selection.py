@@ -1,21 +1,37 @@
-"""Which RL runs Table I shows: the setting ``report.rl_runs`` names, at the α chosen on TRAINING goals.
+"""Which RL runs Table I shows: those ``train@<group>`` chose on TRAINING goals, as its ``selection.json`` lists them.
 
-Contract: ``report.rl_runs[material]`` names a run; its (material, ratio,
-strategy) is Table I's RL setting. The *candidates* are every
-``experiments`` run of that setting (any α, any seed, any study; the α
-sweep's runs among them). With train-goal evaluations
-(:attr:`~pipeline.report.inputs.ReportData.train_scores`, the
-``evaluate_sim --goal-split train`` files of ``reports/eval/sim-train/``),
-each α's score is the mean over its seeds of their ``selection_rmse_m``
-(mean RMSE over ``evaluate.selection_protocols`` on training goals), and
-the α with the lowest score is chosen (ties: the smaller α). Without them,
-or when no candidate has one, the named run's α is used
-(``source: report.rl_runs``). Either way the chosen α's runs, one per seed
-(a seed trained twice, e.g. under two studies, counts once: the first run
-name), are pooled for Table I and Fig. 6 shows the first.
+Contract: ``report.rl_groups[material]`` names a train group
+(``<material>-<ratio>``, :attr:`pipeline.runs.RunSpec.group`). That group's
+train stage, ``train@<group>``, chooses the α of the group's ``select``
+runs among its numeric-α runs, on their evaluations on TRAINING goals, and
+writes ``<models>/<group>/selection.json`` (:data:`SELECTION_FILE`)::
 
-:func:`choose_rl` reads nothing: it sees the train-goal scores and the
-params only, so no test-goal metric can steer the choice.
+    {"group", "material", "ratio", "strategy", "goal_split": "train", "protocols",
+     "candidates": [{"alpha", "runs", "train_rmse", "train_rmse_mean", "n_seeds_scored"}, ...],
+     "alpha", "source", "runs", "selected_runs", "notes"}
+
+``runs`` are Table I's RL runs, one per seed, by seed: the group's
+numeric-α runs at the chosen ``alpha`` plus its ``select`` runs (a seed
+both have counts once, the numeric run's; ``selected_runs`` lists every
+``select`` run, trained at ``alpha``). A group
+without ``select`` runs writes ``"source": "no selection"``, ``"alpha":
+null`` and no runs or candidates.
+
+The report chooses nothing. It reads no train-goal metric and no test
+metric to choose: the choice is the train stage's, and the report pools
+exactly the runs the file lists (Table I; Fig. 6 shows the first).
+:func:`parse_selection` only checks that the file is the group's (its
+``group``, ``material``, ``ratio``, ``strategy``, ``goal_split: train``),
+that ``alpha`` is a number > 0 (or null with no runs, for a group without
+``select`` runs) and that every run it lists is an ``experiments`` run of
+that group, a numeric one at the chosen α, one per seed. Reading the file is
+:func:`pipeline.report.inputs.read_rl_choice`: an absent, unreadable or
+invalid file becomes a :class:`~pipeline.report.inputs.Missing` naming it,
+shown as Table I's missing RL cell. :func:`resolved_alpha` is the α a run
+trained at (a ``select`` run's from its group's file).
+
+Imports only the report's config (the inputs module reads the file and
+imports this one).
 """
 
 from __future__ import annotations
@@ -25,23 +41,20 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from pipeline.report.config import ReportParams
-from pipeline.report.inputs import Missing
-from pipeline.runs import RunSpec
+from pipeline.runs import SELECT, SELECTION_FILE, RunSpec
 
 
 @dataclass(frozen=True)
 class RlChoice:
-    """Table I's RL runs of one material and how they were chosen."""
+    """A train group's RL runs (Table I's, for a group of ``report.rl_groups``) and how their α was chosen."""
 
     material: str
     ratio: float
     strategy: str
-    alpha: float
+    alpha: float | None  # None: the group has no select runs, nothing was chosen
     runs: tuple[str, ...]  # one per seed, by seed
-    source: str  # "train-goal evaluations" | "report.rl_runs"
+    source: str  # how train@<group> chose: "train-goal evaluations", "no selection"...
     candidates: tuple[dict[str, Any], ...]  # per alpha: its runs, their train-goal scores, the mean
     notes: tuple[str, ...] = ()
 
@@ -57,58 +70,114 @@ class RlChoice:
         }
 
 
-def candidate_runs(params: ReportParams, material: str) -> list[RunSpec]:
-    """Every run of the setting ``report.rl_runs[material]`` names, whatever its α and seed."""
-    named = params.experiments[params.report.rl_runs[material]]
-    return [
-        r
-        for r in params.experiments.values()
-        if r.material == named.material and math.isclose(r.ratio, named.ratio) and r.strategy == named.strategy
-    ]
+def group_runs(params: ReportParams, group: str) -> list[RunSpec]:
+    """The ``experiments`` runs of train group ``group``, in params order."""
+    return [r for r in params.experiments.values() if r.group == group]
 
 
-def one_per_seed(runs: list[RunSpec]) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(the first run name of each seed, by seed; the duplicates left out)."""
-    kept: dict[int, str] = {}
-    dropped = []
-    for r in sorted(runs, key=lambda r: (r.seed, r.run)):
-        if r.seed in kept:
-            dropped.append(r.run)
-        else:
-            kept[r.seed] = r.run
-    return tuple(kept.values()), tuple(dropped)
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return None
+    return float(value)
 
 
-def choose_rl(params: ReportParams, material: str, train_scores: Mapping[str, float | Missing] | None) -> RlChoice:
-    """The α of Table I's RL for ``material`` and the runs that pool its seeds."""
-    named = params.experiments[params.report.rl_runs[material]]
-    runs = candidate_runs(params, material)
-    by_alpha: dict[float, list[RunSpec]] = {}
-    for r in runs:
-        by_alpha.setdefault(float(r.alpha), []).append(r)
-    candidates: list[dict[str, Any]] = []
-    for alpha in sorted(by_alpha):
-        scores = {r.run: train_scores.get(r.run) for r in by_alpha[alpha]} if train_scores is not None else {}
-        usable = {k: v for k, v in scores.items() if isinstance(v, float)}
-        candidates.append(
-            {
-                "alpha": alpha,
-                "runs": sorted(r.run for r in by_alpha[alpha]),
-                "train_rmse": usable,
-                "train_rmse_mean": float(np.mean(list(usable.values()))) if usable else None,
-                "n_seeds_scored": len(usable),
-            }
-        )
-    scored = [c for c in candidates if c["train_rmse_mean"] is not None]
-    notes: list[str] = []
-    if scored:
-        best = min(scored, key=lambda c: (c["train_rmse_mean"], c["alpha"]))
-        alpha, source = float(best["alpha"]), "train-goal evaluations"
-    else:
-        alpha, source = float(named.alpha), "report.rl_runs"
-        if train_scores is not None:
-            notes.append("no candidate run has a usable train-goal evaluation; the alpha of report.rl_runs is used")
-    chosen, dropped = one_per_seed(by_alpha[alpha])
-    if dropped:
-        notes.append(f"same seed trained twice, left out: {', '.join(dropped)}")
-    return RlChoice(material, named.ratio, named.strategy, alpha, chosen, source, tuple(candidates), tuple(notes))
+def _names(value: Any, key: str) -> list[str] | str:
+    """A list of run names, or why not."""
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        return f"{key} is not a list of run names ({value!r})"
+    return value
+
+
+def _check_listed(name: str, params: ReportParams, group: str, key: str) -> str | None:
+    run = params.experiments.get(name)
+    if run is None:
+        known = ", ".join(r.run for r in group_runs(params, group)) or "none"
+        return f"{key} lists run {name!r}, which is not in experiments (train group {group} has: {known})"
+    if run.group != group:
+        return f"{key} lists run {name!r}, which is in train group {run.group}, not {group}"
+    return None
+
+
+def parse_selection(data: Mapping[str, Any], params: ReportParams, group: str) -> RlChoice | str:
+    """The :class:`RlChoice` a ``selection.json`` object records for ``group``, or why it is unusable."""
+    runs_of_group = group_runs(params, group)
+    if not runs_of_group:
+        return f"no experiments run is in train group {group}"
+    spec = runs_of_group[0]
+    for key in ("group", "material", "alpha", "runs"):
+        if key not in data:
+            return f"missing key {key!r}"
+    if data["group"] != group:
+        return f"group is {data['group']!r}, expected {group!r}"
+    if data["material"] != spec.material:
+        return f"material is {data['material']!r}, expected {spec.material!r}"
+    if "ratio" in data and not ((ratio := _number(data["ratio"])) is not None and math.isclose(ratio, spec.ratio)):
+        return f"ratio is {data['ratio']!r}, expected {spec.ratio:g}"
+    if "strategy" in data and data["strategy"] != spec.strategy:
+        return f"strategy is {data['strategy']!r}, expected {spec.strategy!r}"
+    runs = _names(data["runs"], "runs")
+    if isinstance(runs, str):
+        return runs
+    selects = [r.run for r in runs_of_group if r.selects_alpha]
+    alpha = _number(data["alpha"])
+    if data["alpha"] is None:
+        if runs:
+            return f"alpha is null but runs lists {', '.join(runs)}"
+        if selects:
+            return f"alpha is null (nothing chosen) but experiments has select runs in {group}: {', '.join(selects)}"
+    elif alpha is None or alpha <= 0:
+        return f"alpha is {data['alpha']!r}, not a number > 0"
+    elif data.get("goal_split") != "train":
+        return f"goal_split is {data.get('goal_split')!r}, not 'train': the α must be chosen on training goals"
+    elif not runs:
+        return f"runs is empty although alpha {alpha:g} was chosen"
+    candidates = data.get("candidates", [])
+    if not isinstance(candidates, list) or not all(isinstance(c, dict) for c in candidates):
+        return f"candidates is not a list of objects ({candidates!r})"
+    selected = _names(data.get("selected_runs", []), "selected_runs")
+    if isinstance(selected, str):
+        return selected
+    listed = [("runs", n) for n in runs] + [("selected_runs", n) for n in selected]
+    for i, c in enumerate(candidates):
+        names = _names(c.get("runs", []), f"candidates[{i}].runs")
+        if isinstance(names, str):
+            return names
+        listed += [(f"candidates[{i}].runs", n) for n in names]
+    for key, name in listed:
+        why = _check_listed(name, params, group, key)
+        if why:
+            return why
+    seeds: dict[int, str] = {}
+    for name in runs:
+        run = params.experiments[name]
+        if alpha is not None and run.alpha is not None and not math.isclose(run.alpha, alpha):
+            return f"runs lists {name!r}, which trains at α={run.alpha:g}, not the chosen α={alpha:g}"
+        if run.seed in seeds:
+            return f"runs lists {seeds[run.seed]!r} and {name!r}, both seed {run.seed}: Table I pools one run per seed"
+        seeds[run.seed] = name
+    for name in selected:  # every select run; one whose seed a numeric run at α has is not in runs
+        if not params.experiments[name].selects_alpha:
+            return f"selected_runs lists {name!r}, which is not a {SELECT} run"
+    notes_raw = data.get("notes", [])
+    notes = [str(n) for n in notes_raw] if isinstance(notes_raw, list) else [str(notes_raw)]
+    left_out = [n for n in selects if n not in selected and n not in runs]
+    if left_out:
+        notes.append(f"{SELECT} run(s) of experiments not in {SELECTION_FILE}: {', '.join(left_out)} (stale file?)")
+    source = data.get("source")
+    return RlChoice(
+        material=spec.material,
+        ratio=spec.ratio,
+        strategy=spec.strategy,
+        alpha=alpha,
+        runs=tuple(runs),
+        source=source if isinstance(source, str) else "?",
+        candidates=tuple(candidates),
+        notes=tuple(notes),
+    )
+
+
+def resolved_alpha(run: RunSpec, choice: RlChoice | Any) -> float | None:
+    """The α ``run`` trains at: its own, or (a ``select`` run) the one its group's ``choice`` records; None: unknown."""
+    if run.alpha is not None:
+        return run.alpha
+    return choice.alpha if isinstance(choice, RlChoice) else None

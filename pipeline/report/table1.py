@@ -1,10 +1,10 @@
 """Table I (paper §IV-C/D) with seeds, confidence intervals and reference policies.
 
-:func:`table1` returns, per material (``report.rl_runs``)::
+:func:`table1` returns, per material (``report.rl_groups``)::
 
     {
       "runs": {"rl": [run, ...], "baseline": "baseline-soft", "do_nothing": ..., "pose_oracle": ...},
-      "rl_selection": {"alpha", "ratio", "strategy", "runs", "source", "candidates", "notes"},
+      "rl_selection": {"group", "alpha", "ratio", "strategy", "runs", "source", "candidates", "notes"},
       "rl" | "baseline" | "do_nothing" | "pose_oracle": {
           <protocol>: {"mean", "std", "min", "max", "ci95": [lo, hi], "n_seeds", "n_goals",
                        "share_of_do_nothing_removed"}},
@@ -25,8 +25,12 @@ resampled, ``report.n_bootstrap`` replicates, ``report.bootstrap_seed``).
 goals both scored: 0 is no better than holding the start, 1 reaches every
 goal. ``rl_minus_baseline`` pairs the two by goal id (hierarchical
 bootstrap); a ``ci95`` below zero means RL's error is lower. The RL method
-pools the runs :func:`~pipeline.report.selection.choose_rl` chose; the
-baseline and the reference policies are deterministic (one seed).
+pools exactly the runs of its train group's ``selection.json``
+(:mod:`pipeline.report.selection`: chosen by ``train@<group>`` on training
+goals; ``rl_selection`` is that file's record, ``alpha`` null and the RL
+cells missing, with the file and the reason under ``missing.rl``, when it is
+absent or invalid); the baseline and the reference policies are
+deterministic (one seed).
 :func:`table1_rows` and :func:`render_table1_md` show the same.
 """
 
@@ -36,18 +40,49 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from pipeline.evaluation.config import PROTOCOLS
-from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
-from pipeline.report.selection import RlChoice, choose_rl
+from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, missing_text, reference_name
+from pipeline.report.selection import RlChoice, group_runs
 from pipeline.report.stats import GoalMatrix, cell_stats, goal_matrix, paired_difference
 
 METHODS = ("rl", "baseline", "do_nothing", "pose_oracle")
 METHOD_LABELS = {"rl": "RL", "baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
 
 
-def method_runs(data: ReportData, material: str, choice: RlChoice) -> dict[str, list[str]]:
-    """The evaluation names behind each method of a material."""
+def method_runs(data: ReportData, material: str, choice: RlChoice | Missing) -> dict[str, list[str]]:
+    """The evaluation names behind each method of a material (no RL runs without a usable selection)."""
     refs = {r: [reference_name(r, material)] for r in REFERENCES}
-    return {"rl": list(choice.runs), "baseline": [baseline_name(material)], **refs}
+    rl = list(choice.runs) if isinstance(choice, RlChoice) else []
+    return {"rl": rl, "baseline": [baseline_name(material)], **refs}
+
+
+def rl_selection(data: ReportData, material: str, choice: RlChoice | Missing) -> tuple[dict[str, Any], list[str]]:
+    """Table I's ``rl_selection`` entry of ``material``, and why it gives no RL runs (empty when it does)."""
+    group = data.cfg.rl_groups[material]
+    if isinstance(choice, RlChoice):
+        why = [] if choice.runs else [f"train group {group} chose no RL runs ({choice.source}: it has no select runs)"]
+        return {"group": group, **choice.as_json()}, why
+    runs = group_runs(data.params, group)
+    selection: dict[str, Any] = {
+        "group": group,
+        "alpha": None,
+        "ratio": runs[0].ratio if runs else None,
+        "strategy": runs[0].strategy if runs else None,
+        "runs": [],
+        "source": f"{missing_text(choice)} ({choice.path})",
+        "candidates": [],
+        "notes": [],
+    }
+    return selection, [f"selection of train group {group}: {choice}"]
+
+
+def selection_text(sel: Mapping[str, Any]) -> str:
+    """How Table I's RL runs were chosen, in words."""
+    group, source = sel["group"], str(sel["source"])
+    if sel["alpha"] is not None:
+        return f"train group {group}, α = {sel['alpha']:g} chosen by train@{group} on training goals ({source})"
+    if source.startswith("missing"):
+        return f"train group {group}: its selection is {source}"
+    return f"train group {group} selected no α ({source})"
 
 
 def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, GoalMatrix | None], list[Evaluation], list[str]]:
@@ -92,17 +127,19 @@ def _reachability(oracle: list[Evaluation], matrices: Mapping[str, Mapping[str, 
 def material_table(data: ReportData, material: str) -> dict[str, Any]:
     """Table I of one material (see the module docstring)."""
     cfg = data.cfg
-    choice = choose_rl(data.params, material, data.train_scores)
+    choice = data.rl_choice(material)
     names = method_runs(data, material, choice)
+    selection, no_rl = rl_selection(data, material, choice)
     matrices: dict[str, dict[str, GoalMatrix | None]] = {}
     entry: dict[str, Any] = {
         "runs": {m: (n if m == "rl" else n[0]) for m, n in names.items()},
-        "rl_selection": choice.as_json(),
+        "rl_selection": selection,
         "missing": {},
     }
     usable: dict[str, list[Evaluation]] = {}
     for method in METHODS:
         matrices[method], usable[method], why = method_matrices(data, names[method])
+        why = (no_rl if method == "rl" else []) + why
         if why:
             entry["missing"][method] = "; ".join(why)
     for method in METHODS:
@@ -127,8 +164,8 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
 
 
 def table1(data: ReportData) -> dict[str, Any]:
-    """Table I as JSON, per material of ``report.rl_runs``."""
-    return {material: material_table(data, material) for material in data.cfg.rl_runs}
+    """Table I as JSON, per material of ``report.rl_groups``."""
+    return {material: material_table(data, material) for material in data.cfg.rl_groups}
 
 
 def ci_text(cell: Mapping[str, Any] | None, digits: int = 3) -> str:
@@ -163,7 +200,9 @@ def table1_rows(e: Mapping[str, Any]) -> list[list[str]]:
         label = METHOD_LABELS[method]
         if method == "rl":
             sel = e["rl_selection"]
-            label += f" ({sel['ratio']:g}x, α={sel['alpha']:g}, {plural(len(sel['runs']), 'seed')})"
+            ratio = "" if sel["ratio"] is None else f"{sel['ratio']:g}x, "
+            alpha = "no α" if sel["alpha"] is None else f"α={sel['alpha']:g}"
+            label += f" ({ratio}{alpha}, {plural(len(sel['runs']), 'seed')})"
         rows.append([label, *(cell_text(e[method].get(p)) for p in PROTOCOLS)])
     rows.append(["RL − baseline (paired)", *(ci_text(e["rl_minus_baseline"].get(p)) for p in PROTOCOLS)])
     return rows
@@ -194,7 +233,7 @@ def render_table1_md(table: Mapping[str, Any], mode: str) -> str:
             "",
             f"## {material}",
             "",
-            f"RL runs: {', '.join(sel['runs']) or 'none'} (α chosen by {sel['source']})",
+            f"RL runs: {', '.join(sel['runs']) or 'none'} ({selection_text(sel)})",
             "",
             "| " + " | ".join(TABLE1_HEADER) + " |",
             "|" + "---|" * len(TABLE1_HEADER),

@@ -5,7 +5,10 @@ Table I is :mod:`pipeline.report.table1`.
 * :func:`sweep_points`: the settings of one Fig. 5 sweep, seeds pooled, with
   :func:`sweep_summary_rows` / :func:`sweep_shape_rows` for ``dvc plots``.
 * :func:`tracking_summary` and :func:`run_rows` (the per-run metrics table:
-  baseline, reference policies, then every training run).
+  baseline, reference policies, then every training run; a ``select``
+  run's α is the one its group's ``selection.json`` records, ``select``
+  while that is missing). A ``select`` run is never a sweep point
+  (:meth:`~pipeline.report.config.SweepConfig.selects`).
 
 Pure functions of their arguments; formatting helpers (:func:`fmt`,
 :func:`mean_std`, :func:`value_range`) write "missing" for absent values.
@@ -149,7 +152,8 @@ def _run_row(data: ReportData, name: str, run: RunSpec | None) -> dict[str, Any]
         "study": run.study if run else ("baseline" if policy == "baseline" else "reference"),
         "material": run.material if run else material,
         "ratio": run.ratio if run else None,
-        "alpha": run.alpha if run else None,
+        "alpha": data.run_alpha(run) if run else None,  # None for a select run: not chosen (yet)
+        "alpha_selected": run.selects_alpha if run else False,  # chosen by train@<group>, not set in params
         "seed": run.seed if run else None,
     }
     if isinstance(ev, Missing):

@@ -166,7 +166,10 @@ def init_trainer(
     torch state the build left (on CUDA: seeded with the run's seed, as
     d3rlpy's CUDA draws are). The global RNGs are restored afterwards.
     """
-    trainer = StackedTD3PlusBC(cfg, [s.alpha for s in specs], obs_mean, obs_std, workspace, options)
+    alphas = [s.alpha for s in specs]
+    if any(a is None for a in alphas):
+        raise ValueError("a run with alpha 'select' must be resolved (pipeline.train_group.resolve) before training")
+    trainer = StackedTD3PlusBC(cfg, [float(a) for a in alphas if a is not None], obs_mean, obs_std, workspace, options)
     np_state, py_state = np.random.get_state(), random.getstate()
     try:
         with torch.random.fork_rng():

@@ -44,6 +44,7 @@ import torch
 from d3rlpy.algos import TD3PlusBC
 
 from pipeline.augment import GoalDataset
+from pipeline.progress import progress_bar
 from pipeline.runs import RunSpec
 from pipeline.stacked.bridge import export_run, init_trainer
 from pipeline.stacked.options import StackedConfig, resolve_threads
@@ -176,9 +177,13 @@ def train_group(
     last: list[dict[str, float]] = [{} for _ in specs]
     t0 = time.perf_counter()
     epoch_t0, epoch_step0 = t0, step
+    bar = progress_bar(
+        cfg.n_steps, f"train {len(specs)} run(s): {specs[0].run}{', ...' if len(specs) > 1 else ''}", "step", initial=step
+    )
     while step < cfg.n_steps:
         epoch.append(trainer.update([s.sample(cfg.batch_size, r) for s, r in zip(samplers, rngs, strict=True)]))
         step = trainer.grad_step
+        bar.update(1)
         if step % cfg.n_steps_per_epoch == 0 or step == cfg.n_steps:
             now = time.perf_counter()
             rate = (step - epoch_step0) / max(now - epoch_t0, 1e-9)
@@ -197,6 +202,7 @@ def train_group(
             save_group_checkpoint(checkpoints, trainer, state, meta)
         if after_step is not None:
             after_step(step)
+    bar.close()
     elapsed = time.perf_counter() - t0
     rate = (step - start_step) / elapsed if elapsed > 0 and step > start_step else 0.0
     return [

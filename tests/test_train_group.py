@@ -1,0 +1,511 @@
+"""pipeline.train_group + stages/train.py: a train group's runs on one dataset, the alpha its
+``select`` runs take, chosen on TRAINING goals, and the incremental model folder.
+
+Real components throughout: a tiny goal-relabelled dataset, real d3rlpy and
+stacked training at a tiny budget, real sim evaluations of the candidates on
+a tiny tracked folder whose TEST episodes are garbage or missing on disk."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import yaml
+from _tracked import write_tracked
+
+from pipeline.augment import AugmentConfig, run_augment
+from pipeline.config import ConfigError, Params
+from pipeline.episodes import episode_path
+from pipeline.evaluation import protocol
+from pipeline.evaluation.config import EvaluationError
+from pipeline.runs import RunSpec
+from pipeline.stage import run_stage
+from pipeline.train import load_policy
+from pipeline.train_group import (
+    BY_TRAIN_GOALS,
+    NO_SELECTION,
+    SELECTION_FILE,
+    TRAIN_GOALS_FILE,
+    TrainGroupConfig,
+    choose_alpha,
+    group_runs,
+    load_groups,
+    remove_strays,
+    reusable,
+    selection_record,
+    table_runs,
+)
+from stages import train as train_stage
+from tests.evalfixtures import BOWS, TEST_IDS, TINY, arc, write_goal_folder
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN_IDS = tuple(range(10))  # the selection's goal episodes: the classes a paper sequence needs
+GROUP = "soft-2"
+LOW, HIGH, SEL = "soft-2x-a1p0-s0", "soft-2x-a3p0-s0", "soft-2x-sel-s1"
+
+
+def run_entry(alpha: float | str, seed: int = 0, study: str = "unit_group") -> dict[str, Any]:
+    return {"study": study, "material": "soft", "ratio": 2, "alpha": alpha, "seed": seed, "strategy": "intra"}
+
+
+GROUP_RUNS = {LOW: run_entry(1.0), HIGH: run_entry(3.0), SEL: run_entry("select", seed=1)}
+
+
+# --------------------------------------------------------------------------- unit: the group's rules
+
+
+def spec(run: str, alpha: float | None, seed: int, material: str = "soft", ratio: float = 8) -> RunSpec:
+    return RunSpec(run=run, material=material, ratio=ratio, alpha=alpha, seed=seed)
+
+
+def params_of(groups: Any, experiments: dict[str, Any] | None = None) -> Params:
+    data: dict[str, Any] = {"experiments": experiments or {}}
+    if groups is not None:
+        data["train_groups"] = groups
+    return Params(data)
+
+
+SOFT8 = {"soft-8": {"material": "soft", "ratio": 8}}
+
+
+def soft8(alpha: float | str, seed: int = 0) -> dict[str, Any]:
+    return {"material": "soft", "ratio": 8, "alpha": alpha, "seed": seed}
+
+
+def test_load_groups_keys_are_their_dataset_names() -> None:
+    groups = load_groups(params_of({**SOFT8, "elastic-1": {"material": "elastic", "ratio": 1}}))
+    assert groups == {"soft-8": TrainGroupConfig("soft", 8), "elastic-1": TrainGroupConfig("elastic", 1)}
+    assert groups["soft-8"].name == "soft-8"
+    for raw, message in (
+        (None, r"^train_groups: missing section"),
+        ({}, r"^train_groups: must map group names"),
+        ({"soft8": {"material": "soft", "ratio": 8}}, r"^train_groups\.soft8: must be named after its dataset, 'soft-8'"),
+        ({"soft-8": {"material": "elastic", "ratio": 8}}, r"^train_groups\.soft-8: must be named after its dataset, 'elastic-8'"),
+        ({"soft-8": {"material": "soft", "ratio": 4}}, r"^train_groups\.soft-8: must be named after its dataset, 'soft-4'"),
+        ({"soft-8": "soft"}, r"^train_groups\.soft-8: expected a mapping"),
+        ({"soft-8": {"material": "steel", "ratio": 8}}, r"^train_groups\.soft-8\.material"),
+        ({"soft-8": {"material": "soft", "ratio": 0.5}}, r"^train_groups\.soft-8\.ratio"),
+        ({"soft-8": {"material": "soft", "ratio": 8, "alpha": 1.0}}, r"^train_groups\.soft-8\.alpha"),
+        ({"../x": {"material": "soft", "ratio": 8}}, r"^train_groups\.\.\./x"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            load_groups(params_of(raw))
+
+
+def test_group_runs_splits_fixed_and_select_runs() -> None:
+    experiments = {
+        "b": soft8(2.5),
+        "a": soft8(1.0),
+        "s2": soft8("select", 2),
+        "s1": soft8("select", 1),
+        "e": {"material": "elastic", "ratio": 8, "alpha": 3.0, "seed": 0},
+    }
+    params = params_of({**SOFT8, "elastic-8": {"material": "elastic", "ratio": 8}}, experiments)
+    fixed, select = group_runs(params, "soft-8")
+    assert [r.run for r in fixed] == ["a", "b"] and [r.alpha for r in fixed] == [1.0, 2.5]
+    assert [r.run for r in select] == ["s1", "s2"] and all(r.selects_alpha and r.alpha is None for r in select)
+    assert [r.run for r in group_runs(params, "elastic-8")[0]] == ["e"] and group_runs(params, "elastic-8")[1] == []
+
+
+def test_group_runs_refusals_name_the_key() -> None:
+    for experiments, group, message in (
+        # A run whose dataset no group trains: refused from any group, naming the run.
+        (
+            {"a": soft8(1.0), "lost": {**soft8(1.0), "ratio": 4}},
+            "soft-8",
+            r"^experiments\.lost: its dataset 'soft-4' has no train group",
+        ),
+        ({"s1": soft8("select", 1)}, "soft-8", r"^experiments\.s1\.alpha: 'select' needs runs with a numeric alpha"),
+        (
+            {"a": soft8(1.0), "s1": soft8("select", 1), "t1": soft8("select", 1)},
+            "soft-8",
+            r"^experiments\.s1\.seed: .*repeat a seed: \[1, 1\]",
+        ),
+        ({"a": soft8(1.0)}, "soft-4", r"^--group: 'soft-4' is not in train_groups \(known: soft-8\)"),
+        ({"a": soft8(None)}, "soft-8", r"^experiments\.a\.alpha: must be a number > 0 or 'select', got null"),
+        ({"a": soft8(0.0)}, "soft-8", r"^experiments\.a\.alpha"),
+        ({"a": soft8("best")}, "soft-8", r"^experiments\.a\.alpha"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            group_runs(params_of(SOFT8, experiments), group)
+    empty = params_of({**SOFT8, "soft-4": {"material": "soft", "ratio": 4}}, {"a": soft8(1.0)})
+    with pytest.raises(ConfigError, match=r"^train_groups\.soft-4: no experiments run trains on this dataset"):
+        group_runs(empty, "soft-4")
+
+
+FIXED = [spec("a1-s0", 1.0, 0), spec("a1-s1", 1.0, 1), spec("a2-s0", 2.0, 0), spec("a2-s1", 2.0, 1), spec("a3-s0", 3.0, 0)]
+
+
+def test_choose_alpha_takes_the_lowest_mean_over_seeds() -> None:
+    # a1 has the single best seed, a2 the best mean.
+    scores = {"a1-s0": 0.1, "a1-s1": 0.5, "a2-s0": 0.25, "a2-s1": 0.26, "a3-s0": 0.4}
+    alpha, candidates = choose_alpha(FIXED, scores)
+    assert alpha == 2.0
+    assert [c["alpha"] for c in candidates] == [1.0, 2.0, 3.0]
+    assert candidates[0]["runs"] == ["a1-s0", "a1-s1"] and candidates[0]["train_rmse_mean"] == pytest.approx(0.3)
+    assert candidates[1]["train_rmse"] == {"a2-s0": 0.25, "a2-s1": 0.26} and candidates[1]["n_seeds_scored"] == 2
+
+
+def test_choose_alpha_ties_go_to_the_smaller_alpha() -> None:
+    fixed = [spec("a3", 3.0, 0), spec("a1", 1.0, 0), spec("a2", 2.0, 0)]
+    assert choose_alpha(fixed, {"a3": 0.25, "a1": 0.5, "a2": 0.25})[0] == 2.0
+    assert choose_alpha(fixed, {"a3": 0.25, "a1": 0.25, "a2": 0.25})[0] == 1.0
+
+
+def test_choose_alpha_ignores_missing_and_nan_scores() -> None:
+    # a1's only good seed is s1 (0.3 alone); a2's scores are all unusable; a3 is worse than 0.3.
+    scores = {"a1-s0": float("nan"), "a1-s1": 0.3, "a2-s0": None, "a3-s0": 0.35}  # a2-s1 not scored at all
+    alpha, candidates = choose_alpha(FIXED, scores)
+    assert alpha == 1.0
+    by_alpha = {c["alpha"]: c for c in candidates}
+    assert by_alpha[1.0]["train_rmse"] == {"a1-s1": 0.3} and by_alpha[1.0]["n_seeds_scored"] == 1
+    assert by_alpha[2.0]["train_rmse_mean"] is None and by_alpha[2.0]["n_seeds_scored"] == 0
+    assert choose_alpha(FIXED, {**scores, "a2-s1": float("inf"), "a3-s0": 0.2})[0] == 3.0
+    for unusable in ({}, {r.run: None for r in FIXED}, {r.run: math.nan for r in FIXED}):
+        with pytest.raises(ConfigError, match="no candidate run has a usable train-goal RMSE"):
+            choose_alpha(FIXED, unusable)
+
+
+def test_table_runs_one_per_seed() -> None:
+    select = [spec("sel-s2", None, 2), spec("sel-s1", None, 1), spec("sel-s0", None, 0)]
+    # Seeds 0 and 1 have a fixed run at the chosen alpha: those win; sel-s2 fills seed 2; other alphas never count.
+    assert table_runs(FIXED, select, 2.0) == ["a2-s0", "a2-s1", "sel-s2"]
+    assert table_runs(FIXED, select, 3.0) == ["a3-s0", "sel-s1", "sel-s2"]
+    assert table_runs(FIXED, [], 1.0) == ["a1-s0", "a1-s1"]
+    assert table_runs([spec("x", 0.1 + 0.2, 4)], select[:1], 0.3) == ["sel-s2", "x"]  # alpha compared with isclose
+    # Two runs on one seed: one row (fixed before select, then by name).
+    twins = [spec("b-s0", 2.0, 0), spec("a-s0", 2.0, 0)]
+    assert table_runs(twins, [spec("s-s0", None, 0)], 2.0) == ["a-s0"]
+
+
+def test_selection_record_with_and_without_select_runs() -> None:
+    cfg = TrainGroupConfig("soft", 8)
+    select = [spec("sel-s1", None, 1)]
+    choice = choose_alpha(FIXED, {"a1-s0": 0.3, "a2-s0": 0.2, "a2-s1": 0.2})
+    record = selection_record("soft-8", cfg, FIXED, select, ("paper", "inversion"), choice, [0, 1, 2])
+    assert record["alpha"] == 2.0 and record["source"] == BY_TRAIN_GOALS and record["goal_split"] == "train"
+    assert record["runs"] == ["a2-s0", "a2-s1"] and record["selected_runs"] == ["sel-s1"]
+    assert record["protocols"] == ["paper", "inversion"] and record["train_episodes"] == [0, 1, 2]
+    assert record["candidates"] == choice[1] and (record["material"], record["ratio"]) == ("soft", 8)
+    assert "wall" not in json.dumps(record)  # a DVC output: a function of its inputs only
+    none = selection_record("soft-8", cfg, FIXED, [], (), None)
+    assert (none["alpha"], none["source"], none["runs"], none["candidates"]) == (None, NO_SELECTION, [], [])
+
+
+def test_reusable_and_remove_strays(tmp_path: Path) -> None:
+    model = tmp_path / "g" / "run"
+    assert not reusable(model, "abc")
+    model.mkdir(parents=True)
+    (model / "config.json").write_text(json.dumps({"fingerprint": "abc"}))
+    assert not reusable(model, "abc")  # no policy.pt: an unfinished export
+    (model / "policy.pt").write_bytes(b"x")
+    assert reusable(model, "abc") and not reusable(model, "abd")
+    (model / "config.json").write_text("{")
+    assert not reusable(model, "abc")
+    for name in ("old", ".run.staging.1.x"):
+        (tmp_path / "g" / name).mkdir()
+    (tmp_path / "g" / SELECTION_FILE).write_text("{}")
+    assert remove_strays(tmp_path / "g", ["run"]) == ["old"]
+    assert sorted(p.name for p in (tmp_path / "g").iterdir()) == [".run.staging.1.x", "run", SELECTION_FILE]
+    assert remove_strays(tmp_path / "missing", []) == []
+
+
+# --------------------------------------------------------------------------- the stage, end to end
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("group-data")
+    tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
+    out = root / "datasets" / GROUP
+    run_augment(tracked, out, "soft", 2, AugmentConfig(min_cut_frames=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Train episodes 0..9 end in every class a paper sequence needs; every TEST episode is garbage or missing."""
+    folder = tmp_path_factory.mktemp("group-tracked") / "soft" / "tracked"
+    write_goal_folder(folder, train={k: arc(b) for k, b in zip(TRAIN_IDS, BOWS, strict=True)})
+    for k in TEST_IDS:
+        path = episode_path(folder, k)
+        if k % 2:
+            path.unlink()
+        else:
+            path.write_bytes(b"a test goal: the alpha selection must never read it")
+    return folder
+
+
+def write_params(
+    folder: Path,
+    experiments: dict[str, Any],
+    backend: str = "stacked",
+    precision: str = "fp32",
+    groups: dict[str, Any] | None = None,
+) -> Path:
+    """The repository's params.yaml (sim, rig, logs, evaluate) with a tiny train section and these runs."""
+    data = yaml.safe_load((REPO / "params.yaml").read_text())
+    data["train"].update(
+        n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=10, batch_size=32, hidden_units=16, n_layers=2,
+        torch_threads=1, backend=backend, precision=precision,
+    )  # fmt: skip
+    data["evaluate"].update({**TINY, "selection_protocols": ["paper", "inversion"]})
+    data["experiments"] = experiments
+    data["train_groups"] = groups or {GROUP: {"material": "soft", "ratio": 2}}
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "params.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+@dataclass
+class Calls:
+    """What one stage run did: the episodes its goal loader read, the runs it trained and evaluated."""
+
+    read: list[int]
+    trained: list[str]
+    evaluated: list[str]
+
+
+@pytest.fixture(scope="module")
+def mlflow_store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}")
+        yield
+
+
+def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path) -> tuple[int, Calls]:
+    """The stage in-process, with spies on the goal loader, both training backends and the evaluation."""
+    import pipeline.evaluation.evaluate as evaluate
+    import pipeline.stacked as stacked
+
+    calls = Calls([], [], [])
+    with pytest.MonkeyPatch.context() as mp:
+        read_table, train_group, train_policy = protocol.read_table, stacked.train_group, train_stage.train_policy
+        evaluate_policy = evaluate.evaluate_policy
+
+        def spy_read(path: Path, schema: Any) -> Any:
+            calls.read.append(int(Path(path).stem.split("_")[1]))
+            return read_table(path, schema)
+
+        def spy_group(datasets: Any, specs: Any, *args: Any, **kwargs: Any) -> Any:
+            calls.trained += [s.run for s in specs]
+            return train_group(datasets, specs, *args, **kwargs)
+
+        def spy_policy(dataset: Any, cfg: Any, spec: Any, *args: Any, **kwargs: Any) -> Any:
+            calls.trained.append(spec.run)
+            return train_policy(dataset, cfg, spec, *args, **kwargs)
+
+        def spy_evaluate(source: Any, *args: Any, **kwargs: Any) -> Any:
+            assert kwargs.get("goal_split") == "train"
+            calls.evaluated.append(source.name)
+            return evaluate_policy(source, *args, **kwargs)
+
+        mp.setattr(protocol, "read_table", spy_read)
+        mp.setattr(stacked, "train_group", spy_group)
+        mp.setattr(train_stage, "train_policy", spy_policy)
+        mp.setattr(evaluate, "evaluate_policy", spy_evaluate)
+        argv = ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir)]
+        argv += ["--tracked", str(tracked), "--out", str(out)]
+        return run_stage(train_stage.main, argv), calls
+
+
+def read_json(path: Path) -> Any:
+    return json.loads(path.read_text())
+
+
+def policies(out: Path) -> dict[str, tuple[bytes, int]]:
+    """run -> (policy.pt bytes, mtime in ns) of every run folder."""
+    return {p.parent.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(out.glob("*/policy.pt"))}
+
+
+def check_group(out: Path, tracked: Path, backend: str) -> dict[str, Any]:
+    """The outputs of a finished stage with GROUP_RUNS: two candidates, one select run at the chosen alpha."""
+    assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE])
+    selection = read_json(out / SELECTION_FILE)
+    assert selection["group"] == GROUP and selection["goal_split"] == "train" and selection["source"] == BY_TRAIN_GOALS
+    assert selection["protocols"] == ["paper", "inversion"]
+    candidates = {c["alpha"]: c for c in selection["candidates"]}
+    assert set(candidates) == {1.0, 3.0} and candidates[1.0]["runs"] == [LOW] and candidates[3.0]["runs"] == [HIGH]
+    scores = {a: c["train_rmse_mean"] for a, c in candidates.items()}
+    assert all(0.0 < s < 1.0 for s in scores.values()), scores
+    best = min(scores, key=lambda a: (scores[a], a))
+    assert selection["alpha"] == best
+    chosen = LOW if best == 1.0 else HIGH
+    assert selection["runs"] == [chosen, SEL] and selection["selected_runs"] == [SEL]
+    # The select run was trained at exactly that alpha, with its own seed, on the group's dataset.
+    config = read_json(out / SEL / "config.json")
+    assert config["run"]["alpha"] == selection["alpha"] and config["run"]["seed"] == 1 and config["run"]["run"] == SEL
+    assert config["train_group"] == GROUP and config["train"]["backend"] == backend and config["precision"] == "fp32"
+    assert read_json(out / SEL / "metrics.json")["total_steps"] == 20
+    assert not (out / SEL / TRAIN_GOALS_FILE).exists()  # not a candidate
+    for run, alpha in ((LOW, 1.0), (HIGH, 3.0)):
+        assert read_json(out / run / "config.json")["run"]["alpha"] == alpha
+        goals = read_json(out / run / TRAIN_GOALS_FILE)
+        assert goals["goal_split"] == "train" and goals["goal_episodes"] == list(TRAIN_IDS)
+        assert goals["selection_rmse_m"] == candidates[alpha]["train_rmse"][run]
+        assert set(goals["protocols"]) == {"paper", "inversion"}
+    obs = torch.zeros(3, 78)
+    for run in (LOW, HIGH, SEL):
+        assert load_policy(out / run / "policy.pt")(obs).shape == (3, 6)
+    return selection
+
+
+@pytest.fixture(scope="module")
+def stacked_group(
+    tmp_path_factory: pytest.TempPathFactory, dataset_dir: Path, tracked: Path, mlflow_store: None
+) -> tuple[Path, Path, Calls]:
+    root = tmp_path_factory.mktemp("group-stacked")
+    params = write_params(root, GROUP_RUNS, backend="stacked")
+    out = root / "models" / GROUP
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0
+    return params, out, calls
+
+
+def test_stage_trains_the_group_and_its_select_run_stacked(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:
+    _, out, calls = stacked_group
+    check_group(out, tracked, "stacked")
+    # Fixed runs first (one stacked group), the select run after the evaluations.
+    assert calls.trained == [LOW, HIGH, SEL] and calls.evaluated == [LOW, HIGH]
+
+
+def test_stage_trains_the_group_and_its_select_run_d3rlpy(
+    tmp_path: Path, dataset_dir: Path, tracked: Path, mlflow_store: None, stacked_group: tuple[Path, Path, Calls]
+) -> None:
+    params = write_params(tmp_path, GROUP_RUNS, backend="d3rlpy")
+    out = tmp_path / "models" / GROUP
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0 and calls.trained == [LOW, HIGH, SEL]
+    selection = check_group(out, tracked, "d3rlpy")
+    # fp32 stacked training is d3rlpy's update bit for bit: the same policies, the same choice.
+    assert selection == read_json(stacked_group[1] / SELECTION_FILE)
+    _, stacked_out, _ = stacked_group
+    x = torch.randn(5, 78, generator=torch.Generator().manual_seed(0))
+    for run in (LOW, HIGH, SEL):
+        torch.testing.assert_close(load_policy(out / run / "policy.pt")(x), load_policy(stacked_out / run / "policy.pt")(x))
+    # One finished MLflow run per trained policy, named after it, with the alpha it trained at.
+    from pipeline.experiment import make_client
+
+    for run in (LOW, HIGH, SEL):
+        config = read_json(out / run / "config.json")
+        tracked_run = make_client().get_run(config["mlflow_run_id"])
+        assert tracked_run.info.run_name == run and tracked_run.info.status == "FINISHED"
+        assert tracked_run.data.tags["train_group"] == GROUP and tracked_run.data.tags["model_dir"] == str(out / run)
+        assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]
+
+
+def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:
+    """The stage succeeded although every test episode is garbage or missing, and never opened one."""
+    _, out, calls = stacked_group
+    split = read_json(tracked / "meta" / "info.json")["split"]
+    assert split["test"] == list(TEST_IDS) and split["train"] == list(TRAIN_IDS)
+    for k in TEST_IDS:  # still unreadable: nothing was repaired behind the test's back
+        path = episode_path(tracked, k)
+        assert not path.exists() if k % 2 else path.read_bytes().startswith(b"a test goal")
+    with pytest.raises(EvaluationError, match="test episode"):  # the test goals really are unusable
+        protocol.load_goal_pool(tracked, 0.01, "test")
+    assert calls.read and set(calls.read) <= set(TRAIN_IDS)
+    selection = read_json(out / SELECTION_FILE)
+    assert selection["train_episodes"] == list(TRAIN_IDS) and not set(selection["train_episodes"]) & set(split["test"])
+    for run in (LOW, HIGH):
+        assert not set(read_json(out / run / TRAIN_GOALS_FILE)["goal_episodes"]) & set(split["test"])
+
+
+def test_stage_is_incremental(tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]) -> None:
+    _, first_out, _ = stacked_group
+    out = tmp_path / "models" / GROUP
+    shutil.copytree(first_out, out, copy_function=shutil.copy2)  # the first run's folder, mtimes kept
+    experiments = dict(GROUP_RUNS)
+    params = write_params(tmp_path / "p", experiments)
+    before, selection = policies(out), read_json(out / SELECTION_FILE)
+
+    # 1. Nothing changed: nothing is trained or evaluated, not one byte or mtime moves.
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0 and calls.trained == [] and calls.evaluated == []
+    assert policies(out) == before and read_json(out / SELECTION_FILE) == selection
+    # torch_threads is bookkeeping (not in the fingerprint): still nothing to do.
+    data = yaml.safe_load(params.read_text())
+    data["train"]["torch_threads"] = 2
+    params.write_text(yaml.safe_dump(data, sort_keys=False))
+    assert run_group(params, dataset_dir, tracked, out)[1].trained == []
+
+    # 2. The losing candidate's alpha changes: that run alone is retrained and re-evaluated;
+    #    the select run follows only if the choice changed.
+    winner = LOW if selection["alpha"] == 1.0 else HIGH
+    loser = HIGH if winner == LOW else LOW
+    experiments[loser] = run_entry(2.0)
+    params = write_params(tmp_path / "p", experiments)
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0 and calls.evaluated == [loser]
+    now, selection2 = policies(out), read_json(out / SELECTION_FILE)
+    assert now[winner] == before[winner] and now[loser][0] != before[loser][0]
+    assert read_json(out / loser / "config.json")["run"]["alpha"] == 2.0
+    assert {c["alpha"] for c in selection2["candidates"]} == {selection["alpha"], 2.0}
+    moved = selection2["alpha"] != selection["alpha"]
+    assert calls.trained == ([loser, SEL] if moved else [loser])
+    assert (now[SEL] != before[SEL]) == moved
+    assert read_json(out / SEL / "config.json")["run"]["alpha"] == selection2["alpha"]
+
+    # 3. The current winner's alpha changes: the choice must move, so the select run is retrained too.
+    winner2 = next(r for r in (LOW, HIGH) if read_json(out / r / "config.json")["run"]["alpha"] == selection2["alpha"])
+    other = HIGH if winner2 == LOW else LOW
+    experiments[winner2] = run_entry(0.5)
+    params = write_params(tmp_path / "p", experiments)
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0 and calls.trained == [winner2, SEL] and calls.evaluated == [winner2]
+    after, selection3 = policies(out), read_json(out / SELECTION_FILE)
+    assert selection3["alpha"] != selection2["alpha"] and after[other] == now[other]
+    assert after[SEL][0] != now[SEL][0] and read_json(out / SEL / "config.json")["run"]["alpha"] == selection3["alpha"]
+
+    # 4. A run leaves the group: its folder goes; the others stay as they were.
+    loser3 = next(r for r in (LOW, HIGH) if read_json(out / r / "config.json")["run"]["alpha"] != selection3["alpha"])
+    del experiments[loser3]
+    params = write_params(tmp_path / "p", experiments)
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0 and calls.trained == [] and calls.evaluated == []
+    assert not (out / loser3).exists()
+    final = policies(out)
+    assert set(final) == set(after) - {loser3} and all(final[r] == after[r] for r in final)
+    selection4 = read_json(out / SELECTION_FILE)
+    assert selection4["alpha"] == selection3["alpha"] and [c["runs"] for c in selection4["candidates"]] == [
+        [r for r in (LOW, HIGH) if r != loser3]
+    ]
+
+
+def test_group_without_select_runs_needs_no_tracked_folder(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
+    params = write_params(tmp_path, {LOW: GROUP_RUNS[LOW]})
+    out = tmp_path / "models" / GROUP
+    argv = ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir), "--out", str(out)]
+    assert run_stage(train_stage.main, argv) == 0
+    selection = read_json(out / SELECTION_FILE)
+    assert (selection["alpha"], selection["source"], selection["runs"]) == (None, NO_SELECTION, [])
+    assert not (out / LOW / TRAIN_GOALS_FILE).exists()
+
+
+def test_stage_refusals_name_the_key(
+    tmp_path: Path, dataset_dir: Path, mlflow_store: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "models" / GROUP
+    base = ["--group", GROUP, "--dataset", str(dataset_dir), "--out", str(out)]
+    # bf16 is the stacked backend's; d3rlpy trains in fp32.
+    params = write_params(tmp_path / "bf16", GROUP_RUNS, backend="d3rlpy", precision="bf16")
+    assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
+    err = capsys.readouterr().err
+    assert "train.precision" in err and "stacked" in err
+    # A select run needs the tracked folder's train goals.
+    params = write_params(tmp_path / "sel", GROUP_RUNS, backend="d3rlpy")
+    assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
+    assert "--tracked" in capsys.readouterr().err
+    # A group key that is not its dataset's name.
+    params = write_params(tmp_path / "key", GROUP_RUNS, groups={"soft2": {"material": "soft", "ratio": 2}})
+    assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
+    assert "train_groups.soft2" in capsys.readouterr().err
+    assert not (out / "selection.json").exists()
