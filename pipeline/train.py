@@ -565,13 +565,21 @@ def losses_csv(history: Sequence[Mapping[str, float]]) -> str:
 
 
 def final_metrics(result: TrainResult) -> dict[str, Any]:
+    """``metrics.json``: a function of the run's inputs (no wall time, steps/s or resume point:
+    those go to MLflow, :func:`perf_metrics`), so retraining an unchanged run rewrites the same bytes."""
     return {
         "total_steps": result.total_steps,
-        "resumed_from_step": result.resumed_from_step,
-        "steps_per_s": result.steps_per_s,
-        "wall_s": result.wall_s,
         "losses": {k: v for k, v in result.losses.items() if not k.startswith("time_")},
         "n_clipped_actions": result.n_clipped_actions,
+    }
+
+
+def perf_metrics(result: TrainResult) -> dict[str, float]:
+    """The run's timings, for MLflow only."""
+    return {
+        "perf/steps_per_s": result.steps_per_s,
+        "perf/wall_s": result.wall_s,
+        "perf/resumed_from_step": float(result.resumed_from_step),
     }
 
 

@@ -1,6 +1,6 @@
 """Run a sweep of DVC experiments on a Ray cluster; results come back to ``dvc exp show`` and MLflow.
 
-``python -m stages.sweep submit --address 127.0.0.2:6380 -S 'experiments.soft-8x-a3p0-s0.alpha=2.5,3.5'``
+``python -m stages.sweep submit --address 127.0.0.2:6380 -S 'experiments.soft-8x-a0p3-s0.alpha=0.03,1.0'``
 ``python -m stages.sweep submit --address <head>:6379 --sweep sweep.yaml --git-remote origin --dvc-remote store``
 
 Not a DVC stage (it runs them): each experiment is one Ray task that clones

@@ -21,7 +21,9 @@ is kept (the folder is a persistent DVC output), so an edit retrains only
 the runs it changes. Checkpoints go to ``--checkpoints`` (outside the
 outputs, so a killed ``dvc repro`` resumes). MLflow: one run per trained
 policy, named after it, in its study's experiment, with its per-epoch
-losses.
+losses and timings. No timing or MLflow id goes into a model folder (a DVC
+output must be a function of its inputs): evaluations find their training
+run by study and name.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from pipeline.train import (
     dataset_fingerprint,
     export_model,
     final_metrics,
+    perf_metrics,
     run_fingerprint,
     train_policy,
     versions,
@@ -180,18 +183,13 @@ class GroupTrainer:
                 },
                 "observation_layout": OBSERVATION_LAYOUT,
                 "action_layout": ACTION_LAYOUT,
-                "mlflow_run_id": run.run_id,
                 "git_commit": experiment.git_commit()[0],
                 "versions": versions(),
             }
             metrics = final_metrics(result)
             export_model(model_dir, result, config, metrics)
             run.log_metrics(
-                {
-                    **{f"final/{k}": v for k, v in metrics["losses"].items()},
-                    "perf/steps_per_s": metrics["steps_per_s"],
-                    "perf/wall_s": metrics["wall_s"],
-                },
+                {**{f"final/{k}": v for k, v in metrics["losses"].items()}, **perf_metrics(result)},
                 step=result.total_steps,
             )
             for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):

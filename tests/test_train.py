@@ -140,7 +140,8 @@ def test_train_exports_a_torch_only_policy_within_bounds(dataset: GoalDataset, t
     out = tmp_path / "model"
     export_model(out, result, {"run": "tiny"}, final_metrics(result))
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["total_steps"] == 20 and metrics["steps_per_s"] > 0 and "critic_loss" in metrics["losses"]
+    assert metrics["total_steps"] == 20 and "critic_loss" in metrics["losses"]
+    assert "wall_s" not in metrics and "steps_per_s" not in metrics  # a DVC output: no timings
 
     obs = dataset.rows["observations"][:9]
     expected = result.algo.predict(obs)
@@ -345,7 +346,7 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     assert run_stage(train_stage.main, _argv(params, dataset_dir, out)) == 0
     metrics = json.loads((model / "metrics.json").read_text())
     config = json.loads((model / "config.json").read_text())
-    assert metrics["resumed_from_step"] == killed["step"] and metrics["total_steps"] == 300
+    assert metrics["total_steps"] == 300 and "resumed_from_step" not in metrics  # MLflow has it (below)
     assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300
     assert config["train"]["backend"] == backend and config["train_group"] == "soft-2"
     leftovers = [p for p in checkpoints.rglob("*") if p.is_file()] if checkpoints.exists() else []
@@ -356,9 +357,13 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     from pipeline.experiment import make_client
 
     client = make_client(store)
-    run = client.get_run(config["mlflow_run_id"])
+    assert "mlflow_run_id" not in config  # a DVC output: evaluations find the run by study and name
+    from pipeline.experiment import find_run_id
+
+    run = client.get_run(find_run_id(config["run"]["study"], config["run"]["run"], stage="train"))
     assert run.info.status == "FINISHED"
     assert run.data.params["alpha"] == "2.5" and run.data.params["ratio"] == "2" and run.data.params["seed"] == "0"
+    assert client.get_metric_history(run.info.run_id, "perf/resumed_from_step")[-1].value == killed["step"]
     steps = [m.step for m in client.get_metric_history(run.info.run_id, "losses/critic_loss")]
     # The loss history survives the kill: every epoch once, those before it included.
     assert steps == list(range(50, 301, 50)) and killed["step"] + 50 in steps

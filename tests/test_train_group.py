@@ -392,11 +392,11 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     for run in (LOW, HIGH, SEL):
         torch.testing.assert_close(load_policy(out / run / "policy.pt")(x), load_policy(stacked_out / run / "policy.pt")(x))
     # One finished MLflow run per trained policy, named after it, with the alpha it trained at.
-    from pipeline.experiment import make_client
+    from pipeline.experiment import find_run_id, make_client
 
     for run in (LOW, HIGH, SEL):
         config = read_json(out / run / "config.json")
-        tracked_run = make_client().get_run(config["mlflow_run_id"])
+        tracked_run = make_client().get_run(find_run_id(config["run"]["study"], run, stage="train"))
         assert tracked_run.info.run_name == run and tracked_run.info.status == "FINISHED"
         assert tracked_run.data.tags["train_group"] == GROUP and tracked_run.data.tags["model_dir"] == str(out / run)
         assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]

@@ -52,16 +52,15 @@ def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
     for r in rows:
         evaluated = r["rmse"] is not None
         if "training" not in r:  # a baseline: nothing trained
-            train_cells = [""] * 6
+            train_cells = [""] * 5
         elif r["training"] != "ok":
-            train_cells = [r["training"], *(["missing"] * 3), "", ""]
+            train_cells = [r["training"], *(["missing"] * 3), ""]
         else:
             losses = r["losses"] or {}
             train_cells = [
                 "ok",
                 *(fmt(losses.get(k), 4) for k in ("critic_loss", "actor_loss", "bc_loss")),
                 "" if r["total_steps"] is None else str(r["total_steps"]),
-                "" if r["train_wall_s"] is None else f"{r['train_wall_s']:.0f}",
             ]
         out.append(
             [
@@ -99,7 +98,6 @@ RUN_TABLE_HEADER = (
     "actor loss",
     "bc loss",
     "steps",
-    "train wall (s)",
 )
 
 _CSS = """

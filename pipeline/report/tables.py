@@ -169,10 +169,9 @@ def _run_row(data: ReportData, name: str, run: RunSpec | None) -> dict[str, Any]
         if isinstance(tm, Missing) or tm is None:
             row["training"] = missing_text(tm) if tm else "missing"
             row["losses"] = None
-            row["total_steps"] = row["train_wall_s"] = None
+            row["total_steps"] = None
         else:
             row["training"] = "ok"
             row["losses"] = {k: number(v) for k, v in tm["losses"].items()}
             row["total_steps"] = tm.get("total_steps")
-            row["train_wall_s"] = number(tm.get("wall_s"))
     return row
