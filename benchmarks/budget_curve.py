@@ -13,7 +13,8 @@ protocols. Prints, per budget, RL's mean RMSE with its two-way bootstrap CI
 over seeds x goals and the paired difference RL - baseline per goal with
 its CI (pipeline/report/stats.py), next to the tuned baseline.
 ``--relabel-actions cut_pose`` rebuilds the dataset with that relabelling
-first (the ablation of ``augment.relabel_actions``). Snapshots
+first (the ablation of ``augment.relabel_actions``); ``--precision fp32``
+trains the same runs without bf16 (does bf16 change learning?). Snapshots
 and their evaluations go to ``--work`` (default: a temporary folder).
 """
 
@@ -68,9 +69,12 @@ def main() -> int:
         help="rebuild the dataset with this augment.relabel_actions (default: the stage's dataset as it is)",
     )
     parser.add_argument("--n-bootstrap", type=int, default=2000)
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None, help="override train.precision")
     args = parser.parse_args()
     params = Params.read(REPO / "params.yaml")
     cfg = dataclasses.replace(params.section(TrainConfig, "train"), n_steps=max(args.steps))
+    if args.precision is not None:
+        cfg = dataclasses.replace(cfg, precision=args.precision)
     workspace = params.section(Workspace, "rig.workspace", optional=True)
     cfgs = EvaluationConfigs.from_params(params)
     cfgs = dataclasses.replace(cfgs, evaluate=dataclasses.replace(cfgs.evaluate, protocols=PROTOCOLS))
