@@ -228,18 +228,24 @@ def _push(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Path
     return rev
 
 
-def _run_id_in(path: Path) -> str | None:
+def _run_id_in(path: Path) -> list[str]:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
-        return None
-    run_id = data.get("mlflow_run_id") if isinstance(data, dict) else None
-    return str(run_id) if run_id else None
+        return []
+    if not isinstance(data, dict):
+        return []
+    ids = data.get("mlflow_run_ids")  # train@<group>'s mlflow_runs.json: run -> id
+    if isinstance(ids, dict):
+        return [str(i) for i in ids.values() if i]
+    run_id = data.get("mlflow_run_id")
+    return [str(run_id)] if run_id else []
 
 
 def recorded_run_ids(workspace: Path, stages: Sequence[str]) -> list[str]:
     """MLflow run ids that the outputs of ``stages`` record (``mlflow_run_id`` in a JSON output,
-    or in a JSON file at the top of an output folder: train's ``config.json``, the report's manifest).
+    or in a JSON file at the top of an output folder: the report's manifest; ``mlflow_run_ids``
+    in a train group's ``mlflow_runs.json``).
 
     The outputs are read from the workspace's ``dvc.lock``, so no path is named here.
     """
@@ -252,7 +258,8 @@ def recorded_run_ids(workspace: Path, stages: Sequence[str]) -> list[str]:
         for out in (lock.get("stages", {}).get(stage) or {}).get("outs", []) or []:
             path = workspace / str(out.get("path", ""))
             files = sorted(path.glob("*.json")) if path.is_dir() else [path] if path.suffix == ".json" else []
-            found += [r for r in map(_run_id_in, files) if r and r not in found]
+            for f in files:
+                found += [r for r in _run_id_in(f) if r not in found]
     return found
 
 
