@@ -5,7 +5,7 @@ Contract
 Input: a :class:`~pipeline.augment.GoalDataset` (``dataset.npz`` written by
 the augment stage: 78-D ``g || s`` observations, 6-D desired-pose actions,
 ``-RMSE`` rewards, terminals). Output (:func:`export_model`) in
-``processed/models/<run>/``:
+``processed/models/<group>/<run>/``:
 
 * ``policy.pt``: TorchScript greedy policy (d3rlpy ``save_policy``); loads
   with ``torch.jit.load`` alone and maps a batch of raw (N, 78) observations

@@ -5,7 +5,7 @@ A :class:`Policy` maps a batch of raw 78-D observations ``g || s``
 ``[xl, yl, xr, yr, yaw_l, yaw_r]``. Four kinds share the protocol, so one
 rollout loop, controller and set of limits serve them all:
 
-* a trained actor, ``processed/models/<run>/policy.pt`` (TorchScript, the
+* a trained actor, ``processed/models/<group>/<run>/policy.pt`` (TorchScript, the
   scalers inside; :func:`load_policy`), with its run spec read from
   ``config.json`` (:func:`read_model_info`);
 * Berenson's diminishing-rigidity servo (:class:`DiminishingRigidityPolicy`,
@@ -240,7 +240,7 @@ def policy_source(name: str, material: str, policy: Policy, info: Mapping[str, A
 
 
 def trained_source(run: str, model: Path, material: str, model_info: Mapping[str, Any]) -> PolicySource:
-    """``processed/models/<run>``'s policy.pt; metrics record the run, model folder and run spec."""
+    """``processed/models/<group>/<run>``'s policy.pt; metrics record the run, model folder and run spec."""
     info = {"run": run, "model": str(model), "train": train_info(model_info)}
     return PolicySource(run, material, lambda pool: load_policy(model), info)
 
