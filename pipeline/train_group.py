@@ -15,7 +15,7 @@ stage trains a group in (at most) two phases:
    chosen (ties: the smaller α), and the select runs are trained at it.
 
 The choice is written to ``<models>/<group>/selection.json``
-(:data:`SELECTION_FILE`, :func:`selection_record`); its ``runs`` are
+(:data:`pipeline.runs.SELECTION_FILE`, :func:`selection_record`); its ``runs`` are
 Table I's RL runs of the group (the fixed runs at the chosen α and the
 select runs, one per seed). Each candidate's train-goal metrics are kept in
 its model folder (:data:`TRAIN_GOALS_FILE`).
@@ -41,9 +41,8 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import MATERIALS, ConfigError, Params, check, check_range, from_mapping
-from pipeline.runs import CONFIG_FILE, NO_SELECTION, POLICY_FILE, SELECT, SELECTION_FILE, RunSpec, check_name, load_experiments
+from pipeline.runs import CONFIG_FILE, NO_SELECTION, POLICY_FILE, SELECT, RunSpec, check_name, load_experiments
 
-__all__ = ["NO_SELECTION", "SELECTION_FILE"]  # re-exported for the train stage
 TRAIN_GOALS_FILE = "train_goals.json"  # <models>/<group>/<run>/train_goals.json: a candidate's train-goal metrics
 BY_TRAIN_GOALS = "train-goal evaluations"
 

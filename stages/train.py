@@ -43,7 +43,7 @@ from pipeline.config import Params, check, to_dict
 from pipeline.episodes import SchemaError
 from pipeline.files import atomic_write_json
 from pipeline.layout import ACTION_LAYOUT, OBSERVATION_LAYOUT
-from pipeline.runs import CONFIG_FILE, METRICS_FILE, POLICY_FILE, RunSpec
+from pipeline.runs import CONFIG_FILE, METRICS_FILE, POLICY_FILE, SELECTION_FILE, RunSpec
 from pipeline.stage import DataError, make_parser, run_stage
 from pipeline.train import (
     TrainConfig,
@@ -58,7 +58,6 @@ from pipeline.train import (
     versions,
 )
 from pipeline.train_group import (
-    SELECTION_FILE,
     TRAIN_GOALS_FILE,
     choose_alpha,
     digest,

@@ -25,13 +25,11 @@ from pipeline.config import ConfigError, Params
 from pipeline.episodes import episode_path
 from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
-from pipeline.runs import RunSpec
+from pipeline.runs import NO_SELECTION, SELECTION_FILE, RunSpec
 from pipeline.stage import run_stage
 from pipeline.train import load_policy
 from pipeline.train_group import (
     BY_TRAIN_GOALS,
-    NO_SELECTION,
-    SELECTION_FILE,
     TRAIN_GOALS_FILE,
     TrainGroupConfig,
     choose_alpha,
