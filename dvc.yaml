@@ -7,6 +7,7 @@ stages:
       - stages/collect.py
       - pipeline/__init__.py
       - pipeline/collect.py
+      - pipeline/collect_sessions.py
       - pipeline/config.py
       - pipeline/control.py
       - pipeline/experiment.py
@@ -139,6 +140,7 @@ stages:
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/parallel.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -205,6 +207,7 @@ stages:
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/parallel.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -277,6 +280,7 @@ stages:
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/parallel.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -332,6 +336,7 @@ stages:
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/parallel.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py

@@ -69,6 +69,8 @@ logs:                         # pipeline/logs.py LogConfig: the MCAP topic contr
 collect:                      # pipeline/collect.py CollectConfig (paper §III-C)
   n_episodes: 130             # 90 train + 40 held-out test; paper preset: 1010
   seed: 0
+  sessions: 2                 # independent chains, each from a fresh (straight) rig: episodes in contiguous blocks
+  workers: 2                  # processes recording sessions in parallel; the output does not depend on it
   p_left: 0.3
   p_right: 0.3
   p_both: 0.3
@@ -217,6 +219,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   reachable_tol_m: 0.03       # a goal the pose oracle ends farther from than this is flagged unreachable
   start_x_m: 0.5              # the DLO starts straight along x = 0.5 m
   sim_log_camera: false
+  workers: 2                  # processes the sequences are spread over; wall time only (logs are byte-identical)
 
 baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 2013 diminishing rigidity)
   k: 1.0                      # per metre (paper: 1); baseline@<material> uses the (k, gain) tuned below

@@ -4,8 +4,11 @@ Contract
 --------
 Input: a tracked folder (``processed/<material>/tracked/``) of
 ``episode_XXXXXX.parquet`` files in :data:`TRACKED_EPISODE_SCHEMA` plus
-``meta/info.json`` with ``split.train`` / ``split.test`` episode ids.
-Consecutive ids are consecutive in time: episode k+1 starts where k ended.
+``meta/info.json`` with ``split.train`` / ``split.test`` episode ids and
+each episode's ``session`` (:mod:`pipeline.episodes`; none: all session 0).
+Within a session consecutive ids are consecutive in time: episode k+1 starts
+where k ended. A new session starts from the straight rope, not where the
+previous episode ended, so no relabelling chain crosses a session boundary.
 Only ``split.train`` episodes are read; ``split.test`` ones never enter the
 dataset, not even as goals of another episode.
 
@@ -40,8 +43,9 @@ episode seeds about r-1 relabels. Deterministic given ``seed``.
 * ``intra``: goal = shape at an intermediate frame k of the same episode; the
   episode is cut at k.
 * ``inter``: goal = final shape of a future episode m (at most
-  ``max_future_episodes`` ahead, all in between in the train split); the
-  episodes in between are concatenated and keep their own commanded actions.
+  ``max_future_episodes`` ahead, all in between in the train split and in
+  the same session); the episodes in between are concatenated and keep their
+  own commanded actions.
 * ``mixed``: goal = an intermediate shape at frame k of a future episode; the
   chain is cut at k.
 
@@ -64,7 +68,7 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +80,7 @@ from pipeline.episodes import (
     SchemaError,
     column_array,
     episode_path,
+    episode_sessions,
     list_episodes,
     read_info,
     read_table,
@@ -181,13 +186,17 @@ class TrackedEpisode:
 
 @dataclass(frozen=True)
 class TrackedSet:
-    """The training episodes of a tracked folder and its split."""
+    """The training episodes of a tracked folder, its split and each episode's session."""
 
     folder: Path
     episodes: Mapping[int, TrackedEpisode]
     train_ids: tuple[int, ...]
     test_ids: tuple[int, ...]
     fps: float
+    sessions: Mapping[int, int] = field(default_factory=dict)  # episode -> session; absent: 0
+
+    def session_of(self, episode: int) -> int:
+        return self.sessions.get(episode, 0)
 
 
 def read_tracked_episode(path: Path, expected_index: int | None = None) -> TrackedEpisode:
@@ -235,7 +244,14 @@ def read_tracked(folder: Path) -> TrackedSet:
         if not path.exists():
             raise SchemaError(f"{path}: listed in split.train but missing")
         episodes[i] = read_tracked_episode(path, expected_index=i)
-    return TrackedSet(folder=folder, episodes=episodes, train_ids=train_ids, test_ids=test_ids, fps=float(info.get("fps", 10)))
+    return TrackedSet(
+        folder=folder,
+        episodes=episodes,
+        train_ids=train_ids,
+        test_ids=test_ids,
+        fps=float(info.get("fps", 10)),
+        sessions=episode_sessions(info),
+    )
 
 
 # --------------------------------------------------------------------------- relabelling
@@ -293,11 +309,12 @@ def _cut_frames(ep: TrackedEpisode, cfg: AugmentConfig) -> range:
 
 
 def _future_chains(tracked: TrackedSet, start: int, cfg: AugmentConfig) -> list[list[TrackedEpisode]]:
-    """Chains start..m, m in (start, start + max_future], all consecutive training episodes."""
+    """Chains start..m, m in (start, start + max_future], all consecutive training episodes of one session."""
     chains, chain = [], [tracked.episodes[start]]
+    session = tracked.session_of(start)
     for m in range(start + 1, start + cfg.max_future_episodes + 1):
-        if m not in tracked.episodes or tracked.episodes[m].n_frames < 2:
-            break  # a test episode, a gap or an empty episode breaks continuity
+        if m not in tracked.episodes or tracked.episodes[m].n_frames < 2 or tracked.session_of(m) != session:
+            break  # a test episode, a gap, an empty episode or a new session breaks continuity
         chain = [*chain, tracked.episodes[m]]
         chains.append(chain)
     return chains

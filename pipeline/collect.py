@@ -9,13 +9,33 @@ between ``min_gripper_distance_m`` and ``max_gripper_distance_m`` apart (no
 overstretching: the maximum is below the DLO length) and the DLO's largest
 possible bow stays inside the camera's field of view. The episode ends when
 the motion completes and the rope has settled; its final shape is the goal.
-There is no reset between episodes.
+
+Sessions. The episodes 0..n-1 are split into ``sessions`` contiguous blocks
+(``np.array_split`` sizes), like days at a real rig. Each session starts
+from a fresh rig (the straight DLO it has after construction, its clock at
+0); inside a session there is no reset between episodes: episode k+1 starts
+where k ended. Episode k's RNG is ``default_rng([seed, k])`` whatever the
+session split or the number of processes, and the sessions are recorded in
+up to ``workers`` processes (:mod:`pipeline.collect_sessions`; ``spawn``: a
+MuJoCo/OSMesa context is never forked); the files do not depend on
+``workers``. With ``sessions: 1`` the whole collection is one chain. Every
+episode's start event carries ``"session": s`` and the file's ``rig``
+metadata ``"session": "s"`` (:mod:`pipeline.logs`): that is how ingest,
+tracking and augmentation know where a chain starts.
 
 Output: ``<out>/episode_XXXXXX.mcap`` (one episode per file, the topic
 contract of :mod:`pipeline.logs`), ``episode_XXXXXX.state.npz`` (the sim
-state at the episode's end, for resuming) and ``collect.json`` (summary).
-A rerun with the same config resumes after the last finished episode; a
-changed config restarts cleanly.
+state at the episode's end, for resuming) and ``collect.json`` (summary,
+with ``sessions``: each session's first and last episode, and each episode's
+``session``). Only the calling process writes ``collect.json``; workers
+report every finished episode through a queue, as it finishes. A rerun with
+the same config resumes each session after its own last finished episode
+(episode and state file present) if that episode is still in the same
+session with the same first episode (more episodes, or another number of
+sessions, move the boundaries); any other changed config restarts cleanly. A
+failing session stops the others after their current episode and is one
+:class:`CollectError` naming the material, session and episode; what
+finished is kept in ``collect.json``.
 """
 
 from __future__ import annotations
@@ -23,6 +43,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +52,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.collect_sessions import CollectError, Session, failure_message, plan_sessions, record_in_workers
 from pipeline.config import check, check_range, to_dict
 from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig, LogWriter
@@ -38,6 +60,7 @@ from pipeline.progress import progress_bar
 from pipeline.rig import SIDES, RigConfig, SimRig
 from pipeline.shape import signed_bow
 from pipeline.sim import SimConfig
+from pipeline.stage import DataError
 
 MODES = ("left", "right", "both", "inversion")
 
@@ -46,6 +69,8 @@ MODES = ("left", "right", "both", "inversion")
 class CollectConfig:
     n_episodes: int = 230
     seed: int = 0
+    sessions: int = 2  # independent chains, each from a fresh (straight) rig, episodes split in contiguous blocks
+    workers: int = 2  # processes recording sessions in parallel; the output does not depend on it
     p_left: float = 0.3
     p_right: float = 0.3
     p_both: float = 0.3
@@ -60,6 +85,8 @@ class CollectConfig:
     def validate(self, prefix: str) -> None:
         check_range(self.n_episodes, f"{prefix}.n_episodes", lo=0)
         check_range(self.seed, f"{prefix}.seed", lo=0)
+        check_range(self.sessions, f"{prefix}.sessions", lo=1)
+        check_range(self.workers, f"{prefix}.workers", lo=1)
         for name in ("p_left", "p_right", "p_both", "p_inversion"):
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
         total = self.p_left + self.p_right + self.p_both + self.p_inversion
@@ -185,7 +212,7 @@ def inversion_sequence(
 
 # Modules whose code shapes the recorded messages: a resume after any of them
 # changed would mix two versions of the data, so the digest covers them too.
-_RECORDING_MODULES = ("sim.py", "control.py", "rig.py", "collect.py", "logs.py", "ros2_msgdefs.json")
+_RECORDING_MODULES = ("sim.py", "control.py", "rig.py", "collect.py", "collect_sessions.py", "logs.py", "ros2_msgdefs.json")
 
 
 def config_digest(*cfgs: object) -> str:
@@ -200,9 +227,17 @@ def episode_file(out_dir: Path, k: int) -> Path:
     return Path(out_dir) / f"episode_{k:06d}.mcap"
 
 
+def _state_file(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / f"episode_{k:06d}.state.npz"
+
+
+_EPISODE_NAME = re.compile(r"episode_(\d{6})\.")
+
+
 @dataclass
 class EpisodeRecord:
     episode: int
+    session: int
     mode: str
     duration_s: float
     n_targets: int
@@ -253,6 +288,81 @@ class EpisodeRecorder:
                 return
 
 
+@dataclass(frozen=True)
+class _SessionJob:
+    """What a worker needs to record (the rest of) one session."""
+
+    sim_cfg: SimConfig
+    rig_cfg: RigConfig
+    log_cfg: LogConfig
+    cfg: CollectConfig
+    material: str
+    out_dir: Path
+    session: Session
+    start: int  # first episode to record; > session.first resumes from the state file of start - 1
+
+
+def _restore(rig: SimRig, path: Path) -> None:
+    """Put ``rig`` in the state saved at the end of an episode."""
+    try:
+        saved = np.load(path)
+        sim_state, step_count = saved["sim_state"], int(saved["step_count"])
+        arms = {side: saved[f"arm_{side}"] for side in SIDES}
+    except (OSError, ValueError, KeyError) as exc:
+        raise DataError(f"cannot resume from {path} ({exc}); delete it to record that episode again") from exc
+    rig.sim.set_state(sim_state)
+    rig.step_count = step_count
+    rig.sync_arms_from_sim()
+    for side in SIDES:
+        arm = rig.arms[side]
+        arm.pose, arm.velocity, arm.desired, arm._last_error = (arms[side][i].copy() for i in range(4))
+
+
+def _record_session(job: _SessionJob, report: Callable[[EpisodeRecord], None], stop: Callable[[], bool]) -> None:
+    """Record episodes ``job.start``..``last`` of one session on its own rig; ``report`` gets each finished one.
+
+    Any failure is a :class:`CollectError` naming the session and the episode being recorded.
+    """
+    s, k = job.session, job.start
+    try:
+        rig = SimRig(job.sim_cfg, job.rig_cfg, job.material)
+        try:
+            if job.start > s.first:
+                _restore(rig, _state_file(job.out_dir, job.start - 1))
+            for k in range(job.start, s.last + 1):
+                if stop():
+                    return
+                report(run_episode(rig, job.sim_cfg, job.rig_cfg, job.log_cfg, job.cfg, job.material, k, job.out_dir, s.index))
+        finally:
+            rig.sim.close()
+    except Exception as exc:
+        raise CollectError(failure_message(job.material, s.index, k, f"{type(exc).__name__}: {exc}")) from exc
+
+
+def _done_episodes(out_dir: Path, manifest_path: Path, digest: str, plan: list[Session]) -> dict[int, dict]:
+    """The finished episodes of a previous run that this one keeps: per session, the prefix of
+    episodes recorded in the same session (same index, same first episode) with both files present."""
+    if not manifest_path.exists():
+        return {}
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("config_digest") != digest:
+        return {}
+    old = {r["episode"]: r for r in manifest.get("episodes", [])}
+    old_first = {d["session"]: d["first_episode"] for d in manifest.get("sessions", [])}
+    done: dict[int, dict] = {}
+    for s in plan:
+        if old_first.get(s.index) != s.first:
+            continue
+        for k in range(s.first, s.last + 1):
+            rec = old.get(k)
+            if rec is None or rec.get("session") != s.index:
+                break
+            if not (episode_file(out_dir, k).exists() and _state_file(out_dir, k).exists()):
+                break
+            done[k] = rec
+    return done
+
+
 def collect(
     sim_cfg: SimConfig,
     rig_cfg: RigConfig,
@@ -262,88 +372,94 @@ def collect(
     out_dir: Path,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
 ) -> dict:
-    """Collect ``cfg.n_episodes`` episodes into ``out_dir``, resuming if possible."""
+    """Collect ``cfg.n_episodes`` episodes in ``cfg.sessions`` sessions into ``out_dir``, resuming if possible.
+
+    ``on_episode`` is called in this process for every episode as it finishes (sessions
+    recorded in parallel report in the order they finish).
+    """
     check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
     sim_cfg.material(material)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    digest = config_digest(sim_cfg, rig_cfg, log_cfg, {**to_dict(cfg), "n_episodes": None, "progress": None}, material)
+    # Not in the digest: progress and workers never change a file; n_episodes and sessions move the
+    # session boundaries, which _done_episodes checks per episode (same session, same first episode).
+    digest = config_digest(
+        sim_cfg,
+        rig_cfg,
+        log_cfg,
+        {**to_dict(cfg), "n_episodes": None, "sessions": None, "progress": None, "workers": None},
+        material,
+    )
     manifest_path = out_dir / "collect.json"
-    records: list[dict] = []
-    start = 0
+    plan = plan_sessions(cfg.n_episodes, cfg.sessions)
     for partial in out_dir.glob("*.partial"):
         partial.unlink()  # an interrupted episode; it is recollected identically
-    if manifest_path.exists():
-        manifest = json.loads(manifest_path.read_text())
-        if manifest.get("config_digest") == digest:
-            records = [r for r in manifest.get("episodes", []) if r["episode"] < cfg.n_episodes]
-            start = len(records)
-            while start > 0 and not (episode_file(out_dir, start - 1).exists() and _state_file(out_dir, start - 1).exists()):
-                start -= 1
-            records = records[:start]
-    if start == 0:
-        for old in list(out_dir.glob("episode_*")):
+    done = _done_episodes(out_dir, manifest_path, digest, plan)
+    for old in out_dir.glob("episode_*"):
+        m = _EPISODE_NAME.match(old.name)
+        if m is None or int(m.group(1)) not in done or old.name.endswith(".tmp.npz"):
             old.unlink()
-    for extra in out_dir.glob("episode_*.mcap"):
-        if int(extra.stem.split("_")[1]) >= cfg.n_episodes:
-            extra.unlink()
-            _state_file(out_dir, int(extra.stem.split("_")[1])).unlink(missing_ok=True)
+    records: dict[int, dict] = dict(done)
 
-    rig = SimRig(sim_cfg, rig_cfg, material)
-    if start > 0:
-        saved = np.load(_state_file(out_dir, start - 1))
-        rig.sim.set_state(saved["sim_state"])
-        rig.step_count = int(saved["step_count"])
-        rig.sync_arms_from_sim()
-        for side in SIDES:
-            arm = rig.arms[side]
-            arm.pose, arm.velocity, arm.desired, arm._last_error = (saved[f"arm_{side}"][i].copy() for i in range(4))
-
-    def write_manifest(done: list[dict]) -> None:
-        durations = np.array([r["duration_s"] for r in done]) if done else np.zeros(0)
-        modes = {m: sum(r["mode"] == m for r in done) for m in MODES}
-        inv = [r for r in done if r["mode"] == "inversion"]
+    def write_manifest() -> None:
+        finished = [records[k] for k in sorted(records)]
+        durations = np.array([r["duration_s"] for r in finished]) if finished else np.zeros(0)
+        modes = {m: sum(r["mode"] == m for r in finished) for m in MODES}
+        inv = [r for r in finished if r["mode"] == "inversion"]
         inverted = sum(np.sign(r["bow_start_m"]) != np.sign(r["bow_end_m"]) and abs(r["bow_end_m"]) > 0.01 for r in inv)
         atomic_write_json(
             manifest_path,
             {
                 "material": material,
                 "config_digest": digest,
-                "n_episodes": len(done),
+                "n_episodes": len(finished),
                 "episode_duration_s": {
-                    "mean": float(durations.mean()) if len(done) else None,
-                    "std": float(durations.std()) if len(done) else None,
-                    "min": float(durations.min()) if len(done) else None,
-                    "max": float(durations.max()) if len(done) else None,
+                    "mean": float(durations.mean()) if finished else None,
+                    "std": float(durations.std()) if finished else None,
+                    "min": float(durations.min()) if finished else None,
+                    "max": float(durations.max()) if finished else None,
                 },
                 "mode_counts": modes,
                 "inversion_success": (inverted / len(inv)) if inv else None,
-                "episodes": done,
+                "sessions": [s.as_dict() for s in plan],
+                "episodes": finished,
             },
         )
 
-    progress = progress_bar(cfg.n_episodes, f"collect {material}", "ep", initial=start, enabled=None if cfg.progress else False)
+    jobs = []
+    for s in plan:
+        start = s.first
+        while start <= s.last and start in done:
+            start += 1
+        if start <= s.last:
+            jobs.append(_SessionJob(sim_cfg, rig_cfg, log_cfg, cfg, material, out_dir, s, start))
+    progress = progress_bar(
+        cfg.n_episodes, f"collect {material}", "ep", initial=len(done), enabled=None if cfg.progress else False
+    )
+
+    def on_record(rec: EpisodeRecord) -> None:
+        records[rec.episode] = rec.__dict__
+        write_manifest()
+        if on_episode is not None:
+            on_episode(rec)
+        progress.update(1)
+
     t_wall = time.perf_counter()
+    n_workers = min(cfg.workers, len(jobs))
     try:
-        for k in range(start, cfg.n_episodes):
-            rec = run_episode(rig, sim_cfg, rig_cfg, log_cfg, cfg, material, k, out_dir)
-            records.append(rec.__dict__)
-            write_manifest(records)
-            if on_episode is not None:
-                on_episode(rec)
-            progress.update(1)
+        write_manifest()
+        if n_workers > 1:
+            record_in_workers(_record_session, jobs, n_workers, material, on_record)
+        else:
+            for job in jobs:
+                _record_session(job, on_record, lambda: False)
     finally:
         progress.close()
-        rig.sim.close()
-    write_manifest(records)
+    write_manifest()
     summary = json.loads(manifest_path.read_text())
     summary["wall_s"] = time.perf_counter() - t_wall
-    summary["resumed_from"] = start
+    summary["resumed_from"] = len(done)
     return summary
-
-
-def _state_file(out_dir: Path, k: int) -> Path:
-    return Path(out_dir) / f"episode_{k:06d}.state.npz"
 
 
 def _arm_state(rig: SimRig, side: str) -> np.ndarray:
@@ -360,8 +476,9 @@ def run_episode(
     material: str,
     k: int,
     out_dir: Path,
+    session: int = 0,
 ) -> EpisodeRecord:
-    """One episode into its own MCAP file (``.partial`` until complete)."""
+    """One episode of ``session`` into its own MCAP file (``.partial`` until complete)."""
     rng = np.random.default_rng([cfg.seed, k])
     recorder = EpisodeRecorder(rig, sim_cfg, log_cfg, rng)
     mode = sample_mode(rng, cfg)
@@ -371,11 +488,11 @@ def run_episode(
     path = episode_file(out_dir, k)
     t0 = rig.time_s
     with LogWriter(path, log_cfg) as writer:
-        writer._writer.add_metadata("rig", {"source": "sim", "material": material, "episode": str(k)})
+        writer._writer.add_metadata("rig", {"source": "sim", "material": material, "episode": str(k), "session": str(session)})
         t_ns = rig.time_ns()
         rot, trans = sim_cfg.camera.optical_pose()
         writer.write_tf_static(t_ns, rot, trans)
-        writer.write_event(t_ns, {"type": "start", "episode": k, "mode": mode})
+        writer.write_event(t_ns, {"type": "start", "episode": k, "mode": mode, "session": session})
         for i, (tl, tr) in enumerate(targets):
             rig.send_desired(tl, tr)
             dl, dr = rig.desired_poses()
@@ -395,4 +512,4 @@ def run_episode(
         **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},  # type: ignore[arg-type]
     )
     tmp.replace(state_path)
-    return EpisodeRecord(k, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))
+    return EpisodeRecord(k, session, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))

@@ -4,7 +4,7 @@ Layout of a processed material folder (LeRobot-style)::
 
     processed/<material>/
         episodes/episode_000000.parquet   # ingest: 10 Hz frames + camera bytes
-        meta/info.json                    # ingest: fps, features, split, digests
+        meta/info.json                    # ingest: fps, features, split, digests, sessions
         quality.json                      # ingest: files read, kept, skipped
         tracked/episode_000000.parquet    # track: 10 Hz frames + 18x2 shape
         tracked/meta/info.json            # track: as above + tracking params
@@ -12,6 +12,13 @@ Layout of a processed material folder (LeRobot-style)::
 One row per 10 Hz frame. Poses are ``(x, y, yaw)`` in metres/radians in the
 table frame; shapes are 18 (x, y) points flattened to 36 values
 ``[x0, y0, x1, y1, ...]`` in metres.
+
+Sessions: ``info["episodes"][i]["session"]`` is the continuous chain episode
+i belongs to (:mod:`pipeline.logs`: a session starts straight, its episodes
+follow each other without a reset), and ``info["sessions"]`` lists each run
+of consecutive episodes of one session as ``{"session": s, "episodes":
+[first, last]}``. An info.json without them is one session, 0
+(:func:`episode_sessions`).
 """
 
 from __future__ import annotations
@@ -130,3 +137,19 @@ def read_info(folder: Path) -> dict[str, Any]:
     if not path.exists():
         raise SchemaError(f"{path}: missing dataset metadata")
     return json.loads(path.read_text())
+
+
+def session_runs(pairs: list[tuple[int, int]]) -> list[dict[str, Any]]:
+    """``[(episode_index, session)]`` in index order -> one ``{"session", "episodes": [first, last]}`` per run."""
+    runs: list[dict[str, Any]] = []
+    for index, session in pairs:
+        if runs and runs[-1]["session"] == session:
+            runs[-1]["episodes"][1] = index
+        else:
+            runs.append({"session": session, "episodes": [index, index]})
+    return runs
+
+
+def episode_sessions(info: dict[str, Any]) -> dict[int, int]:
+    """episode_index -> session, from an info.json's ``episodes`` (an episode without one is session 0)."""
+    return {int(e["episode_index"]): int(e.get("session", 0)) for e in info.get("episodes", [])}

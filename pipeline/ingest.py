@@ -1,18 +1,26 @@
 """Ingest: raw 20 Hz MCAP logs (sim or real rig) -> 10 Hz Parquet episodes.
 
 Inputs: a folder of ``*.mcap`` files and/or rosbag2 folders, or one of them
-(:mod:`pipeline.ingest_sources`: reading order, sessions). The messages of all
+(:mod:`pipeline.ingest_sources`: reading order, recordings). The messages of all
 files stream through one episode segmenter (:class:`EpisodeScan`), so an
 episode may span files; each episode is aligned to the ``fps`` grid by
 :mod:`pipeline.ingest_align` (the paper down-samples 20 Hz to 10 Hz).
 
 Outputs, in ``out_dir`` (dvc.yaml's ``processed/<material>``):
 ``episodes/episode_XXXXXX.parquet`` (:data:`~pipeline.episodes.RAW_EPISODE_SCHEMA`),
-``meta/info.json`` (fps, features, split, camera, source digests, and each
-episode's session and recorded index) and ``quality.json``
+``meta/info.json`` (fps, features, split, camera, source digests, each
+episode's recording, recorded index and session, and ``sessions``) and
+``quality.json``
 (:mod:`pipeline.ingest_quality`). They are built aside and swapped in only on
 success (:mod:`pipeline.ingest_output`): a failed or killed run leaves the old
 outputs intact.
+
+Sessions: an episode's session (the continuous chain it belongs to,
+:mod:`pipeline.logs`) is its start event's ``"session"``, 0 when the event has
+none; info.json records it per episode and lists ``sessions`` (each run of
+consecutive episodes of one session, after renumbering, as ``{"session": s,
+"episodes": [first, last]}``), which tracking and augmentation read so that
+nothing is carried across a session's start.
 
 Params (``ingest``): ``fps``; ``n_test_episodes``, the held-out test pool (the
 last episodes), refused if it leaves fewer than ``min_train_episodes`` to
@@ -30,7 +38,7 @@ Robustness (each case is a one-line error or a counted skip in ``quality.json``)
   kept), a corrupted chunk (CRC or decompression failure: episodes
   overlapping it are skipped), episodes whose events were lost, and the
   per-episode cases of :mod:`pipeline.ingest_align`;
-* recorded episode indices that repeat across sessions: every episode is
+* recorded episode indices that repeat across recordings: every episode is
   kept and all are renumbered (:func:`pipeline.ingest_output.assign_indices`);
 * a rosbag2 ``metadata.yaml`` naming a missing file, an output folder that is
   a file or not writable: one line naming the path.
@@ -50,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import check_range
-from pipeline.episodes import RAW_EPISODE_SCHEMA, write_table
+from pipeline.episodes import RAW_EPISODE_SCHEMA, session_runs, write_table
 from pipeline.files import atomic_write_json, file_digest
 from pipeline.ingest_align import FEATURES, EpisodeBuffer, build_episode
 from pipeline.ingest_output import KeptEpisode, assign_indices, place_episodes, split_episodes, staged_output
@@ -163,7 +171,7 @@ class EpisodeScan:
         self._open: EpisodeBuffer | None = None
         self._damaged_until = -1
         self._last_episode: int | None = None
-        self._session: str | None = None
+        self._recording: str | None = None
         self._n_damage = 0
         self._n_written = 0
 
@@ -200,9 +208,9 @@ class EpisodeScan:
             self._open = None
 
     def _stream(self, reader: LogReader, src: LogSource) -> None:
-        if src.session != self._session:
-            # Damage marks a time range of its own recording; another session's clock says nothing about it.
-            self._session, self._damaged_until = src.session, -1
+        if src.recording != self._recording:
+            # Damage marks a time range of its own recording; another recording's clock says nothing about it.
+            self._recording, self._damaged_until = src.recording, -1
         self._n_damage = 0
         t = self.topics
         for m in reader:
@@ -246,6 +254,9 @@ class EpisodeScan:
             etype, ep = event["type"], int(event["episode"])
             if ep < 0:
                 raise ValueError(f"negative episode index {ep}")
+            session = event.get("session", 0) if etype == "start" else 0
+            if isinstance(session, bool) or not isinstance(session, int) or session < 0:
+                raise ValueError(f"session must be an integer >= 0, got {session!r}")
         except (ValueError, KeyError, TypeError) as exc:
             raise FileRejected(
                 BAD_EVENT, f"{rel}: malformed event on {self.topics.events} at log_time {m.log_time_ns} ({exc})"
@@ -261,7 +272,7 @@ class EpisodeScan:
                 for missing in range(self._last_episode + 1, ep):
                     self.quality.skip(missing, rel, f"episode events lost ({lost_in or 'not in the logs'})")
             self._last_episode = ep
-            self._open = EpisodeBuffer(ep, m.stamp_ns, rel, src.session, mode=event.get("mode"))
+            self._open = EpisodeBuffer(ep, m.stamp_ns, rel, src.recording, mode=event.get("mode"), session=session)
             if m.stamp_ns <= self._damaged_until:
                 self._open.damaged.append("starts inside a damaged region")
         elif etype == "end" and self._open is not None and self._open.episode == ep:
@@ -277,7 +288,9 @@ class EpisodeScan:
         self._n_written += 1
         write_table(pending, table, RAW_EPISODE_SCHEMA)
         self.kept.append(
-            KeptEpisode(buf.episode, buf.session, buf.file, buf.start_ns, buf.end_ns, table.num_rows, buf.mode, pending)
+            KeptEpisode(
+                buf.episode, buf.recording, buf.session, buf.file, buf.start_ns, buf.end_ns, table.num_rows, buf.mode, pending
+            )
         )
 
     def _reject(self, before: _Before, rel: str, reason: str, error: str) -> None:
@@ -369,6 +382,7 @@ def _info(
         },
         "topics": log_cfg.topics.__dict__,
         "sources": {f: file_digest(Path(f)) for f in quality.files_read},
+        "sessions": session_runs([(i, ep.session) for i, ep in indexed]),
         "episodes": [ep.meta(i) for i, ep in indexed],
         "renumbered": quality.renumbered,
     }

@@ -47,11 +47,12 @@ if TYPE_CHECKING:
 class EpisodeBuffer:
     """One episode's samples, as read between its start and end events."""
 
-    episode: int  # as recorded (unique within its session only)
+    episode: int  # as recorded (unique within its recording only)
     start_ns: int
     file: str  # the file holding its start event
-    session: str
+    recording: str
     mode: str | None = None
+    session: int = 0  # the chain it belongs to (its start event's "session", 0 when absent)
     end_ns: int | None = None
     damaged: list[str] = field(default_factory=list)
     series: dict[str, list[tuple[int, Any]]] = field(default_factory=dict)

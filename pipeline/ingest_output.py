@@ -19,7 +19,7 @@ outputs in OUT; this module's swap is that, for three outputs.
 
 Episode identity (:func:`assign_indices`): recorded indices are kept when they
 are unique (so a good data set ingests byte-identically to earlier versions);
-when they repeat (two sessions, both starting at episode 0), all episodes are
+when they repeat (two recordings, both starting at episode 0), all episodes are
 renumbered 0..n-1 in order of start stamp, then source file, then recorded
 index. The held-out test split is always the last ``ingest.n_test_episodes``
 in that order (:func:`split_episodes`).
@@ -128,7 +128,8 @@ class KeptEpisode:
     """An episode that passed alignment, written to ``pending`` until its final index is known."""
 
     source_index: int  # as recorded
-    session: str
+    recording: str
+    session: int  # the chain it belongs to (pipeline.logs: the start event's "session")
     source_file: str
     start_ns: int
     end_ns: int
@@ -144,6 +145,7 @@ class KeptEpisode:
             "duration_s": (self.end_ns - self.start_ns) / 1e9,
             "mode": self.mode,
             "source_file": self.source_file,
+            "recording": self.recording,
             "session": self.session,
             "source_index": self.source_index,
             "start_stamp_ns": self.start_ns,
@@ -157,12 +159,12 @@ def assign_indices(kept: list[KeptEpisode]) -> tuple[list[tuple[int, KeptEpisode
     if not repeated:
         return sorted(((e.source_index, e) for e in kept), key=lambda p: p[0]), None
     ordered = sorted(kept, key=lambda e: (e.start_ns, e.source_file, e.source_index))
-    sessions = list(dict.fromkeys(e.session for e in ordered if e.source_index in repeated))  # in the new order
+    recordings = list(dict.fromkeys(e.recording for e in ordered if e.source_index in repeated))  # in the new order
     record = {
-        "reason": "recorded episode indices repeat (an episode is identified by its session and recorded index)",
+        "reason": "recorded episode indices repeat (an episode is identified by its recording and recorded index)",
         "n_episodes": len(kept),
         "n_repeated_indices": len(repeated),
-        "sessions": sessions,
+        "recordings": recordings,
         "order": RENUMBER_ORDER,
     }
     return list(enumerate(ordered)), record

@@ -91,7 +91,7 @@ def summary_lines(quality: Quality, out_dir: Path) -> list[str]:
         r = quality.renumbered
         lines.append(
             f"renumbered {r['n_episodes']} episodes to 0..{r['n_episodes'] - 1}: {r['n_repeated_indices']} recorded "
-            f"indices repeat in {len(r['sessions'])} session(s) ({_names(r['sessions'])}); ordered by {r['order']}; "
-            f"each episode's recorded (session, index) is in {Path(out_dir) / 'meta' / 'info.json'}"
+            f"indices repeat in {len(r['recordings'])} recording(s) ({_names(r['recordings'])}); ordered by {r['order']}; "
+            f"each episode's recorded (recording, index) is in {Path(out_dir) / 'meta' / 'info.json'}"
         )
     return lines

@@ -1,13 +1,16 @@
-"""Ingest's sources: the MCAP files under a folder, in reading order, each with its session.
+"""Ingest's sources: the MCAP files under a folder, in reading order, each with its recording.
 
 Input: a folder of ``*.mcap`` files and/or rosbag2 folders (``metadata.yaml``
 plus MCAP storage files, as ``ros2 bag record -s mcap`` writes), or one such
 folder or file itself. Bare files are read in name order, a rosbag2 folder in
 the order of its ``relative_file_paths``.
 
-A *session* is one recording: a rosbag2 folder, or a bare MCAP file. A rig's
-recorder counts episodes per session, so two sessions may both hold an
-episode 0; ingest identifies an episode by (session, recorded index).
+A *recording* is a rosbag2 folder, or a bare MCAP file. A rig's recorder
+may count episodes per recording, so two recordings may both hold an
+episode 0; ingest identifies an episode by (recording, recorded index). A
+recording is not a *session* (the continuous chain an episode belongs to,
+stated by its start event, :mod:`pipeline.logs`): the sim writes one bare
+file per episode, many per session.
 
 A broken description of the input is one :class:`~pipeline.stage.DataError`
 line naming the file: a missing input folder, a ``metadata.yaml`` that is not
@@ -31,11 +34,11 @@ from pipeline.stage import DataError
 @dataclass(frozen=True)
 class LogSource:
     path: Path
-    session: str  # the rosbag2 folder, or the bare file itself
+    recording: str  # the rosbag2 folder, or the bare file itself
 
 
 def find_log_sources(source: Path) -> list[LogSource]:
-    """MCAP files of a folder (bare files and rosbag2 folders), in reading order, with their sessions."""
+    """MCAP files of a folder (bare files and rosbag2 folders), in reading order, with their recordings."""
     source = Path(source)
     if source.is_file():
         return [LogSource(source, str(source))]

@@ -21,10 +21,17 @@ param key (``logs.topics``) default topic                    type       rate
 Poses are in the ``table`` frame: x, y in metres, yaw as a z-rotation
 quaternion. ``tf_static`` carries the calibrated camera pose
 ``table -> camera_color_optical_frame``. Episode events are JSON objects:
-``{"type": "start", "episode": k, "mode": ...}``, ``{"type": "target",
-"episode": k, "left": [x, y, yaw], "right": [...]}``, ``{"type": "end",
-"episode": k}``. ``log_time`` is the (sim) time in nanoseconds; chunks are
-zstd-compressed.
+``{"type": "start", "episode": k, "mode": ..., "session": s}``,
+``{"type": "target", "episode": k, "left": [x, y, yaw], "right": [...]}``,
+``{"type": "end", "episode": k}``. ``session`` (an integer >= 0) names the
+continuous chain the episode belongs to: a session starts with the DLO
+straight and its episodes follow each other without a reset (each starts
+where the previous one ended); a new session (another day at the rig, a
+fresh sim rig) starts straight again. A start event without ``session`` is
+session 0 (a real-rig log that does not state it is one chain). The sim also
+stores ``"session": "s"`` in each file's ``rig`` metadata record, for a
+person reading the file; the readers use the start event only. ``log_time``
+is the (sim) time in nanoseconds; chunks are zstd-compressed.
 
 Both directions of the contract live here:
 

@@ -75,7 +75,9 @@ class SimRig:
         return int(round(self.step_count * self.timestep_s * 1e9))
 
     def reset_straight(self, x_m: float = 0.5) -> None:
+        """The straight start, with the rig clock back at 0: what follows does not depend on what came before."""
         self.sim.reset_straight(x_m)
+        self.step_count = 0
         for side in SIDES:
             self.arms[side] = ArmController(self.cfg.control, self.cfg.workspace, side, self.sim.gripper_pose(side))
 

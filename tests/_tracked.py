@@ -1,7 +1,8 @@
 """Tiny synthetic tracked datasets (real Parquet, TRACKED_EPISODE_SCHEMA) for tests.
 
-Episode k moves both grippers from where episode k-1 ended to a random
-target in the workspace; the shape is an 18-point arc between the grippers
+Episode k moves both grippers from where episode k-1 ended (or, at a
+session's first episode, from the straight start) to a random target in the
+workspace; the shape is an 18-point arc between the grippers
 whose bow follows the yaw difference. Not physics, only plausible numbers.
 """
 
@@ -19,6 +20,7 @@ from pipeline.episodes import (
     TRACKED_EPISODE_SCHEMA,
     episode_path,
     fixed_list,
+    session_runs,
     write_table,
 )
 from pipeline.files import atomic_write_json
@@ -67,18 +69,30 @@ def write_tracked(
     test_ids: Sequence[int] = (8, 9),
     seed: int = 0,
     frames: tuple[int, int] = (6, 12),
+    sessions: Sequence[int] | None = None,
 ) -> Path:
-    """Write ``n_episodes`` consecutive episodes + ``meta/info.json`` into ``folder``."""
+    """Write ``n_episodes`` consecutive episodes + ``meta/info.json`` into ``folder``.
+
+    ``sessions`` (one per episode) adds each episode's session and the ``sessions`` runs to
+    info.json, as ingest writes them; None writes neither (an info.json of one session).
+    """
     rng = np.random.default_rng(seed)
     ws = Workspace()
     lo_l, hi_l = ws.pose_bounds("left")
     lo_r, hi_r = ws.pose_bounds("right")
-    pose = (np.array([0.5, 0.2, 0.0]), np.array([0.5, -0.2, 0.0]))
+    straight = (np.array([0.5, 0.2, 0.0]), np.array([0.5, -0.2, 0.0]))
+    pose = straight
     for k in range(n_episodes):
+        if sessions is not None and k > 0 and sessions[k] != sessions[k - 1]:
+            pose = straight
         target = (rng.uniform(lo_l, hi_l), rng.uniform(lo_r, hi_r))
         n = int(rng.integers(frames[0], frames[1] + 1))
         write_table(episode_path(folder, k), episode_table(k, pose, target, n), TRACKED_EPISODE_SCHEMA)
         pose = target
     train = [k for k in range(n_episodes) if k not in set(test_ids)]
-    atomic_write_json(Path(folder) / "meta" / "info.json", {"fps": 10, "split": {"train": train, "test": list(test_ids)}})
+    info: dict = {"fps": 10, "split": {"train": train, "test": list(test_ids)}}
+    if sessions is not None:
+        info["sessions"] = session_runs([(k, int(sessions[k])) for k in range(n_episodes)])
+        info["episodes"] = [{"episode_index": k, "session": int(sessions[k])} for k in range(n_episodes)]
+    atomic_write_json(Path(folder) / "meta" / "info.json", info)
     return Path(folder)

@@ -169,6 +169,7 @@ def write_log(
     no_rope_episodes: tuple[int, ...] = (),
     start_ns: int = 1_000_000_000,
     bad_event_episode: int | None = None,
+    sessions: dict[int, object] | None = None,
 ) -> Path:
     """Write ``episodes`` (ids) as one MCAP file at 20 Hz, camera at 10 Hz.
 
@@ -176,8 +177,9 @@ def write_log(
     sample ``{"t_ns", "left", "right"}``; ``gap_episode`` removes 0.8 s of
     robot state from that episode. With ``rosbags_dir`` the same stream is
     written as a rosbag2 (MCAP storage) folder by the ``rosbags`` package.
-    The recording starts at ``start_ns`` (another session, another day); the
+    The recording starts at ``start_ns`` (another recording, another day); the
     start event of ``bad_event_episode`` is written as malformed JSON (our writer only).
+    ``sessions`` maps an episode to the ``"session"`` of its start event (none otherwise).
     """
     log_cfg = log_cfg or LogConfig()
     if chunk_size is not None:
@@ -196,7 +198,8 @@ def write_log(
             if ep == bad_event_episode:
                 w.write(topics.events, {"data": '{"type": "start", "episode": '}, t_ns)
             else:
-                w.write_event(t_ns, {"type": "start", "episode": ep, "mode": "both"})
+                session = {} if sessions is None or ep not in sessions else {"session": sessions[ep]}
+                w.write_event(t_ns, {"type": "start", "episode": ep, "mode": "both", **session})
             target_l = np.array([0.45, 0.2, 0.1 * (ep % 3)])
             target_r = np.array([0.5, -0.2, -0.1])
             w.write_event(t_ns, {"type": "target", "episode": ep, "left": target_l.tolist(), "right": target_r.tolist()})

@@ -13,6 +13,7 @@ from _tracked import write_tracked
 from pipeline.augment import (
     AugmentConfig,
     augment_tracked,
+    plan_dataset,
     read_dataset,
     read_tracked,
     run_augment,
@@ -115,6 +116,29 @@ def test_inter_concatenates_future_episodes_with_their_own_actions(tracked_dir: 
                 ds.rows["actions"][sel][part], poses_to_action(ep.cmd_left[:n], ep.cmd_right[:n]), atol=1e-6
             )
         assert ds.rows["rewards"][sel][-1] == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("strategy", ["inter", "mixed"])
+def test_no_chain_crosses_a_session_boundary(tmp_path: Path, strategy: str) -> None:
+    sessions = [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2]  # 12 episodes, the last two held out
+    folder = write_tracked(tmp_path / "tracked", n_episodes=12, test_ids=(10, 11), sessions=sessions)
+    tracked = read_tracked(folder)
+    assert dict(tracked.sessions) == dict(enumerate(sessions))
+    cfg = AugmentConfig(strategy=strategy, max_future_episodes=3, min_cut_frames=2)
+    plans = plan_dataset(tracked, 8, cfg)
+    chained = [p for p in plans if p.strategy == strategy]
+    assert len(chained) == 7 * 10
+    for plan in chained:
+        ids = [seg.source for seg in plan.segments]
+        assert len(ids) >= 2 and ids == list(range(ids[0], ids[0] + len(ids)))
+        assert len({sessions[i] for i in ids}) == 1, (plan.strategy, ids)
+    # The last episode of a session has no future in it: it is never a chain's start.
+    assert {p.segments[0].source for p in chained} == {0, 1, 2, 3, 5, 6, 7, 8}
+    # Without sessions in info.json every episode is session 0 and chains run across episode 4 -> 5.
+    plain = read_tracked(write_tracked(tmp_path / "plain", n_episodes=12, test_ids=(10, 11)))
+    assert dict(plain.sessions) == {}
+    crossing = [p for p in plan_dataset(plain, 8, cfg) if p.strategy == strategy and {4, 5} <= {s.source for s in p.segments}]
+    assert crossing
 
 
 @pytest.mark.parametrize("relabel_actions", ["recorded", "cut_pose"])
@@ -238,7 +262,13 @@ def test_stage_cli_writes_dataset_stats_config(
     assert stats["reward_min"] <= stats["reward_mean"] <= stats["reward_max"] <= 0.0
     assert stats["mean_episode_length"] == pytest.approx(ds.n_transitions / 32)
     assert stats["source_episodes"] == list(range(8)) and stats["excluded_test_episodes"] == [8, 9]
-    assert config["augment"] == {"strategy": "intra", "seed": 0, "min_cut_frames": 2, "max_future_episodes": 3, "relabel_actions": "recorded"}
+    assert config["augment"] == {
+        "strategy": "intra",
+        "seed": 0,
+        "min_cut_frames": 2,
+        "max_future_episodes": 3,
+        "relabel_actions": "recorded",
+    }
     assert config["ratio"] == 4 and config["material"] == "soft"
 
     from pipeline.experiment import find_run_id, make_client

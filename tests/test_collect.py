@@ -7,6 +7,9 @@
   type store, not the mcap-ros2 package that wrote the files);
 * collections are deterministic in the seed, survive SIGTERM mid-episode and
   resume to the identical messages, and restart cleanly on a config change;
+* sessions: each starts from the straight rig and chains inside; recorded in
+  two processes they are byte-identical to one process; each resumes on its
+  own; a failing session is an error naming it, and nothing finished is lost;
 * bad params fail the stage CLI with exit status 2 and the key's name before
   anything is simulated or written.
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -36,6 +40,7 @@ from rosbags.typesys import Stores, get_typestore
 from pipeline.collect import (
     MODES,
     CollectConfig,
+    CollectError,
     collect,
     feasible,
     fov_bounds,
@@ -47,16 +52,19 @@ from pipeline.config import load_section
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig
+from pipeline.stage import DataError
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SEED = 6  # its first episodes are right, right, inversion: three modes, one and two targets
 N_EPISODES = 3
 # Short episodes (motions cut at 4 s, so the next episode starts from a
-# moving rope and a restarting trajectory); everything else is params.yaml.
+# moving rope and a restarting trajectory), one session (a single chain, as
+# before sessions existed); everything else is params.yaml.
 SMALL = {
     "collect.n_episodes": N_EPISODES,
     "collect.seed": SEED,
+    "collect.sessions": 1,
     "collect.progress": False,
     "collect.max_motion_s": 4.0,
     "collect.settle_s": 0.5,
@@ -220,6 +228,7 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     manifest = json.loads((out / "collect.json").read_text())
     assert summary["resumed_from"] == 0 and summary["wall_s"] > 0
     assert manifest["material"] == "soft" and manifest["n_episodes"] == N_EPISODES
+    assert manifest["sessions"] == [{"session": 0, "first_episode": 0, "last_episode": N_EPISODES - 1}]
     episodes = manifest["episodes"]
     assert [e["episode"] for e in episodes] == list(range(N_EPISODES))
     expected = [sample_mode(np.random.default_rng([SEED, k]), cfg.collect) for k in range(N_EPISODES)]
@@ -230,6 +239,7 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     assert stats["mean"] == pytest.approx(durations.mean()) and stats["std"] == pytest.approx(durations.std())
     assert stats["min"] == pytest.approx(durations.min()) and stats["max"] == pytest.approx(durations.max())
     for e in episodes:
+        assert e["session"] == 0
         assert e["n_targets"] == (2 if e["mode"] == "inversion" else 1)
         budget = e["n_targets"] * cfg.collect.max_motion_s + cfg.collect.settle_s + 1 / cfg.logs.rate_hz
         assert cfg.collect.settle_s < e["duration_s"] <= budget + 1e-9
@@ -258,7 +268,7 @@ def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg
             chunks = reader.get_summary().chunk_indexes
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert chunks and {c.compression for c in chunks} == {"zstd"}
-        assert meta["rig"] == {"source": "sim", "material": "soft", "episode": str(k)}
+        assert meta["rig"] == {"source": "sim", "material": "soft", "episode": str(k), "session": "0"}
 
         types, msgs = _read(path)
         assert types == topics.types()
@@ -274,6 +284,7 @@ def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg
         events = [(t, json.loads(m.data)) for t, m in by_topic[topics.events]]
         assert [e["type"] for _, e in events] == ["start"] + ["target"] * record["n_targets"] + ["end"]
         assert all(e["episode"] == k for _, e in events) and events[0][1]["mode"] == record["mode"]
+        assert events[0][1]["session"] == record["session"] == 0
         t_start, t_end = events[0][0], events[-1][0]
         assert (t_end - t_start) / 1e9 == pytest.approx(record["duration_s"], abs=1e-9)
         for _, e in events[1:-1]:
@@ -413,6 +424,157 @@ def test_sigterm_mid_episode_then_resume_gives_identical_messages(
     assert summary["resumed_from"] == 0 and summary["n_episodes"] == 1
     assert sorted(p.name for p in out.iterdir()) == ["collect.json", "episode_000000.mcap", "episode_000000.state.npz"]
     assert _decoded_folder(out) == _decoded_folder(other_seed)
+
+
+# -- sessions: independent chains, recorded in parallel ---------------------------------------
+
+N_SESSION_EPISODES = 4  # two sessions of two episodes
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _ground_truth(path: Path, cfg: Configs) -> list[Any]:
+    """The ground-truth centrelines of one episode file, as comparable data."""
+    return [_plain(m.poses) for topic, _, m in _read(path)[1] if topic == cfg.logs.topics.ground_truth]
+
+
+@pytest.fixture(scope="module")
+def two_sessions(tmp_path_factory: pytest.TempPathFactory, cfg: Configs) -> Path:
+    """The reference: N_SESSION_EPISODES in 2 sessions, recorded in 2 worker processes."""
+    out = tmp_path_factory.mktemp("two_sessions")
+    summary = _collect(cfg, out, n_episodes=N_SESSION_EPISODES, sessions=2, workers=2)
+    assert summary["resumed_from"] == 0 and summary["n_episodes"] == N_SESSION_EPISODES
+    return out
+
+
+def test_two_workers_write_the_same_bytes_as_one(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
+    seen: list[tuple[int, int]] = []
+    summary = collect(
+        cfg.sim,
+        cfg.rig,
+        cfg.logs,
+        dataclasses.replace(cfg.collect, n_episodes=N_SESSION_EPISODES, sessions=2, workers=1),
+        "soft",
+        tmp_path,
+        on_episode=lambda rec: seen.append((rec.session, rec.episode)),
+    )
+    assert seen == [(0, 0), (0, 1), (1, 2), (1, 3)]  # one process: the sessions one after the other
+    reference = _files(two_sessions)
+    assert sorted(reference) == ["collect.json"] + [
+        f"episode_{k:06d}.{ext}" for k in range(N_SESSION_EPISODES) for ext in ("mcap", "state.npz")
+    ]
+    assert _files(tmp_path) == reference  # MCAP, state files and collect.json, byte for byte
+    manifest = json.loads((two_sessions / "collect.json").read_text())
+    assert manifest["sessions"] == [
+        {"session": 0, "first_episode": 0, "last_episode": 1},
+        {"session": 1, "first_episode": 2, "last_episode": 3},
+    ]
+    assert [(e["episode"], e["session"]) for e in manifest["episodes"]] == [(0, 0), (1, 0), (2, 1), (3, 1)]
+    assert summary["episodes"] == manifest["episodes"]
+
+
+def test_a_session_starts_straight_and_chains_inside(two_sessions: Path, collection: tuple[Path, dict], cfg: Configs) -> None:
+    topics = cfg.logs.topics
+    episodes = {}
+    for k in range(N_SESSION_EPISODES):
+        path = two_sessions / f"episode_{k:06d}.mcap"
+        with path.open("rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        msgs = _read(path)[1]
+        start = json.loads(next(m for topic, _, m in msgs if topic == topics.events).data)
+        gt = [(t, _plain(m.poses)) for topic, t, m in msgs if topic == topics.ground_truth]
+        poses = [(t, _plain(m.pose)) for topic, t, m in msgs if topic == topics.left_pose]
+        episodes[k] = {"meta": meta["rig"], "start": start, "gt": gt, "pose": poses}
+    session_of = {0: 0, 1: 0, 2: 1, 3: 1}
+    for k, ep in episodes.items():
+        assert ep["start"] == {"type": "start", "episode": k, "mode": ep["start"]["mode"], "session": session_of[k]}
+        assert ep["meta"]["session"] == str(session_of[k])
+    # Session 1 starts from a fresh rig: the straight rope, at time 0, as episode 0 does ...
+    assert episodes[2]["gt"][0] == episodes[0]["gt"][0] and episodes[2]["pose"][0] == episodes[0]["pose"][0]
+    assert episodes[2]["gt"][0][1] != episodes[1]["gt"][-1][1]
+    # ... and inside a session an episode starts where the previous one ended.
+    for a, b in ((0, 1), (2, 3)):
+        assert episodes[b]["gt"][0] == episodes[a]["gt"][-1] and episodes[b]["pose"][0] == episodes[a]["pose"][-1]
+    # Session 0 is the single chain's start: its episodes are those of the one-session collection.
+    single = _decoded_folder(collection[0])
+    decoded = _decoded_folder(two_sessions)
+    for name in ("episode_000000.mcap", "episode_000001.mcap"):
+        assert decoded[name] == single[name]
+
+
+def test_each_session_resumes_after_its_own_last_finished_episode(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
+    out = tmp_path / "raw"
+    shutil.copytree(two_sessions, out)
+    kept = {name: out.joinpath(name).stat().st_mtime_ns for name in ("episode_000000.mcap", "episode_000002.mcap")}
+    for k in (1, 3):  # the last episode of each session
+        (out / f"episode_{k:06d}.mcap").unlink()
+    seen: list[int] = []
+    summary = collect(
+        cfg.sim,
+        cfg.rig,
+        cfg.logs,
+        dataclasses.replace(cfg.collect, n_episodes=N_SESSION_EPISODES, sessions=2, workers=2),
+        "soft",
+        out,
+        on_episode=lambda rec: seen.append(rec.episode),
+    )
+    assert summary["resumed_from"] == 2 and sorted(seen) == [1, 3]
+    assert {name: out.joinpath(name).stat().st_mtime_ns for name in kept} == kept  # not recorded again
+    assert _files(out) == _files(two_sessions)
+
+    # One more episode moves the session boundary: session 0 grows by episode 2 (from episode 1's
+    # end), session 1 now starts at episode 3 and is recorded again from the straight rope.
+    summary = _collect(cfg, out, n_episodes=N_SESSION_EPISODES + 1, sessions=2, workers=2)
+    assert summary["resumed_from"] == 2
+    assert summary["sessions"] == [
+        {"session": 0, "first_episode": 0, "last_episode": 2},
+        {"session": 1, "first_episode": 3, "last_episode": 4},
+    ]
+    assert [(e["episode"], e["session"]) for e in summary["episodes"]] == [(0, 0), (1, 0), (2, 0), (3, 1), (4, 1)]
+    for name in ("episode_000000.mcap", "episode_000001.mcap"):
+        assert out.joinpath(name).read_bytes() == two_sessions.joinpath(name).read_bytes()
+    gt = {k: _ground_truth(out / f"episode_{k:06d}.mcap", cfg) for k in range(N_SESSION_EPISODES + 1)}
+    assert gt[2][0] == gt[1][-1] and gt[4][0] == gt[3][-1]  # episode 2 now continues session 0 ...
+    assert gt[2][0] != _ground_truth(two_sessions / "episode_000002.mcap", cfg)[0]  # ... instead of starting straight
+    assert gt[3][0] == gt[0][0]  # session 1 starts straight at episode 3
+
+
+def test_fewer_sessions_keep_what_is_still_valid(
+    two_sessions: Path, collection: tuple[Path, dict], cfg: Configs, tmp_path: Path
+) -> None:
+    # Sessions 0-1 | 2-3 -> one session 0-2: episodes 0 and 1 are kept, episode 2 continues from 1's end ...
+    out = tmp_path / "raw"
+    shutil.copytree(two_sessions, out)
+    summary = _collect(cfg, out, sessions=1)
+    assert summary["resumed_from"] == 2 and summary["n_episodes"] == N_EPISODES
+    # ... and the folder is the one-session collection's, byte for byte.
+    assert _files(out) == _files(collection[0])
+
+
+def test_a_failing_session_is_an_error_naming_it_and_loses_nothing(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
+    out = tmp_path / "raw"
+    shutil.copytree(two_sessions, out)
+    (out / "episode_000001.mcap").unlink()  # session 0 resumes at episode 1 ...
+    (out / "episode_000000.state.npz").write_bytes(b"not a numpy file")  # ... from a damaged state file
+    (out / "episode_000003.mcap").unlink()  # session 1 records episode 3 in the other worker meanwhile
+    with pytest.raises(CollectError) as raised:
+        _collect(cfg, out, n_episodes=N_SESSION_EPISODES, sessions=2, workers=2)
+    message = str(raised.value)
+    assert isinstance(raised.value, DataError)  # the stages' one-line "error: ..." with exit status 2
+    assert message.startswith("collect soft: session 0, episode 1: DataError: cannot resume from ")
+    assert str(out / "episode_000000.state.npz") in message and "rerun to resume" in message
+    # Nothing finished is lost: collect.json lists every episode whose files are there.
+    manifest = json.loads((out / "collect.json").read_text())
+    listed = [e["episode"] for e in manifest["episodes"]]
+    assert {0, 2} <= set(listed) <= {0, 2, 3}
+    assert sorted(p.name for p in out.glob("episode_*.mcap")) == [f"episode_{k:06d}.mcap" for k in listed]
+    # Removing the damaged file is enough: session 0 is recorded again, the output is the reference.
+    (out / "episode_000000.state.npz").unlink()
+    summary = _collect(cfg, out, n_episodes=N_SESSION_EPISODES, sessions=2, workers=2)
+    assert summary["resumed_from"] == len(listed) - 1
+    assert _files(out) == _files(two_sessions)
 
 
 @pytest.mark.parametrize(

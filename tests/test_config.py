@@ -107,6 +107,8 @@ def test_wrong_type_is_named(repo_params: dict[str, Any], section: str, override
     [
         ("collect", {"collect.n_episodes": -1}, "collect.n_episodes"),
         ("collect", {"collect.p_left": 1.5}, "collect.p_left"),
+        ("collect", {"collect.sessions": 0}, "collect.sessions"),
+        ("collect", {"collect.workers": 0}, "collect.workers"),
         ("collect", {"collect.p_left": 0.5}, "collect.p_left/p_right/p_both/p_inversion"),  # no longer sum to 1
         ("collect", {"collect.min_gripper_distance_m": 0.6}, "collect.min_gripper_distance_m"),
         ("sim", {"sim.timestep_s": 0.5}, "sim.timestep_s"),
@@ -175,7 +177,9 @@ def test_unknown_material_is_named(repo_params: dict[str, Any]) -> None:
         check_material("rubber", "--material")
     assert check_material("elastic") == "elastic"
     sim = _load(repo_params, "sim", {})
-    with pytest.raises(ConfigError, match=r"^sim\.materials\.rubber: no preset for material 'rubber' in params \(known: soft, elastic\)"):
+    with pytest.raises(
+        ConfigError, match=r"^sim\.materials\.rubber: no preset for material 'rubber' in params \(known: soft, elastic\)"
+    ):
         sim.material("rubber")
 
 

@@ -20,7 +20,7 @@ from pipeline.files import atomic_write_json
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig, SimRig
 from pipeline.shape import N_POINTS, resample_polyline, rmse
-from pipeline.sim import MaterialPreset, SimConfig
+from pipeline.sim import CameraConfig, MaterialPreset, SimConfig
 from pipeline.stage import run_stage
 from pipeline.viz import rrd_entities, write_evaluation_rrd
 from tests.evalfixtures import (
@@ -324,3 +324,68 @@ def test_non_finite_action_names_the_policy_step(tmp_path: Path, tracked: Path) 
     ):
         evaluate_policy(policy_source("p", "soft", NanAfterTwo()), "sim", paths, tiny_configs())
     assert not paths.out_json.exists()
+
+
+# --------------------------------------------------------------------------- worker processes
+
+
+def _log_bytes(log_dir: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(log_dir.glob("*.mcap"))}
+
+
+def test_workers_change_wall_time_only_sim(tmp_path: Path, tracked: Path, model: Path) -> None:
+    """The same sequences in 1 and 2 worker processes: byte-identical logs and the same metrics file."""
+    from pipeline.evaluation.policies import trained_source
+
+    source = trained_source("soft-aug8-s0", model, "soft", {})
+    outs = {}
+    for workers in (1, 2):
+        paths = out_paths(tmp_path / f"w{workers}", tracked)
+        evaluate_policy(source, "sim", paths, tiny_configs(workers=workers))
+        metrics = json.loads(paths.out_json.read_text())
+        metrics["logs"] = [Path(p).name for p in metrics["logs"]]  # the only difference: the two output folders
+        outs[workers] = (_log_bytes(paths.log_dir), metrics)
+    logs1, metrics1 = outs[1]
+    logs2, metrics2 = outs[2]
+    assert sorted(logs1) == [
+        "inversion.mcap",
+        "paper.mcap",
+        "random_000.mcap",
+        "random_001.mcap",
+        "single_000.mcap",
+        "single_001.mcap",
+    ]
+    assert logs1 == logs2
+    assert metrics1 == metrics2 and "workers" not in metrics1["config"]["evaluate"]
+
+
+def test_workers_change_wall_time_only_robot(tmp_path: Path, tracked: Path, model: Path) -> None:
+    """Robot mode (rendering, depth noise, the project's online tracker) in 1 and 2 workers."""
+    from pipeline.evaluation.policies import trained_source
+    from pipeline.evaluation.rollout import load_online_tracker
+
+    sim_cfg = SimConfig(camera=CameraConfig(depth_noise_m=0.002))  # the per-sequence noise seeding is exercised
+    source = trained_source("soft-aug8-s0", model, "soft", {})
+    logs = {}
+    for workers in (1, 2):
+        tracker = load_online_tracker(Params.read(REPO / "params.yaml"), "soft", sim_cfg.camera)
+        paths = out_paths(tmp_path / f"w{workers}", tracked, "robot")
+        cfgs = tiny_configs(sim_cfg, protocols=["paper", "single"], workers=workers)
+        evaluate_policy(source, "robot", paths, cfgs, tracker=tracker)
+        logs[workers] = _log_bytes(paths.log_dir)
+    assert sorted(logs[1]) == ["paper.mcap", "single_000.mcap"]
+    assert logs[1] == logs[2]
+
+
+def test_a_failing_worker_stops_the_evaluation_with_its_error(tmp_path: Path, tracked: Path) -> None:
+    """A policy file that is not TorchScript: the workers' error reaches the caller; nothing is written."""
+    from pipeline.evaluation.policies import trained_source
+
+    bad = tmp_path / "models" / "bad"
+    bad.mkdir(parents=True)
+    (bad / "policy.pt").write_bytes(b"not a torch archive")
+    paths = out_paths(tmp_path, tracked)
+    with pytest.raises(PolicyError, match=r"policy.pt: not a loadable TorchScript policy"):
+        evaluate_policy(trained_source("bad", bad, "soft", {}), "sim", paths, tiny_configs(workers=2))
+    assert not paths.out_json.exists() and not paths.log_dir.exists()
+    assert [p.name for p in paths.log_dir.parent.iterdir()] == []  # no staging folder left

@@ -422,10 +422,10 @@ def test_a_killed_runs_staging_folder_is_removed_but_a_live_runs_is_not(tmp_path
         os.close(fd)
 
 
-# -- item 6: sessions with the same indices are all kept, renumbered -----------------------------
+# -- item 6: recordings with the same indices are all kept, renumbered -----------------------------
 
 
-def test_sessions_with_the_same_indices_are_all_kept_and_renumbered_by_start_time(tmp_path: Path) -> None:
+def test_recordings_with_the_same_indices_are_all_kept_and_renumbered_by_start_time(tmp_path: Path) -> None:
     src, out = tmp_path / "raw", tmp_path / "out"
     # Day 2 is a bare file that sorts first by name; day 1 a rosbag2 folder (rosbags' own writer).
     write_log(src / "a_day2.mcap", [0, 1, 2], start_ns=2 * DAY_NS)
@@ -433,7 +433,7 @@ def test_sessions_with_the_same_indices_are_all_kept_and_renumbered_by_start_tim
     result = ingest(src, out, IngestConfig(n_test_episodes=2, min_episode_frames=5))
     info = result["info"]
     bag, bare = str(src / "b_day1"), str(src / "a_day2.mcap")
-    assert [(e["session"], e["source_index"]) for e in info["episodes"]] == [(bag, i) for i in range(3)] + [
+    assert [(e["recording"], e["source_index"]) for e in info["episodes"]] == [(bag, i) for i in range(3)] + [
         (bare, i) for i in range(3)
     ]
     assert [e["episode_index"] for e in info["episodes"]] == list(range(6))
@@ -451,20 +451,43 @@ def test_sessions_with_the_same_indices_are_all_kept_and_renumbered_by_start_tim
     assert q["episodes_skipped"] == [] and sorted(q["episodes_kept"]) == list(range(6))
     assert q["renumbered"] == info["renumbered"]
     assert q["renumbered"]["n_episodes"] == 6 and q["renumbered"]["n_repeated_indices"] == 3
-    assert q["renumbered"]["sessions"] == [bag, bare]
+    assert q["renumbered"]["recordings"] == [bag, bare]
     assert summary_lines(result["quality"], out) == [
-        f"renumbered 6 episodes to 0..5: 3 recorded indices repeat in 2 session(s) ({bag}, {bare}); ordered by start stamp, "
-        f"then source file, then recorded index; each episode's recorded (session, index) is in {out}/meta/info.json"
+        f"renumbered 6 episodes to 0..5: 3 recorded indices repeat in 2 recording(s) ({bag}, {bare}); ordered by start stamp, "
+        f"then source file, then recorded index; each episode's recorded (recording, index) is in {out}/meta/info.json"
     ]
 
 
-def test_sessions_on_the_same_clock_are_ordered_by_source_file_at_equal_stamps(tmp_path: Path) -> None:
+def test_recordings_on_the_same_clock_are_ordered_by_source_file_at_equal_stamps(tmp_path: Path) -> None:
     src = tmp_path / "raw"
     write_log(src / "b.mcap", [0, 1])
     write_log(src / "a.mcap", [0, 1])
     info = ingest(src, tmp_path / "out")["info"]
     order = [(Path(e["source_file"]).name, e["source_index"]) for e in info["episodes"]]
     assert order == [("a.mcap", 0), ("b.mcap", 0), ("a.mcap", 1), ("b.mcap", 1)]
+
+
+def test_each_episodes_session_comes_from_its_start_event(tmp_path: Path) -> None:
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1, 2], sessions={0: 0, 2: 1})  # episode 1's start event states none: session 0
+    write_log(src / "b.mcap", [3], sessions={3: 1}, start_ns=DAY_NS)
+    bad = write_log(src / "c.mcap", [4], sessions={4: "one"}, start_ns=2 * DAY_NS)
+    info = ingest(src, out)["info"]
+    assert [(e["episode_index"], e["session"], e["recording"]) for e in info["episodes"]] == [
+        (0, 0, str(src / "a.mcap")),
+        (1, 0, str(src / "a.mcap")),
+        (2, 1, str(src / "a.mcap")),
+        (3, 1, str(src / "b.mcap")),
+    ]
+    assert info["sessions"] == [{"session": 0, "episodes": [0, 1]}, {"session": 1, "episodes": [2, 3]}]
+    (failed,) = quality(out)["files_failed"]
+    assert failed["file"] == str(bad) and failed["reason"] == "malformed episode event"
+    assert "session must be an integer >= 0, got 'one'" in failed["error"]
+    # A log whose start events state no session (a real rig's) is one session, 0.
+    write_log(tmp_path / "rig" / "day.mcap", [0, 1, 2])
+    info = ingest(tmp_path / "rig", tmp_path / "out_rig")["info"]
+    assert info["sessions"] == [{"session": 0, "episodes": [0, 2]}]
+    assert {e["session"] for e in info["episodes"]} == {0}
 
 
 # -- item 7: one bad file is skipped and counted, not fatal ----------------------------------------
@@ -534,7 +557,9 @@ def test_stage_cli_tells_what_was_skipped_and_renumbered(tmp_path: Path, mlflow_
     assert proc.stdout.startswith("ingested 4 soft episodes")
     lines = proc.stderr.splitlines()
     assert f"skipped 2 of 4 files: 1 empty (0 bytes), 1 not an MCAP file; per-file errors in {out}/quality.json" in lines
-    assert [line for line in lines if line.startswith("renumbered 4 episodes to 0..3: 2 recorded indices repeat in 2 session(s)")]
+    assert [
+        line for line in lines if line.startswith("renumbered 4 episodes to 0..3: 2 recorded indices repeat in 2 recording(s)")
+    ]
 
 
 # -- item 8: input and environment problems are one line naming the path ---------------------------

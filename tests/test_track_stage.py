@@ -1,4 +1,4 @@
-"""track@<material> on real collected and ingested episodes, and on broken ones."""
+"""track@<material> on real collected and ingested episodes (two sessions), and on broken ones."""
 
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig
 from pipeline.sim import SimConfig
 from pipeline.stage import DataError, run_stage
-from pipeline.tracking import TrackConfig, TrackerConfig, track_dataset
+from pipeline.tracking import OnlineTracker, TrackConfig, TrackerConfig, track_dataset
+from pipeline.tracking.episodes import plan_blocks
 from stages import track as track_stage
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,7 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def ingested(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("track")
-    collect(SimConfig(), RigConfig(), LogConfig(), CollectConfig(n_episodes=4, progress=False), "soft", root / "raw")
+    cfg = CollectConfig(n_episodes=4, sessions=2, workers=2, progress=False)  # sessions 0: episodes 0-1, 1: 2-3
+    collect(SimConfig(), RigConfig(), LogConfig(), cfg, "soft", root / "raw")
     ingest_logs(root / "raw", root / "processed", LogConfig(), IngestConfig(n_test_episodes=1), "soft")
     return root / "processed"
 
@@ -51,6 +53,45 @@ def test_camera_tracking_matches_ground_truth(ingested: Path, tmp_path: Path, wo
     assert info["split"] == {"train": [0, 1, 2], "test": [3]}
     quality = json.loads((out / "quality.json").read_text())
     assert sum(quality["frame_quality"].values()) == m["n_frames"]
+
+
+SESSIONS = [{"session": 0, "episodes": [0, 1]}, {"session": 1, "episodes": [2, 3]}]
+
+
+def test_every_session_starts_from_the_straight_init(ingested: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    info = json.loads((ingested / "meta/info.json").read_text())
+    assert info["sessions"] == SESSIONS and [e["session"] for e in info["episodes"]] == [0, 0, 1, 1]
+    calls: list[str] = []
+    reset, reinit = OnlineTracker.reset, OnlineTracker.request_reinit
+
+    def spy_reset(self: OnlineTracker, left: np.ndarray, right: np.ndarray) -> None:
+        calls.append("straight")
+        reset(self, left, right)
+
+    def spy_reinit(self: OnlineTracker) -> None:
+        calls.append("reinit")
+        reinit(self)
+
+    monkeypatch.setattr(OnlineTracker, "reset", spy_reset)
+    monkeypatch.setattr(OnlineTracker, "request_reinit", spy_reinit)
+    out = tmp_path / "tracked"
+    result = track_dataset(ingested / "episodes", out, TrackConfig(workers=1), TrackerConfig(), "soft")
+    assert calls == ["straight", "straight"]  # one process, two sessions: each starts straight, none re-initialises
+    assert result["metrics"]["frame_quality"]["reinit"] == 0 and result["metrics"]["mean_mm"] < 3.0
+    tracked = json.loads((out / "meta/info.json").read_text())
+    assert tracked["sessions"] == SESSIONS and [e["session"] for e in tracked["episodes"]] == [0, 0, 1, 1]
+
+
+def test_blocks_never_span_a_session_start() -> None:
+    # (positions, starts_session): a session's first block starts straight, a sub-block re-initialises.
+    assert plan_blocks([0, 0, 0, 0], 1) == [([0, 1, 2, 3], True)]
+    assert plan_blocks([0, 0, 0, 0], 2) == [([0, 1], True), ([2, 3], False)]
+    assert plan_blocks([0, 0, 1, 1], 1) == [([0, 1], True), ([2, 3], True)]
+    assert plan_blocks([0, 0, 1, 1], 2) == [([0, 1], True), ([2, 3], True)]
+    assert plan_blocks([0, 0, 0, 0, 1, 1], 3) == [([0, 1], True), ([2, 3], False), ([4, 5], True)]
+    assert plan_blocks([0, 1, 1, 1, 1, 1], 4) == [([0], True), ([1, 2], True), ([3, 4], False), ([5], False)]
+    assert plan_blocks([0, 1], 8) == [([0], True), ([1], True)]
+    assert plan_blocks([0, 0, 1, 1, 0, 0], 2) == [([0, 1], True), ([2, 3], True), ([4, 5], True)]  # runs, not ids
 
 
 def test_ground_truth_source_copies_the_sim_shape(ingested: Path, tmp_path: Path) -> None:

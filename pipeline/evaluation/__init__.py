@@ -44,6 +44,8 @@ Module map
   ``pose_oracle`` reference policies, and :class:`PolicySource`;
 * :mod:`~pipeline.evaluation.rollout`: robots, shape sources (ground truth
   or online tracking) and the recorded rollout of one sequence;
+* :mod:`~pipeline.evaluation.parallel`: the sequences spread over
+  ``evaluate.workers`` processes (byte-identical logs for any count);
 * :mod:`~pipeline.evaluation.scoring`: reading logs and scoring each goal;
 * :mod:`~pipeline.evaluation.metrics`: the metrics (headline, ``random``,
   ``protocols``, ``selection_rmse_m``, the oracle's ``reachability``) and

@@ -70,6 +70,7 @@ class EvaluateConfig:
     n_single_goals: int = 0  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
     reachable_tol_m: float = 0.03  # a goal the pose oracle ends farther from than this is flagged unreachable
+    workers: int = 1  # processes the sequences are spread over (pipeline.evaluation.parallel); changes wall time only
 
     def validate(self, prefix: str) -> None:
         check_range(self.hold_s, f"{prefix}.hold_s", lo=0.1, hi=600.0)
@@ -114,6 +115,7 @@ class EvaluateConfig:
         for name in ("n_single_goals", "n_single_goals_robot"):
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0, hi=100_000)
         check_range(self.reachable_tol_m, f"{prefix}.reachable_tol_m", lo=1e-4, hi=1.0)
+        check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
 
     @property
     def queries_per_goal(self) -> int:
@@ -162,6 +164,12 @@ def check_mode(mode: str) -> str:
     return mode
 
 
+# Settings that change how fast an evaluation runs, never what it computes: a
+# metrics file (a DVC output) and the train stage's cache keys leave them out.
+EXECUTION_KEYS = ("workers",)
+
+
 def resolved_config(cfg: EvaluateConfig, **more: Any) -> dict[str, Any]:
     """The ``config`` entry of a metrics file: the sections it was computed with."""
-    return {"evaluate": to_dict(cfg), **{k: to_dict(v) for k, v in more.items()}}
+    evaluate = {k: v for k, v in to_dict(cfg).items() if k not in EXECUTION_KEYS}
+    return {"evaluate": evaluate, **{k: to_dict(v) for k, v in more.items()}}

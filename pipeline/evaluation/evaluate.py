@@ -40,18 +40,10 @@ from typing import Any
 from pipeline.config import Params, check_material
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, check_against_logs, check_mode, resolved_config
 from pipeline.evaluation.metrics import EvaluationResult, score_logs, write_outputs
+from pipeline.evaluation.parallel import Rollout, RolloutJob, run_rollouts
 from pipeline.evaluation.policies import PolicySource
 from pipeline.evaluation.protocol import goal_classes, load_goal_pool, make_sequences, stand_ins
-from pipeline.evaluation.rollout import (
-    EvalRobot,
-    GroundTruthSource,
-    NoisyDepthRobot,
-    OnlineTracker,
-    RolloutContext,
-    ShapeSource,
-    TrackedSource,
-    run_sequences,
-)
+from pipeline.evaluation.rollout import EvalRobot, OnlineTracker
 from pipeline.evaluation.scoring import RrdWriter, find_sequence_logs
 from pipeline.logs import LogConfig
 from pipeline.rig import RigConfig, SimRig
@@ -107,11 +99,12 @@ def evaluate_policy(
     """Roll out the protocols' sequences, score them from their logs, write the outputs.
 
     The robot is ``robot`` if given, else the simulated ``rig`` (a new
-    :class:`~pipeline.rig.SimRig` of the source's material when neither is
-    given). A simulated rig also provides the ground truth: sim mode feeds it
-    to the policy, robot mode only logs it next to what ``tracker`` made of
-    the camera frames. No metric file is written unless every sequence
-    completed.
+    :class:`~pipeline.rig.SimRig` of the source's material in each of
+    ``evaluate.workers`` processes when neither is given;
+    :mod:`~pipeline.evaluation.parallel`). A simulated rig also provides the
+    ground truth: sim mode feeds it to the policy, robot mode only logs it
+    next to what ``tracker`` made of the camera frames. No metric file is
+    written unless every sequence completed.
     """
     check_mode(mode)
     cfg, sim_cfg = cfgs.evaluate, cfgs.sim
@@ -120,37 +113,12 @@ def evaluate_policy(
         raise EvaluationError("evaluation needs a tracked folder (--tracked) for its test goals")
     pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split, cfg.s_shape_ratio)
     sequences = make_sequences(pool, cfg, mode, cfg.protocols_for(goal_split))
-    policy = source.make(pool)
+    job = RolloutJob(source, mode, sim_cfg, cfgs.rig, cfgs.logs, cfg, tuple(pool), tracker)
     t0 = time.perf_counter()
-    owns_rig = rig is None and robot is None
-    sim_rig = SimRig(sim_cfg, cfgs.rig, source.material) if owns_rig else rig
-    the_robot: EvalRobot = robot if robot is not None else sim_rig  # type: ignore[assignment]
-    try:
-        if mode == "sim":
-            if sim_rig is None:
-                raise EvaluationError("sim mode needs the simulated rig (its ground-truth state)")
-            shapes: ShapeSource = GroundTruthSource(sim_rig.sim.shape)
-        else:
-            if tracker is None:
-                raise EvaluationError("robot mode needs an online tracker")
-            shapes = TrackedSource(tracker)
-            if robot is None and sim_cfg.camera.depth_noise_m > 0:
-                the_robot = NoisyDepthRobot(the_robot, sim_cfg.camera.depth_noise_m, cfg.seed)
-        ctx = RolloutContext(
-            cfg=cfg,
-            log_cfg=cfgs.logs,
-            workspace=cfgs.rig.workspace,
-            policy_name=source.name,
-            material=source.material,
-            mode=mode,
-            camera=sim_cfg.camera,
-            ground_truth=sim_rig.sim.centreline if sim_rig is not None else None,
-            pose_z_m=sim_cfg.diameter_m / 2,
-        )
-        files = run_sequences(the_robot, policy, shapes, sequences, ctx, paths.log_dir, progress=logger.info)
-    finally:
-        if owns_rig and sim_rig is not None:
-            sim_rig.sim.close()
+    if rig is None and robot is None:
+        files = run_rollouts(job, sequences, paths.log_dir, cfg.workers, progress=logger.info)
+    else:  # the caller's robot or rig cannot go to another process
+        files = run_rollouts(lambda: Rollout.build(job, rig, robot), sequences, paths.log_dir, progress=logger.info)
     rollout_s = time.perf_counter() - t0
     result = score_logs(files, cfg, cfgs.logs, mode, source.name, source.material, with_images=mode == "robot")
     timings = {"wall_s": time.perf_counter() - t0, "rollout_wall_s": rollout_s}

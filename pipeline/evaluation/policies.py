@@ -234,15 +234,47 @@ def oracle_reachability(metrics: Mapping[str, Any], cfg: EvaluateConfig) -> dict
     return {"reachability": reachability(metrics.get("protocols") or {}, cfg.reachable_tol_m)}
 
 
+# Sources are picklable (module-level makers, no lambdas): evaluation workers
+# (``evaluate.workers``) build their policy from the source in their own process.
+@dataclass(frozen=True)
+class _Given:
+    policy: Policy
+
+    def __call__(self, pool: Sequence[Goal]) -> Policy:
+        return self.policy
+
+
+@dataclass(frozen=True)
+class _Trained:
+    model: Path
+
+    def __call__(self, pool: Sequence[Goal]) -> Policy:
+        return load_policy(self.model)
+
+
+@dataclass(frozen=True)
+class _Baseline:
+    cfg: BaselineConfig
+    workspace: Workspace
+    policy_rate_hz: float
+
+    def __call__(self, pool: Sequence[Goal]) -> Policy:
+        return make_baseline_policy(self.cfg, self.workspace, self.policy_rate_hz)
+
+
+def _do_nothing(pool: Sequence[Goal]) -> Policy:
+    return do_nothing
+
+
 def policy_source(name: str, material: str, policy: Policy, info: Mapping[str, Any] | None = None) -> PolicySource:
     """A source for a policy object that already exists (tests, notebooks)."""
-    return PolicySource(name, material, lambda pool: policy, dict(info or {}))
+    return PolicySource(name, material, _Given(policy), dict(info or {}))
 
 
 def trained_source(run: str, model: Path, material: str, model_info: Mapping[str, Any]) -> PolicySource:
     """``processed/models/<group>/<run>``'s policy.pt; metrics record the run, model folder and run spec."""
     info = {"run": run, "model": str(model), "train": train_info(model_info)}
-    return PolicySource(run, material, lambda pool: load_policy(model), info)
+    return PolicySource(run, material, _Trained(Path(model)), info)
 
 
 def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float, material: str) -> PolicySource:
@@ -250,7 +282,7 @@ def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: f
     return PolicySource(
         f"baseline-{material}",
         material,
-        lambda pool: make_baseline_policy(cfg, workspace, policy_rate_hz),
+        _Baseline(cfg, workspace, policy_rate_hz),
         {"baseline": to_dict(cfg)},
     )
 
@@ -258,7 +290,7 @@ def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: f
 def reference_source(name: str, material: str) -> PolicySource:
     """``do_nothing`` or ``pose_oracle`` as ``<name>-<material>``."""
     makers: dict[str, Callable[[Sequence[Goal]], Policy]] = {
-        "do_nothing": lambda pool: do_nothing,
+        "do_nothing": _do_nothing,
         "pose_oracle": PoseOracle,
     }
     if name not in makers:

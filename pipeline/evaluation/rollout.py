@@ -44,7 +44,6 @@ an error naming the sequence, policy step, goal and time.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,10 +55,8 @@ import numpy as np
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.policies import Policy
 from pipeline.evaluation.protocol import SequenceSpec, check_shape
-from pipeline.files import staged_dir
 from pipeline.layout import ACTION_DIM, make_observation
 from pipeline.logs import LogConfig, LogWriter
-from pipeline.progress import progress_bar
 from pipeline.rig import RobotObservation
 from pipeline.sim import CameraConfig, SimUnstableError
 from pipeline.workspace import Workspace, action_to_poses
@@ -100,8 +97,12 @@ class NoisyDepthRobot:
     robot's frames, as collection does, so online tracking sees what the
     offline tracker saw."""
 
-    def __init__(self, robot: EvalRobot, noise_m: float, seed: int) -> None:
+    def __init__(self, robot: EvalRobot, noise_m: float, seed: int | Sequence[int]) -> None:
         self.robot, self.noise_m = robot, noise_m
+        self._rng = np.random.default_rng(seed)
+
+    def reseed(self, seed: int | Sequence[int]) -> None:
+        """A fresh noise stream (per sequence, so a sequence's frames do not depend on what ran before)."""
         self._rng = np.random.default_rng(seed)
 
     def observe(self, with_camera: bool = False) -> RobotObservation:
@@ -323,29 +324,3 @@ def run_sequence(
         log.event(_t_ns(obs), {"type": "end"})
         writer.commit()
     return Path(log_path)
-
-
-def run_sequences(
-    robot: EvalRobot,
-    policy: Policy,
-    source: ShapeSource,
-    sequences: Sequence[SequenceSpec],
-    ctx: RolloutContext,
-    log_dir: Path,
-    progress: Callable[[str], None] | None = None,
-) -> list[Path]:
-    """Roll out every sequence into ``log_dir`` (``paper.mcap``, ``inversion.mcap``, ``random_000.mcap``, ``single_000.mcap``...).
-
-    The logs are recorded into a staging folder that replaces ``log_dir`` only
-    when every sequence finished: a failed or killed evaluation leaves the
-    previous logs (and the metrics scored from them) as they were.
-    """
-    log_dir = Path(log_dir)
-    with staged_dir(log_dir) as tmp, progress_bar(len(sequences), f"evaluate {log_dir.name}", "seq") as bar:
-        for spec in sequences:
-            t0 = time.perf_counter()
-            run_sequence(robot, policy, spec, source, ctx, tmp / f"{spec.name}.mcap")
-            bar.update(1)
-            if progress is not None:
-                progress(f"{spec.name}: {time.perf_counter() - t0:.1f} s")
-    return [log_dir / f"{spec.name}.mcap" for spec in sequences]

@@ -9,12 +9,18 @@ state on every 10 Hz frame, the episode's goal (its final tracked shape) and a
 per-frame quality flag, plus ``meta/info.json`` (split carried over) and
 ``quality.json`` (episodes skipped and why, frame quality counts).
 
-Tracking is temporal across the whole recording, as on the robot: the lattice
-is initialised straight at the first frame (the rope starts straight) and
-carried from episode to episode, since there is no reset between them. With
-``track.workers`` > 1 the episodes are split into contiguous blocks, one per
-process; each block after the first starts with a re-initialisation from the
-observed cloud (flagged REINIT), exactly the tracker's loss-recovery path.
+Tracking is temporal across each session, as on the robot: the lattice is
+initialised straight at the first frame of every session (a session starts
+with the rope straight, :mod:`pipeline.logs`) and carried from episode to
+episode inside it, since there is no reset between them. The episodes are
+first split by session (``session`` of each episode in ``meta/info.json``;
+none there: one session), so that no block spans a session's start; with
+``track.workers`` > the number of sessions, sessions are split further into
+contiguous sub-blocks. Blocks run in up to ``track.workers`` processes; a
+sub-block that does not start its session starts with a re-initialisation
+from the observed cloud (flagged REINIT), exactly the tracker's loss-recovery
+path. The tracked ``meta/info.json`` keeps each kept episode's entry
+(session included) and the ``sessions`` runs of the kept episodes.
 
 Params: ``track`` (:class:`~pipeline.tracking.config.TrackConfig`) and
 ``tracker`` (:class:`~pipeline.tracking.config.TrackerConfig`).
@@ -44,10 +50,12 @@ from pipeline.episodes import (
     SchemaError,
     column_array,
     episode_path,
+    episode_sessions,
     fixed_list,
     list_episodes,
     read_info,
     read_table,
+    session_runs,
     write_table,
 )
 from pipeline.files import atomic_write_json, staged_dir
@@ -103,9 +111,13 @@ class EpisodeTrack:
 
 
 def _track_block(args: tuple[list[str], dict[str, Any], TrackerConfig, str, bool, Any]) -> list[EpisodeTrack]:
-    """Track a contiguous block of episodes with one carried tracker; ``done`` (a queue or
-    None) gets one item per finished episode, for the progress bar."""
-    paths, info, cfg, material, first_block, done = args
+    """Track a contiguous block of episodes of one session with one carried tracker.
+
+    ``starts_session``: the block's first frame is the session's straight start (else the
+    tracker re-initialises from the cloud); ``done`` (a queue or None) gets one item per
+    finished episode, for the progress bar.
+    """
+    paths, info, cfg, material, starts_session, done = args
     camera, width, height = camera_from_info(info, Path(paths[0]).parent.parent)
     tracker = OnlineTracker(cfg, material, camera)
     out: list[EpisodeTrack] = []
@@ -116,7 +128,7 @@ def _track_block(args: tuple[list[str], dict[str, Any], TrackerConfig, str, bool
         ep = int(table.column("episode_index")[0].as_py())
         if i == 0:
             tracker.reset(left[0], right[0])
-            if not first_block:
+            if not starts_session:
                 tracker.request_reinit()
         t0 = time.perf_counter()
         shapes, quality = track_episode(tracker, episode_frames(table, width, height, p), left, right)
@@ -146,12 +158,44 @@ def _track_all(
     if cfg.source == "ground_truth":
         return _ground_truth(paths)
     tracker_cfg.hsv_for(material)
-    n_blocks = min(cfg.workers, len(paths))
-    blocks = [list(map(str, b)) for b in np.array_split(np.array(paths, dtype=object), n_blocks) if len(b)]
+    sessions = episode_sessions(info)
+    blocks = plan_blocks([sessions.get(_index_of(p), 0) for p in paths], cfg.workers)
+    jobs = [([str(paths[i]) for i in b], starts) for b, starts in blocks]
     with progress_bar(len(paths), f"track {material}", "ep") as bar:
-        if len(blocks) == 1:
-            return _track_block((blocks[0], info, tracker_cfg, material, True, _BarSink(bar)))
-        return _track_blocks_in_workers(blocks, info, tracker_cfg, material, bar)
+        n_workers = min(cfg.workers, len(jobs))
+        if n_workers == 1:
+            sink = _BarSink(bar)
+            return [r for b, starts in jobs for r in _track_block((b, info, tracker_cfg, material, starts, sink))]
+        return _track_blocks_in_workers(jobs, info, tracker_cfg, material, bar, n_workers)
+
+
+def _index_of(path: Path) -> int:
+    return int(Path(path).stem.split("_")[1])
+
+
+def plan_blocks(sessions: list[int], workers: int) -> list[tuple[list[int], bool]]:
+    """Tracking blocks of the episodes 0..n-1 (positions in episode order) whose sessions are ``sessions``.
+
+    Each block is ``(positions, starts_session)``: blocks never span a session boundary (a
+    change of session between consecutive episodes); while there are fewer blocks than
+    ``workers`` (and episodes to split), the block with the most episodes per piece is split
+    into contiguous sub-blocks. Only a session's first block starts from the straight rope.
+    """
+    runs: list[list[int]] = []
+    for i, s in enumerate(sessions):
+        if runs and sessions[runs[-1][-1]] == s:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    pieces = [1] * len(runs)
+    while sum(pieces) < min(workers, len(sessions)):
+        j = max(range(len(runs)), key=lambda r: (len(runs[r]) / pieces[r], -r))
+        pieces[j] += 1
+    return [
+        ([int(i) for i in sub], k == 0)
+        for run, n in zip(runs, pieces, strict=True)
+        for k, sub in enumerate(np.array_split(np.array(run), n))
+    ]
 
 
 class _BarSink:
@@ -165,13 +209,18 @@ class _BarSink:
 
 
 def _track_blocks_in_workers(
-    blocks: list[list[str]], info: dict[str, Any], tracker_cfg: TrackerConfig, material: str, bar: Any
+    blocks: list[tuple[list[str], bool]],
+    info: dict[str, Any],
+    tracker_cfg: TrackerConfig,
+    material: str,
+    bar: Any,
+    n_workers: int,
 ) -> list[EpisodeTrack]:
-    """One worker process per block; the workers report each finished episode through a queue."""
+    """The blocks in ``n_workers`` processes; the workers report each finished episode through a queue."""
     with multiprocessing.Manager() as manager:
         done = manager.Queue()
-        jobs = [(b, info, tracker_cfg, material, i == 0, done) for i, b in enumerate(blocks)]
-        with ProcessPoolExecutor(len(jobs)) as pool:
+        jobs = [(b, info, tracker_cfg, material, starts, done) for b, starts in blocks]
+        with ProcessPoolExecutor(n_workers) as pool:
             futures = [pool.submit(_track_block, job) for job in jobs]
             while not all(f.done() for f in futures):
                 try:
@@ -270,6 +319,7 @@ def _write_tracked(
         raise DataError(f"{episodes_dir}: no episode could be tracked ({skipped[0]['reason'] if skipped else 'none'})")
 
     split = {name: [e for e in ids if e in kept] for name, ids in info["split"].items()}
+    sessions = episode_sessions(info)
     n_frames = int(sum(len(r.quality) for r in results))
     metrics: dict[str, Any] = {"n_frames": n_frames, "frame_quality": counts, "source": cfg.source}
     if cfg.source == "camera":
@@ -284,6 +334,7 @@ def _write_tracked(
             "split": split,
             "total_episodes": len(kept),
             "tracking": {"source": cfg.source, "material": material},
+            "sessions": session_runs([(e, sessions.get(e, 0)) for e in sorted(kept)]),
             "episodes": [e for e in info["episodes"] if e["episode_index"] in kept],
         },
     )
