@@ -80,6 +80,7 @@ collect:                      # pipeline/collect.py CollectConfig (paper §III-C
   min_gripper_distance_m: 0.25
   max_gripper_distance_m: 0.545    # < 0.55 m DLO length: never overstretched
   fov_margin_m: 0.03
+  camera: true                # false: no camera topics, ~4x faster (for track.source: ground_truth; profiles/data_curve.yaml)
   progress: true
 
 ingest:                       # pipeline/ingest.py IngestConfig

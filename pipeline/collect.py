@@ -23,6 +23,14 @@ episode's start event carries ``"session": s`` and the file's ``rig``
 metadata ``"session": "s"`` (:mod:`pipeline.logs`): that is how ingest,
 tracking and augmentation know where a chain starts.
 
+Camera. Every ``logs.camera_rate_hz`` tick an episode renders and logs the
+camera topics; rendering is about 3/4 of collection's time. ``camera:
+false`` logs everything else (poses, commands, the ground-truth centreline,
+events) and no camera topic: for ``track.source: ground_truth`` with
+``ingest.require_camera: false`` (the data-scale profile,
+``profiles/data_curve.yaml``). The physics and the sampled targets do not
+depend on it.
+
 Output: ``<out>/episode_XXXXXX.mcap`` (one episode per file, the topic
 contract of :mod:`pipeline.logs`), ``episode_XXXXXX.state.npz`` (the sim
 state at the episode's end, for resuming) and ``collect.json`` (summary,
@@ -80,6 +88,7 @@ class CollectConfig:
     min_gripper_distance_m: float = 0.25
     max_gripper_distance_m: float = 0.545
     fov_margin_m: float = 0.03
+    camera: bool = True  # render and log the camera topics; false: ground truth only (track.source: ground_truth)
     progress: bool = True
 
     def validate(self, prefix: str) -> None:
@@ -248,8 +257,10 @@ class EpisodeRecord:
 class EpisodeRecorder:
     """Runs one episode on the rig, logging the topic contract at fixed rates."""
 
-    def __init__(self, rig: SimRig, sim_cfg: SimConfig, log_cfg: LogConfig, rng: np.random.Generator) -> None:
-        self.rig, self.sim_cfg, self.log_cfg, self.rng = rig, sim_cfg, log_cfg, rng
+    def __init__(
+        self, rig: SimRig, sim_cfg: SimConfig, log_cfg: LogConfig, rng: np.random.Generator, camera: bool = True
+    ) -> None:
+        self.rig, self.sim_cfg, self.log_cfg, self.rng, self.camera = rig, sim_cfg, log_cfg, rng, camera
         self.steps_per_log = int(round(1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)))
         self.logs_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
         self.K = sim_cfg.camera.intrinsics()
@@ -269,7 +280,7 @@ class EpisodeRecorder:
         # Camera ticks are counted from the episode's start, so that every frame
         # of the 10 Hz episode grid has an image taken at its own instant.
         tick, self.tick = self.tick, self.tick + 1
-        if tick % self.logs_per_camera == 0:
+        if self.camera and tick % self.logs_per_camera == 0:
             rgb, depth = rig.sim.render_rgbd()
             noise = self.sim_cfg.camera.depth_noise_m
             if noise > 0:
@@ -480,7 +491,7 @@ def run_episode(
 ) -> EpisodeRecord:
     """One episode of ``session`` into its own MCAP file (``.partial`` until complete)."""
     rng = np.random.default_rng([cfg.seed, k])
-    recorder = EpisodeRecorder(rig, sim_cfg, log_cfg, rng)
+    recorder = EpisodeRecorder(rig, sim_cfg, log_cfg, rng, cfg.camera)
     mode = sample_mode(rng, cfg)
     left, right = rig.measured_poses()
     bow_start = signed_bow(rig.sim.shape())

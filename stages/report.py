@@ -33,7 +33,6 @@ from pipeline.report import (
     check_reportable,
     collect_inputs,
     load_report_params,
-    now_utc,
     table1,
     table1_metrics,
     write_report,
@@ -61,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     with experiment.stage_run(
         "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
     ) as run:
-        prov = Provenance(sha, dirty, now_utc(), run.run_id, str(args.params))
+        prov = Provenance(sha, dirty, str(args.params))
         written = write_report(data, args.out, prov)
         table = table1(data)
         missing = data.missing()

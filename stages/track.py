@@ -30,11 +30,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         result = track_dataset(args.episodes, args.out, cfg, tracker_cfg, args.material)
         metrics = {"material": args.material, **result["metrics"]}
         atomic_write_json(args.metrics, metrics)
-        run.log_metrics({f"track/{k}": v for k, v in metrics.items() if isinstance(v, int | float)})
+        run.log_metrics({f"track/{k}": v for k, v in {**metrics, **result["timings"]}.items() if isinstance(v, int | float)})
         run.log_metrics({f"track/frames_{k}": v for k, v in metrics["frame_quality"].items()})
         run.log_artifact(args.metrics)
         run.log_artifact(args.out / "quality.json")
-    m = result["metrics"]
+    m = {**result["metrics"], **result["timings"]}
     err = f", error mean {m['mean_mm']:.2f} / p95 {m['p95_mm']:.2f} / max {m['max_mm']:.2f} mm" if "mean_mm" in m else ""
     fps = f", {m['fps']:.0f} frames/s" if "fps" in m else ""
     print(f"tracked {len(result['kept'])} {args.material} episodes ({len(result['skipped'])} skipped){err}{fps}")

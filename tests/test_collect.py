@@ -367,6 +367,21 @@ def test_same_seed_same_messages_other_seed_differs(
     assert json.loads(event["data"])["mode"] != "right"  # the other seed starts with another mode
 
 
+def test_without_camera_the_same_episodes_minus_the_camera_topics(
+    collection: tuple[Path, dict], cfg: Configs, tmp_path: Path
+) -> None:
+    """collect.camera false: no camera message, every other message as with the camera (same physics, same targets)."""
+    _collect(cfg, tmp_path / "nocam", n_episodes=2, camera=False)
+    camera_topics = {cfg.logs.topics.color, cfg.logs.topics.depth, cfg.logs.topics.camera_info}
+    reference = _decoded_folder(collection[0])
+    without = _decoded_folder(tmp_path / "nocam")
+    assert list(without) == ["episode_000000.mcap", "episode_000001.mcap"]
+    for name, msgs in without.items():
+        assert not {topic for topic, _, _ in msgs} & camera_topics, name
+        assert {topic for topic, _, _ in reference[name]} & camera_topics == camera_topics  # the reference has them
+        assert msgs == [m for m in reference[name] if m[0] not in camera_topics], name
+
+
 def _run_stage(params: Path, out: Path, env: dict[str, str], material: str = "soft") -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "stages.collect", "--params", str(params), "--material", material, "--out", str(out)],

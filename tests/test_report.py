@@ -78,8 +78,8 @@ SELECTIONS = {
     "elastic-8": (3.0, ["elastic-8x-a3p0-s0", "elastic-8x-sel-s1"]),
 }
 TRACKING = {
-    "soft": {"material": "soft", "mean_mm": 3.2, "p95_mm": 7.5, "max_mm": 15.1, "fps": 41.0, "fps_per_core": 22.0},
-    "elastic": {"material": "elastic", "mean_mm": 2.1, "p95_mm": 5.0, "max_mm": 9.9, "fps": 45.0, "fps_per_core": 23.0},
+    "soft": {"material": "soft", "mean_mm": 3.2, "p95_mm": 7.5, "max_mm": 15.1},
+    "elastic": {"material": "elastic", "mean_mm": 2.1, "p95_mm": 5.0, "max_mm": 9.9},
 }
 
 
@@ -375,7 +375,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert png_size(out / "fig6_final_shapes.png")[0] > 1000  # 8 goal columns
 
     assert json.loads((out / "tracking.json").read_text()) == {
-        m: {k: v[k] for k in ("mean_mm", "p95_mm", "max_mm", "fps")} for m, v in TRACKING.items()
+        m: {k: v[k] for k in ("mean_mm", "p95_mm", "max_mm")} for m, v in TRACKING.items()
     }
 
     # dvc plots data: Fig. 5 settings in order, seeds pooled, 8x alpha 2.5 as the 2.5 point.
@@ -406,6 +406,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     # The commit recorded at run time (others may commit or edit meanwhile, so not re-read here).
     manifest = json.loads((out / "report_manifest.json").read_text())
     sha, dirty = manifest["git_commit"], manifest["git_dirty"]
+    assert not {"generated_utc", "mlflow_run_id"} & set(manifest)  # a DVC output: a function of its inputs
     kind = subprocess.run(["git", "-C", str(REPO), "cat-file", "-t", sha], capture_output=True, text=True).stdout.strip()
     assert kind == "commit" and isinstance(dirty, bool)
     assert f"{sha} ({'dirty working tree' if dirty else 'clean'})" in page
@@ -428,7 +429,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     exp = client.get_experiment_by_name("report")
     (run,) = client.search_runs([exp.experiment_id], filter_string="attributes.run_name = 'report-sim'")
     assert run.info.status == "FINISHED" and run.data.tags["git_commit"] == sha
-    assert run.info.run_id in page
+    assert run.info.run_id not in page and "run <code>report-sim</code>" in page  # found by name, not a per-run id
     assert run.data.metrics["table1/soft/rl_mean"] == pytest.approx(soft_rl["mean"])
     assert run.data.metrics["table1/soft/rl_single_ci_lo"] == pytest.approx(table["soft"]["rl"]["single"]["ci95"][0])
     assert run.data.metrics["table1/soft/rl_alpha"] == 3.0

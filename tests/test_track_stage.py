@@ -44,7 +44,8 @@ def test_camera_tracking_matches_ground_truth(ingested: Path, tmp_path: Path, wo
     result = track_dataset(ingested / "episodes", out, TrackConfig(workers=workers), TrackerConfig(), "soft")
     m = result["metrics"]
     assert m["mean_mm"] < 3.0 and m["p95_mm"] < 10.0, m
-    assert m["fps"] > 0 and m["n_frames"] == sum(read_table(p, TRACKED_EPISODE_SCHEMA).num_rows for p in list_episodes(out))
+    assert "fps" not in m and result["timings"]["fps"] > 0  # speed goes to MLflow, not into the tracked file
+    assert m["n_frames"] == sum(read_table(p, TRACKED_EPISODE_SCHEMA).num_rows for p in list_episodes(out))
     assert result["kept"] == [0, 1, 2, 3]
     table = read_table(out / "episode_000002.parquet", TRACKED_EPISODE_SCHEMA)
     shape, goal = column_array(table, "shape"), column_array(table, "goal")

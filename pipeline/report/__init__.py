@@ -13,7 +13,7 @@ is tuned or re-run):
   ``final_shapes`` with goal and reached 18x2 shapes, ``protocols`` with
   every protocol's per-goal RMSE, the pose oracle's ``reachability``);
 * ``<tracking>/<material>/tracking_metrics.json`` (``mean_mm``, ``p95_mm``,
-  ``max_mm``, ``fps``) of the track stage;
+  ``max_mm``) of the track stage (its speed is in MLflow);
 * ``<models>/<group>/<run>/metrics.json`` (final losses, steps, wall time)
   and ``<models>/<group>/<run>/losses.csv`` (``step`` + one column per loss,
   per epoch) of the train stage, ``<group>`` the run's train group
@@ -67,7 +67,7 @@ Light on purpose: no torch, MuJoCo, OpenCV or d3rlpy (matplotlib is
 imported only when a figure is drawn).
 """
 
-from pipeline.report.config import Provenance, load_report_params, now_utc
+from pipeline.report.config import Provenance, load_report_params
 from pipeline.report.figures import FIGURE_FILES
 from pipeline.report.inputs import TRACKING_FILE, InputPaths, check_reportable, collect_inputs
 from pipeline.report.outputs import table1_metrics, write_report
@@ -81,7 +81,6 @@ __all__ = [
     "check_reportable",
     "collect_inputs",
     "load_report_params",
-    "now_utc",
     "table1",
     "table1_metrics",
     "write_report",

@@ -16,7 +16,6 @@ the manifest record.
 
 from __future__ import annotations
 
-import datetime as dt
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -114,19 +113,16 @@ def load_report_params(params: Params) -> ReportParams:
 
 @dataclass(frozen=True)
 class Provenance:
-    """Where a report came from: the code's commit, when, and the MLflow run that recorded it."""
+    """Where a report came from: the code's commit and the params file.
+
+    No time stamp and no MLflow run id: the report is a DVC output, a function
+    of its inputs (the MLflow run of the report stage records when, and its id)."""
 
     git_commit: str | None
     git_dirty: bool | None
-    generated_utc: str
-    mlflow_run_id: str | None = None
     params_file: str = "params.yaml"
 
     def commit_text(self) -> str:
         if self.git_commit is None:
             return "unknown (not a git checkout)"
         return self.git_commit + (" (dirty working tree)" if self.git_dirty else " (clean)")
-
-
-def now_utc() -> str:
-    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")

@@ -199,7 +199,7 @@ def plot_tracking(data: ReportData) -> bytes:
                 ax.bar_label(bars, fmt="%.1f", fontsize=7)
             else:
                 ax.text(x, 0.03, "n/a", ha="center", transform=ax.get_xaxis_transform(), fontsize=7)
-        labels.append(material + (f"\n{m['fps']:.0f} frames/s" if m.get("fps") is not None else ""))
+        labels.append(material)
     ax.set_xticks(range(len(materials)), labels)
     ax.set_xlim(-0.6, len(materials) - 0.4)
     ax.set_ylabel("tracking error (mm)")

@@ -140,14 +140,9 @@ def render_html(data: ReportData, table: Mapping[str, Any], figures: Figures, pr
         "<h1>Offline goal-conditioned RL for DLO shape control: results</h1>",
         '<div class="prov">',
         f"<div>git commit: <code>{esc(prov.commit_text())}</code></div>",
-        f"<div>generated: {esc(prov.generated_utc)} · evaluation mode: <code>{esc(cfg.mode)}</code>"
-        f" · params: <code>{esc(prov.params_file)}</code>"
-        + (
-            f" · MLflow run: <code>{esc(prov.mlflow_run_id)}</code> (experiment <code>{esc(cfg.experiment)}</code>)"
-            if prov.mlflow_run_id
-            else ""
-        )
-        + "</div></div>",
+        f"<div>evaluation mode: <code>{esc(cfg.mode)}</code> · params: <code>{esc(prov.params_file)}</code>"
+        f" · MLflow: experiment <code>{esc(cfg.experiment)}</code>, run <code>report-{esc(cfg.mode)}</code> (its time and id)"
+        "</div></div>",
     ]
     if missing:
         items = "".join(f"<li>{esc(what)}: <code>{esc(str(m.path))}</code>: {esc(m.reason)}</li>" for what, m in missing)
@@ -169,11 +164,11 @@ def render_html(data: ReportData, table: Mapping[str, Any], figures: Figures, pr
         "<h2>Tracking error</h2>",
         _img(figures.png["tracking_error.png"], FIGURE_FILES["tracking_error.png"]),
         _table(
-            ("material", "mean (mm)", "p95 (mm)", "max (mm)", "frames/s"),
+            ("material", "mean (mm)", "p95 (mm)", "max (mm)"),
             (
                 [m, "missing", "missing", "missing", "missing"]
                 if isinstance(v, Missing)
-                else [m, *(fmt(v.get(k), 2 if k != "fps" else 1) for k in TRACKING_KEYS)]
+                else [m, *(fmt(v.get(k), 2) for k in TRACKING_KEYS)]
                 for m, v in data.tracking.items()
             ),
         ),

@@ -50,7 +50,7 @@ from pipeline.stage import DataError
 
 STAT_KEYS = ("mean", "std", "min", "max")
 EVAL_STAT_KEYS = ("rmse_mean", "rmse_std", "rmse_min", "rmse_max")
-TRACKING_KEYS = ("mean_mm", "p95_mm", "max_mm", "fps")
+TRACKING_KEYS = ("mean_mm", "p95_mm", "max_mm")
 TRACKING_FILE = "tracking_metrics.json"  # <tracking>/<material>/, written by the track stage
 
 
@@ -267,7 +267,7 @@ def read_rl_choice(models_dir: Path, params: ReportParams, group: str) -> RlChoi
 
 
 def read_tracking(path: Path) -> dict[str, float | None] | Missing:
-    """``mean_mm``, ``p95_mm``, ``max_mm``, ``fps`` of one material (``None`` where absent)."""
+    """``mean_mm``, ``p95_mm``, ``max_mm`` of one material (``None`` where absent)."""
     data = read_json(path)
     if isinstance(data, Missing):
         return data

@@ -101,8 +101,6 @@ def manifest(data: ReportData, prov: Provenance, table: Mapping[str, Any] | None
         "materials": list(data.params.materials),
         "git_commit": prov.git_commit,
         "git_dirty": prov.git_dirty,
-        "generated_utc": prov.generated_utc,
-        "mlflow_run_id": prov.mlflow_run_id,
         "inputs": inputs,
         "n_missing": len(data.missing()),
         "table1": {

@@ -129,7 +129,7 @@ def sweep_shape_rows(points: Sequence[SweepPoint], axis: str) -> list[dict[str, 
 
 
 def tracking_summary(data: ReportData) -> dict[str, Any]:
-    """``{material: {mean_mm, p95_mm, max_mm, fps}}`` of the usable tracking files."""
+    """``{material: {mean_mm, p95_mm, max_mm}}`` of the usable tracking files."""
     return {m: dict(v) for m, v in data.tracking.items() if not isinstance(v, Missing)}
 
 

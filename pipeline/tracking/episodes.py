@@ -322,9 +322,11 @@ def _write_tracked(
     sessions = episode_sessions(info)
     n_frames = int(sum(len(r.quality) for r in results))
     metrics: dict[str, Any] = {"n_frames": n_frames, "frame_quality": counts, "source": cfg.source}
+    # Speed is not a result: it goes to MLflow (the stage), never into the tracked metrics file.
+    timings = {}
     if cfg.source == "camera":
-        metrics["fps"] = n_frames / max(track_wall, 1e-9)
-        metrics["fps_per_core"] = n_frames / max(sum(r.seconds for r in results), 1e-9)
+        timings["fps"] = n_frames / max(track_wall, 1e-9)
+        timings["fps_per_core"] = n_frames / max(sum(r.seconds for r in results), 1e-9)
     if errors_pred and cfg.source == "camera":
         metrics.update(tracking_errors(np.concatenate(errors_pred), np.concatenate(errors_gt)))
     atomic_write_json(
@@ -339,4 +341,4 @@ def _write_tracked(
         },
     )
     atomic_write_json(out_dir / "quality.json", {"episodes_kept": kept, "episodes_skipped": skipped, "frame_quality": counts})
-    return {"metrics": metrics, "kept": kept, "skipped": skipped, "wall_s": time.perf_counter() - t_wall}
+    return {"metrics": metrics, "timings": timings, "kept": kept, "skipped": skipped, "wall_s": time.perf_counter() - t_wall}

@@ -1,0 +1,19 @@
+# Data-scale profile (issue 11, item 6: a learning curve over the number of
+# training episodes). Soft only, 1040 episodes (1000 train + the same 40
+# held-out test episodes at the end), collected without rendering and
+# tracked from the sim's ground truth, so that 1000 episodes fit the CPU:
+#
+#   python -m pipeline.profile data_curve && dvc repro track@soft
+#   python benchmarks/data_curve.py --counts 90 250 1000
+#
+# The curve trains on the first N training episodes of this one collection,
+# so every point has the same test goals, protocol, seeds and step budget.
+collect:
+  n_episodes: 1040
+  camera: false
+  progress: false
+ingest:
+  n_test_episodes: 40
+  require_camera: false
+track:
+  source: ground_truth
