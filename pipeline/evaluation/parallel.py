@@ -50,8 +50,11 @@ from pipeline.progress import progress_bar
 from pipeline.rig import RigConfig, SimRig
 from pipeline.sim import SimConfig
 
-# What the forkserver imports once, so that a worker starts in milliseconds.
-_PRELOAD = ["pipeline.evaluation.parallel", "pipeline.evaluation.policies", "mujoco", "torch"]
+# What the forkserver imports once, so that a worker starts fast. Third-party only: the
+# forkserver of Python 3.11 imports with its own sys.path (the working directory first), so
+# a preloaded ``pipeline`` could be another checkout's; the workers import the project's
+# modules after they took the parent's sys.path.
+_PRELOAD = ["numpy", "mujoco", "torch", "cv2"]
 
 
 @dataclass(frozen=True)
@@ -191,7 +194,8 @@ def _run_in_workers(
                     pool.shutdown(wait=True, cancel_futures=True)
                     if isinstance(exc, BrokenProcessPool):
                         raise EvaluationError(
-                            f"{job.source.name}: an evaluation worker died (killed, or out of memory) during the "
+                            f"{job.source.name}: an evaluation worker died (killed, out of memory, or failed to start: see its "
+                            f"error above) during the "
                             f"{spec.name} sequence; no metrics written"
                         ) from exc
                     raise
