@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import copy
 import os
+import shutil
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
+from filelock import FileLock
+
+from tests.tiny_repo import TinyBaseline, build_tiny_baseline
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO_ROOT / "params.yaml"
@@ -59,3 +63,32 @@ def stage_env(tmp_path: Path) -> dict[str, str]:
     env["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
     env.setdefault("MUJOCO_GL", "osmesa")
     return env
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under xdist (``scripts/test.sh``: ``-n 2 --dist loadgroup``) a module's tests stay in one
+    worker, so its module-scoped fixtures (a collection, a trained model) are built once."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
+
+
+@pytest.fixture(scope="session")
+def tiny_baseline(tmp_path_factory: pytest.TempPathFactory) -> TinyBaseline:
+    """The tiny profile reproduced once per test run (tests/tiny_repo.py); copy it with ``copy_repo``.
+
+    xdist workers share it: the first to ask builds it under a lock in the run's
+    base temp folder, the others wait for it and read the result."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return build_tiny_baseline(tmp_path_factory.mktemp("tiny-baseline") / "repo")
+    shared = tmp_path_factory.getbasetemp().parent / "tiny-baseline"
+    shared.mkdir(exist_ok=True)
+    done = shared / "output.txt"
+    with FileLock(str(shared.parent / "tiny-baseline.lock")):
+        if not done.exists():
+            if (shared / "repo").exists():  # a build that failed in another worker: start again
+                shutil.rmtree(shared / "repo")
+            baseline = build_tiny_baseline(shared / "repo")
+            done.write_text(baseline.output)
+        return TinyBaseline(shared / "repo", done.read_text())
+

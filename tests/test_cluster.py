@@ -2,8 +2,9 @@
 git remote, a local DVC remote and an MLflow server, all started here and all
 stopped at the end, even when a test fails.
 
-The cluster tests (slow) share one tiny-profile baseline, built like
-tests/test_pipeline_e2e.py builds its copy, reproduced once and pushed. Then:
+The cluster tests (slow) share one tiny-profile baseline: a copy of the
+session's reproduced one (tests/tiny_repo.py, which test_pipeline_e2e.py
+copies too), pushed. Then:
 a 2-experiment sweep runs one experiment per node and both come back to
 `dvc exp show` and MLflow; a worker raylet SIGKILLed mid-experiment costs a
 retry on the other node and leaves nothing half-pushed; and the retried
@@ -41,6 +42,7 @@ from pipeline.cluster.spec import SweepEntry, SweepFile, expand_sweep, load_swee
 from pipeline.cluster.task import ExperimentJob, NodeInfo, run_experiment
 from pipeline.cluster.watchdog import alive, group_alive, process_start_ticks
 from pipeline.config import ConfigError
+from tests.tiny_repo import TinyBaseline, copy_repo
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -259,21 +261,8 @@ def wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
     raise AssertionError(f"{url}: no answer in {timeout_s:.0f} s")
 
 
-def build_tiny_repo(root: Path, env: dict[str, str]) -> None:
-    files = subprocess.run(
-        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
-    ).stdout.split()
-    for rel in files:
-        src = REPO / rel
-        if src.is_file():
-            (root / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, root / rel)
-    run(["git", "init", "-q", "-b", "main"], root, env)
-    run([sys.executable, "-m", "pipeline.profile", "tiny"], root, env)
-
-
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
+def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline) -> Iterator[World]:
     tmp = tmp_path_factory.mktemp("cluster")
     base = free_base(320)
     mlflow_port = base + 310
@@ -347,19 +336,16 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
         }
         assert set(nodes) == {base + 1, base + 21}, status
 
-        repo = tmp / "repo"
+        # The session's reproduced tiny baseline (tests/tiny_repo.py); its stage runs went to a
+        # store of their own: the server holds only the sweeps'.
+        repo = copy_repo(tiny_baseline.root, tmp / "repo")
         git_remote = tmp / "remote.git"
         dvc_remote = tmp / "dvc-remote"
-        build_tiny_repo(repo, env)
         run(["git", "init", "-q", "--bare", "-b", "main", str(git_remote)], tmp, env)
         run(["git", "remote", "add", "origin", str(git_remote)], repo, env)
         run([str(VENV_BIN / "dvc"), "remote", "add", "-d", "store", str(dvc_remote)], repo, env)
         run(["git", "add", "-A"], repo, env)
-        run(["git", "commit", "-qm", "tiny"], repo, env)
-        # The baseline's stage runs go to a store of their own: the server holds only the sweeps'.
-        run([str(VENV_BIN / "dvc"), "repro"], repo, {**env, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp}/baseline.db"}, timeout=1200)
-        run(["git", "add", "-A"], repo, env)
-        run(["git", "commit", "-qm", "tiny baseline"], repo, env)
+        run(["git", "commit", "-qm", "tiny baseline, remotes"], repo, env)
         run(["git", "push", "-q", "origin", "main"], repo, env)
         run([str(VENV_BIN / "dvc"), "push"], repo, env)
         commit = run(["git", "rev-parse", "HEAD"], repo, env).stdout.strip()

@@ -1,30 +1,19 @@
-"""End to end: `dvc repro` of the tiny profile on a copy of the repo, then a
-parameter edit that must rerun exactly the stages depending on it."""
+"""End to end: `dvc repro` of the tiny profile on a copy of the repo (the
+session's shared baseline, tests/tiny_repo.py), then a parameter edit that
+must rerun exactly the stages depending on it."""
 
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-VENV_BIN = Path(sys.executable).parent
+from tests.tiny_repo import VENV_BIN, TinyBaseline, base_env, copy_repo, run
 
 pytestmark = pytest.mark.slow
-
-
-def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: int = 900) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    if proc.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
-    return proc
 
 
 def ran_stages(output: str) -> set[str]:
@@ -32,32 +21,10 @@ def ran_stages(output: str) -> set[str]:
 
 
 @pytest.fixture(scope="module")
-def tiny_repo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str], str]:
-    root = tmp_path_factory.mktemp("e2e") / "repo"
-    files = subprocess.run(
-        ["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True, text=True, check=True
-    ).stdout.split()
-    for rel in files:
-        src = REPO / rel
-        if src.is_file():
-            (root / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, root / rel)
-    env = {
-        **os.environ,
-        "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
-        "MLFLOW_TRACKING_URI": f"sqlite:///{root}/mlflow.db",
-        "MUJOCO_GL": "osmesa",
-        "GIT_AUTHOR_NAME": "t",
-        "GIT_AUTHOR_EMAIL": "t@t",
-        "GIT_COMMITTER_NAME": "t",
-        "GIT_COMMITTER_EMAIL": "t@t",
-    }
-    run(["git", "init", "-q"], root, env)
-    run([sys.executable, "-m", "pipeline.profile", "tiny"], root, env)
-    run(["git", "add", "-A"], root, env)
-    run(["git", "commit", "-qm", "tiny"], root, env)
-    proc = run([str(VENV_BIN / "dvc"), "repro"], root, env, timeout=1200)
-    return root, env, proc.stdout + proc.stderr
+def tiny_repo(tiny_baseline: TinyBaseline, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str], str]:
+    """This module's copy of the session's reproduced tiny baseline (tests/tiny_repo.py)."""
+    root = copy_repo(tiny_baseline.root, tmp_path_factory.mktemp("e2e") / "repo")
+    return root, base_env(MLFLOW_TRACKING_URI=f"sqlite:///{root}/mlflow.db"), tiny_baseline.output
 
 
 def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
@@ -186,7 +153,7 @@ def test_queued_alpha_experiments_compare_in_dvc_exp_show(tiny_repo: tuple[Path,
     names = {"alpha-2": 2.0, "alpha-4": 4.0}
     for name, alpha in names.items():
         run([dvc, "exp", "run", "--queue", "-n", name, "-S", f"experiments.{run_name}.alpha={alpha}"], root, env)
-    run([dvc, "exp", "run", "--run-all"], root, env, timeout=1200)
+    run([dvc, "exp", "run", "--run-all", "-j", "2"], root, env, timeout=1200)  # two at once, as `dvc queue start -j 2`
     shown = json.loads(run([dvc, "exp", "show", "--json"], root, env).stdout)
     rows = {r["name"]: r for r in _exp_rows(shown) if r.get("name") in names}
     assert set(rows) == set(names), f"experiments in dvc exp show: {[r.get('name') for r in _exp_rows(shown)]}"
