@@ -91,4 +91,3 @@ def tiny_baseline(tmp_path_factory: pytest.TempPathFactory) -> TinyBaseline:
             baseline = build_tiny_baseline(shared / "repo")
             done.write_text(baseline.output)
         return TinyBaseline(shared / "repo", done.read_text())
-
