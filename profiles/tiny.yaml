@@ -3,6 +3,11 @@
 ratios: [1, 2]
 collect:
   n_episodes: 12
+  # One chain: the 6 held-out goals must share a curvature class for the tiny
+  # 3-goal sequence (below); two sessions would end the test pool's chain
+  # elsewhere. Sessions are tested in tests/test_collect.py, test_track_stage.py
+  # and test_augment.py.
+  sessions: 1
   progress: false
 ingest:
   n_test_episodes: 6
