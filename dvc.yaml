@@ -161,6 +161,7 @@ stages:
       - pipeline/stacked/group.py
       - pipeline/stacked/nets.py
       - pipeline/stacked/options.py
+      - pipeline/stacked/parallel.py
       - pipeline/stacked/trainer.py
       - pipeline/stage.py
       - pipeline/tracking/__init__.py

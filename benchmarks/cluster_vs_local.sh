@@ -45,13 +45,14 @@ t0=$(date +%s)
 python -m stages.sweep submit --address "$RAY_ADDRESS" --workdir "$W/work" -S "$SWEEP" | tee "$W/sweep.log"
 echo "cluster sweep: $(( $(date +%s) - t0 )) s"
 
-# The same experiments with plain dvc exp run, one after the other, each in a fresh clone.
+# The same experiments with plain dvc exp run, one after the other, each in a fresh clone, on
+# the one CPU each had on its node (the thread count changes the training's reduction order).
 values=${SWEEP#*=}; key=${SWEEP%%=*}
 for v in ${values//,/ }; do
   clone="$W/local-$v"
   git clone -q "$(git remote get-url origin)" "$clone"
   (cd "$clone" && git checkout -q --detach "$COMMIT" && dvc pull -q \
-    && MLFLOW_TRACKING_URI="sqlite:///$W/local.db" dvc exp run -q -S "$key=$v" >/dev/null \
+    && OMP_NUM_THREADS=1 MLFLOW_TRACKING_URI="sqlite:///$W/local.db" dvc exp run -q -S "$key=$v" >/dev/null \
     && dvc metrics show --json >metrics.json)
 done
 echo "local runs: $(( $(date +%s) - t0 )) s since the sweep started"

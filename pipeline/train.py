@@ -7,7 +7,8 @@ the augment stage: 78-D ``g || s`` observations, 6-D desired-pose actions,
 ``-RMSE`` rewards, terminals). Output (:func:`export_model`) in
 ``processed/models/<group>/<run>/``:
 
-* ``policy.pt``: TorchScript greedy policy (d3rlpy ``save_policy``); loads
+* ``policy.pt``: TorchScript greedy policy (d3rlpy ``save_policy``,
+  :func:`policy_bytes`: the same bytes for the same policy); loads
   with ``torch.jit.load`` alone and maps a batch of raw (N, 78) observations
   to (N, 6) desired poses ``[xl, yl, xr, yr, yaw_l, yaw_r]`` inside the
   workspace. Both scalers are inside the graph.
@@ -43,6 +44,7 @@ same step count, and the same weights, as an uninterrupted one.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import pickle
@@ -50,8 +52,10 @@ import platform
 import random
 import re
 import shutil
+import tempfile
 import time
 import warnings
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,6 +113,7 @@ class TrainConfig:
     update_actor_interval: int = 2  # TD3 delayed policy update
     device: str = "cpu"  # cpu | cuda | cuda:N
     torch_threads: int = 1  # 0: every core this process may use (stacked); d3rlpy: torch's default
+    workers: int = 1  # stacked on CPU: processes a group's runs are split over (pipeline.stacked.parallel)
     keep_checkpoints: bool = False  # keep checkpoints/ after a finished run
     backend: str = "d3rlpy"  # d3rlpy: one run at a time; stacked: a group's runs in one process (pipeline.stacked)
     precision: str = "fp32"  # stacked only: fp32 (bit-identical to d3rlpy) | bf16 | auto (bf16 where native)
@@ -137,6 +142,7 @@ class TrainConfig:
             f"must be cpu, cuda or cuda:N, got {self.device!r}",
         )
         check(self.torch_threads >= 0, f"{prefix}.torch_threads", f"must be >= 0, got {self.torch_threads}")
+        check(self.workers >= 1, f"{prefix}.workers", f"must be >= 1, got {self.workers}")
         check(self.backend in BACKENDS, f"{prefix}.backend", f"must be one of {list(BACKENDS)}, got {self.backend!r}")
         check(self.precision in PRECISIONS, f"{prefix}.precision", f"must be one of {list(PRECISIONS)}, got {self.precision!r}")
         check(
@@ -291,10 +297,19 @@ def dataset_fingerprint(dataset: GoalDataset) -> str:
     return h.hexdigest()
 
 
+# How a run is computed, not what it learns: kept out of fingerprints and of the model's config.json.
+EXECUTION_KEYS = ("keep_checkpoints", "torch_threads", "workers")
+
+
+def learning_config(cfg: TrainConfig) -> dict[str, Any]:
+    """The ``train`` section without its execution keys: what a trained run is a function of."""
+    return {k: v for k, v in to_dict(cfg).items() if k not in EXECUTION_KEYS}
+
+
 def run_fingerprint(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, dataset_digest: str) -> str:
     """What a checkpoint must match to be resumed (names/study and bookkeeping excluded)."""
     what = {
-        "train": {k: v for k, v in to_dict(cfg).items() if k not in ("keep_checkpoints", "torch_threads")},
+        "train": learning_config(cfg),
         "run": spec.params(),
         "workspace": to_dict(workspace),
         "dataset": dataset_digest,
@@ -542,12 +557,38 @@ def _save_policy(algo: TD3PlusBC, path: str) -> None:
         algo.save_policy(path)
 
 
+def policy_bytes(algo: TD3PlusBC) -> bytes:
+    """``policy.pt`` as a function of the policy alone, so an unchanged run rewrites the same bytes.
+
+    TorchScript's archive names its root folder after the file (a temporary
+    name under :func:`~pipeline.files.atomic_write`), and its ``*.debug_pkl``
+    records hold the source paths of the traced code (this checkout's, this
+    venv's): saved under a fixed name, then rewritten without the debug
+    records (``torch.jit.load`` needs none; only error messages lose source
+    lines), with a fixed timestamp and a ``serialization_id`` that is a hash
+    of the content (torch's own counts the archives this process wrote).
+    """
+    with tempfile.TemporaryDirectory(prefix="policy-") as tmp:
+        path = Path(tmp) / POLICY_FILE
+        _save_policy(algo, str(path))
+        with zipfile.ZipFile(path) as src:
+            records = [(i.filename, src.read(i)) for i in src.infolist() if not i.filename.endswith(".debug_pkl")]
+    digest = hashlib.sha256(b"".join(n.encode() + b"\0" + data for n, data in records if not n.endswith("serialization_id")))
+    sid = str(int(digest.hexdigest()[:32], 16) % 10**40).zfill(40).encode()
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as dst:
+        for name, data in records:
+            dst.writestr(
+                zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), sid if name.endswith("/.data/serialization_id") else data
+            )
+    return buf.getvalue()
+
+
 def export_model(out: Path, result: TrainResult, config: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
     """Write policy.pt, model.d3, config.json and metrics.json into ``out`` (each atomically)."""
     # Built aside and swapped in whole: a failed export leaves the previous model folder.
-    # save_policy picks the format from the extension, which atomic_write keeps.
     with staged_dir(Path(out)) as tmp:
-        atomic_write(tmp / POLICY_FILE, lambda p: _save_policy(result.algo, str(p)))
+        atomic_write_bytes(tmp / POLICY_FILE, policy_bytes(result.algo))
         atomic_write(tmp / MODEL_FILE, lambda p: result.algo.save(str(p)))
         atomic_write_json(tmp / CONFIG_FILE, dict(config))
         atomic_write_json(tmp / METRICS_FILE, dict(metrics))

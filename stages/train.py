@@ -52,6 +52,7 @@ from pipeline.train import (
     dataset_fingerprint,
     export_model,
     final_metrics,
+    learning_config,
     perf_metrics,
     run_fingerprint,
     train_policy,
@@ -125,6 +126,12 @@ class GroupTrainer:
     def options(self, cls: Any) -> Any:
         return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
 
+    def _cores(self) -> int:
+        """The cores the training may use: ``torch_threads``, or those given to this process."""
+        from pipeline.stacked.options import available_cores
+
+        return self.cfg.torch_threads or available_cores()
+
     def fingerprint(self, spec: RunSpec) -> str:
         run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
         return digest({"run": run, "backend": self.cfg.backend, "precision": self.precision})
@@ -137,7 +144,15 @@ class GroupTrainer:
         if not todo:
             return
         checkpoints = self.checkpoints / phase
-        if self.cfg.backend == "stacked":
+        workers = min(self.cfg.workers, len(todo), self._cores()) if self.cfg.device == "cpu" else 1
+        if self.cfg.backend == "stacked" and workers > 1:
+            from pipeline.stacked import StackedConfig
+            from pipeline.stacked.parallel import train_group_in_workers
+
+            results = train_group_in_workers(
+                self.dataset_dir, todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig), workers
+            )
+        elif self.cfg.backend == "stacked":
             from pipeline.stacked import StackedConfig, train_group
 
             results = train_group(
@@ -149,15 +164,15 @@ class GroupTrainer:
             self.export(spec, result)
         if not self.cfg.keep_checkpoints:
             clear_checkpoints(checkpoints)
-            for s in todo:
-                clear_checkpoints(checkpoints / s.run)
+            for sub in (*(s.run for s in todo), *(f"part-{i}" for i in range(workers))):
+                clear_checkpoints(checkpoints / sub)
 
     def export(self, spec: RunSpec, result: TrainResult) -> None:
         model_dir = self.out / spec.run
         run_digest, digest_source = experiment.dataset_digest(self.dataset_dir)
         run_params = {
             **spec.params(),
-            "train": to_dict(self.cfg),
+            "train": to_dict(self.cfg),  # MLflow: the execution keys too
             "workspace": to_dict(self.workspace),
             "precision_resolved": self.precision,
         }
@@ -169,7 +184,7 @@ class GroupTrainer:
                 run.log_metrics(metrics, step=int(row["step"]))
             stats_path = self.dataset_dir / STATS_FILE
             config = {
-                "train": to_dict(self.cfg),
+                "train": learning_config(self.cfg),  # no execution keys: the folder is a function of what is learnt
                 "run": to_dict(spec),
                 "workspace": to_dict(self.workspace),
                 "train_group": spec.group,

@@ -487,7 +487,9 @@ class Lines:
 def start_local_reference(world: World, override: str) -> tuple[subprocess.Popen, Path]:
     """The same experiment with plain `dvc exp run` in a fresh clone of the same commit, in the background."""
     clone = world.tmp / "local"
-    env = {**world.env, "MLFLOW_TRACKING_URI": f"sqlite:///{world.tmp}/local.db"}
+    # One CPU, as the experiment had on its node (OMP_NUM_THREADS, pipeline/cluster/task.py): the
+    # thread count changes the training's reduction order, so it is part of "same code, same seeds".
+    env = {**world.env, "MLFLOW_TRACKING_URI": f"sqlite:///{world.tmp}/local.db", "OMP_NUM_THREADS": "1"}
     run(["git", "clone", "-q", str(world.git_remote), str(clone)], world.tmp, env)
     run(["git", "checkout", "-q", "--detach", world.commit], clone, env)
     script = f"{VENV_BIN / 'dvc'} pull -q && {VENV_BIN / 'dvc'} exp run -S '{override}' && {VENV_BIN / 'dvc'} metrics show --json > metrics.json"

@@ -306,3 +306,17 @@ def test_options_validate_and_resolve(tmp_path: Path) -> None:
     if not bf16_supported("cpu"):
         with pytest.raises(ConfigError, match=r"train\.stacked\.precision"):
             resolve_precision(StackedConfig(precision="bf16"))
+
+
+def test_zero_threads_means_the_cores_this_process_is_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cluster task's OMP_NUM_THREADS (its num_cpus) bounds torch_threads: 0 and the training workers."""
+    import os
+
+    from pipeline.stacked.options import available_cores, resolve_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert resolve_threads(StackedConfig(torch_threads=0)) == 1 and available_cores() == 1
+    assert resolve_threads(StackedConfig(torch_threads=3)) == 3
+    for junk in ("", "0", "two"):
+        monkeypatch.setenv("OMP_NUM_THREADS", junk)
+        assert available_cores() == len(os.sched_getaffinity(0))

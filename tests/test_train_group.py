@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,12 +252,15 @@ def write_params(
     backend: str = "stacked",
     precision: str = "fp32",
     groups: dict[str, Any] | None = None,
+    workers: int = 1,
 ) -> Path:
-    """The repository's params.yaml (sim, rig, logs, evaluate) with a tiny train section and these runs."""
+    """The repository's params.yaml (sim, rig, logs, evaluate) with a tiny train section and these runs.
+
+    ``workers: 1`` by default: the spies of :func:`run_group` see training in this process only."""
     data = yaml.safe_load((REPO / "params.yaml").read_text())
     data["train"].update(
         n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=10, batch_size=32, hidden_units=16, n_layers=2,
-        torch_threads=1, backend=backend, precision=precision,
+        torch_threads=1, workers=workers, backend=backend, precision=precision,
     )  # fmt: skip
     data["evaluate"].update({**TINY, "selection_protocols": ["paper", "inversion"]})
     data["experiments"] = experiments
@@ -400,6 +408,118 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
         assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]
 
 
+def model_files(out: Path) -> dict[str, bytes]:
+    """Every file of every run folder, by path relative to ``out``."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.glob("*/*")) if p.is_file()}
+
+
+def test_two_workers_write_the_same_model_folders(
+    tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]
+) -> None:
+    """train.workers: 2 splits the fixed runs over two processes: every file of every run folder is
+    byte-identical to the one-process stage's, and the workers' checkpoints are cleared."""
+    _, one_process, _ = stacked_group
+    params = write_params(tmp_path / "p", GROUP_RUNS, workers=2)
+    out = tmp_path / "models" / GROUP
+    code, calls = run_group(params, dataset_dir, tracked, out)
+    assert code == 0
+    assert calls.trained == [SEL]  # the 2 fixed runs trained in the workers; the lone select run here
+    assert model_files(out) == model_files(one_process)
+    assert read_json(out / SELECTION_FILE) == read_json(one_process / SELECTION_FILE)
+    config = read_json(out / LOW / "config.json")
+    assert "workers" not in config["train"] and "torch_threads" not in config["train"]  # execution, not learning
+    checkpoints = out.with_name(f"{out.name}.checkpoints")
+    assert not [p for p in checkpoints.rglob("*") if p.is_file()]
+
+
+def test_a_failing_worker_names_its_runs(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
+    """A worker that cannot train (its dataset folder vanished after the stage read it) fails the stage
+    with one error naming the runs of its part; nothing is exported."""
+    import pipeline.stacked.parallel as parallel
+
+    broken = tmp_path / "dataset-gone"
+    params = write_params(tmp_path / "p", {LOW: run_entry(1.0), HIGH: run_entry(3.0)}, workers=2)
+    out = tmp_path / "models" / GROUP
+    with pytest.MonkeyPatch.context() as mp:
+        real = parallel.train_group_in_workers
+        mp.setattr(parallel, "train_group_in_workers", lambda _dir, *a, **k: real(broken, *a, **k))
+        argv = ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir), "--out", str(out)]
+        with pytest.raises(parallel.TrainWorkerError, match=rf"worker of runs {LOW} failed: SchemaError: .*dataset-gone"):
+            train_stage.main(argv)
+    assert not list(out.glob("*/policy.pt"))
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        return {int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()}
+    except OSError:
+        return set()
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for its reaper counts as dead)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
+    tmp_path: Path, dataset_dir: Path, mlflow_store: None
+) -> None:
+    """SIGKILL of the stage takes its two training workers down with it; a rerun resumes
+    every part from its own checkpoint and writes the uninterrupted run's files."""
+    runs = {LOW: run_entry(1.0), HIGH: run_entry(3.0)}
+
+    def params_at(folder: Path) -> Path:
+        path = write_params(folder, runs, workers=2)
+        data = yaml.safe_load(path.read_text())
+        data["train"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20)
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        return path
+
+    def argv(params: Path, out: Path) -> list[str]:
+        return ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir), "--out", str(out)]
+
+    reference = tmp_path / "reference" / GROUP
+    assert run_stage(train_stage.main, argv(params_at(tmp_path / "p1"), reference)) == 0
+
+    params, out = params_at(tmp_path / "p2"), tmp_path / "killed" / GROUP
+    parts = [out.with_name(f"{out.name}.checkpoints") / "fixed" / f"part-{i}" / "latest.json" for i in (0, 1)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "stages.train", *argv(params, out)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.monotonic() + 120
+    workers: set[int] = set()
+    while not all(p.exists() for p in parts) and proc.poll() is None and time.monotonic() < deadline:
+        workers |= _children(proc.pid)
+        time.sleep(0.02)
+    workers |= _children(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+    steps = [json.loads(p.read_text())["step"] for p in parts]
+    assert all(20 <= s < 400 for s in steps), steps
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert workers and not any(_alive(w) for w in workers), "a training worker outlived the stage"
+    assert not list(out.glob("*/policy.pt"))
+
+    assert run_stage(train_stage.main, argv(params, out)) == 0
+    assert model_files(out) == model_files(reference)
+
+
+def test_partition_is_contiguous_and_balanced() -> None:
+    from pipeline.stacked.parallel import partition
+
+    assert partition(5, 2) == [range(0, 3), range(3, 5)]
+    assert partition(1, 2) == [range(0, 1)]
+    assert partition(4, 3) == [range(0, 2), range(2, 3), range(3, 4)]
+    assert [len(p) for p in partition(9, 2)] == [5, 4]
+
+
 def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:
     """The stage succeeded although every test episode is garbage or missing, and never opened one."""
     _, out, calls = stacked_group
@@ -429,9 +549,9 @@ def test_stage_is_incremental(tmp_path: Path, dataset_dir: Path, tracked: Path, 
     code, calls = run_group(params, dataset_dir, tracked, out)
     assert code == 0 and calls.trained == [] and calls.evaluated == []
     assert policies(out) == before and read_json(out / SELECTION_FILE) == selection
-    # torch_threads is bookkeeping (not in the fingerprint): still nothing to do.
+    # torch_threads and workers are execution, not learning (not in the fingerprint): still nothing to do.
     data = yaml.safe_load(params.read_text())
-    data["train"]["torch_threads"] = 2
+    data["train"].update(torch_threads=2, workers=2)
     params.write_text(yaml.safe_dump(data, sort_keys=False))
     assert run_group(params, dataset_dir, tracked, out)[1].trained == []
 

@@ -124,6 +124,9 @@ Report = Callable[[str], None]
 
 def _env(job: ExperimentJob) -> dict[str, str]:
     env = {**os.environ, **job.env}
+    # The stages size their thread pools and worker counts by OMP_NUM_THREADS when it is set
+    # (pipeline.stacked.options.resolve_threads): the experiment's CPUs, not the node's cores.
+    env.setdefault("OMP_NUM_THREADS", str(max(1, int(job.experiment.resources.num_cpus))))
     # `python` in dvc.yaml's commands must be the interpreter Ray runs (the node's venv).
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "/usr/bin:/bin")])
     # The experiment commit needs an author; a node without a git identity gets one.

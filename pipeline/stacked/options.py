@@ -85,9 +85,25 @@ def resolve_device(options: StackedConfig, prefix: str = "train.stacked") -> tor
 
 
 def resolve_threads(options: StackedConfig) -> int:
-    """Torch intra-op threads: ``torch_threads``, or every core this process may run on."""
+    """Torch intra-op threads: ``torch_threads``, or the cores this process is given.
+
+    Given cores: ``OMP_NUM_THREADS`` where set (a cluster task's CPUs: Ray sets
+    it, and so does :mod:`pipeline.cluster.task`, to the experiment's
+    ``num_cpus``), else every core this process may run on. Two processes
+    that each take every core run several times slower than one (the
+    threads' barriers wait on each other), and the thread count changes the
+    reduction order: the same run on 1 and 2 threads is not bit-identical.
+    """
     if options.torch_threads:
         return options.torch_threads
+    return available_cores()
+
+
+def available_cores() -> int:
+    """``OMP_NUM_THREADS`` if it is a positive integer, else the cores of this process's affinity mask."""
+    given = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if given.isdigit() and int(given) > 0:
+        return int(given)
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux

@@ -107,6 +107,7 @@ class StackedTD3PlusBC:
             self.critics.parameters(), lr=cfg.critic_lr, betas=betas, eps=cfg.adam_eps, foreach=not fast, fused=fast
         )
         self.generators = [torch.Generator(device=dev) for _ in range(k)]
+        self._half_rows = half_dropout_rows(dev)
         self.grad_step = 0
         if options.compile and cfg.batch_norm:
             # Only the elementwise blocks: compiling the whole losses was 4x slower (inductor's CPU
@@ -164,8 +165,10 @@ class StackedTD3PlusBC:
         float per unit), so the stream is d3rlpy's. bf16: from 16-bit
         uniforms (8-bit when 256 p is an integer; p otherwise rounded to a
         multiple of 2^-16) cut from 64-bit draws of the same generator, and
-        for the paper's p = 0.5 from their sign bits: the float draws cost
-        ~3 ns per unit and their masks a third of a bf16 step of 9 runs.
+        for the paper's p = 0.5 from one random bit per unit, each byte
+        turned into 8 multipliers by one table lookup: the float draws cost
+        ~3 ns per unit and their masks a third of a bf16 step of 9 runs; the
+        16-bit sign-bit masks ~1 ns; the one-bit ones 0.25 ns.
         """
         p = self.cfg.dropout
         if not p:
@@ -173,10 +176,13 @@ class StackedTD3PlusBC:
         shape = (members, self.cfg.n_layers, batch, self.cfg.hidden_units)
         scale = 1.0 / (1.0 - p)
         if self.precision == "bf16" and p == 0.5:
-            # The sign of a uniform int16 keeps with probability 1/2; (v >> 15) & bits(2.0) is the
-            # bf16 multiplier itself: two integer passes instead of compare, convert and scale.
-            two = int(torch.tensor(scale, dtype=torch.bfloat16).view(torch.int16))
-            mask = (self._draw_bits(shape, 16) >> 15).bitwise_and_(two).view(torch.bfloat16)
+            # Each uniform bit keeps with probability 1/2: a byte of 8 bits indexes the row of 8
+            # bf16 multipliers (0 or 2.0, as int16 bit patterns) it stands for.
+            n = int(np.prod(shape))
+            n_bytes = -(-n // 8)
+            rows = self._draw_bits((n_bytes,), 8).reshape(-1).to(torch.int32)
+            mask = torch.index_select(self._half_rows, 0, rows).view(self.n_runs, n_bytes * 8)
+            mask = mask[:, :n].reshape(self.n_runs, *shape).view(torch.bfloat16)
         elif self.precision == "bf16":
             bits = 8 if float(p * 256).is_integer() else 16
             # uint8 in [0, 2^8) or int16 in [-2^15, 2^15): P(keep) = 1 - p either way.
@@ -310,6 +316,13 @@ class StackedTD3PlusBC:
         for g, s in zip(self.generators, state["generators"], strict=True):
             g.set_state(s.cpu())  # generator states are CPU byte tensors, for CUDA generators too
         self.grad_step = int(state["grad_step"])
+
+
+def half_dropout_rows(device: torch.device) -> torch.Tensor:
+    """(256, 8) int16: row v holds bf16 2.0's bit pattern where bit j of v is set, else 0 (p = 0.5 multipliers)."""
+    two = int(torch.tensor(2.0, dtype=torch.bfloat16).view(torch.int16))
+    bits = (torch.arange(256).unsqueeze(1) >> torch.arange(8)) & 1
+    return (bits * two).to(torch.int16).to(device)
 
 
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
