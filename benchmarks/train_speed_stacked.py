@@ -11,6 +11,8 @@ so a stacked group of K runs makes K run-steps per update. Rows:
   the baseline of issue 11's target of >= 5x for a 9-run sweep);
 * :func:`pipeline.stacked.init_trainer` groups of K runs, fp32 (d3rlpy's bits)
   and bf16 (where the CPU has AMX / AVX512-BF16);
+* the largest group split over ``--workers`` processes of one thread each
+  (``train.workers``: what ``train@<group>`` does on a 2-core CPU), fp32 and bf16;
 * with ``--compile``, the largest bf16 group with ``compile: true`` (the
   ReLU / batch-norm / dropout blocks fused by ``torch.compile``; its compile
   time is printed separately).
@@ -77,6 +79,44 @@ def stacked_rate(
     return k * rate, cpu
 
 
+def _part_rate(args: tuple[int, int, str, int, int, int, object]) -> tuple[float, float, float]:
+    """In a spawned process: one part of a split group on one thread; (start, end, CPU s) of its timed updates."""
+    k, offset, precision, steps, warmup, transitions, barrier = args
+    torch.set_num_threads(1)
+    cfg = TrainConfig()
+    data = synthetic_dataset(transitions, episode_len=40)
+    sampler = TransitionSampler(data, Workspace())
+    mean, std = observation_stats(sampler.observations)
+    specs = [RunSpec(run=f"bench{offset + i}", material="soft", ratio=8, alpha=1.0, seed=offset + i) for i in range(k)]
+    trainer = init_trainer(cfg, specs, Workspace(), np.stack([mean] * k), np.stack([std] * k), StackedConfig(precision=precision))
+    rngs = [np.random.default_rng(offset + i) for i in range(k)]
+    for _ in range(warmup):
+        trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
+    barrier.wait()  # type: ignore[attr-defined]
+    t0, c0 = time.time(), time.process_time()
+    for _ in range(steps):
+        trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
+    return t0, time.time(), time.process_time() - c0
+
+
+def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, transitions: int) -> Rate:
+    """Run-steps/s of a K-run group split over ``workers`` processes of one thread each
+    (``train.workers``, :mod:`pipeline.stacked.parallel`): all parts' updates over the wall time they span."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pipeline.stacked.parallel import partition
+
+    ctx = multiprocessing.get_context("spawn")
+    parts = partition(k, workers)
+    barrier = ctx.Manager().Barrier(len(parts))
+    with ProcessPoolExecutor(len(parts), mp_context=ctx) as pool:
+        jobs = [(len(r), r.start, precision, steps, warmup, transitions, barrier) for r in parts]
+        spans = list(pool.map(_part_rate, jobs))
+    wall = max(end for _, end, _ in spans) - min(start for start, _, _ in spans)
+    return k * steps / wall, sum(cpu for _, _, cpu in spans) / wall
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=200, help="timed updates per configuration")
@@ -85,6 +125,9 @@ def main() -> None:
     parser.add_argument("--ks", default="1,3,9", help="group sizes")
     parser.add_argument("--transitions", type=int, default=20_000)
     parser.add_argument("--compile", action="store_true", help="add a torch.compile row (K = max, bf16 or fp32)")
+    parser.add_argument(
+        "--workers", type=int, default=2, help="add rows for the largest K split over this many 1-thread processes (1: none)"
+    )
     args = parser.parse_args()
 
     threads = resolve_threads(StackedConfig(torch_threads=args.threads))
@@ -110,6 +153,14 @@ def main() -> None:
                 ("stacked", k, precision, threads, stacked_rate(cfg, sampler, mean, std, k, options, args.steps, args.warmup))
             )
             print(f"  done: stacked K={k} {precision}", flush=True)
+    if args.workers > 1:
+        for precision in precisions:
+            k = max(ks)
+            rows.append(
+                (f"stacked, {args.workers} workers x 1 thread", k, precision, args.workers,
+                 split_rate(k, args.workers, precision, args.steps, args.warmup, args.transitions))
+            )  # fmt: skip
+            print(f"  done: stacked K={k} {precision} in {args.workers} workers", flush=True)
     compile_s = None
     if args.compile:
         options = StackedConfig(precision=precisions[-1], torch_threads=threads, compile=True)

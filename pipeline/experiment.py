@@ -487,6 +487,23 @@ def close_stale_runs(client: MlflowClient, experiment_id: str, stage: str, polic
     return closed
 
 
+RUN_TAGS_ENV = "PIPELINE_MLFLOW_TAGS"  # a JSON object of tags every stage run gets (a cluster task's node record)
+
+
+def env_tags() -> dict[str, str]:
+    """The tags of ``$PIPELINE_MLFLOW_TAGS`` (a JSON object; unset: none). Anything else is an error naming it."""
+    text = os.environ.get(RUN_TAGS_ENV, "").strip()
+    if not text:
+        return {}
+    try:
+        tags = json.loads(text)
+    except ValueError as exc:
+        raise ValueError(f"${RUN_TAGS_ENV}: not JSON ({exc})") from exc
+    if not isinstance(tags, dict):
+        raise ValueError(f"${RUN_TAGS_ENV}: must be a JSON object of tags, got {type(tags).__name__}")
+    return {str(k): str(v) for k, v in tags.items()}
+
+
 @contextmanager
 def stage_run(
     stage: str,
@@ -504,6 +521,8 @@ def stage_run(
     (``material``, ``ratio``, ``alpha``, ``seed``, ``strategy``) at the top
     level so runs can be filtered on them. Re-opening a run (a resumed
     training) re-logs only params that did not change; a changed one warns.
+    Tags: the stage's own, plus those of ``$PIPELINE_MLFLOW_TAGS``
+    (:func:`env_tags`: a cluster task sets its node and experiment there).
     """
     check_name(experiment, "MLflow experiment (study)")
     check_name(run_name, "MLflow run name")
@@ -519,6 +538,7 @@ def stage_run(
         "mlflow.source.git.commit": sha,
         "git_commit": sha,
         "git_dirty": None if dirty is None else str(dirty).lower(),
+        **env_tags(),
         **(tags or {}),
     }
     run = _start(experiment, run_name, all_tags, policy, run_id)

@@ -73,7 +73,6 @@ from pipeline.train_group import (
 from pipeline.workspace import Workspace
 
 log = logging.getLogger("stages.train")
-MLFLOW_RUNS_FILE = "mlflow_runs.json"  # <out>/mlflow_runs.json: run -> MLflow run id
 
 
 def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
@@ -114,7 +113,6 @@ class GroupTrainer:
         self.dataset, self.dataset_dir, self.out, self.checkpoints = dataset, dataset_dir, out, checkpoints
         self.dataset_digest = dataset_fingerprint(dataset)
         self.precision = self._precision()
-        self.mlflow_runs: dict[str, str] = {}  # run -> MLflow run id, of the runs trained now
 
     def _precision(self) -> str:
         if self.cfg.backend != "stacked":
@@ -178,7 +176,6 @@ class GroupTrainer:
         }
         tags = {"model_dir": str(model_dir), "train_group": spec.group}
         with experiment.stage_run("train", spec.study, spec.run, run_params, tags=tags, inputs=[self.dataset_dir]) as run:
-            self.mlflow_runs[spec.run] = run.run_id
             for row in result.history:
                 metrics = {f"{'perf' if k.startswith('time_') else 'losses'}/{k}": v for k, v in row.items() if k != "step"}
                 run.log_metrics(metrics, step=int(row["step"]))
@@ -297,17 +294,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         trainer.train([resolve(s, alpha) for s in select], "select")
     record: Mapping[str, Any] = selection_record(args.group, group_cfg, fixed, select, protocols, choice, episodes)
     atomic_write_json(args.out / SELECTION_FILE, record)
-    write_mlflow_runs(args.out / MLFLOW_RUNS_FILE, trainer.mlflow_runs)
-
-
-def write_mlflow_runs(path: Path, trained: Mapping[str, str]) -> None:
-    """The MLflow run of every run this invocation trained (none: an empty mapping).
-
-    Only the group folder holds MLflow ids: the run folders stay a function of
-    their inputs, so evaluations see a kept run unchanged. The cluster tags
-    these runs with the experiment that trained them (pipeline/cluster/task.py).
-    """
-    atomic_write_json(path, {"mlflow_run_ids": dict(sorted(trained.items()))})
 
 
 if __name__ == "__main__":

@@ -393,7 +393,9 @@ def mlflow_train_runs(world: World) -> dict[str, Any]:
     client = MlflowClient(world.mlflow_uri)
     exp = client.get_experiment_by_name("alpha_sweep")
     assert exp is not None
-    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.stage = 'train' and attributes.run_name = '{RUN}'")
+    # Finished ones: a killed attempt's run carries the experiment's name too (with its own attempt).
+    where = f"tags.stage = 'train' and attributes.run_name = '{RUN}' and attributes.status = 'FINISHED'"
+    runs = client.search_runs([exp.experiment_id], filter_string=where)
     return {r.data.tags["dvc.exp_name"]: r for r in runs if "dvc.exp_name" in r.data.tags}
 
 
@@ -433,6 +435,7 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, firs
     for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
         assert runs[name].data.params["alpha"] == alpha
         assert runs[name].data.tags["cluster.node_id"] == nodes[name]
+        assert runs[name].data.tags["dvc.exp_rev"] == shown[name]["rev"]  # added once pushed
         assert runs[name].info.status == "FINISHED"
     # `dvc plots diff` compares them here.
     plots = json.loads(run([str(VENV_BIN / "dvc"), "plots", "diff", *names, "--json"], world.repo, world.env).stdout)

@@ -50,6 +50,21 @@ def _dataset(tmp_path: Path) -> Path:
     return folder
 
 
+def test_environment_tags_reach_every_stage_run(store: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """$PIPELINE_MLFLOW_TAGS (a cluster task's node record) tags the run from its start; junk is a named error."""
+    monkeypatch.setenv(experiment.RUN_TAGS_ENV, '{"cluster.node_id": "abc", "cluster.attempt": 2}')
+    with stage_run("report", "env_tags", "r", params={}, tags={"own": "x"}) as run:
+        pass
+    tags = make_client().get_run(run.run_id).data.tags
+    assert tags["cluster.node_id"] == "abc" and tags["cluster.attempt"] == "2" and tags["own"] == "x"
+    for junk, what in (("{not json", "not JSON"), ("[1, 2]", "JSON object")):
+        monkeypatch.setenv(experiment.RUN_TAGS_ENV, junk)
+        with pytest.raises(ValueError, match=rf"PIPELINE_MLFLOW_TAGS: .*{what}"):
+            experiment.env_tags()
+    monkeypatch.setenv(experiment.RUN_TAGS_ENV, "")
+    assert experiment.env_tags() == {}
+
+
 def test_stage_run_records_params_tags_inputs_metrics(store: str, store_dir: Path, tmp_path: Path) -> None:
     data = _dataset(tmp_path)
     artifact = tmp_path / "stats.json"

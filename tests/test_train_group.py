@@ -334,7 +334,7 @@ def policies(out: Path) -> dict[str, tuple[bytes, int]]:
 
 def check_group(out: Path, tracked: Path, backend: str) -> dict[str, Any]:
     """The outputs of a finished stage with GROUP_RUNS: two candidates, one select run at the chosen alpha."""
-    assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE, "mlflow_runs.json"])
+    assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE])  # no MLflow id in an output
     selection = read_json(out / SELECTION_FILE)
     assert selection["group"] == GROUP and selection["goal_split"] == "train" and selection["source"] == BY_TRAIN_GOALS
     assert selection["protocols"] == ["paper", "inversion"]

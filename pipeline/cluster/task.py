@@ -34,11 +34,12 @@ it inside a Ray task) takes an :class:`ExperimentJob` and the
    then ``dvc exp push --no-cache`` of the ref, which is checked to point
    at the new commit. So a ref in the git remote always has its data in the
    DVC remote, and an interrupted push leaves at most unreferenced objects.
-6. ``mlflow``: the MLflow runs that the stages which ran record in their
-   outputs (``mlflow_run_id`` of train's ``config.json``, which also holds
-   the evaluation's metrics, and of the report's manifest) get tags
+6. ``mlflow``: every MLflow run a stage opened in step 4 carries the tags
    ``cluster.node_id``, ``cluster.node_ip``, ``cluster.host``,
-   ``cluster.attempt``, ``cluster.sweep``, ``dvc.exp_name``,
+   ``cluster.attempt``, ``cluster.sweep``, ``dvc.exp_name`` and
+   ``dvc.baseline_rev`` from its start (``$PIPELINE_MLFLOW_TAGS``,
+   :func:`pipeline.experiment.env_tags`: no run id passes through a DVC
+   output); once pushed, the runs with this attempt's tags get
    ``dvc.exp_rev`` (best effort: a failure is a warning in the log).
 
 Failures: a failed ``dvc exp run`` (a stage's error) is a ``failed``
@@ -53,14 +54,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import socket
 import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -71,11 +71,11 @@ import yaml
 from pipeline.cluster.procs import CommandError, dvc_command, log_tail, run_captured, run_logged
 from pipeline.cluster.remotes import DvcRemote, exp_ref, remote_refs
 from pipeline.cluster.spec import ExperimentSpec, hydra_value
+from pipeline.experiment import RUN_TAGS_ENV
 
 RECORD_SECTION = "cluster"  # params.yaml section of the node record
 DVC_REMOTE_NAME = "sweep"
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "dlo-sweeps"
-_RAN = re.compile(r"Running stage '([^']+)'")
 
 
 class TransientError(RuntimeError):
@@ -231,63 +231,43 @@ def _push(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Path
     return rev
 
 
-def _run_id_in(path: Path) -> list[str]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return []
-    if not isinstance(data, dict):
-        return []
-    ids = data.get("mlflow_run_ids")  # train@<group>'s mlflow_runs.json: run -> id
-    if isinstance(ids, dict):
-        return [str(i) for i in ids.values() if i]
-    run_id = data.get("mlflow_run_id")
-    return [str(run_id)] if run_id else []
+def node_tags(job: ExperimentJob, node: NodeInfo, attempt: int) -> dict[str, str]:
+    """The MLflow tags of every stage run of this attempt (``$PIPELINE_MLFLOW_TAGS``, set at the run's start)."""
+    return {
+        "cluster.node_id": node.node_id,
+        "cluster.node_ip": node.node_ip,
+        "cluster.host": node.host,
+        "cluster.attempt": str(attempt),
+        "cluster.sweep": job.sweep_id,
+        "dvc.exp_name": job.experiment.name,
+        "dvc.baseline_rev": job.commit,
+    }
 
 
-def recorded_run_ids(workspace: Path, stages: Sequence[str]) -> list[str]:
-    """MLflow run ids that the outputs of ``stages`` record (``mlflow_run_id`` in a JSON output,
-    or in a JSON file at the top of an output folder: the report's manifest; ``mlflow_run_ids``
-    in a train group's ``mlflow_runs.json``).
+def tag_exp_rev(log: Path, tags: Mapping[str, str], rev: str, tracking_uri: str | None) -> list[str]:
+    """Add ``dvc.exp_rev`` (known once pushed) to the MLflow runs that carry this attempt's tags; their ids.
 
-    The outputs are read from the workspace's ``dvc.lock``, so no path is named here.
+    Best effort: a failure is a warning in the log, never a failed experiment.
     """
-    try:
-        lock = yaml.safe_load((workspace / "dvc.lock").read_text()) or {}
-    except (OSError, yaml.YAMLError):
+    if not tracking_uri:
         return []
-    found: list[str] = []
-    for stage in stages:
-        for out in (lock.get("stages", {}).get(stage) or {}).get("outs", []) or []:
-            path = workspace / str(out.get("path", ""))
-            files = sorted(path.glob("*.json")) if path.is_dir() else [path] if path.suffix == ".json" else []
-            for f in files:
-                found += [r for r in _run_id_in(f) if r not in found]
-    return found
-
-
-def tag_mlflow_runs(workspace: Path, log: Path, tags: Mapping[str, str], tracking_uri: str | None) -> list[str]:
-    """Tag the MLflow runs that the stages this experiment ran recorded in their outputs; their ids.
-
-    Stages are known to have run from DVC's ``Running stage '<name>'`` lines in the log.
-    """
-    from mlflow.entities import RunTag
+    from mlflow.entities import RunTag, ViewType
 
     from pipeline import experiment
 
-    run_ids = recorded_run_ids(workspace, _RAN.findall(log_tail(log, n_lines=1_000_000)))
-    if not run_ids or not tracking_uri:
-        return []
-    batch = [RunTag(k, v) for k, v in tags.items()]
+    keys = ("cluster.sweep", "dvc.exp_name", "cluster.attempt")
+    where = " and ".join(f"tags.`{k}` = '{tags[k]}'" for k in keys)
     try:
         client = experiment.make_client(tracking_uri)
-        for run_id in run_ids:
-            experiment.with_retry(partial(client.log_batch, run_id, tags=batch))
+        ids = [e.experiment_id for e in experiment.with_retry(partial(client.search_experiments, view_type=ViewType.ALL))]
+        runs = experiment.with_retry(partial(client.search_runs, ids, filter_string=where, max_results=10_000)) if ids else []
+        for run in runs:
+            experiment.with_retry(partial(client.log_batch, run.info.run_id, tags=[RunTag("dvc.exp_rev", rev)]))
     except Exception as exc:  # noqa: BLE001 - tagging never fails an experiment
         with open(log, "a") as fh:
-            fh.write(f"warning: MLflow tags not set on {run_ids}: {exc}\n")
+            fh.write(f"warning: MLflow tag dvc.exp_rev not set: {exc}\n")
         return []
-    return run_ids
+    return [r.info.run_id for r in runs]
 
 
 def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report: Report | None = None) -> ExperimentResult:
@@ -295,7 +275,8 @@ def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report:
     say = report or (lambda state: None)
     start = time.monotonic()
     name = job.experiment.name
-    env = _env(job)
+    tags = node_tags(job, node, attempt)
+    env = {**_env(job), RUN_TAGS_ENV: json.dumps(tags, sort_keys=True)}
     workspace, log = _fresh_workspace(job, attempt)
 
     def result(state: str, **kw: Any) -> ExperimentResult:
@@ -327,17 +308,7 @@ def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report:
         say("push")
         rev = _push(job, workspace, env, log)
         say("mlflow")
-        tags = {
-            "cluster.node_id": node.node_id,
-            "cluster.node_ip": node.node_ip,
-            "cluster.host": node.host,
-            "cluster.attempt": str(attempt),
-            "cluster.sweep": job.sweep_id,
-            "dvc.exp_name": name,
-            "dvc.exp_rev": rev,
-            "dvc.baseline_rev": job.commit,
-        }
-        tag_mlflow_runs(workspace, log, tags, job.env.get("MLFLOW_TRACKING_URI"))
+        tag_exp_rev(log, tags, rev, job.env.get("MLFLOW_TRACKING_URI"))
         return result("done", exp_rev=rev)
     finally:
         if not job.keep_workspace:
