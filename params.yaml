@@ -143,7 +143,7 @@ augment:                      # pipeline/augment.py AugmentConfig (paper §III-C
   relabel_actions: recorded   # recorded (paper, HER: goals and rewards only) | cut_pose (actions of a cut episode = pose at the cut)
 
 train:                        # pipeline/train.py TrainConfig, shared by every train@<group>
-  n_steps: 6000               # paper: 1e6 (profiles/paper.yaml); 3000 before evaluation and collection used both cores
+  n_steps: 8000               # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before train.workers
   n_steps_per_epoch: 500
   checkpoint_every_steps: 1000
   batch_size: 256

@@ -14,6 +14,7 @@ ingest:
 track:
   workers: 1
 train:
+  workers: 1   # a worker process starts slower (torch, d3rlpy) than 40 tiny steps take
   n_steps: 40
   n_steps_per_epoch: 20
   checkpoint_every_steps: 20
@@ -28,6 +29,7 @@ train_groups:
   soft-2: {material: soft, ratio: 2}
   elastic-2: {material: elastic, ratio: 2}
 evaluate:
+  workers: 1   # tiny sequences end before a worker process has started (tests/test_evaluate.py runs 2)
   hold_s: 1.0
   n_shapes: 3
   # The seed-0 tiny test pool holds no curvature inversion: all its goals bow

@@ -4,6 +4,7 @@
 #
 #   bash scripts/ray_local_cluster.sh start              # head + worker, 1 CPU each
 #   bash scripts/ray_local_cluster.sh start --num-cpus 2 --port 6390 --dir /tmp/myray
+#   bash scripts/ray_local_cluster.sh add-worker --slot 2   # one more worker node (slots 2-4)
 #   bash scripts/ray_local_cluster.sh status
 #   bash scripts/ray_local_cluster.sh stop
 #
@@ -19,8 +20,8 @@
 # (Ray has no bind option); on a shared network, firewall the ports or use
 # Ray's token authentication (RAY_AUTH_MODE=token).
 #
-# Every port is pinned (head from --port up, the worker from --port+20 up,
-# worker processes in --port+100.. and --port+200..), and each node has its
+# Every port is pinned (head from --port up, worker slot n from --port+20n up,
+# worker processes in --port+100..149 and --port+200+25(n-1)..+24), and each node has its
 # own temp dir under --dir (keep it short: Ray's sockets live there and
 # AF_UNIX paths end at 107 bytes), so two trials with different --port/--dir
 # do not collide. `stop` ends exactly the process groups `start` made (recorded in
@@ -28,12 +29,13 @@
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 
-usage() { sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; }
 
 CMD=${1:-}; shift || true
 IP=127.0.0.2
 PORT=6380
 NUM_CPUS=1
+SLOT=2
 OBJECT_STORE_BYTES=200000000   # a trial moves no large objects; Ray's default is 30% of RAM per node
 DIR=${TMPDIR:-/tmp}/dlo-ray-$(id -u)
 while (($#)); do
@@ -43,6 +45,7 @@ while (($#)); do
     --num-cpus) NUM_CPUS=$2; shift 2 ;;
     --object-store-bytes) OBJECT_STORE_BYTES=$2; shift 2 ;;
     --dir) DIR=$2; shift 2 ;;
+    --slot) SLOT=$2; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "ray_local_cluster: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
@@ -69,6 +72,12 @@ start_node() {  # $1: name, rest: ray start arguments; the node's processes form
     || { echo "ray_local_cluster: $name failed to start:" >&2; tail -20 "$DIR/$name.log" >&2; return 1; }
 }
 
+start_worker() {  # $1: name, $2: slot (1-4): its node ports from PORT+20*slot, its worker ports 25 from PORT+200+25*(slot-1)
+  local first=$((PORT + 200 + 25 * ($2 - 1)))
+  # shellcheck disable=SC2046
+  start_node "$1" --address "$IP:$PORT" --min-worker-port "$first" --max-worker-port $((first + 24)) $(node_ports $((PORT + 20 * $2)))
+}
+
 stop_all() {
   local files=("$DIR"/*.pgid) f pgid
   [[ -e ${files[0]} ]] || { echo "ray_local_cluster: nothing started in $DIR"; return 0; }
@@ -91,10 +100,8 @@ case "$CMD" in
     mkdir -p "$DIR"
     # shellcheck disable=SC2046
     start_node head --head --port "$PORT" --include-dashboard false \
-      --min-worker-port $((PORT + 100)) --max-worker-port $((PORT + 199)) $(node_ports "$PORT") || { stop_all; exit 1; }
-    # shellcheck disable=SC2046
-    start_node worker --address "$IP:$PORT" \
-      --min-worker-port $((PORT + 200)) --max-worker-port $((PORT + 299)) $(node_ports $((PORT + 20))) || { stop_all; exit 1; }
+      --min-worker-port $((PORT + 100)) --max-worker-port $((PORT + 149)) $(node_ports "$PORT") || { stop_all; exit 1; }
+    start_worker worker 1 || { stop_all; exit 1; }
     cat >"$DIR/cluster.env" <<EOF
 RAY_ADDRESS=$IP:$PORT
 HEAD_NODE_MANAGER_PORT=$((PORT + 1))
@@ -102,6 +109,14 @@ WORKER_NODE_MANAGER_PORT=$((PORT + 21))
 EOF
     echo "ray_local_cluster: head + worker on $IP ($NUM_CPUS CPU each), logs in $DIR"
     echo "export RAY_ADDRESS=$IP:$PORT"
+    ;;
+  add-worker)
+    [[ -f $DIR/cluster.env ]] || { echo "ray_local_cluster: no cluster in $DIR (start one first)" >&2; exit 1; }
+    [[ $SLOT =~ ^[2-4]$ ]] || { echo "ray_local_cluster: --slot must be 2, 3 or 4, got $SLOT" >&2; exit 2; }
+    [[ -e $DIR/worker$SLOT.pgid ]] && { echo "ray_local_cluster: slot $SLOT is taken in $DIR" >&2; exit 2; }
+    start_worker "worker$SLOT" "$SLOT"
+    echo "WORKER${SLOT}_NODE_MANAGER_PORT=$((PORT + 20 * SLOT + 1))" >>"$DIR/cluster.env"
+    echo "ray_local_cluster: worker$SLOT joined $IP:$PORT ($NUM_CPUS CPU, node manager port $((PORT + 20 * SLOT + 1)))"
     ;;
   stop) stop_all ;;
   status)

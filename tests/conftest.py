@@ -65,12 +65,25 @@ def stage_env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
+# Modules scheduled first and last. The cluster test builds the session's tiny baseline at once
+# (tests/tiny_repo.py) while the other worker runs the quick modules; the end-to-end test, which
+# copies the same baseline, comes last, when the baseline is ready, instead of waiting on its lock.
+FIRST, LAST = ("tests.test_cluster",), ("tests.test_pipeline_e2e",)
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under xdist (``scripts/test.sh``: ``-n 2 --dist loadgroup``) a module's tests stay in one
-    worker, so its module-scoped fixtures (a collection, a trained model) are built once."""
+    worker, so its module-scoped fixtures (a collection, a trained model) are built once; the
+    modules are ordered as FIRST / LAST say (the scheduler hands them out in this order)."""
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
+
+    def rank(item: pytest.Item) -> int:
+        name = item.module.__name__ if item.module else ""
+        return 0 if name in FIRST else 2 if name in LAST else 1
+
+    items.sort(key=rank)  # stable: the order inside each rank is pytest's
 
 
 @pytest.fixture(scope="session")

@@ -4,11 +4,14 @@ stopped at the end, even when a test fails.
 
 The cluster tests (slow) share one tiny-profile baseline: a copy of the
 session's reproduced one (tests/tiny_repo.py, which test_pipeline_e2e.py
-copies too), pushed. Then:
-a 2-experiment sweep runs one experiment per node and both come back to
-`dvc exp show` and MLflow; a worker raylet SIGKILLed mid-experiment costs a
-retry on the other node and leaves nothing half-pushed; and the retried
-experiment's metrics equal those of the same `dvc exp run` on this machine.
+copies too), pushed, and one 2-experiment sweep: one experiment starts on
+each node; the worker node's raylet is SIGKILLed under its experiment and a
+replacement node joins. The sweep must finish with one experiment per node
+(the head's, and the retried one on the replacement), both back in
+`dvc exp show` and MLflow, nothing half-pushed; a rerun of a pushed
+experiment does nothing. (That a sweep's metrics equal a local
+`dvc exp run`'s is checked on the default profile by
+benchmarks/cluster_vs_local.sh: docs/cluster.md.)
 
 Loopback is 127.0.0.2: Ray rewrites a literal 127.0.0.1 to the machine's
 routable address (see scripts/ray_local_cluster.sh), and this machine's
@@ -53,6 +56,7 @@ RUN = "soft-2x-a3p0-s0"
 OTHER_ALPHA = 2.5  # soft-2x-a2p5-s0's
 ALPHA = f"experiments.{RUN}.alpha"
 TIMING = re.compile(r"wall|^fps")  # metric keys that measure time, not results
+RAYLET_OFFSETS = (1, 21, 41)  # node-manager ports from the base port: head, worker, its replacement (slot 2)
 
 
 # --------------------------------------------------------------------------- sweep spec (fast)
@@ -245,6 +249,8 @@ class World:
     workdir: Path
     commit: str
     tmp: Path
+    ray_dir: Path
+    base_port: int
 
 
 def wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
@@ -298,6 +304,7 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
     )
 
     def stop_everything() -> None:
+        raylets.update(p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}"))
         workers = children_of(raylets)  # Ray worker processes: their own groups, children of a raylet
         subprocess.run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "stop", "--dir", str(ray_dir)], env=env, timeout=60)
         kill_pids(raylets | workers)
@@ -352,11 +359,11 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
         wait_http(f"http://127.0.0.1:{mlflow_port}/health", 120, mlflow)
         yield World(
             repo, env, git_remote, dvc_remote, address, env["MLFLOW_TRACKING_URI"],
-            nodes[base + 1], nodes[base + 21], base + 21, tmp / "work", commit, tmp,
+            nodes[base + 1], nodes[base + 21], base + 21, tmp / "work", commit, tmp, ray_dir, base,
         )  # fmt: skip
     finally:
         stop_everything()
-    assert not pids_matching(f"--node_manager_port={base + 1}") and not pids_matching(f"--node_manager_port={base + 21}")
+    assert not [p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}")]
 
 
 def sweep_cmd(world: World, *args: str) -> list[str]:
@@ -399,22 +406,93 @@ def mlflow_train_runs(world: World) -> dict[str, Any]:
     return {r.data.tags["dvc.exp_name"]: r for r in runs if "dvc.exp_name" in r.data.tags}
 
 
+class Lines:
+    """A process's stdout, read as it comes."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        assert proc.stdout is not None
+        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream: Any) -> None:
+        for line in stream:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, pattern: str, timeout_s: float) -> re.Match[str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if m := re.search(pattern, line):
+                    return m
+            time.sleep(0.2)
+        raise AssertionError(f"no line matching {pattern!r} in {timeout_s:.0f} s:\n" + "\n".join(self.lines[-30:]))
+
+    def text(self) -> str:
+        self._thread.join(timeout=10)
+        return "\n".join(self.lines)
+
+
+@dataclass
+class Sweep:
+    """The module's one sweep: two experiments, the worker node killed under one of them."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+    shown: dict[str, dict[str, Any]]  # dvc exp show, by experiment name
+    names: list[str]
+    victim: str  # the experiment whose node was killed
+    survivor: str
+    replacement_id: str  # the node that joined after the kill
+
+
 @pytest.fixture(scope="module")
-def first_sweep(world: World) -> tuple[subprocess.CompletedProcess, dict[str, dict[str, Any]]]:
-    proc = run(sweep_cmd(world, "-S", f"{ALPHA}=3.5,4.0"), world.repo, world.env, timeout=900, check=False)
-    return proc, exp_show(world)
+def sweep(world: World) -> Sweep:
+    """Submit two alpha values; once one runs on the worker node, SIGKILL that node's raylet and
+    start a replacement node, so the lost experiment is retried on it while the other runs on."""
+    names = [f"{RUN}-alpha3p5", f"{RUN}-alpha4p0"]
+    env = {**world.env, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        sweep_cmd(world, "-S", f"{ALPHA}=3.5,4.0"),
+        cwd=world.repo,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        out = Lines(proc)
+        victim = out.wait_for(rf"^sweep: (\S+): run on node {world.worker_id[:8]}", 300).group(1)
+        time.sleep(3)  # well inside its dvc exp run: stages running, nothing pushed
+        raylet = pids_matching(f"--node_manager_port={world.worker_raylet_port}")
+        assert raylet, "worker raylet not found"
+        kill_pids(set(raylet))
+        cluster = ["bash", str(REPO / "scripts/ray_local_cluster.sh")]
+        where = ["--dir", str(world.ray_dir), "--port", str(world.base_port), "--ip", LOOPBACK]
+        run([*cluster, "add-worker", "--slot", "2", *where], REPO, world.env, timeout=120)
+        status = run([*cluster, "status", "--dir", str(world.ray_dir)], REPO, world.env).stdout
+        (replacement,) = (line.split()[0] for line in status.splitlines() if f" {world.base_port + 41} alive" in line)
+        proc.wait(timeout=900)
+        stdout = out.text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stderr = proc.stderr.read() if proc.stderr else ""
+    survivor = next(n for n in names if n != victim)
+    return Sweep(proc.returncode, stdout, stderr, exp_show(world), names, victim, survivor, replacement)
 
 
 @pytest.mark.slow
-def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, first_sweep: tuple) -> None:
-    proc, shown = first_sweep
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    names = [f"{RUN}-alpha3p5", f"{RUN}-alpha4p0"]
+def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, sweep: Sweep) -> None:
+    assert sweep.returncode == 0, sweep.stdout[-3000:] + sweep.stderr[-3000:]
+    shown, names = sweep.shown, sweep.names
     for name in names:
-        assert re.search(rf"^{name}\s+done\s+node [0-9a-f]{{8}}", proc.stdout, re.M), proc.stdout
+        assert re.search(rf"^{name}\s+done\s+node [0-9a-f]{{8}}", sweep.stdout, re.M), sweep.stdout
         assert name in shown, f"{name} not in dvc exp show: {sorted(shown)}"
     nodes = {name: record(shown[name])["node_id"] for name in names}
-    assert set(nodes.values()) == {world.head_id, world.worker_id}, "the two experiments did not run on one node each"
+    # The survivor ran where it started (the head); the lost one finished on the node that replaced its own.
+    assert nodes == {sweep.survivor: world.head_id, sweep.victim: sweep.replacement_id}, nodes
     # The swept run itself was retrained and re-evaluated at each alpha.
     own = {name: metrics(shown[name])[f"reports/eval/sim/{RUN}.json"]["protocols"]["paper"]["mean"] for name in names}
     assert own[names[0]] != own[names[1]], own
@@ -444,98 +522,18 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, firs
 
 
 @pytest.mark.slow
-def test_rerun_of_a_pushed_experiment_does_nothing(world: World, first_sweep: tuple) -> None:
-    _, shown = first_sweep
-    name = f"{RUN}-alpha3p5"
-    spec = expand_sweep([f"{ALPHA}=3.5"])[0]
-    job = ExperimentJob(
-        spec, record(shown[name])["sweep"], world.commit, str(world.git_remote), DvcRemote(str(world.dvc_remote)),
-        env={"MLFLOW_TRACKING_URI": world.mlflow_uri}, workdir=str(world.tmp / "rerun"),
-    )  # fmt: skip
-    again = run_experiment(job, NodeInfo("test", "127.0.0.1"))
-    assert (again.state, again.reused, again.exp_rev) == ("done", True, shown[name]["rev"])
-    other = run_experiment(replace(job, sweep_id="another"), NodeInfo("test", "127.0.0.1"))
-    assert other.state == "failed" and "another sweep" in (other.error or "")
-    refused = run(sweep_cmd(world, "-S", f"{ALPHA}=3.5"), world.repo, world.env, check=False)
-    assert refused.returncode == 2 and "already exist" in refused.stderr, refused.stderr
-
-
-class Lines:
-    """A process's stdout, read as it comes."""
-
-    def __init__(self, proc: subprocess.Popen):
-        self.lines: list[str] = []
-        assert proc.stdout is not None
-        self._thread = threading.Thread(target=self._read, args=(proc.stdout,), daemon=True)
-        self._thread.start()
-
-    def _read(self, stream: Any) -> None:
-        for line in stream:
-            self.lines.append(line.rstrip("\n"))
-
-    def wait_for(self, pattern: str, timeout_s: float) -> re.Match[str]:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for line in list(self.lines):
-                if m := re.search(pattern, line):
-                    return m
-            time.sleep(0.2)
-        raise AssertionError(f"no line matching {pattern!r} in {timeout_s:.0f} s:\n" + "\n".join(self.lines[-30:]))
-
-    def text(self) -> str:
-        self._thread.join(timeout=10)
-        return "\n".join(self.lines)
-
-
-def start_local_reference(world: World, override: str) -> tuple[subprocess.Popen, Path]:
-    """The same experiment with plain `dvc exp run` in a fresh clone of the same commit, in the background."""
-    clone = world.tmp / "local"
-    # One CPU, as the experiment had on its node (OMP_NUM_THREADS, pipeline/cluster/task.py): the
-    # thread count changes the training's reduction order, so it is part of "same code, same seeds".
-    env = {**world.env, "MLFLOW_TRACKING_URI": f"sqlite:///{world.tmp}/local.db", "OMP_NUM_THREADS": "1"}
-    run(["git", "clone", "-q", str(world.git_remote), str(clone)], world.tmp, env)
-    run(["git", "checkout", "-q", "--detach", world.commit], clone, env)
-    script = f"{VENV_BIN / 'dvc'} pull -q && {VENV_BIN / 'dvc'} exp run -S '{override}' && {VENV_BIN / 'dvc'} metrics show --json > metrics.json"
-    proc = subprocess.Popen(
-        ["bash", "-c", script], cwd=clone, env=env, stdout=subprocess.DEVNULL, stderr=open(clone / "err.log", "w")
-    )  # noqa: SIM115
-    return proc, clone
-
-
-@pytest.mark.slow
-def test_lost_worker_is_retried_on_the_other_node_and_matches_local_run(world: World, first_sweep: tuple) -> None:
-    env = {**world.env, "PYTHONUNBUFFERED": "1"}
-    sweep = subprocess.Popen(
-        sweep_cmd(world, "-S", f"{ALPHA}=4.5,5.0"),
-        cwd=world.repo,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    reference = None
-    try:
-        out = Lines(sweep)
-        victim = out.wait_for(rf"^sweep: (\S+): run on node {world.worker_id[:8]}", 300).group(1)
-        time.sleep(3)  # well inside its dvc exp run: stages running, nothing pushed
-        raylet = pids_matching(f"--node_manager_port={world.worker_raylet_port}")
-        assert raylet, "worker raylet not found"
-        kill_pids(set(raylet))
-        override = next(o for o in expand_sweep([f"{ALPHA}=4.5,5.0"]) if o.name == victim).overrides[0]
-        reference = start_local_reference(world, override)  # on the core the dead node freed
-        sweep.wait(timeout=600)
-        stdout = out.text()
-        assert sweep.returncode == 0, stdout + (sweep.stderr.read() if sweep.stderr else "")
-    finally:
-        if sweep.poll() is None:
-            sweep.kill()
-    shown = exp_show(world)
-    assert record(shown[victim])["node_id"] == world.head_id and record(shown[victim])["attempt"] == 2
-    assert re.search(rf"^sweep: {victim}: \w+ on node {world.head_id[:8]} \(attempt 2\)", stdout, re.M), stdout
-    assert re.search(rf"^{victim}\s+done\s+node {world.head_id[:8]}.*attempt 2", stdout, re.M), stdout
+def test_lost_worker_is_retried_on_another_node_and_nothing_is_half_pushed(world: World, sweep: Sweep) -> None:
+    stdout, shown, victim = sweep.stdout, sweep.shown, sweep.victim
+    assert sweep.returncode == 0, stdout[-3000:] + sweep.stderr[-3000:]
+    new = sweep.replacement_id[:8]
+    assert re.search(rf"^sweep: {victim}: run on node {world.worker_id[:8]}$", stdout, re.M), stdout  # attempt 1
+    assert record(shown[victim])["node_id"] == sweep.replacement_id and record(shown[victim])["attempt"] == 2
+    assert re.search(rf"^sweep: {victim}: \w+ on node {new} \(attempt 2\)", stdout, re.M), stdout
+    assert re.search(rf"^{victim}\s+done\s+node {new}.*attempt 2", stdout, re.M), stdout
+    assert record(shown[sweep.survivor])["attempt"] == 1
     assert not pids_matching(f"--name {victim}"), "the killed attempt's dvc exp run outlived its node"
     tagged = mlflow_train_runs(world)[victim]
-    assert tagged.data.tags["cluster.node_id"] == world.head_id and tagged.data.tags["cluster.attempt"] == "2"
+    assert tagged.data.tags["cluster.node_id"] == sweep.replacement_id and tagged.data.tags["cluster.attempt"] == "2"
     from mlflow import MlflowClient
 
     alpha = shown[victim]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"]
@@ -545,6 +543,7 @@ def test_lost_worker_is_retried_on_the_other_node_and_matches_local_run(world: W
     attempts = client.search_runs([study.experiment_id], filter_string=f"tags.stage = 'train' and params.alpha = '{alpha}'")
     # The killed attempt's train run, if it had opened one, was closed as KILLED by the retry's (same host).
     assert sorted(r.info.status for r in attempts) in (["FINISHED"], ["FINISHED", "KILLED"]), [r.info.status for r in attempts]
+    assert all(r.data.tags["cluster.attempt"] == ("2" if r.info.status == "FINISHED" else "1") for r in attempts)
 
     # Nothing half-pushed: every experiment ref in the git remote has all its outputs in the DVC remote.
     check = world.tmp / "check"
@@ -552,20 +551,25 @@ def test_lost_worker_is_retried_on_the_other_node_and_matches_local_run(world: W
     run(["git", "fetch", "-q", "origin", "+refs/exps/*:refs/exps/*"], check, world.env)
     refs = run(["git", "for-each-ref", "--format=%(refname) %(objectname)", "refs/exps"], check, world.env).stdout.split("\n")
     pushed = dict(line.split() for line in refs if line.strip())
-    assert exp_ref(world.commit, victim) in pushed and len(pushed) == 4, pushed
+    assert set(pushed) == {exp_ref(world.commit, n) for n in sweep.names}, pushed
     for ref, sha in pushed.items():
         run(["git", "checkout", "-q", "--detach", sha], check, world.env)
         status = json.loads(run([str(VENV_BIN / "dvc"), "status", "--cloud", "--json"], check, world.env).stdout or "{}")
         gaps = {p: s for p, s in status.items() if s != "deleted"}  # deleted = in the remote, not in this empty cache
         assert not gaps, f"{ref}: outputs not in the DVC remote: {gaps}"
 
-    # Same seeds, same code: the cluster's (retried) experiment equals `dvc exp run` here, wall times aside.
-    assert reference is not None
-    proc, clone = reference
-    assert proc.wait(timeout=600) == 0, (clone / "err.log").read_text()[-3000:]
-    (workspace,) = json.loads((clone / "metrics.json").read_text()).values()
-    local = {path: m["data"] for path, m in workspace["data"].items()}
-    cluster = metrics(shown[victim])
-    assert set(local) == set(cluster)
-    assert untimed(cluster) == untimed(local)
-    assert cluster["reports/table1.json"]["soft"]["rl"] == local["reports/table1.json"]["soft"]["rl"]
+
+@pytest.mark.slow
+def test_rerun_of_a_pushed_experiment_does_nothing(world: World, sweep: Sweep) -> None:
+    name = sweep.survivor
+    spec = next(s for s in expand_sweep([f"{ALPHA}=3.5,4.0"]) if s.name == name)
+    job = ExperimentJob(
+        spec, record(sweep.shown[name])["sweep"], world.commit, str(world.git_remote), DvcRemote(str(world.dvc_remote)),
+        env={"MLFLOW_TRACKING_URI": world.mlflow_uri}, workdir=str(world.tmp / "rerun"),
+    )  # fmt: skip
+    again = run_experiment(job, NodeInfo("test", "127.0.0.1"))
+    assert (again.state, again.reused, again.exp_rev) == ("done", True, sweep.shown[name]["rev"])
+    other = run_experiment(replace(job, sweep_id="another"), NodeInfo("test", "127.0.0.1"))
+    assert other.state == "failed" and "another sweep" in (other.error or "")
+    refused = run(sweep_cmd(world, "-S", f"{ALPHA}=3.5"), world.repo, world.env, check=False)
+    assert refused.returncode == 2 and "already exist" in refused.stderr, refused.stderr
