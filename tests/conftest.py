@@ -68,7 +68,7 @@ def stage_env(tmp_path: Path) -> dict[str, str]:
 # Modules scheduled first and last. The cluster test builds the session's tiny baseline at once
 # (tests/tiny_repo.py) while the other worker runs the quick modules; the end-to-end test, which
 # copies the same baseline, comes last, when the baseline is ready, instead of waiting on its lock.
-FIRST, LAST = ("tests.test_cluster",), ("tests.test_pipeline_e2e",)
+FIRST, LAST = ("test_cluster",), ("test_pipeline_e2e",)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -80,7 +80,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
 
     def rank(item: pytest.Item) -> int:
-        name = item.module.__name__ if item.module else ""
+        name = item.path.stem
         return 0 if name in FIRST else 2 if name in LAST else 1
 
     items.sort(key=rank)  # stable: the order inside each rank is pytest's
