@@ -9,16 +9,17 @@ from __future__ import annotations
 
 import copy
 import os
-import shutil
+import signal
+import subprocess
+import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
-from filelock import FileLock
 
-from tests.tiny_repo import TinyBaseline, build_tiny_baseline
+from tests.tiny_repo import TinyBaseline, shared_baseline
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO_ROOT / "params.yaml"
@@ -65,42 +66,63 @@ def stage_env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
-# Modules scheduled first and last. The cluster test builds the session's tiny baseline at once
-# (tests/tiny_repo.py) while the other worker runs the quick modules; the end-to-end test, which
-# copies the same baseline, comes last, when the baseline is ready, instead of waiting on its lock.
-FIRST, LAST = ("test_cluster",), ("test_pipeline_e2e",)
-
-
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which turns the markers into scheduling groups
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under xdist (``scripts/test.sh``: ``-n 2 --dist loadgroup``) a module's tests stay in one
-    worker, so its module-scoped fixtures (a collection, a trained model) are built once; the
-    modules are ordered as FIRST / LAST say (the scheduler hands them out in this order)."""
+    worker, so its module-scoped fixtures (a collection, a trained model, a Ray cluster) are built once."""
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
 
-    def rank(item: pytest.Item) -> int:
-        name = item.path.stem
-        return 0 if name in FIRST else 2 if name in LAST else 1
 
-    items.sort(key=rank)  # stable: the order inside each rank is pytest's
+def shared_baseline_dir(config: pytest.Config) -> Path:
+    """Where this run's tiny baseline is built: one folder for all xdist workers of the run."""
+    base = config._tmp_path_factory.getbasetemp()  # noqa: SLF001 - the session's TempPathFactory
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "tiny-baseline"
+
+
+_BUILDER: list[subprocess.Popen] = []
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Start building the tiny baseline in the background as soon as one selected test needs it
+    (in one process: the first xdist worker, or the only one), so it is ready, or nearly, when
+    the end-to-end and cluster tests start, while the workers run the quick modules."""
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0" or session.config.option.collectonly:
+        return
+    if not any("tiny_baseline" in getattr(item, "fixturenames", ()) for item in session.items):
+        return
+    shared = shared_baseline_dir(session.config)
+    shared.parent.mkdir(parents=True, exist_ok=True)
+    log = open(shared.parent / "tiny-baseline.log", "w")  # noqa: SIM115 - the child's, closed with it
+    _BUILDER.append(
+        subprocess.Popen(
+            [sys.executable, "-m", "tests.tiny_repo", str(shared)],
+            cwd=REPO_ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )  # fmt: skip
+    )
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """A finished worker lets the build finish (another worker may still wait for it); an
+    interrupted or stopped (-x) session ends it."""
+    for proc in _BUILDER:
+        if proc.poll() is not None:
+            continue
+        if exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED) and not (session.shouldstop or session.shouldfail):
+            proc.wait()
+        else:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 @pytest.fixture(scope="session")
-def tiny_baseline(tmp_path_factory: pytest.TempPathFactory) -> TinyBaseline:
+def tiny_baseline(request: pytest.FixtureRequest) -> TinyBaseline:
     """The tiny profile reproduced once per test run (tests/tiny_repo.py); copy it with ``copy_repo``.
 
-    xdist workers share it: the first to ask builds it under a lock in the run's
-    base temp folder, the others wait for it and read the result."""
-    if os.environ.get("PYTEST_XDIST_WORKER") is None:
-        return build_tiny_baseline(tmp_path_factory.mktemp("tiny-baseline") / "repo")
-    shared = tmp_path_factory.getbasetemp().parent / "tiny-baseline"
-    shared.mkdir(exist_ok=True)
-    done = shared / "output.txt"
-    with FileLock(str(shared.parent / "tiny-baseline.lock")):
-        if not done.exists():
-            if (shared / "repo").exists():  # a build that failed in another worker: start again
-                shutil.rmtree(shared / "repo")
-            baseline = build_tiny_baseline(shared / "repo")
-            done.write_text(baseline.output)
-        return TinyBaseline(shared / "repo", done.read_text())
+    Built once per run, under a lock, in a folder all xdist workers share: by the background
+    build :func:`pytest_collection_finish` starts, or by the first test to ask if that failed."""
+    return shared_baseline(shared_baseline_dir(request.config))

@@ -73,7 +73,26 @@ def build_tiny_baseline(root: Path) -> TinyBaseline:
     return TinyBaseline(root, proc.stdout + proc.stderr)
 
 
+def shared_baseline(shared: Path) -> TinyBaseline:
+    """The baseline in ``shared``: built there under a lock by the first caller (process or
+    thread), read by the others; a folder left by a failed build is rebuilt."""
+    from filelock import FileLock
+
+    shared.mkdir(parents=True, exist_ok=True)
+    done = shared / "output.txt"
+    with FileLock(f"{shared}.lock"):
+        if not done.exists():
+            if (shared / "repo").exists():
+                shutil.rmtree(shared / "repo")
+            done.write_text(build_tiny_baseline(shared / "repo").output)
+    return TinyBaseline(shared / "repo", done.read_text())
+
+
 def copy_repo(src: Path, dest: Path) -> Path:
     """A working copy of a baseline: its git history, DVC cache and workspace."""
     shutil.copytree(src, dest, symlinks=True)
     return dest
+
+
+if __name__ == "__main__":  # the test session's background build (tests/conftest.py)
+    shared_baseline(Path(sys.argv[1]))
