@@ -66,15 +66,6 @@ def stage_env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
-@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which turns the markers into scheduling groups
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under xdist (``scripts/test.sh``: ``-n 2 --dist loadgroup``) a module's tests stay in one
-    worker, so its module-scoped fixtures (a collection, a trained model, a Ray cluster) are built once."""
-    for item in items:
-        if item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__ if item.module else item.nodeid))
-
-
 def shared_baseline_dir(config: pytest.Config) -> Path:
     """Where this run's tiny baseline is built: one folder for all xdist workers of the run."""
     base = config._tmp_path_factory.getbasetemp()  # noqa: SLF001 - the session's TempPathFactory
