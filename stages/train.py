@@ -124,11 +124,12 @@ class GroupTrainer:
     def options(self, cls: Any) -> Any:
         return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
 
-    def _cores(self) -> int:
-        """The cores the training may use: ``torch_threads``, or those given to this process."""
+    def _max_workers(self) -> int:
+        """``torch_threads: 0`` shares out the cores this process is given (no more workers than
+        cores); ``torch_threads: n`` gives every worker n threads."""
         from pipeline.stacked.options import available_cores
 
-        return self.cfg.torch_threads or available_cores()
+        return self.cfg.workers if self.cfg.torch_threads else available_cores()
 
     def fingerprint(self, spec: RunSpec) -> str:
         run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
@@ -142,7 +143,7 @@ class GroupTrainer:
         if not todo:
             return
         checkpoints = self.checkpoints / phase
-        workers = min(self.cfg.workers, len(todo), self._cores()) if self.cfg.device == "cpu" else 1
+        workers = min(self.cfg.workers, len(todo), self._max_workers()) if self.cfg.device == "cpu" else 1
         if self.cfg.backend == "stacked" and workers > 1:
             from pipeline.stacked import StackedConfig
             from pipeline.stacked.parallel import train_group_in_workers

@@ -256,7 +256,8 @@ def write_params(
 ) -> Path:
     """The repository's params.yaml (sim, rig, logs, evaluate) with a tiny train section and these runs.
 
-    ``workers: 1`` by default: the spies of :func:`run_group` see training in this process only."""
+    ``workers: 1`` by default: the spies of :func:`run_group` see training in this process only.
+    One thread per training process, so a run's bits do not depend on ``workers``."""
     data = yaml.safe_load((REPO / "params.yaml").read_text())
     data["train"].update(
         n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=10, batch_size=32, hidden_units=16, n_layers=2,

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.runs import RunSpec
-from pipeline.stacked.options import StackedConfig, resolve_threads
+from pipeline.stacked.options import StackedConfig, available_cores
 from pipeline.stage import DataError
 from pipeline.train import TrainConfig, TrainResult
 from pipeline.workspace import Workspace
@@ -137,9 +137,12 @@ def train_group_in_workers(
     workers: int,
 ) -> list[TrainResult]:
     """Train ``specs`` on ``dataset_dir`` in up to ``workers`` spawned processes; results in ``specs`` order."""
-    cores = resolve_threads(options)
-    parts = partition(len(specs), min(workers, cores))
-    threads = max(1, cores // len(parts))
+    if options.torch_threads:  # n threads in every process
+        parts, threads = partition(len(specs), workers), options.torch_threads
+    else:  # the cores this process is given, shared out
+        cores = available_cores()
+        parts = partition(len(specs), min(workers, cores))
+        threads = max(1, cores // len(parts))
     ctx = multiprocessing.get_context("spawn")  # the stage has trained or imported torch threads: no fork
     results: list[TrainResult] = []
     with tempfile.TemporaryDirectory(prefix="train-export-") as export_dir:
