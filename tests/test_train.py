@@ -283,6 +283,8 @@ def test_config_errors_name_the_key() -> None:
         from_mapping(TrainConfig, {"dropout": 1.0}, "train")
     with pytest.raises(ConfigError, match=r"train\.learning_rate"):
         from_mapping(TrainConfig, {"learning_rate": 1e-3}, "train")
+    with pytest.raises(ConfigError, match=r"train\.workers: must be >= 1, got 0"):
+        from_mapping(TrainConfig, {"workers": 0}, "train")
 
 
 PARAMS = """
