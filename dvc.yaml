@@ -145,6 +145,7 @@ stages:
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
+      - pipeline/evaluation/tuning.py
       - pipeline/experiment.py
       - pipeline/files.py
       - pipeline/layout.py

@@ -36,6 +36,11 @@ factor is sim seconds per CPU second (``time.process_time``) on the friction
 scenarios, the pipeline's case. ``hold`` is the largest distance between a
 gripper and the rope end it holds (the weld and fingertip mass were tuned at
 18 segments).
+
+``--cone elliptic --impratio 10`` (and ``--noslip N``) switch every rod,
+the reference included, to MuJoCo's harder friction model: the question is
+whether the friction table's creep, and with it the creep-timing error,
+goes away when friction holds (docs/results.md).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ import argparse
 import dataclasses
 import time
 
+import mujoco
 import numpy as np
 
 from pipeline.config import MATERIALS, Params
@@ -103,6 +109,7 @@ def settle(
     """Run the legs, then rest ``rest_s``, or (None) until no point moved more than ``opts.tol_mm`` over the
     last 0.5 s (checked every 0.25 s after ``opts.min_s``; at most ``opts.max_s``)."""
     r = SimRig(cfg, rig, material)
+    contact_options(r.sim.model, opts)
     if frictionless:
         r.sim.model.geom_condim[:] = 1  # normal force only; read by the collision code at every step
     t0 = time.process_time()
@@ -127,6 +134,13 @@ def settle(
         float(np.linalg.norm(line[-1] - r.sim.gripper_pose("right")[:2])),
     )
     return Settled(history[-1], change, rest, 1000 * hold, r.time_s, cpu)
+
+
+def contact_options(model: mujoco.MjModel, opts: argparse.Namespace) -> None:
+    """``--cone`` / ``--impratio`` / ``--noslip``: MuJoCo's friction model, for every rod alike (reference included)."""
+    model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC if opts.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
+    model.opt.impratio = opts.impratio
+    model.opt.noslip_iterations = opts.noslip
 
 
 def scenarios(motions: dict, materials, frictions: tuple) -> list[tuple[str, float, str]]:
@@ -173,6 +187,11 @@ def main() -> None:
     parser.add_argument("--min-s", type=float, default=1.0, help="shortest rest after the last leg")
     parser.add_argument("--max-s", type=float, default=4.0, help="longest rest after the last leg")
     parser.add_argument("--tol-mm", type=float, default=0.5, help="settled: no point moved more over the last 0.5 s")
+    parser.add_argument(
+        "--cone", choices=["pyramidal", "elliptic"], default="pyramidal", help="friction cone (the sim's: pyramidal)"
+    )
+    parser.add_argument("--impratio", type=float, default=1.0, help="frictional-to-normal impedance ratio (the sim's: 1)")
+    parser.add_argument("--noslip", type=int, default=0, help="no-slip solver iterations (the sim's: 0)")
     parser.add_argument("--frictionless-mu", type=float, default=None, help="use this elliptic-cone friction instead of condim 1")
     args = parser.parse_args()
     params = Params.read(args.params)
@@ -184,6 +203,7 @@ def main() -> None:
     nb_cases = scenarios({k: 0 for k in args.taut}, mats, frictions) + scenarios({k: 0 for k in args.bent}, mats, (FRICTIONLESS,))
     bk_cases = scenarios(bk_motions, mats, frictions)
     fl = "condim 1" if args.frictionless_mu is None else f"elliptic mu {args.frictionless_mu:g}"
+    print(f"contact: {args.cone} cone, impratio {args.impratio:g}, {args.noslip} no-slip iterations")
     wall0, cpu0 = time.time(), time.process_time()
 
     def run(n, dt, cases, motions, rests=None):

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -124,13 +123,6 @@ class GroupTrainer:
     def options(self, cls: Any) -> Any:
         return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
 
-    def _max_workers(self) -> int:
-        """``torch_threads: 0`` shares out the cores this process is given (no more workers than
-        cores); ``torch_threads: n`` gives every worker n threads."""
-        from pipeline.stacked.options import available_cores
-
-        return self.cfg.workers if self.cfg.torch_threads else available_cores()
-
     def fingerprint(self, spec: RunSpec) -> str:
         run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
         return digest({"run": run, "backend": self.cfg.backend, "precision": self.precision})
@@ -143,13 +135,17 @@ class GroupTrainer:
         if not todo:
             return
         checkpoints = self.checkpoints / phase
-        workers = min(self.cfg.workers, len(todo), self._max_workers()) if self.cfg.device == "cpu" else 1
-        if self.cfg.backend == "stacked" and workers > 1:
+        workers = 1
+        if self.cfg.device == "cpu" and self.cfg.backend == "stacked":
+            from pipeline.stacked.parallel import worker_layout
+
+            workers = len(worker_layout(len(todo), self.cfg.workers, self.cfg.torch_threads).parts)
+        if workers > 1:
             from pipeline.stacked import StackedConfig
             from pipeline.stacked.parallel import train_group_in_workers
 
             results = train_group_in_workers(
-                self.dataset_dir, todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig), workers
+                self.dataset_dir, todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig), self.cfg.workers
             )
         elif self.cfg.backend == "stacked":
             from pipeline.stacked import StackedConfig, train_group
@@ -230,8 +226,8 @@ def train_goal_scores(
 ) -> tuple[dict[str, float | None], list[int], tuple[str, ...]]:
     """Every candidate's ``selection_rmse_m`` on TRAINING goals (cached in its folder), the goal episodes, the protocols."""
     from pipeline.evaluation.config import resolved_config
-    from pipeline.evaluation.evaluate import EvaluationPaths, evaluate_policy
     from pipeline.evaluation.policies import read_model_info, trained_source
+    from pipeline.evaluation.tuning import score_on_train_goals
 
     cfgs = selection_configs(params, tracked)
     config_digest = digest(
@@ -243,16 +239,11 @@ def train_goal_scores(
         model_dir = out / spec.run
         cached = read_train_goals(model_dir, config_digest)
         if cached is None:
-            with tempfile.TemporaryDirectory(prefix="train-goals-") as tmp:
-                paths = EvaluationPaths(Path(tracked), Path(tmp) / "metrics.json", None, Path(tmp) / "logs")
-                source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
-                metrics = evaluate_policy(source, "sim", paths, cfgs, goal_split="train")
+            source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
+            score = score_on_train_goals(source, Path(tracked), cfgs)
             cached = {
                 "config_digest": config_digest,
-                "goal_split": "train",
-                "selection_rmse_m": metrics.get("selection_rmse_m"),
-                "protocols": {p: v.get("mean") for p, v in (metrics.get("protocols") or {}).items()},
-                "goal_episodes": metrics.get("goal_episodes", []),
+                **{k: score[k] for k in ("goal_split", "selection_rmse_m", "protocols", "goal_episodes")},
             }
             atomic_write_json(model_dir / TRAIN_GOALS_FILE, cached)
         scores[spec.run] = cached["selection_rmse_m"]

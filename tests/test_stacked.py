@@ -2,9 +2,17 @@
 
 Tiny networks (D2RL 2 x 16, batch norm and dropout 0.5 on, batch 32) on the
 tiny augmented datasets of tests/_tracked.py, as tests/test_train.py uses.
-In fp32 the stacked trainer matches d3rlpy bit for bit (atol 0): the same
-kernels per run and the same random streams, so the tolerance below is
-zero and any difference is a bug, not rounding.
+
+The stated tolerance. In fp32 the stacked trainer takes, per run, the same
+random streams and the same reductions as d3rlpy; its matmuls are
+``torch.baddbmm`` where d3rlpy's are ``nn.Linear``. Where the BLAS gives
+those two the same bits (``tests/_numerics.py``: MKL on the Intel
+Xeon with AMX, measured), the stacked trainer matches d3rlpy bit for bit
+and the tolerance is zero: any difference is a bug, not rounding. Where it
+does not (an AMD EPYC Zen 4, measured: baddbmm and nn.Linear differ in the
+last bit for the actor head's weight gradient), the largest deviation after 100 updates was 9.5e-7 absolute and
+2e-6 relative over every weight, Adam moment and loss; the tolerance there
+is ``rtol`` 1e-5 with ``atol`` 1e-6, about 5x the measured.
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ import d3rlpy
 import numpy as np
 import pytest
 import torch
+from _numerics import blas_matches_linear
 from _tracked import write_tracked
 
 from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, run_augment
@@ -48,7 +57,10 @@ from pipeline.workspace import Workspace
 
 TINY = TrainConfig(n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
 FP32 = StackedConfig(precision="fp32", torch_threads=1)
-ATOL = 0.0  # measured: bit-identical (fp32, CPU, torch 2.13 + MKL); see the module docstring
+
+
+BIT_EXACT = blas_matches_linear(TINY.batch_size)
+ATOL, RTOL = (0.0, 0.0) if BIT_EXACT else (1e-6, 1e-5)  # see the module docstring
 ALPHAS = (2.5, 1.0, 3.0)
 
 
@@ -84,7 +96,7 @@ def _assert_same_algo(a: d3rlpy.algos.TD3PlusBC, b: d3rlpy.algos.TD3PlusBC, atol
     ta, tb = _modules(a), _modules(b)
     assert ta.keys() == tb.keys()
     for name, value in ta.items():
-        torch.testing.assert_close(tb[name], value, rtol=0, atol=atol, msg=name)
+        torch.testing.assert_close(tb[name], value, rtol=RTOL if atol == ATOL else 0.0, atol=atol, msg=name)
 
 
 @pytest.mark.parametrize("n_runs", [1, 3])
@@ -124,7 +136,7 @@ def test_updates_match_d3rlpy_td3plusbc(datasets: list[GoalDataset], n_runs: int
             ref[i] = [loss["critic_loss"], loss.get("actor_loss", np.nan), loss.get("bc_loss", np.nan)]
             if i == 0:
                 _assert_same_algo(algo, snapshot[k])  # after 1 update
-        np.testing.assert_allclose(stacked[:, k], ref, rtol=0, atol=ATOL)  # NaN where the actor waits
+        np.testing.assert_allclose(stacked[:, k], ref, rtol=RTOL, atol=ATOL)  # NaN where the actor waits
         _assert_same_algo(algo, export_run(trainer, k, specs[k], ws))  # after 100 updates
     assert not np.isnan(stacked[::2, :, 1]).any() and np.isnan(stacked[1::2, :, 1]).all()  # update_actor_interval 2
 
@@ -252,10 +264,10 @@ def test_export_writes_todays_model_folder(datasets: list[GoalDataset], tmp_path
         with torch.no_grad():
             act = policy(torch.from_numpy(obs[k].astype(np.float32))).numpy()
         assert act.shape == (9, 6)
-        np.testing.assert_allclose(act, expected[k], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(act, expected[k], rtol=RTOL, atol=1e-6 if BIT_EXACT else 1e-5)
         assert np.all(act >= lo - 1e-6) and np.all(act <= hi + 1e-6)
         loaded = d3rlpy.load_learnable(str(out / "model.d3"))
-        np.testing.assert_allclose(loaded.predict(obs[k]), expected[k], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(loaded.predict(obs[k]), expected[k], rtol=RTOL, atol=1e-6 if BIT_EXACT else 1e-5)
         assert loaded.config.alpha == spec.alpha and algo.grad_step == 7  # (model.d3 does not store the step)
         _assert_same_algo(algo, loaded)  # networks, targets, BN statistics and Adam moments survive the file
 

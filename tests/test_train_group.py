@@ -23,6 +23,7 @@ from typing import Any
 import pytest
 import torch
 import yaml
+from _numerics import assert_same_or_close, blas_matches_linear
 from _tracked import write_tracked
 
 from pipeline.augment import AugmentConfig, run_augment
@@ -246,6 +247,9 @@ def tracked(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
+BIT_EXACT = blas_matches_linear(32)  # write_params's batch and network: the shapes the probe checks
+
+
 def write_params(
     folder: Path,
     experiments: dict[str, Any],
@@ -392,8 +396,9 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     code, calls = run_group(params, dataset_dir, tracked, out)
     assert code == 0 and calls.trained == [LOW, HIGH, SEL]
     selection = check_group(out, tracked, "d3rlpy")
-    # fp32 stacked training is d3rlpy's update bit for bit: the same policies, the same choice.
-    assert selection == read_json(stacked_group[1] / SELECTION_FILE)
+    # fp32 stacked training is d3rlpy's update (bit for bit where the BLAS allows, tests/test_stacked.py):
+    # the same policies, the same choice.
+    assert_same_or_close(selection, read_json(stacked_group[1] / SELECTION_FILE), BIT_EXACT)
     _, stacked_out, _ = stacked_group
     x = torch.randn(5, 78, generator=torch.Generator().manual_seed(0))
     for run in (LOW, HIGH, SEL):
@@ -519,6 +524,20 @@ def test_partition_is_contiguous_and_balanced() -> None:
     assert partition(1, 2) == [range(0, 1)]
     assert partition(4, 3) == [range(0, 2), range(2, 3), range(3, 4)]
     assert [len(p) for p in partition(9, 2)] == [5, 4]
+
+
+def test_worker_layout_shares_out_the_given_cores(monkeypatch: pytest.MonkeyPatch) -> None:
+    """torch_threads 0: no more processes than OMP_NUM_THREADS cores, and their threads between them; n: n each."""
+    from pipeline.stacked.parallel import worker_layout
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    shared = worker_layout(9, 2, 0)
+    assert [len(p) for p in shared.parts] == [5, 4] and shared.threads == 2
+    assert worker_layout(1, 2, 0).threads == 4  # one run: one process takes every core
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert len(worker_layout(9, 2, 0).parts) == 1  # one core: one process
+    fixed = worker_layout(9, 3, 2)  # n threads in every process, whatever the cores
+    assert len(fixed.parts) == 3 and fixed.threads == 2
 
 
 def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:

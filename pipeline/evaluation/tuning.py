@@ -43,6 +43,32 @@ SELECTION_MODE = "sim"  # tuning observes the simulator's state: no tracker in t
 Evaluate = Callable[..., dict[str, Any]]  # evaluate_policy's signature
 
 
+def score_on_train_goals(
+    source: Any, tracked: Path, cfgs: EvaluationConfigs, work_dir: Path | None = None, evaluate: Evaluate | None = None
+) -> dict[str, Any]:
+    """One candidate (a baseline grid point or a trained α run) scored on the TRAINING goals, as every
+    selection scores them: ``selection_rmse_m``, each protocol's mean RMSE and goal count, the goal episodes.
+
+    The evaluation's logs and metrics go to ``work_dir`` (a temporary folder, removed afterwards, when None);
+    ``evaluate`` defaults to :func:`~pipeline.evaluation.evaluate.evaluate_policy`, looked up at the call."""
+    if evaluate is None:
+        from pipeline.evaluation import evaluate as evaluation
+
+        evaluate = evaluation.evaluate_policy
+    with tempfile.TemporaryDirectory(prefix="train-goals-") as scratch:
+        root = Path(work_dir) if work_dir is not None else Path(scratch)
+        paths = EvaluationPaths(Path(tracked), root / "metrics.json", None, root / "logs")
+        metrics = evaluate(source, SELECTION_MODE, paths, cfgs, goal_split="train")
+    protocols = metrics.get("protocols") or {}
+    return {
+        "goal_split": "train",
+        "selection_rmse_m": metrics.get("selection_rmse_m"),
+        "protocols": {p: v.get("mean") for p, v in protocols.items()},
+        "n_goals": sum(v.get("n_goals", 0) for v in protocols.values()),
+        "goal_episodes": list(metrics.get("goal_episodes", [])),
+    }
+
+
 def point_name(k: float, gain: float) -> str:
     """``k10-g0p5``: a grid point as a file name."""
     return f"k{k:g}-g{gain:g}".replace(".", "p")
@@ -61,28 +87,24 @@ def tune_baseline(
 
     Each point's logs and metrics go under ``work_dir/<point>/`` (a
     temporary folder, removed afterwards, when ``work_dir`` is None)."""
-    with tempfile.TemporaryDirectory(prefix="baseline-tuning-") as scratch:
-        root = Path(work_dir) if work_dir is not None else Path(scratch)
-        points: list[dict[str, Any]] = []
-        episodes: list[int] = []
-        for k, gain in cfg.tuning.points():
-            name = point_name(k, gain)
-            source = baseline_source(cfg.with_gains(k, gain), cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz, material)
-            paths = EvaluationPaths(Path(tracked), root / name / "metrics.json", None, root / name / "logs")
-            metrics = evaluate(source, SELECTION_MODE, paths, cfgs, goal_split="train")
-            episodes = list(metrics.get("goal_episodes", []))
-            protocols = metrics["protocols"]
-            points.append(
-                {
-                    "k_per_m": k,
-                    "gain": gain,
-                    "selection_rmse_m": metrics["selection_rmse_m"],
-                    "protocols": {p: protocols[p]["mean"] for p in protocols},
-                    "n_goals": sum(protocols[p]["n_goals"] for p in protocols),
-                }
-            )
-            if progress is not None:
-                progress(f"{name}: train-goal RMSE {metrics['selection_rmse_m']:.4f} m")
+    points: list[dict[str, Any]] = []
+    episodes: list[int] = []
+    for k, gain in cfg.tuning.points():
+        name = point_name(k, gain)
+        source = baseline_source(cfg.with_gains(k, gain), cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz, material)
+        score = score_on_train_goals(source, tracked, cfgs, None if work_dir is None else Path(work_dir) / name, evaluate)
+        episodes = score["goal_episodes"]
+        points.append(
+            {
+                "k_per_m": k,
+                "gain": gain,
+                "selection_rmse_m": score["selection_rmse_m"],
+                "protocols": score["protocols"],
+                "n_goals": score["n_goals"],
+            }
+        )
+        if progress is not None:
+            progress(f"{name}: train-goal RMSE {score['selection_rmse_m']:.4f} m")
     usable = [p for p in points if p["selection_rmse_m"] is not None]
     if not usable:
         raise EvaluationError(f"baseline tuning ({material}): no grid point has a train-goal RMSE")

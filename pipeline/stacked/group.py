@@ -122,7 +122,10 @@ def load_group_checkpoint(folder: Path, fingerprint: str, trainer: StackedTD3Plu
 
 def _epoch_means(losses: list[torch.Tensor]) -> list[dict[str, float]]:
     """Per run: the mean of each loss over the epoch's steps that have it (NaN marks no actor update)."""
-    means = torch.nanmean(torch.stack(losses), dim=0).tolist()  # (K, 3)
+    steps = torch.stack(losses)  # (steps, K, 3)
+    # One reduction per run over its own contiguous (steps, 3) block: a reduction over the whole stack sums in
+    # an order that depends on K on some CPUs, and a run's numbers must not depend on its group.
+    means = [torch.nanmean(steps[:, k].contiguous(), dim=0).tolist() for k in range(steps.shape[1])]
     return [{n: float(v) for n, v in zip(LOSS_NAMES, row, strict=True) if not math.isnan(v)} for row in means]
 
 

@@ -96,22 +96,23 @@ def _init_worker(parent: int) -> None:
 Stats = tuple[np.ndarray, np.ndarray]  # the observation scaler's mean and std
 
 
-def _train_part(job: PartJob) -> tuple[list[TrainResult], Stats]:
+def _train_part(job: PartJob) -> tuple[list[TrainResult], list[Stats]]:
     """In a worker: train this part's runs stacked, save each run's modules (networks, targets, Adam
-    states), return the results without their algos, and the observation statistics they were built with."""
+    states), return the results without their algos, and the observation statistics each was built with."""
     from pipeline.augment import read_dataset
     from pipeline.stacked.group import train_group
-    from pipeline.train import TransitionSampler, observation_stats
 
     if job.index > 0:
         os.environ["PIPELINE_PROGRESS"] = "0"  # one progress bar per stage: the first part's
     dataset = read_dataset(Path(job.dataset_dir))
     results = train_group([dataset] * len(job.specs), job.specs, job.cfg, job.workspace, Path(job.checkpoints), job.options)
-    out = []
+    out, stats = [], []
     for spec, result in zip(job.specs, results, strict=True):
         result.algo.save_model(str(Path(job.export_dir) / f"{spec.run}.pt"))
+        scaler = result.algo.config.observation_scaler  # the statistics train_group built the run with
+        stats.append((np.asarray(scaler.mean), np.asarray(scaler.std)))
         out.append(replace(result, algo=None))
-    return out, observation_stats(TransitionSampler(dataset, job.workspace).observations)
+    return out, stats
 
 
 def _rebuild(job: PartJob, spec: RunSpec, result: TrainResult, stats: Stats) -> TrainResult:
@@ -127,6 +128,25 @@ def _rebuild(job: PartJob, spec: RunSpec, result: TrainResult, stats: Stats) -> 
     return replace(result, algo=algo)
 
 
+@dataclass(frozen=True)
+class WorkerLayout:
+    """How a phase's runs are spread: ``parts`` (run index ranges, one process each) of ``threads`` threads."""
+
+    parts: list[range]
+    threads: int
+
+
+def worker_layout(n_runs: int, workers: int, torch_threads: int) -> WorkerLayout:
+    """The one place the split is decided. ``torch_threads: n`` gives every one of up to ``workers`` processes
+    n threads; ``0`` shares out the cores this process is given (:func:`available_cores`): no more processes
+    than cores, and their threads between them."""
+    if torch_threads:
+        return WorkerLayout(partition(n_runs, workers), torch_threads)
+    cores = available_cores()
+    parts = partition(n_runs, min(workers, cores))
+    return WorkerLayout(parts, max(1, cores // len(parts)))
+
+
 def train_group_in_workers(
     dataset_dir: Path,
     specs: list[RunSpec],
@@ -136,13 +156,10 @@ def train_group_in_workers(
     options: StackedConfig,
     workers: int,
 ) -> list[TrainResult]:
-    """Train ``specs`` on ``dataset_dir`` in up to ``workers`` spawned processes; results in ``specs`` order."""
-    if options.torch_threads:  # n threads in every process
-        parts, threads = partition(len(specs), workers), options.torch_threads
-    else:  # the cores this process is given, shared out
-        cores = available_cores()
-        parts = partition(len(specs), min(workers, cores))
-        threads = max(1, cores // len(parts))
+    """Train ``specs`` on ``dataset_dir`` as :func:`worker_layout` splits them, one spawned process per part;
+    results in ``specs`` order."""
+    layout = worker_layout(len(specs), workers, options.torch_threads)
+    parts, threads = layout.parts, layout.threads
     ctx = multiprocessing.get_context("spawn")  # the stage has trained or imported torch threads: no fork
     results: list[TrainResult] = []
     with tempfile.TemporaryDirectory(prefix="train-export-") as export_dir:
@@ -164,7 +181,7 @@ def train_group_in_workers(
             for job, future in zip(jobs, futures, strict=True):
                 names = ", ".join(s.run for s in job.specs)
                 try:
-                    part_results, stats = future.result()
+                    part_results, part_stats = future.result()
                 except BrokenProcessPool as exc:
                     raise TrainWorkerError(
                         f"train: the worker of runs {names} died (killed or out of memory); "
@@ -172,5 +189,5 @@ def train_group_in_workers(
                     ) from exc
                 except Exception as exc:
                     raise TrainWorkerError(f"train: the worker of runs {names} failed: {type(exc).__name__}: {exc}") from exc
-                results += [_rebuild(job, spec, r, stats) for spec, r in zip(job.specs, part_results, strict=True)]
+                results += [_rebuild(job, spec, r, st) for spec, r, st in zip(job.specs, part_results, part_stats, strict=True)]
     return results

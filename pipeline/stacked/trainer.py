@@ -230,7 +230,8 @@ class StackedTD3PlusBC:
         with self._autocast():
             q = self.critics(self._critic_input(batch["observations"], batch["actions"]), q_masks)
         # F.mse_loss(reduction="none") then mean per critic, summed over critics, per run.
-        per_critic = ((q.view(k, c, *q.shape[1:]) - y.unsqueeze(1)) ** 2).mean(dim=(2, 3))
+        squared = (q.view(k, c, *q.shape[1:]) - y.unsqueeze(1)) ** 2
+        per_critic = run_means(squared.view(k * c, *q.shape[1:])).view(k, c)
         per_run = per_critic[:, 0]
         for j in range(1, c):
             per_run = per_run + per_critic[:, j]
@@ -243,9 +244,9 @@ class StackedTD3PlusBC:
             squashed = torch.tanh(self.policy(obs.to(self.compute_dtype), pi_masks))
             # The first critic, eval mode, weights detached: its gradient is discarded by d3rlpy too.
             q = self.critics(torch.cat([obs, squashed], dim=2).to(self.compute_dtype), member=0, detach=True)
-        lam = q.abs().mean(dim=(1, 2)).detach().reciprocal() * self._alpha  # alpha / mean|Q|, as d3rlpy computes it
-        bc = ((batch["actions"] - squashed) ** 2).mean(dim=(1, 2))
-        actor = lam * -q.mean(dim=(1, 2)) + bc
+        lam = run_means(q.abs()).detach().reciprocal() * self._alpha  # alpha / mean|Q|, as d3rlpy computes it
+        bc = run_means((batch["actions"] - squashed) ** 2)
+        actor = lam * -run_means(q) + bc
         return actor.sum(), torch.stack([actor, bc], dim=1)
 
     def _set_train(self) -> None:
@@ -316,6 +317,13 @@ class StackedTD3PlusBC:
         for g, s in zip(self.generators, state["generators"], strict=True):
             g.set_state(s.cpu())  # generator states are CPU byte tensors, for CUDA generators too
         self.grad_step = int(state["grad_step"])
+
+
+def run_means(x: torch.Tensor) -> torch.Tensor:
+    """(K, ...) -> (K,): each run's full mean, one reduction per run, as d3rlpy's ``.mean()`` of that run's
+    tensor. One ``mean(dim=(1, 2))`` over the stack sums in an order that depends on K on some CPUs (measured
+    on an AMD Zen 4: a run's actor loss 1 ulp apart in groups of 1 and 2), and a run must not depend on K."""
+    return torch.stack([x[k].mean() for k in range(x.shape[0])])
 
 
 def half_dropout_rows(device: torch.device) -> torch.Tensor:
