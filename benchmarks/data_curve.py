@@ -27,12 +27,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.augment import AugmentConfig, TrackedSet, augment_tracked, read_tracked  # noqa: E402
+from pipeline.augment import AugmentConfig, GoalDataset, TrackedSet, augment_tracked, read_tracked  # noqa: E402
 from pipeline.baseline import BaselineConfig  # noqa: E402
 from pipeline.config import Params  # noqa: E402
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy  # noqa: E402
@@ -41,8 +39,8 @@ from pipeline.evaluation.tuning import apply_selection, read_selection  # noqa: 
 from pipeline.report.inputs import Evaluation, read_evaluation  # noqa: E402
 from pipeline.report.stats import bootstrap_mean, goal_matrix, paired_difference  # noqa: E402
 from pipeline.runs import RunSpec  # noqa: E402
-from pipeline.stacked import StackedConfig, export_run, init_trainer  # noqa: E402
-from pipeline.train import TrainConfig, TrainResult, TransitionSampler, export_model, observation_stats  # noqa: E402
+from pipeline.stacked import StackedConfig, train_group  # noqa: E402
+from pipeline.train import TrainConfig, export_model  # noqa: E402
 from pipeline.workspace import Workspace  # noqa: E402
 
 PROTOCOLS = ("paper", "single")
@@ -54,6 +52,37 @@ def first_train_episodes(tracked: TrackedSet, n: int) -> TrackedSet:
         raise SystemExit(f"{tracked.folder}: {len(tracked.train_ids)} training episodes, fewer than {n}")
     keep = tracked.train_ids[:n]
     return dataclasses.replace(tracked, episodes={k: tracked.episodes[k] for k in keep}, train_ids=keep)
+
+
+def read_setup(
+    root: Path, steps: int | None, protocols: tuple[str, ...] | None
+) -> tuple[Params, TrainConfig, Workspace, EvaluationConfigs]:
+    """``root``'s params: the train section (``steps`` overriding ``n_steps``), the workspace, and the
+    evaluation sections with ``protocols`` as the test protocols (None: ``evaluate.selection_protocols``)."""
+    params = Params.read(root / "params.yaml")
+    cfg = params.section(TrainConfig, "train")
+    if steps is not None:
+        cfg = dataclasses.replace(cfg, n_steps=steps)
+    workspace = params.section(Workspace, "rig.workspace", optional=True)
+    cfgs = EvaluationConfigs.from_params(params)
+    chosen = tuple(cfgs.evaluate.selection_protocols) if protocols is None else protocols
+    return params, cfg, workspace, dataclasses.replace(cfgs, evaluate=dataclasses.replace(cfgs.evaluate, protocols=chosen))
+
+
+def train_and_export(
+    dataset: GoalDataset, specs: list[RunSpec], cfg: TrainConfig, workspace: Workspace, folder: Path
+) -> tuple[dict[str, Path], float]:
+    """Train ``specs`` together on ``dataset`` (:func:`pipeline.stacked.train_group`, checkpoints under
+    ``folder``), export each to ``folder/<run>``; the model folders and the training wall time."""
+    options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
+    t0 = time.perf_counter()
+    results = train_group([dataset] * len(specs), specs, cfg, workspace, folder / "checkpoints", options)
+    wall = time.perf_counter() - t0
+    models = {}
+    for spec, result in zip(specs, results, strict=True):
+        models[spec.run] = folder / spec.run
+        export_model(models[spec.run], result, {"run": dataclasses.asdict(spec)}, {"total_steps": result.total_steps})
+    return models, wall
 
 
 def evaluate(source: PolicySource, tracked: Path, out: Path, cfgs: EvaluationConfigs, material: str) -> Evaluation:
@@ -84,14 +113,8 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--n-bootstrap", type=int, default=2000)
     args = parser.parse_args()
-    params = Params.read(args.root / "params.yaml")
-    cfg = params.section(TrainConfig, "train")
-    if args.steps is not None:
-        cfg = dataclasses.replace(cfg, n_steps=args.steps)
-    workspace = params.section(Workspace, "rig.workspace", optional=True)
+    params, cfg, workspace, cfgs = read_setup(args.root, args.steps, PROTOCOLS)
     augment = params.section(AugmentConfig, "augment")
-    cfgs = EvaluationConfigs.from_params(params)
-    cfgs = dataclasses.replace(cfgs, evaluate=dataclasses.replace(cfgs.evaluate, protocols=PROTOCOLS))
     tracked_dir = args.root / "processed" / args.material / "tracked"
     tracked = read_tracked(tracked_dir)
     work = args.work or Path(tempfile.mkdtemp(prefix="data-curve-"))
@@ -102,12 +125,13 @@ def main() -> int:
         base_cfg = apply_selection(base_cfg, read_selection(args.selection, args.material))
     rate = cfgs.evaluate.policy_rate_hz
     references = {
-        "baseline": evaluate(baseline_source(base_cfg, cfgs.rig.workspace, rate, args.material), tracked_dir, work, cfgs, args.material),
+        "baseline": evaluate(
+            baseline_source(base_cfg, cfgs.rig.workspace, rate, args.material), tracked_dir, work, cfgs, args.material
+        ),
         "do_nothing": evaluate(reference_source("do_nothing", args.material), tracked_dir, work, cfgs, args.material),
         "pose_oracle": evaluate(reference_source("pose_oracle", args.material), tracked_dir, work, cfgs, args.material),
     }
     rows = []
-    options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
     for n in args.counts:
         t0 = time.perf_counter()
         dataset = augment_tracked(first_train_episodes(tracked, n), args.ratio, augment)
@@ -116,21 +140,14 @@ def main() -> int:
             RunSpec(f"{args.material}-n{n}-a{args.alpha:g}-s{s}".replace(".", "p"), args.material, args.ratio, args.alpha, s)
             for s in args.seeds
         ]
-        samplers = [TransitionSampler(dataset, workspace) for _ in specs]
-        mean, std = observation_stats(samplers[0].observations)
-        trainer = init_trainer(cfg, specs, workspace, np.stack([mean] * len(specs)), np.stack([std] * len(specs)), options)
-        rngs = [np.random.default_rng(s.seed) for s in specs]
-        t1 = time.perf_counter()
-        for _ in range(cfg.n_steps):
-            trainer.update([s.sample(cfg.batch_size, r) for s, r in zip(samplers, rngs, strict=True)])
-        t_train = time.perf_counter() - t1
-        evals = []
+        models, t_train = train_and_export(dataset, specs, cfg, workspace, work / f"n{n}")
         t2 = time.perf_counter()
-        for k, spec in enumerate(specs):
-            model = work / f"n{n}" / spec.run
-            result = TrainResult(export_run(trainer, k, spec, workspace), cfg.n_steps, 0, {}, [], 0.0, 0.0, 0)
-            export_model(model, result, {"run": dataclasses.asdict(spec)}, {"total_steps": cfg.n_steps})
-            evals.append(evaluate(trained_source(spec.run, model, args.material, {}), tracked_dir, work / f"n{n}", cfgs, args.material))
+        evals = [
+            evaluate(
+                trained_source(spec.run, models[spec.run], args.material, {}), tracked_dir, work / f"n{n}", cfgs, args.material
+            )
+            for spec in specs
+        ]
         t_eval = time.perf_counter() - t2
         print(
             f"N={n}: {dataset.n_episodes} relabelled episodes, {dataset.n_transitions} transitions; "

@@ -30,7 +30,6 @@ ranking with the test goals'. Models, views and logs go to ``--work``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -43,18 +42,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from data_curve import evaluate, first_train_episodes  # noqa: E402
+from data_curve import evaluate, first_train_episodes, read_setup, train_and_export  # noqa: E402
 
 from pipeline.augment import AugmentConfig, augment_tracked, read_tracked  # noqa: E402
-from pipeline.config import Params  # noqa: E402
 from pipeline.episodes import episode_path, read_info  # noqa: E402
-from pipeline.evaluation.evaluate import EvaluationConfigs  # noqa: E402
 from pipeline.evaluation.policies import trained_source  # noqa: E402
 from pipeline.report.inputs import Evaluation  # noqa: E402
 from pipeline.runs import RunSpec  # noqa: E402
-from pipeline.stacked import StackedConfig, export_run, init_trainer  # noqa: E402
-from pipeline.train import TrainConfig, TrainResult, TransitionSampler, export_model, observation_stats  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
 
 SETS = ("train", "val", "test")
 
@@ -77,6 +71,8 @@ def score(ev: Evaluation) -> float:
 
 
 def spearman(a: list[float], b: list[float]) -> float:
+    if len(a) < 2:
+        return float("nan")  # one candidate: no ranking
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
 
@@ -92,14 +88,8 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=None, help="default: train.n_steps")
     parser.add_argument("--work", type=Path, default=None)
     args = parser.parse_args()
-    params = Params.read(args.root / "params.yaml")
-    cfg = params.section(TrainConfig, "train")
-    if args.steps is not None:
-        cfg = dataclasses.replace(cfg, n_steps=args.steps)
-    workspace = params.section(Workspace, "rig.workspace", optional=True)
-    cfgs = EvaluationConfigs.from_params(params)
-    protocols = tuple(cfgs.evaluate.selection_protocols)
-    cfgs = dataclasses.replace(cfgs, evaluate=dataclasses.replace(cfgs.evaluate, protocols=protocols))
+    params, cfg, workspace, cfgs = read_setup(args.root, args.steps, None)  # the selection protocols
+    protocols = cfgs.evaluate.protocols
     tracked_dir = args.root / "processed" / args.material / "tracked"
     tracked = read_tracked(tracked_dir)
     if len(tracked.train_ids) <= args.n_train:
@@ -127,21 +117,12 @@ def main() -> int:
         for a in args.alphas
         for s in args.seeds
     ]
-    samplers = [TransitionSampler(dataset, workspace) for _ in specs]
-    mean, std = observation_stats(samplers[0].observations)
-    options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
-    trainer = init_trainer(cfg, specs, workspace, np.stack([mean] * len(specs)), np.stack([std] * len(specs)), options)
-    rngs = [np.random.default_rng(s.seed) for s in specs]
-    for _ in range(cfg.n_steps):
-        trainer.update([s.sample(cfg.batch_size, r) for s, r in zip(samplers, rngs, strict=True)])
-    t_train = time.perf_counter() - t0
+    t_data = time.perf_counter() - t0
+    models, t_train = train_and_export(dataset, specs, cfg, workspace, work / "models")
     scores: dict[str, dict[str, float]] = {}  # run -> set -> score
     t1 = time.perf_counter()
-    for k, spec in enumerate(specs):
-        model = work / "models" / spec.run
-        export_model(model, TrainResult(export_run(trainer, k, spec, workspace), cfg.n_steps, 0, {}, [], 0.0, 0.0, 0),
-                     {"run": dataclasses.asdict(spec)}, {"total_steps": cfg.n_steps})  # fmt: skip
-        source = trained_source(spec.run, model, args.material, {})
+    for spec in specs:
+        source = trained_source(spec.run, models[spec.run], args.material, {})
         scores[spec.run] = {
             name: score(evaluate(source, views[name], work / f"eval-{name}", cfgs, args.material)) for name in SETS
         }
@@ -149,7 +130,8 @@ def main() -> int:
     t_eval = time.perf_counter() - t1
 
     print(f"\n{args.material} {args.ratio:g}x, {dataset.n_episodes} relabelled episodes from {args.n_train} training episodes; "
-          f"{len(specs)} runs x {cfg.n_steps} steps ({cfg.precision}) {t_train:.0f} s, evaluations {t_eval:.0f} s")  # fmt: skip
+          f"dataset {t_data:.0f} s, {len(specs)} runs x {cfg.n_steps} steps ({cfg.precision}) {t_train:.0f} s, "
+          f"evaluations {t_eval:.0f} s")  # fmt: skip
     print("selection_rmse_m (m), mean over seeds " + str(args.seeds))
     by_alpha = {a: {n: float(np.mean([scores[s.run][n] for s in specs if s.alpha == a])) for n in SETS} for a in args.alphas}
     print(f"{'alpha':>6} " + " ".join(f"{n:>8}" for n in SETS))
