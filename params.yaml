@@ -87,6 +87,8 @@ ingest:                       # pipeline/ingest.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
   n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
                               # for balanced straight/convex/concave sequences
+  n_val_episodes: 0           # validation pool just before the test pool: when > 0, alpha and the baseline's
+                              # (k, gain) are chosen on its goals, not on training goals (docs/results.md)
   min_train_episodes: 2       # refuse a split that leaves fewer episodes than this to train on
   max_state_gap_s: 0.5
   min_episode_frames: 10

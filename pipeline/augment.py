@@ -9,7 +9,7 @@ each episode's ``session`` (:mod:`pipeline.episodes`; none: all session 0).
 Within a session consecutive ids are consecutive in time: episode k+1 starts
 where k ended. A new session starts from the straight rope, not where the
 previous episode ended, so no relabelling chain crosses a session boundary.
-Only ``split.train`` episodes are read; ``split.test`` ones never enter the
+Only ``split.train`` episodes are read; ``split.test`` (and ``split.val``) ones never enter the
 dataset, not even as goals of another episode.
 
 Output (:func:`write_dataset`): ``dataset.npz`` with one row per transition
@@ -233,9 +233,10 @@ def read_tracked(folder: Path) -> TrackedSet:
         raise SchemaError(f"{info_path}: missing split.train")
     train_ids = tuple(sorted(int(i) for i in split["train"]))
     test_ids = tuple(sorted(int(i) for i in split.get("test", [])))
-    overlap = sorted(set(train_ids) & set(test_ids))
-    if overlap:
-        raise SchemaError(f"{info_path}: episodes {overlap} are in both split.train and split.test")
+    val_ids = tuple(sorted(int(i) for i in split.get("val", [])))
+    for name, held_out in (("test", test_ids), ("val", val_ids)):
+        if overlap := sorted(set(train_ids) & set(held_out)):
+            raise SchemaError(f"{info_path}: episodes {overlap} are in both split.train and split.{name}")
     if not train_ids:
         raise SchemaError(f"{info_path}: split.train is empty")
     episodes = {}

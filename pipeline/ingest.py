@@ -23,8 +23,10 @@ consecutive episodes of one session, after renumbering, as ``{"session": s,
 nothing is carried across a session's start.
 
 Params (``ingest``): ``fps``; ``n_test_episodes``, the held-out test pool (the
-last episodes), refused if it leaves fewer than ``min_train_episodes`` to
-train on; ``max_state_gap_s``, ``min_episode_frames``, ``max_camera_age_s``,
+last episodes); ``n_val_episodes``, the validation pool just before it (0: none;
+when set, hyperparameters are selected on its goals instead of the training
+goals, and its episodes are not trained on); refused if they leave fewer than
+``min_train_episodes`` to train on; ``max_state_gap_s``, ``min_episode_frames``, ``max_camera_age_s``,
 ``interp_tol_s``, ``require_camera`` (see :mod:`pipeline.ingest_align`).
 
 Robustness (each case is a one-line error or a counted skip in ``quality.json``):
@@ -72,6 +74,7 @@ from pipeline.stage import DataError
 class IngestConfig:
     fps: float = 10.0
     n_test_episodes: int = 30
+    n_val_episodes: int = 0
     min_train_episodes: int = 2
     max_state_gap_s: float = 0.5
     min_episode_frames: int = 10
@@ -82,6 +85,7 @@ class IngestConfig:
     def validate(self, prefix: str) -> None:
         check_range(self.fps, f"{prefix}.fps", lo=0.1, hi=1000.0)
         check_range(self.n_test_episodes, f"{prefix}.n_test_episodes", lo=0)
+        check_range(self.n_val_episodes, f"{prefix}.n_val_episodes", lo=0)
         check_range(self.min_train_episodes, f"{prefix}.min_train_episodes", lo=1)
         check_range(self.max_state_gap_s, f"{prefix}.max_state_gap_s", lo=0.0)
         check_range(self.min_episode_frames, f"{prefix}.min_episode_frames", lo=2)

@@ -22,7 +22,8 @@ are unique (so a good data set ingests byte-identically to earlier versions);
 when they repeat (two recordings, both starting at episode 0), all episodes are
 renumbered 0..n-1 in order of start stamp, then source file, then recorded
 index. The held-out test split is always the last ``ingest.n_test_episodes``
-in that order (:func:`split_episodes`).
+in that order, and the validation split (``ingest.n_val_episodes``, when set)
+the episodes just before them (:func:`split_episodes`).
 """
 
 from __future__ import annotations
@@ -186,11 +187,19 @@ def place_episodes(indexed: list[tuple[int, KeptEpisode]], episodes_dir: Path) -
 
 
 def split_episodes(ids: list[int], cfg: IngestConfig) -> dict[str, list[int]]:
-    """The last ``n_test_episodes`` are the held-out test pool; refuse fewer than ``min_train_episodes`` left to train on."""
-    n_train = len(ids) - cfg.n_test_episodes
+    """The last ``n_test_episodes`` are the held-out test pool and the ``n_val_episodes`` before them the
+    validation pool (listed only when there is one, so a split without it is what it always was); refuse
+    fewer than ``min_train_episodes`` left to train on."""
+    n_train = len(ids) - cfg.n_test_episodes - cfg.n_val_episodes
     if n_train < cfg.min_train_episodes:
-        raise ConfigError(
-            f"ingest.n_test_episodes={cfg.n_test_episodes} leaves {max(n_train, 0)} of the {len(ids)} usable episodes "
-            f"for training, fewer than ingest.min_train_episodes={cfg.min_train_episodes}; lower one of them or record more episodes"
+        taken = f"ingest.n_test_episodes={cfg.n_test_episodes}" + (
+            f" and ingest.n_val_episodes={cfg.n_val_episodes} leave" if cfg.n_val_episodes else " leaves"
         )
-    return {"train": ids[:n_train], "test": ids[n_train:]}
+        raise ConfigError(
+            f"{taken} {max(n_train, 0)} of the {len(ids)} usable episodes for training, fewer than "
+            f"ingest.min_train_episodes={cfg.min_train_episodes}; lower one of them or record more episodes"
+        )
+    split = {"train": ids[:n_train]}
+    if cfg.n_val_episodes:
+        split["val"] = ids[n_train : n_train + cfg.n_val_episodes]
+    return {**split, "test": ids[n_train + cfg.n_val_episodes :]}

@@ -9,9 +9,10 @@ stage trains a group in (at most) two phases:
    once: stacked into one process by the ``stacked`` backend
    (:mod:`pipeline.stacked`), one after another by ``d3rlpy``;
 2. when the group has *select* runs (``alpha: select``, e.g. Table I's
-   extra seeds): every fixed run is evaluated in the sim on **training**
-   goals (``split.train``, ``evaluate.selection_protocols``; never a test
-   goal), the α with the lowest mean ``selection_rmse_m`` over its seeds is
+   extra seeds): every fixed run is evaluated in the sim on the **selection
+   goals** (``split.train``, or ``split.val`` where ``ingest.n_val_episodes``
+   made one: :func:`pipeline.evaluation.protocol.selection_split`;
+   ``evaluate.selection_protocols``; never a test goal), the α with the lowest mean ``selection_rmse_m`` over its seeds is
    chosen (ties: the smaller α), and the select runs are trained at it.
 
 The choice is written to ``<models>/<group>/selection.json``
@@ -125,13 +126,14 @@ def reusable(model_dir: Path, fingerprint: str) -> bool:
     return isinstance(config, Mapping) and config.get("fingerprint") == fingerprint and (Path(model_dir) / POLICY_FILE).is_file()
 
 
-def read_train_goals(model_dir: Path, config_digest: str) -> dict[str, Any] | None:
-    """A candidate's cached train-goal metrics if they were computed with this evaluation config."""
+def read_train_goals(model_dir: Path, config_digest: str, goal_split: str = "train") -> dict[str, Any] | None:
+    """A candidate's cached selection-goal metrics if they were computed with this evaluation config on this split."""
     try:
         data = json.loads((Path(model_dir) / TRAIN_GOALS_FILE).read_text())
     except (OSError, ValueError):
         return None
-    return data if isinstance(data, dict) and data.get("config_digest") == config_digest else None
+    usable = isinstance(data, dict) and data.get("config_digest") == config_digest and data.get("goal_split") == goal_split
+    return data if usable else None
 
 
 def choose_alpha(fixed: Sequence[RunSpec], scores: Mapping[str, float | None]) -> tuple[float, list[dict[str, Any]]]:
@@ -175,10 +177,13 @@ def selection_record(
     protocols: Sequence[str],
     choice: tuple[float, list[dict[str, Any]]] | None,
     train_episodes: Sequence[int] = (),
+    goal_split: str = "train",
 ) -> dict[str, Any]:
-    """``selection.json``: the candidates' train-goal scores, the α chosen and Table I's runs (no wall times)."""
+    """``selection.json``: the candidates' scores on the selection goals (``goal_split``: train, or val
+    where the tracked folder has a validation split), the α chosen and Table I's runs (no wall times).
+    The ``train_*`` keys name the selection goals' scores and episodes, whichever split they are."""
     strategy = (fixed or select)[0].strategy
-    base = {"group": group, "material": cfg.material, "ratio": cfg.ratio, "strategy": strategy, "goal_split": "train"}
+    base = {"group": group, "material": cfg.material, "ratio": cfg.ratio, "strategy": strategy, "goal_split": goal_split}
     if choice is None:
         return {
             **base,
@@ -195,10 +200,10 @@ def selection_record(
         **base,
         "protocols": list(protocols),
         "train_episodes": list(train_episodes),
-        "criterion": "lowest mean over seeds of selection_rmse_m (mean RMSE over the protocols) on train goals; ties: smaller alpha",
+        "criterion": f"lowest mean over seeds of selection_rmse_m (mean RMSE over the protocols) on {goal_split} goals; ties: smaller alpha",
         "candidates": candidates,
         "alpha": alpha,
-        "source": BY_TRAIN_GOALS,
+        "source": BY_TRAIN_GOALS if goal_split == "train" else f"{goal_split}-goal evaluations",
         "runs": table_runs(fixed, select, alpha),
         "selected_runs": [r.run for r in select],
         "notes": [],

@@ -5,7 +5,7 @@ ground-truth state) or through the camera + tracker loop (``--mode robot``).
 ``--policy`` names one or several (comma-separated) of:
 
 * ``baseline``: Berenson's diminishing-rigidity shape servo (pipeline/baseline.py),
-  with the (k, gain) that ``stages/select.py`` chose on training goals when
+  with the (k, gain) that ``stages/select.py`` chose on training (or validation) goals when
   ``--selection reports/selection/<material>.json`` is given, else the
   ``baseline`` section's;
 * ``do_nothing``: holds the start poses (the error a controller must remove);

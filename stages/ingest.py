@@ -53,7 +53,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(
         f"ingested {info['total_episodes']} {args.material} episodes ({info['total_frames']} frames, "
         f"{len(quality.episodes_skipped)} skipped) in {wall:.1f} s; split {len(info['split']['train'])} train / "
-        f"{len(info['split']['test'])} test"
+        + (f"{len(info['split']['val'])} val / " if "val" in info["split"] else "")
+        + f"{len(info['split']['test'])} test"
     )
     for line in summary_lines(quality, args.out):
         print(line, file=sys.stderr)

@@ -1,12 +1,13 @@
 """First step of DVC stage ``baseline@<material>``: tune the baseline's k (per metre) and gain
-on TRAINING goals (pipeline/evaluation/tuning.py), never on a test goal.
+on selection goals (pipeline/evaluation/tuning.py): the TRAINING goals, or the VALIDATION
+goals where ``ingest.n_val_episodes`` made a validation split; never on a test goal.
 
 ``python -m stages.select --material soft --tracked processed/soft/tracked
 --out reports/selection/soft.json``
 
 Evaluates every point of the ``baseline.tuning`` grid in the sim on the
-tracked folder's ``split.train`` goals with ``evaluate.selection_protocols``
-and writes the grid, every point's train-goal RMSE and the choice (lowest
+tracked folder's ``split.train`` (or ``split.val``) goals with ``evaluate.selection_protocols``
+and writes the grid, every point's selection-goal RMSE and the choice (lowest
 mean RMSE) to ``--out``. ``stages/baseline.py --selection <out>`` then
 evaluates the chosen (k, gain) on the test goals. The grid points' logs are
 temporary unless ``--log-dir`` keeps them. MLflow: a run
@@ -33,7 +34,12 @@ from pipeline.stage import make_parser, run_stage
 def main(argv: Sequence[str] | None = None) -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--material", required=True)
-    parser.add_argument("--tracked", type=Path, required=True, help="tracked folder; only its split.train goals are read")
+    parser.add_argument(
+        "--tracked",
+        type=Path,
+        required=True,
+        help="tracked folder; only its selection goals are read (split.val where it has one, else split.train)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="selection JSON (reports/selection/<material>.json)")
     parser.add_argument("--log-dir", type=Path, help="keep each grid point's logs and metrics here (default: temporary)")
     parser.add_argument("--study", default="baselines", help="MLflow experiment of the selection run")
@@ -55,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         run.log_artifact(args.out)
     print(
         f"baseline-{material}: k = {chosen['k_per_m']:g} /m, gain = {chosen['gain']:g} "
-        f"(train-goal RMSE {chosen['selection_rmse_m']:.4f} m over {len(selection['points'])} grid points)"
+        f"({selection['goal_split']}-goal RMSE {chosen['selection_rmse_m']:.4f} m over {len(selection['points'])} grid points)"
     )
 
 

@@ -215,7 +215,7 @@ def selection_configs(params: Params, tracked: Path | None) -> Any:
     from pipeline.evaluation.evaluate import EvaluationConfigs
 
     if tracked is None:
-        raise DataError("--tracked: the group has alpha: select runs; their selection needs the tracked folder's train goals")
+        raise DataError("--tracked: the group has alpha: select runs; their selection needs the tracked folder's selection goals")
     if not (Path(tracked) / "meta" / "info.json").is_file():
         raise DataError(f"--tracked {tracked}: no meta/info.json (run the track stage)")
     return EvaluationConfigs.from_params(params)
@@ -223,13 +223,16 @@ def selection_configs(params: Params, tracked: Path | None) -> Any:
 
 def train_goal_scores(
     params: Params, fixed: Sequence[RunSpec], out: Path, tracked: Path | None
-) -> tuple[dict[str, float | None], list[int], tuple[str, ...]]:
-    """Every candidate's ``selection_rmse_m`` on TRAINING goals (cached in its folder), the goal episodes, the protocols."""
+) -> tuple[dict[str, float | None], list[int], tuple[str, ...], str]:
+    """Every candidate's ``selection_rmse_m`` on the selection goals (training goals, or validation goals where the
+    tracked folder has them; cached in its folder), the goal episodes, the protocols, the goal split."""
     from pipeline.evaluation.config import resolved_config
     from pipeline.evaluation.policies import read_model_info, trained_source
-    from pipeline.evaluation.tuning import score_on_train_goals
+    from pipeline.evaluation.protocol import selection_split
+    from pipeline.evaluation.tuning import score_on_selection_goals
 
     cfgs = selection_configs(params, tracked)
+    split = selection_split(Path(tracked))
     config_digest = digest(
         {**resolved_config(cfgs.evaluate), "sim": to_dict(cfgs.sim), "rig": to_dict(cfgs.rig), "logs": to_dict(cfgs.logs)}
     )
@@ -237,10 +240,10 @@ def train_goal_scores(
     episodes: list[int] = []
     for spec in fixed:
         model_dir = out / spec.run
-        cached = read_train_goals(model_dir, config_digest)
+        cached = read_train_goals(model_dir, config_digest, split)
         if cached is None:
             source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
-            score = score_on_train_goals(source, Path(tracked), cfgs)
+            score = score_on_selection_goals(source, Path(tracked), cfgs)
             cached = {
                 "config_digest": config_digest,
                 **{k: score[k] for k in ("goal_split", "selection_rmse_m", "protocols", "goal_episodes")},
@@ -248,15 +251,19 @@ def train_goal_scores(
             atomic_write_json(model_dir / TRAIN_GOALS_FILE, cached)
         scores[spec.run] = cached["selection_rmse_m"]
         episodes = list(cached.get("goal_episodes") or episodes)
-        log.info("%s: train-goal RMSE %s", spec.run, cached["selection_rmse_m"])
-    return scores, episodes, tuple(cfgs.evaluate.selection_protocols)
+        log.info("%s: %s-goal RMSE %s", spec.run, split, cached["selection_rmse_m"])
+    return scores, episodes, tuple(cfgs.evaluate.selection_protocols), split
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--group", required=True, help="train group: its train_groups.<group> entry in params.yaml")
     parser.add_argument("--dataset", type=Path, required=True, help="processed/datasets/<group>")
-    parser.add_argument("--tracked", type=Path, help="processed/<material>/tracked: train goals for alpha selection")
+    parser.add_argument(
+        "--tracked",
+        type=Path,
+        help="processed/<material>/tracked: selection goals (split.val, else split.train) for alpha selection",
+    )
     parser.add_argument("--out", type=Path, required=True, help="processed/models/<group>")
     parser.add_argument("--checkpoints", type=Path, default=None, help="default: <out>.checkpoints, next to the group folder")
     args = parser.parse_args(argv)
@@ -278,13 +285,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     choice = None
     episodes: list[int] = []
     protocols: tuple[str, ...] = ()
+    split = "train"
     if select:
-        scores, episodes, protocols = train_goal_scores(params, fixed, args.out, args.tracked)
+        scores, episodes, protocols, split = train_goal_scores(params, fixed, args.out, args.tracked)
         choice = choose_alpha(fixed, scores)
         alpha = choice[0]
-        print(f"{args.group}: alpha {alpha:g} chosen on train goals ({', '.join(f'{r.run}: {scores[r.run]}' for r in fixed)})")
+        print(f"{args.group}: alpha {alpha:g} chosen on {split} goals ({', '.join(f'{r.run}: {scores[r.run]}' for r in fixed)})")
         trainer.train([resolve(s, alpha) for s in select], "select")
-    record: Mapping[str, Any] = selection_record(args.group, group_cfg, fixed, select, protocols, choice, episodes)
+    record: Mapping[str, Any] = selection_record(args.group, group_cfg, fixed, select, protocols, choice, episodes, split)
     atomic_write_json(args.out / SELECTION_FILE, record)
 
 

@@ -111,16 +111,17 @@ def write_goal_folder(
     ids: tuple[int, ...] = TEST_IDS,
     shapes: list[np.ndarray] | None = None,
     train: dict[int, np.ndarray] | None = None,
+    val: dict[int, np.ndarray] | None = None,
 ) -> Path:
     """A tracked folder whose split.test episodes end in the given arcs (or ``shapes``), and
-    its train episodes (``train``: id -> goal; default two, ids 0 and 1)."""
+    its train episodes (``train``: id -> goal; default two, ids 0 and 1); with ``val``, a split.val."""
     train = train if train is not None else {0: arc(0.01), 1: arc(0.01)}
-    for k, goal in train.items():
+    for k, goal in {**train, **(val or {})}.items():
         write_table(episode_path(folder, k), episode_table(k, goal), TRACKED_EPISODE_SCHEMA)
     goals = shapes if shapes is not None else [arc(b) for b in bows]
     for k, goal in zip(ids, goals, strict=True):
         write_table(episode_path(folder, k), episode_table(k, goal), TRACKED_EPISODE_SCHEMA)
-    split = {"train": sorted(train), "test": list(ids)}
+    split = {"train": sorted(train), **({"val": sorted(val)} if val else {}), "test": list(ids)}
     atomic_write_json(folder / "meta" / "info.json", {"fps": 10, "split": split})
     return folder
 

@@ -216,6 +216,23 @@ def test_empty_or_mismatched_tracked_folder_names_the_file(tmp_path: Path) -> No
         read_tracked(folder)
 
 
+def test_validation_episodes_never_enter_the_dataset(tmp_path: Path) -> None:
+    """split.val (ingest.n_val_episodes) is held out like split.test: not read, and an episode listed in
+    both split.train and split.val is refused, naming the file and both splits."""
+    folder = write_tracked(tmp_path / "tracked", n_episodes=6, test_ids=(5,))
+    info_path = folder / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "split": {"train": [0, 1, 2], "val": [3, 4], "test": [5]}}))
+    for k in (3, 4):
+        episode_path(folder, k).write_bytes(b"a validation episode: augmentation must never read it")
+    tracked = read_tracked(folder)
+    assert tracked.train_ids == (0, 1, 2) and set(tracked.episodes) == {0, 1, 2}
+    assert augment_tracked(tracked, 2, AugmentConfig(strategy="inter", max_future_episodes=3)).n_episodes == 6
+    info_path.write_text(json.dumps({**info, "split": {"train": [0, 1, 2, 3], "val": [3, 4], "test": [5]}}))
+    with pytest.raises(SchemaError, match=rf"{info_path}: episodes \[3\] are in both split.train and split.val"):
+        read_tracked(folder)
+
+
 def test_read_dataset_rejects_mismatched_npz(tmp_path: Path, tracked_dir: Path) -> None:
     out = tmp_path / "ds"
     run_augment(tracked_dir, out, "soft", 2, AugmentConfig())

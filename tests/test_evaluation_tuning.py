@@ -73,6 +73,37 @@ def test_tuning_evaluates_the_grid_on_train_goals_only(tmp_path: Path, tracked: 
     assert (tuned.k, tuned.gain, tuned.damping) == (best["k_per_m"], best["gain"], cfg.damping)
 
 
+def test_tuning_uses_the_validation_goals_where_there_are_some(tmp_path: Path, read_ids: list[int]) -> None:
+    """With a split.val (ingest.n_val_episodes > 0) the grid is scored on the validation goals: the
+    training episodes are garbage on disk too, and neither they nor the test ones are opened."""
+    val_ids = tuple(range(40, 50))
+    folder = write_goal_folder(
+        tmp_path / "tracked", train={0: arc(0.01)}, val={k: arc(b) for k, b in zip(val_ids, BOWS, strict=True)}
+    )
+    for k in (0, *range(20, 30)):
+        episode_path(folder, k).write_bytes(b"a train or test goal: must never be read when a val split exists")
+    cfgs = tiny_configs(selection_protocols=["paper"])
+    selection = tune_baseline(BaselineConfig(tuning=BaselineGrid(k_per_m=(1.0, 10.0), gain=(1.0,))), "soft", folder, cfgs)
+    assert read_ids and set(read_ids) <= set(val_ids)
+    assert selection["goal_split"] == "val" and selection["train_episodes"] == list(val_ids)
+    assert "on val goals" in selection["criterion"] and all(p["n_goals"] == 8 for p in selection["points"])
+    path = tmp_path / "sel.json"
+    path.write_text(json.dumps(selection))
+    assert read_selection(path, "soft")["goal_split"] == "val"
+
+
+def test_the_selection_split_is_val_only_where_the_folder_lists_validation_episodes(tmp_path: Path, tracked: Path) -> None:
+    assert protocol.selection_split(tracked) == "train"
+    with pytest.raises(EvaluationError, match=rf"{tracked / 'meta' / 'info.json'}: no usable split.val list"):
+        protocol.load_goal_pool(tracked, 0.01, "val")
+    folder = write_goal_folder(tmp_path / "with-val", val={40: arc(0.02)})
+    assert protocol.selection_split(folder) == "val"
+    assert [g.episode for g in protocol.load_goal_pool(folder, 0.01, "val")] == [40]
+    (folder / "meta" / "info.json").write_text(json.dumps({"fps": 10}))
+    with pytest.raises(EvaluationError, match=r"info.json: no split"):
+        protocol.selection_split(folder)
+
+
 def test_select_stage_then_baseline_with_the_selection(
     tmp_path: Path, tracked: Path, read_ids: list[int], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -106,7 +137,7 @@ def test_selection_files_are_checked(tmp_path: Path) -> None:
     good = {"material": "soft", "goal_split": "train", "selected": {"k_per_m": 10.0, "gain": 1.0}}
     for change, message in (
         ({"material": "elastic"}, "a selection for 'elastic', not 'soft'"),
-        ({"goal_split": "test"}, "only train goals may tune"),
+        ({"goal_split": "test"}, "only train or val goals may tune"),
         ({"selected": {"k_per_m": 3.0}}, "no selected k_per_m and gain"),
     ):
         path.write_text(json.dumps({**good, **change}))

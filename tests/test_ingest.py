@@ -626,5 +626,26 @@ def test_a_split_that_leaves_too_few_training_episodes_is_refused_naming_both_ke
             "ingest.min_train_episodes=2; lower one of them or record more episodes"
         )
     assert digests(out) == before
+    with pytest.raises(ConfigError) as exc:
+        ingest(src, out, IngestConfig(n_test_episodes=1, n_val_episodes=1, min_episode_frames=5, min_train_episodes=2))
+    assert str(exc.value) == (
+        "ingest.n_test_episodes=1 and ingest.n_val_episodes=1 leave 1 of the 3 usable episodes for training, fewer than "
+        "ingest.min_train_episodes=2; lower one of them or record more episodes"
+    )
+    assert digests(out) == before
     with pytest.raises(ConfigError, match=r"^ingest\.min_train_episodes: must be >= 1, got 0$"):
         from_mapping(IngestConfig, {"min_train_episodes": 0}, "ingest")
+    with pytest.raises(ConfigError, match=r"^ingest\.n_val_episodes: must be >= 0, got -1$"):
+        from_mapping(IngestConfig, {"n_val_episodes": -1}, "ingest")
+
+
+def test_a_validation_split_sits_between_the_training_and_the_test_episodes(tmp_path: Path) -> None:
+    """ingest.n_val_episodes: the episodes just before the test pool; without it, split.val is not written
+    (so a split without validation is byte-identical to what it always was)."""
+    src = tmp_path / "raw"
+    write_log(src / "a.mcap", [0, 1, 2, 3, 4, 5])
+    ingest(src, tmp_path / "plain", IngestConfig(n_test_episodes=2, min_episode_frames=5))
+    assert json.loads((tmp_path / "plain" / "meta" / "info.json").read_text())["split"] == {"train": [0, 1, 2, 3], "test": [4, 5]}
+    ingest(src, tmp_path / "val", IngestConfig(n_test_episodes=2, n_val_episodes=2, min_episode_frames=5))
+    split = json.loads((tmp_path / "val" / "meta" / "info.json").read_text())["split"]
+    assert split == {"train": [0, 1], "val": [2, 3], "test": [4, 5]}

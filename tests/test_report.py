@@ -37,7 +37,7 @@ from pipeline.evaluation.scoring import GoalScore, SequenceScore
 from pipeline.report.config import load_report_params
 from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation, read_rl_choice
 from pipeline.report.selection import SELECTION_FILE, RlChoice
-from pipeline.report.table1 import table1
+from pipeline.report.table1 import selection_text, table1
 from pipeline.runs import LOSSES_FILE, METRICS_FILE, load_experiments
 from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
 from pipeline.stage import run_stage
@@ -724,8 +724,11 @@ def _variant(doc: dict[str, Any], change: dict[str, Any]) -> dict[str, Any]:
         ({"material": "elastic"}, "material is 'elastic', expected 'soft'"),
         ({"ratio": 4}, "ratio is 4, expected 8"),
         ({"strategy": "inter"}, "strategy is 'inter', expected 'intra'"),
-        ({"goal_split": "test"}, "goal_split is 'test', not 'train': the α must be chosen on training goals"),
-        ({"goal_split": "DROP"}, "goal_split is None, not 'train'"),
+        (
+            {"goal_split": "test"},
+            "goal_split is 'test', not 'train' or 'val': the α must be chosen on training or validation goals",
+        ),
+        ({"goal_split": "DROP"}, "goal_split is None, not 'train' or 'val'"),
         ({"runs": "DROP"}, "missing key 'runs'"),
         ({"alpha": 0}, "alpha is 0, not a number > 0"),
         ({"alpha": "3"}, "alpha is '3', not a number > 0"),
@@ -777,6 +780,11 @@ def test_read_rl_choice_reads_what_the_train_stage_chose(tmp_path: Path, write_p
         "soft", 8.0, "intra", 3.0, tuple(SELECTIONS["soft-8"][1]), "train-goal evaluations", tuple(doc["candidates"])
     )
     assert [c["alpha"] for c in choice.candidates] == [1.0, 2.5, 3.0]
+    # chosen on a validation split (ingest.n_val_episodes > 0): as good a file, and Table I's note says so
+    write_selection(models, "soft-8", {**doc, "goal_split": "val", "source": "val-goal evaluations"})
+    on_val = read_rl_choice(models, params, "soft-8")
+    assert isinstance(on_val, RlChoice) and on_val.source == "val-goal evaluations" and on_val.runs == choice.runs
+    assert "on validation goals (val-goal evaluations)" in selection_text({"group": "soft-8", **on_val.as_json()})
     # a select run left out of runs (its seed taken by a numeric run at alpha) but in selected_runs: fine
     write_selection(models, "soft-8", selection_doc("soft-8", 3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1"]))
     fine = read_rl_choice(models, params, "soft-8")

@@ -201,6 +201,9 @@ def test_selection_record_with_and_without_select_runs() -> None:
     assert "wall" not in json.dumps(record)  # a DVC output: a function of its inputs only
     none = selection_record("soft-8", cfg, FIXED, [], (), None)
     assert (none["alpha"], none["source"], none["runs"], none["candidates"]) == (None, NO_SELECTION, [], [])
+    on_val = selection_record("soft-8", cfg, FIXED, select, ("paper",), choice, [7, 8], goal_split="val")
+    assert (on_val["goal_split"], on_val["source"], on_val["alpha"]) == ("val", "val-goal evaluations", 2.0)
+    assert "on val goals" in on_val["criterion"] and on_val["train_episodes"] == [7, 8]
 
 
 def test_reusable_and_remove_strays(tmp_path: Path) -> None:
@@ -292,8 +295,9 @@ def mlflow_store(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
         yield
 
 
-def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path) -> tuple[int, Calls]:
-    """The stage in-process, with spies on the goal loader, both training backends and the evaluation."""
+def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path, goal_split: str = "train") -> tuple[int, Calls]:
+    """The stage in-process, with spies on the goal loader, both training backends and the evaluation
+    (which must be on ``goal_split`` goals)."""
     import pipeline.evaluation.evaluate as evaluate
     import pipeline.stacked as stacked
 
@@ -315,7 +319,7 @@ def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path) -> tupl
             return train_policy(dataset, cfg, spec, *args, **kwargs)
 
         def spy_evaluate(source: Any, *args: Any, **kwargs: Any) -> Any:
-            assert kwargs.get("goal_split") == "train"
+            assert kwargs.get("goal_split") == goal_split
             calls.evaluated.append(source.name)
             return evaluate_policy(source, *args, **kwargs)
 
@@ -412,6 +416,34 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
         assert tracked_run.info.run_name == run and tracked_run.info.status == "FINISHED"
         assert tracked_run.data.tags["train_group"] == GROUP and tracked_run.data.tags["model_dir"] == str(out / run)
         assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]
+
+
+def test_a_validation_split_moves_the_alpha_selection_onto_its_goals(
+    tmp_path: Path, dataset_dir: Path, stacked_group: tuple[Path, Path, Calls]
+) -> None:
+    """The same trained group, now with a tracked folder that has a split.val (ingest.n_val_episodes > 0):
+    the candidates are not retrained, their cached train-goal scores are not reused, and the α is chosen
+    on the validation goals alone (training and test episodes are garbage on disk)."""
+    params, trained, _ = stacked_group
+    out = tmp_path / "models" / GROUP
+    shutil.copytree(trained, out)
+    val_ids = tuple(range(40, 50))
+    folder = write_goal_folder(
+        tmp_path / "soft" / "tracked", train={0: arc(0.01)}, val={k: arc(b) for k, b in zip(val_ids, BOWS, strict=True)}
+    )
+    for k in (0, *TEST_IDS):
+        episode_path(folder, k).write_bytes(b"not a selection goal when there is a validation split")
+    code, calls = run_group(params, dataset_dir, folder, out, goal_split="val")
+    assert code == 0
+    assert LOW not in calls.trained and HIGH not in calls.trained and calls.evaluated == [LOW, HIGH]
+    assert calls.read and set(calls.read) <= set(val_ids)
+    selection = read_json(out / SELECTION_FILE)
+    assert (selection["goal_split"], selection["source"]) == ("val", "val-goal evaluations")
+    assert selection["train_episodes"] == list(val_ids) and "on val goals" in selection["criterion"]
+    for run in (LOW, HIGH):
+        goals = read_json(out / run / TRAIN_GOALS_FILE)
+        assert goals["goal_split"] == "val" and goals["goal_episodes"] == list(val_ids)
+    assert read_json(out / SEL / "config.json")["run"]["alpha"] == selection["alpha"]
 
 
 def model_files(out: Path) -> dict[str, bytes]:

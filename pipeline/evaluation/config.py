@@ -34,7 +34,8 @@ SINGLE = "single"  # every goal alone from the straight start, held single_hold_
 PROTOCOLS = (PAPER, INVERSION, RANDOM, SINGLE)
 SHORTFALLS = ("error", "s_shape_stand_in")  # what a balanced class short of goals does (EvaluateConfig.class_shortfall)
 MODES = ("sim", "robot")  # sim: ground-truth state; robot: camera + online tracker (Fig. 2)
-GOAL_SPLITS = ("test", "train")  # train goals exist for tuning only
+GOAL_SPLITS = ("test", "train", "val")  # train and val goals exist for tuning only
+SELECTION_SPLITS = ("train", "val")  # the goal splits a hyperparameter may be chosen on: never test
 
 DEFAULT_PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
 

@@ -3,7 +3,9 @@
 Goals
 -----
 Goals come only from one split of a tracked folder (:func:`load_goal_pool`):
-``split.test`` for every reported number, ``split.train`` for tuning. Each
+``split.test`` for every reported number; for tuning, ``split.val`` where the
+folder has one (``ingest.n_val_episodes``), else ``split.train``
+(:func:`selection_split`). Each
 episode's goal (its final shape) becomes a :class:`Goal`, classified by
 :func:`pipeline.shape.shape_class` with ``straight_tol_m``: *straight* when
 every point is within the tolerance of the chord, *s_shape* when the shape
@@ -127,7 +129,7 @@ def load_goal_pool(
 ) -> list[Goal]:
     """The goals of a split's episodes of a tracked folder, by episode id.
 
-    ``split`` is ``test`` for every reported number; ``train`` exists so that
+    ``split`` is ``test`` for every reported number; ``train`` and ``val`` exist so that
     parameters (e.g. the baseline's) can be tuned without seeing test shapes.
     """
     tracked_dir = Path(tracked_dir)
@@ -167,6 +169,21 @@ def load_goal_pool(
             )
         )
     return goals
+
+
+def selection_split(tracked_dir: Path) -> str:
+    """The goal split hyperparameters are chosen on: ``val`` where the tracked folder lists validation
+    episodes (``ingest.n_val_episodes`` > 0), else ``train``. Never ``test``."""
+    info_path = Path(tracked_dir) / "meta" / "info.json"
+    try:
+        split = read_info(Path(tracked_dir))["split"]
+    except SchemaError as exc:
+        raise EvaluationError(str(exc)) from exc
+    except (KeyError, TypeError) as exc:
+        raise EvaluationError(f"{info_path}: no split ({exc})") from exc
+    if not isinstance(split, dict):
+        raise EvaluationError(f"{info_path}: split is not an object")
+    return "val" if split.get("val") else "train"
 
 
 def sequence_name(kind: str, index: int) -> str:

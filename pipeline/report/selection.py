@@ -1,4 +1,8 @@
-"""Which RL runs Table I shows: those ``train@<group>`` chose on TRAINING goals, as its ``selection.json`` lists them.
+"""Which RL runs Table I shows: those ``train@<group>`` chose on selection goals, as its ``selection.json`` lists them.
+
+Selection goals are the TRAINING goals, or the held-out VALIDATION goals
+where ``ingest.n_val_episodes`` made a validation split (``goal_split: val``);
+never test goals.
 
 Contract: ``report.rl_groups[material]`` names a train group
 (``<material>-<ratio>``, :attr:`pipeline.runs.RunSpec.group`). That group's
@@ -6,7 +10,7 @@ train stage, ``train@<group>``, chooses the α of the group's ``select``
 runs among its numeric-α runs, on their evaluations on TRAINING goals, and
 writes ``<models>/<group>/selection.json`` (:data:`SELECTION_FILE`)::
 
-    {"group", "material", "ratio", "strategy", "goal_split": "train", "protocols",
+    {"group", "material", "ratio", "strategy", "goal_split": "train" | "val", "protocols",
      "candidates": [{"alpha", "runs", "train_rmse", "train_rmse_mean", "n_seeds_scored"}, ...],
      "alpha", "source", "runs", "selected_runs", "notes"}
 
@@ -21,7 +25,7 @@ The report chooses nothing. It reads no train-goal metric and no test
 metric to choose: the choice is the train stage's, and the report pools
 exactly the runs the file lists (Table I; Fig. 6 shows the first).
 :func:`parse_selection` only checks that the file is the group's (its
-``group``, ``material``, ``ratio``, ``strategy``, ``goal_split: train``),
+``group``, ``material``, ``ratio``, ``strategy``, ``goal_split: train`` or ``val``),
 that ``alpha`` is a number > 0 (or null with no runs, for a group without
 ``select`` runs) and that every run it lists is an ``experiments`` run of
 that group, a numeric one at the chosen α, one per seed. Reading the file is
@@ -41,6 +45,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from pipeline.evaluation.config import SELECTION_SPLITS
 from pipeline.report.config import ReportParams
 from pipeline.runs import SELECT, SELECTION_FILE, RunSpec
 
@@ -127,8 +132,8 @@ def parse_selection(data: Mapping[str, Any], params: ReportParams, group: str) -
             return f"alpha is null (nothing chosen) but experiments has select runs in {group}: {', '.join(selects)}"
     elif alpha is None or alpha <= 0:
         return f"alpha is {data['alpha']!r}, not a number > 0"
-    elif data.get("goal_split") != "train":
-        return f"goal_split is {data.get('goal_split')!r}, not 'train': the α must be chosen on training goals"
+    elif data.get("goal_split") not in SELECTION_SPLITS:
+        return f"goal_split is {data.get('goal_split')!r}, not 'train' or 'val': the α must be chosen on training or validation goals"
     elif not runs:
         return f"runs is empty although alpha {alpha:g} was chosen"
     candidates = data.get("candidates", [])

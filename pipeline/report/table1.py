@@ -79,7 +79,8 @@ def selection_text(sel: Mapping[str, Any]) -> str:
     """How Table I's RL runs were chosen, in words."""
     group, source = sel["group"], str(sel["source"])
     if sel["alpha"] is not None:
-        return f"train group {group}, α = {sel['alpha']:g} chosen by train@{group} on training goals ({source})"
+        goals = "validation goals" if source.startswith("val-") else "training goals"
+        return f"train group {group}, α = {sel['alpha']:g} chosen by train@{group} on {goals} ({source})"
     if source.startswith("missing"):
         return f"train group {group}: its selection is {source}"
     return f"train group {group} selected no α ({source})"
