@@ -67,7 +67,7 @@ logs:                         # pipeline/logs.py LogConfig: the MCAP topic contr
     events: /episode/event
 
 collect:                      # pipeline/collect.py CollectConfig (paper §III-C)
-  n_episodes: 130             # 90 train + 40 held-out test; paper preset: 1010
+  n_episodes: 170             # 90 train + 40 validation + 40 held-out test; paper preset: 1080
   seed: 0
   sessions: 2                 # independent chains, each from a fresh (straight) rig: episodes in contiguous blocks
   workers: 2                  # processes recording sessions in parallel; the output does not depend on it
@@ -87,7 +87,7 @@ ingest:                       # pipeline/ingest.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
   n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
                               # for balanced straight/convex/concave sequences
-  n_val_episodes: 0           # validation pool just before the test pool: when > 0, alpha and the baseline's
+  n_val_episodes: 40          # validation pool just before the test pool: when > 0, alpha and the baseline's
                               # (k, gain) are chosen on its goals, not on training goals (docs/results.md)
   min_train_episodes: 2       # refuse a split that leaves fewer episodes than this to train on
   max_state_gap_s: 0.5

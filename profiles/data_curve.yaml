@@ -14,6 +14,7 @@ collect:
   progress: false
 ingest:
   n_test_episodes: 40
+  n_val_episodes: 0       # benchmarks/data_curve.py and selection_goals.py split the training episodes themselves
   require_camera: false
 track:
   source: ground_truth

@@ -4,11 +4,14 @@
 # and train on a GPU machine (set train.device: cuda, train.torch_threads: 0).
 # The held-out pool is 40 episodes rather than the paper's 10, so that balanced
 # straight/convex/concave sequences can be drawn from it (random sequences).
+# As in the default (not in the paper), 40 validation episodes before the test
+# pool are held out of training for choosing alpha and the baseline's (k, gain).
 collect:
-  n_episodes: 1040
+  n_episodes: 1080
 ratios: [1, 2, 4, 6, 8]
 ingest:
   n_test_episodes: 40
+  n_val_episodes: 40
 train:
   n_steps: 1000000
   n_steps_per_epoch: 10000

@@ -11,6 +11,7 @@ collect:
   progress: false
 ingest:
   n_test_episodes: 6
+  n_val_episodes: 0   # 12 episodes: tiny selections run on training goals (validation splits: tests/test_train_group.py)
 track:
   workers: 1
 train:

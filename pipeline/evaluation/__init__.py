@@ -53,7 +53,8 @@ Module map
 * :mod:`~pipeline.evaluation.evaluate`: :func:`evaluate_policy`, the one
   path of every evaluation (any policy source), and :func:`rescore_logs`;
 * :mod:`~pipeline.evaluation.tuning`: the baseline's (k, gain) grid tuned on
-  training goals only.
+  selection goals only (validation goals where there is a validation split,
+  else training goals).
 
 ``config``, ``protocol``, ``scoring`` and ``metrics`` are light (no MuJoCo,
 OpenCV or torch): the report and :mod:`pipeline.viz` import them. The

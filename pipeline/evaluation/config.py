@@ -2,8 +2,8 @@
 
 :class:`EvaluateConfig` holds the knobs of the paper's testing procedure
 (§IV-A): goals per sequence and their curvature pattern, hold times, policy
-rate, the named protocols a test-goal (``protocols``) and a train-goal
-(``selection_protocols``) evaluation runs, the random and single-goal
+rate, the named protocols a test-goal (``protocols``) and a selection-goal
+(train or val goals: ``selection_protocols``) evaluation runs, the random and single-goal
 sequences beyond the paper, the straight tolerance that classifies goals and
 the reachability threshold. :func:`check_against_logs` checks it against the
 ``logs`` and ``sim`` sections (the policy, camera and log clocks must share

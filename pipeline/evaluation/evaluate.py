@@ -15,7 +15,7 @@ holds the params sections an evaluation reads, loaded once from a
 :class:`~pipeline.config.Params`.
 
 A test-goal evaluation runs ``evaluate.protocols`` (paper, inversion, random,
-single); a train-goal one (``goal_split="train"``, for tuning only) runs
+single); a selection-goal one (``goal_split="train"`` or ``"val"``, for tuning only) runs
 ``evaluate.selection_protocols``.
 
 Metrics file: the scores of :func:`~pipeline.evaluation.metrics.build_metrics`
