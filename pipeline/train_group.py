@@ -203,7 +203,7 @@ def selection_record(
         "criterion": f"lowest mean over seeds of selection_rmse_m (mean RMSE over the protocols) on {goal_split} goals; ties: smaller alpha",
         "candidates": candidates,
         "alpha": alpha,
-        "source": BY_TRAIN_GOALS if goal_split == "train" else f"{goal_split}-goal evaluations",
+        "source": f"{goal_split}-goal evaluations",  # BY_TRAIN_GOALS on training goals
         "runs": table_runs(fixed, select, alpha),
         "selected_runs": [r.run for r in select],
         "notes": [],

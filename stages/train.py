@@ -243,7 +243,7 @@ def train_goal_scores(
         cached = read_train_goals(model_dir, config_digest, split)
         if cached is None:
             source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
-            score = score_on_selection_goals(source, Path(tracked), cfgs)
+            score = score_on_selection_goals(source, Path(tracked), cfgs, split=split)
             cached = {
                 "config_digest": config_digest,
                 **{k: score[k] for k in ("goal_split", "selection_rmse_m", "protocols", "goal_episodes")},

@@ -50,7 +50,12 @@ Evaluate = Callable[..., dict[str, Any]]  # evaluate_policy's signature
 
 
 def score_on_selection_goals(
-    source: Any, tracked: Path, cfgs: EvaluationConfigs, work_dir: Path | None = None, evaluate: Evaluate | None = None
+    source: Any,
+    tracked: Path,
+    cfgs: EvaluationConfigs,
+    work_dir: Path | None = None,
+    evaluate: Evaluate | None = None,
+    split: str | None = None,
 ) -> dict[str, Any]:
     """One candidate (a baseline grid point or a trained α run) scored on the selection goals (training
     goals, or validation goals where the tracked folder has them: :func:`selection_split`), as every
@@ -58,12 +63,14 @@ def score_on_selection_goals(
     count, the goal episodes.
 
     The evaluation's logs and metrics go to ``work_dir`` (a temporary folder, removed afterwards, when None);
-    ``evaluate`` defaults to :func:`~pipeline.evaluation.evaluate.evaluate_policy`, looked up at the call."""
+    ``evaluate`` defaults to :func:`~pipeline.evaluation.evaluate.evaluate_policy`, looked up at the call;
+    ``split``, the folder's :func:`selection_split`, read from it when None (a caller scoring many
+    candidates reads it once and passes it)."""
     if evaluate is None:
         from pipeline.evaluation import evaluate as evaluation
 
         evaluate = evaluation.evaluate_policy
-    split = selection_split(Path(tracked))
+    split = split or selection_split(Path(tracked))
     with tempfile.TemporaryDirectory(prefix=f"{split}-goals-") as scratch:
         root = Path(work_dir) if work_dir is not None else Path(scratch)
         paths = EvaluationPaths(Path(tracked), root / "metrics.json", None, root / "logs")
@@ -102,7 +109,8 @@ def tune_baseline(
     for k, gain in cfg.tuning.points():
         name = point_name(k, gain)
         source = baseline_source(cfg.with_gains(k, gain), cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz, material)
-        score = score_on_selection_goals(source, tracked, cfgs, None if work_dir is None else Path(work_dir) / name, evaluate)
+        points_dir = None if work_dir is None else Path(work_dir) / name
+        score = score_on_selection_goals(source, tracked, cfgs, points_dir, evaluate, split)
         episodes = score["goal_episodes"]
         points.append(
             {
