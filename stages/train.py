@@ -159,8 +159,13 @@ class GroupTrainer:
             self.export(spec, result)
         if not self.cfg.keep_checkpoints:
             clear_checkpoints(checkpoints)
-            for sub in (*(s.run for s in todo), *(f"part-{i}" for i in range(workers))):
-                clear_checkpoints(checkpoints / sub)
+            for sub in todo:
+                clear_checkpoints(checkpoints / sub.run)
+            if workers > 1:
+                from pipeline.stacked.parallel import part_folders
+
+                for folder in part_folders(checkpoints, workers):
+                    clear_checkpoints(folder)
 
     def export(self, spec: RunSpec, result: TrainResult) -> None:
         model_dir = self.out / spec.run

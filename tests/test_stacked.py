@@ -40,6 +40,7 @@ from pipeline.stacked import (
     import_run,
     init_trainer,
     resolve_precision,
+    split_group,
     train_group,
 )
 from pipeline.train import (
@@ -57,6 +58,10 @@ from pipeline.workspace import Workspace
 
 TINY = TrainConfig(n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
 FP32 = StackedConfig(precision="fp32", torch_threads=1)
+# bf16 runs are independent of their group where the network is not tiny (pipeline.stacked.trainer's
+# docstring): 64 units (whole bf16 vectors of batch-norm channels), batch 128 (every product of one
+# member above PyTorch's 16^3 threshold for its oneDNN kernel). TINY's 16 units and batch 32 are not.
+BF16_SAFE = TrainConfig(n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2)
 
 
 BIT_EXACT = blas_matches_linear(TINY.batch_size)
@@ -206,6 +211,45 @@ def test_killed_group_resumes_to_the_uninterrupted_result(datasets: list[GoalDat
     with pytest.warns(UserWarning, match="another config"):
         other = train_group(data, [specs[0], _spec(1, alpha=2.0, ratio=3)], TINY, Workspace(), ckpt, FP32)
     assert other[0].resumed_from_step == 0
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_split_group_goes_on_as_the_whole_group(datasets: list[GoalDataset], tmp_path: Path, precision: str) -> None:
+    """split_group hands a 3-run group on at step 10 as groups of (r0, r2) and (r1): each goes on from its
+    folder to the whole group's bits, losses and history (what train.workers: 2 does to an odd group)."""
+    if precision == "bf16" and not bf16_supported("cpu"):
+        pytest.skip("no bf16 on this CPU")
+    options = StackedConfig(precision=precision, torch_threads=1)
+    cfg = BF16_SAFE if precision == "bf16" else TINY
+    data, specs = [datasets[0], datasets[1], datasets[0]], [_spec(0), _spec(1, ratio=3), _spec(2)]
+    whole = train_group(data, specs, cfg, Workspace(), tmp_path / "whole", options)
+    parts = [([0, 2], tmp_path / "a"), ([1], tmp_path / "b")]
+    assert split_group(data, specs, cfg, Workspace(), tmp_path / "head", 10, parts, options) == 0
+    assert read_latest(tmp_path / "head")["step"] == 10
+    for runs, folder in parts:
+        assert read_latest(folder)["step"] == 10
+        got = train_group([data[k] for k in runs], [specs[k] for k in runs], cfg, Workspace(), folder, options)
+        for k, result in zip(runs, got, strict=True):
+            assert result.resumed_from_step == 10 and result.total_steps == 20
+            _assert_same_algo(whole[k].algo, result.algo, atol=0.0)
+            assert _losses(result.history) == _losses(whole[k].history) and result.losses == whole[k].losses
+    # A rerun (a resumed stage) resumes the head at its step and leaves the parts that went on alone
+    # (their last checkpoints, at step 15, are not replaced by the hand-over's at 10).
+    assert split_group(data, specs, cfg, Workspace(), tmp_path / "head", 10, parts, options) == 10
+    assert read_latest(tmp_path / "a")["step"] == read_latest(tmp_path / "b")["step"] == 15
+
+
+def test_split_group_and_run_state_refuse_bad_requests(datasets: list[GoalDataset], tmp_path: Path) -> None:
+    specs = [_spec(0), _spec(1)]
+    with pytest.raises(ValueError, match="at_step=7 must be a multiple of n_steps_per_epoch=10"):
+        split_group([datasets[0]] * 2, specs, TINY, Workspace(), tmp_path / "h", 7, [([0], tmp_path / "a")], FP32)
+    with pytest.raises(ValueError, match="at_step=20 must be"):
+        split_group([datasets[0]] * 2, specs, TINY, Workspace(), tmp_path / "h", 20, [([0], tmp_path / "a")], FP32)
+    sampler = TransitionSampler(datasets[0], Workspace())
+    mean, std = observation_stats(sampler.observations)
+    trainer = StackedTD3PlusBC(TINY, [1.0, 2.0], np.stack([mean] * 2), np.stack([std] * 2), Workspace(), FP32)
+    with pytest.raises(ValueError, match=r"runs \[2\] are not a non-empty subset of this group's 2"):
+        trainer.run_state([2])
 
 
 class _Payload:

@@ -33,7 +33,7 @@ from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
 from pipeline.runs import NO_SELECTION, SELECTION_FILE, RunSpec
 from pipeline.stage import run_stage
-from pipeline.train import load_policy
+from pipeline.train import TrainConfig, load_policy
 from pipeline.train_group import (
     BY_TRAIN_GOALS,
     TRAIN_GOALS_FILE,
@@ -547,6 +547,70 @@ def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
 
     assert run_stage(train_stage.main, argv(params, out)) == 0
     assert model_files(out) == model_files(reference)
+
+
+MID = "soft-2x-a2p0-s0"
+
+
+def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
+    """3 runs on train.workers: 2 (in bf16 where the CPU has it, the default's numerics): part 0 trains 2
+    runs to half way and hands its second to part 1, which trains it on after its own run. Every model
+    file is byte-identical to the one-process stage's, uninterrupted, and after a SIGKILL that came
+    after the hand-over and a rerun that resumes every part."""
+    from pipeline.stacked import bf16_supported
+
+    runs = {LOW: run_entry(1.0), MID: run_entry(2.0), HIGH: run_entry(3.0)}
+    precision = "bf16" if bf16_supported("cpu") else "fp32"
+
+    def params_at(folder: Path, workers: int) -> Path:
+        path = write_params(folder, runs, precision=precision, workers=workers)
+        data = yaml.safe_load(path.read_text())
+        # 64 units and batch 128: a bf16 run is independent of its group from this size up (tests/test_stacked.py)
+        data["train"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=64, batch_size=128)
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        return path
+
+    def argv(params: Path, out: Path) -> list[str]:
+        return ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir), "--out", str(out)]
+
+    reference = tmp_path / "reference" / GROUP
+    assert run_stage(train_stage.main, argv(params_at(tmp_path / "p1", 1), reference)) == 0
+    params = params_at(tmp_path / "p2", 2)
+    straight = tmp_path / "straight" / GROUP
+    assert run_stage(train_stage.main, argv(params, straight)) == 0
+    assert model_files(straight) == model_files(reference)
+    assert not [p for p in straight.with_name(f"{GROUP}.checkpoints").rglob("*") if p.is_file()]
+
+    out = tmp_path / "killed" / GROUP
+    fixed = out.with_name(f"{out.name}.checkpoints") / "fixed"
+    tail = fixed / "part-1" / "tail" / "latest.json"  # written by part 0 at the hand-over
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "stages.train", *argv(params, out)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.monotonic() + 180
+    while not tail.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+    assert json.loads(tail.read_text())["step"] == 200  # the hand-over at half of n_steps
+    assert json.loads((fixed / "part-0" / "head" / "latest.json").read_text())["step"] == 200
+    assert json.loads((fixed / "part-0" / "latest.json").read_text())["step"] >= 200
+    assert not list(out.glob("*/policy.pt"))
+    assert run_stage(train_stage.main, argv(params, out)) == 0
+    assert model_files(out) == model_files(reference)
+
+
+def test_handover_step_is_half_way_on_both_intervals() -> None:
+    from pipeline.stacked.parallel import handover_step
+
+    def cfg(n: int, epoch: int, every: int) -> TrainConfig:
+        return TrainConfig(n_steps=n, n_steps_per_epoch=epoch, checkpoint_every_steps=every)
+
+    assert handover_step(cfg(8000, 500, 1000)) == 4000
+    assert handover_step(cfg(3000, 500, 1000)) == 2000  # 1.5 rounds to 2 intervals
+    assert handover_step(cfg(400, 20, 30)) == 180  # a multiple of both
+    assert handover_step(cfg(20, 10, 20)) is None  # no multiple of 20 strictly inside
 
 
 def test_partition_is_contiguous_and_balanced() -> None:

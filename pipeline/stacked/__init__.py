@@ -28,7 +28,7 @@ Figures: ``benchmarks/train_speed_stacked.py``.
 """
 
 from pipeline.stacked.bridge import export_run, import_run, init_trainer
-from pipeline.stacked.group import load_group_checkpoint, save_group_checkpoint, train_group
+from pipeline.stacked.group import load_group_checkpoint, save_group_checkpoint, split_group, train_group
 from pipeline.stacked.options import StackedConfig, bf16_supported, cpu_bf16_flags, resolve_precision
 from pipeline.stacked.trainer import StackedTD3PlusBC
 
@@ -43,5 +43,6 @@ __all__ = [
     "load_group_checkpoint",
     "resolve_precision",
     "save_group_checkpoint",
+    "split_group",
     "train_group",
 ]

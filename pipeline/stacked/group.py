@@ -35,6 +35,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, cast
@@ -57,6 +58,7 @@ from pipeline.train import (
     dataset_fingerprint,
     load_checkpoint,
     observation_stats,
+    read_latest,
     run_fingerprint,
     save_checkpoint,
 )
@@ -129,24 +131,44 @@ def _epoch_means(losses: list[torch.Tensor]) -> list[dict[str, float]]:
     return [{n: float(v) for n, v in zip(LOSS_NAMES, row, strict=True) if not math.isnan(v)} for row in means]
 
 
-def train_group(
+@dataclass
+class _Session:
+    """A group trained up to some step in this process: what :func:`train_group` exports and
+    :func:`split_group` hands on."""
+
+    trainer: StackedTD3PlusBC
+    samplers: list[TransitionSampler]
+    rngs: list[np.random.Generator]
+    stats: list[tuple[np.ndarray, np.ndarray]]
+    digests: list[str]
+    history: list[list[dict[str, float]]]
+    last: list[dict[str, float]]
+    start_step: int
+    wall_before: float
+    elapsed: float
+
+    def rng_state(self, runs: Sequence[int]) -> dict[str, Any]:
+        """The checkpoint ``state`` of runs ``runs`` (all of them: a group checkpoint's)."""
+        return {
+            "samplers": [self.rngs[k].bit_generator.state for k in runs],
+            "history": [self.history[k] for k in runs],
+            "wall_s": self.wall_before + self.elapsed,
+        }
+
+
+def _train(
     datasets: Sequence[GoalDataset],
     specs: Sequence[RunSpec],
     cfg: TrainConfig,
     workspace: Workspace,
     checkpoints: Path,
-    options: StackedConfig | None = None,
-    checkpoint_meta: Mapping[str, Any] | None = None,
-    on_epoch: EpochHook | None = None,
-    after_step: StepHook | None = None,
-) -> list[TrainResult]:
-    """Train (or resume) every run for ``cfg.n_steps`` gradient steps in total; one result per run, in order.
-
-    ``on_epoch(k, step, means)`` is called for every run at every committed
-    epoch (the stage logs MLflow metrics there); ``checkpoint_meta`` goes
-    into ``latest.json``; ``after_step(step)`` runs after every step and
-    any checkpoint of it (tests inject failures through it).
-    """
+    options: StackedConfig | None,
+    checkpoint_meta: Mapping[str, Any] | None,
+    on_epoch: EpochHook | None,
+    after_step: StepHook | None,
+    until: int,
+) -> _Session:
+    """Train (or resume) every run up to step ``until`` (``cfg.n_steps`` or an epoch boundary before it)."""
     options = options or StackedConfig()
     options.validate()
     if len(datasets) != len(specs) or not specs:
@@ -161,7 +183,8 @@ def train_group(
         return init_trainer(cfg, specs, workspace, obs_mean, obs_std, options)
 
     trainer = fresh()
-    fingerprint = group_fingerprint(cfg, specs, workspace, [dataset_fingerprint(ds) for ds in datasets], trainer)
+    digests = [dataset_fingerprint(ds) for ds in datasets]
+    fingerprint = group_fingerprint(cfg, specs, workspace, digests, trainer)
     rngs = [np.random.default_rng(spec.seed) for spec in specs]
     state = load_group_checkpoint(checkpoints, fingerprint, trainer)
     if state is None:
@@ -181,9 +204,9 @@ def train_group(
     t0 = time.perf_counter()
     epoch_t0, epoch_step0 = t0, step
     bar = progress_bar(
-        cfg.n_steps, f"train {len(specs)} run(s): {specs[0].run}{', ...' if len(specs) > 1 else ''}", "step", initial=step
+        until, f"train {len(specs)} run(s): {specs[0].run}{', ...' if len(specs) > 1 else ''}", "step", initial=step
     )
-    while step < cfg.n_steps:
+    while step < until:
         epoch.append(trainer.update([s.sample(cfg.batch_size, r) for s, r in zip(samplers, rngs, strict=True)]))
         step = trainer.grad_step
         bar.update(1)
@@ -206,18 +229,92 @@ def train_group(
         if after_step is not None:
             after_step(step)
     bar.close()
-    elapsed = time.perf_counter() - t0
-    rate = (step - start_step) / elapsed if elapsed > 0 and step > start_step else 0.0
+    return _Session(trainer, samplers, rngs, stats, digests, history, last, start_step, wall_before, time.perf_counter() - t0)
+
+
+def train_group(
+    datasets: Sequence[GoalDataset],
+    specs: Sequence[RunSpec],
+    cfg: TrainConfig,
+    workspace: Workspace,
+    checkpoints: Path,
+    options: StackedConfig | None = None,
+    checkpoint_meta: Mapping[str, Any] | None = None,
+    on_epoch: EpochHook | None = None,
+    after_step: StepHook | None = None,
+) -> list[TrainResult]:
+    """Train (or resume) every run for ``cfg.n_steps`` gradient steps in total; one result per run, in order.
+
+    ``on_epoch(k, step, means)`` is called for every run at every committed
+    epoch (the stage logs MLflow metrics there); ``checkpoint_meta`` goes
+    into ``latest.json``; ``after_step(step)`` runs after every step and
+    any checkpoint of it (tests inject failures through it).
+    """
+    run = _train(datasets, specs, cfg, workspace, checkpoints, options, checkpoint_meta, on_epoch, after_step, cfg.n_steps)
+    step, trainer = run.trainer.grad_step, run.trainer
+    rate = (step - run.start_step) / run.elapsed if run.elapsed > 0 and step > run.start_step else 0.0
     return [
         TrainResult(
             algo=export_run(trainer, k, spec, workspace),
             total_steps=step,
-            resumed_from_step=start_step,
-            losses=dict(last[k]),
-            history=history[k],
+            resumed_from_step=run.start_step,
+            losses=dict(run.last[k]),
+            history=run.history[k],
             steps_per_s=rate,  # gradient steps of each run per second (all K advance together)
-            wall_s=wall_before + elapsed,
-            n_clipped_actions=samplers[k].n_clipped,
+            wall_s=run.wall_before + run.elapsed,
+            n_clipped_actions=run.samplers[k].n_clipped,
         )
         for k, spec in enumerate(specs)
     ]
+
+
+def split_group(
+    datasets: Sequence[GoalDataset],
+    specs: Sequence[RunSpec],
+    cfg: TrainConfig,
+    workspace: Workspace,
+    checkpoints: Path,
+    at_step: int,
+    parts: Sequence[tuple[Sequence[int], Path]],
+    options: StackedConfig | None = None,
+    checkpoint_meta: Mapping[str, Any] | None = None,
+    after_step: StepHook | None = None,
+) -> int:
+    """Train (or resume) the group up to ``at_step``, then hand it on in ``parts``: (run indices, folder).
+
+    Each folder gets the checkpoint a group of just those runs would have written at ``at_step``
+    (their specs, in that order), so :func:`train_group` on that folder goes on from there and ends
+    bit-identical to the whole group trained in one go (each run's numbers never depend on the others).
+    A folder whose checkpoint of the same group is already at ``at_step`` or later is left alone (a
+    resumed stage keeps the progress made after the split). ``at_step`` must be an epoch boundary
+    before ``cfg.n_steps`` (a checkpoint keeps no partial epoch). Returns the step the group resumed
+    from (0 when it started fresh).
+    """
+    if not 0 < at_step < cfg.n_steps or at_step % cfg.n_steps_per_epoch:
+        raise ValueError(f"at_step={at_step} must be a multiple of n_steps_per_epoch={cfg.n_steps_per_epoch} below n_steps")
+    run = _train(datasets, specs, cfg, workspace, checkpoints, options, checkpoint_meta, None, after_step, at_step)
+    options = options or StackedConfig()
+    head = read_latest(Path(checkpoints))
+    if head is None or head.get("step") != at_step:  # at_step off the checkpoint interval: a rerun starts here
+        fingerprint = group_fingerprint(cfg, specs, workspace, run.digests, run.trainer)
+        save_group_checkpoint(
+            checkpoints, run.trainer, run.rng_state(range(len(specs))), {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+        )
+    for runs, folder in parts:
+        sub_specs = [specs[k] for k in runs]
+        sub = init_trainer(
+            cfg,
+            sub_specs,
+            workspace,
+            np.stack([run.stats[k][0] for k in runs]),
+            np.stack([run.stats[k][1] for k in runs]),
+            options,
+        )
+        sub.load_state_dict(run.trainer.run_state(runs))
+        fingerprint = group_fingerprint(cfg, sub_specs, workspace, [run.digests[k] for k in runs], sub)
+        done = read_latest(Path(folder))
+        if done is not None and done.get("fingerprint") == fingerprint and int(done.get("step", -1)) >= at_step:
+            continue
+        meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+        save_group_checkpoint(Path(folder), sub, run.rng_state(runs), meta)
+    return run.start_step

@@ -26,19 +26,34 @@ changes the parts' fingerprints, and they start over, with a warning). A
 worker dies with the stage (``PR_SET_PDEATHSIG``), so no orphan writes a
 checkpoint that a resumed stage also writes. A failing or killed worker
 raises :class:`TrainWorkerError` naming the runs of its part.
+
+Odd groups on two workers (:func:`handover_step`). Parts of m + 1 and m runs
+would leave one core idle for the last 1/(m + 1) of the stage. Instead the
+larger part trains all m + 1 runs to half the steps, then hands its last run
+to the other worker (:func:`pipeline.stacked.group.split_group`: that run's
+rows of every stacked tensor, its generators and sampler state, as the
+checkpoint of a one-run group) and goes on with m; the other worker trains
+its m runs to the end, then the handed-over run from half way. Both workers
+then carry m + 1/2 runs' steps (McNaughton's wrap-around schedule). The
+handed-over run comes out bit-identical, since a run's numbers depend on no
+other run and a resumed run equals an uninterrupted one. The head of part 0
+checkpoints into ``part-0/head`` and the handed-over run into ``part-1/tail``.
 """
 
 from __future__ import annotations
 
 import ctypes
+import math
 import multiprocessing
 import os
 import signal
 import tempfile
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -63,6 +78,9 @@ def partition(n_runs: int, workers: int) -> list[range]:
     return [range(s, s + size) for s, size in zip(starts, sizes, strict=True)]
 
 
+SplitInto = tuple[tuple[tuple[int, ...], str], ...]  # (indices into a job's specs, checkpoint folder) per part
+
+
 @dataclass(frozen=True)
 class PartJob:
     """One worker's share of a group (picklable: the worker reads the dataset itself)."""
@@ -75,6 +93,13 @@ class PartJob:
     checkpoints: str
     options: StackedConfig
     export_dir: str  # where the worker saves each run's modules for the parent to load
+    # With split_at > 0: train specs to that step only, then hand them on (split_group) as
+    # (indices into specs, checkpoint folder) pairs; the job returns the step it resumed from.
+    split_at: int = 0
+    split_into: SplitInto = field(default=())
+
+    def names(self) -> str:
+        return ", ".join(s.run for s in self.specs)
 
 
 def _die_with_parent() -> None:
@@ -86,11 +111,25 @@ def _die_with_parent() -> None:
         return
 
 
-def _init_worker(parent: int) -> None:
+_PARENT_PROGRESS: str | None = None  # the stage's PIPELINE_PROGRESS, for the jobs of part 0
+
+
+def _init_worker(parent: int, progress: str | None) -> None:
+    global _PARENT_PROGRESS
     _die_with_parent()
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent stops the pool
+    _PARENT_PROGRESS = progress
+
+
+def _show_progress(job: PartJob) -> None:
+    """One progress bar per stage: part 0's jobs draw theirs, the others' stay quiet (a worker may run both)."""
+    value = _PARENT_PROGRESS if job.index == 0 else "0"
+    if value is None:
+        os.environ.pop("PIPELINE_PROGRESS", None)
+    else:
+        os.environ["PIPELINE_PROGRESS"] = value
 
 
 Stats = tuple[np.ndarray, np.ndarray]  # the observation scaler's mean and std
@@ -102,8 +141,7 @@ def _train_part(job: PartJob) -> tuple[list[TrainResult], list[Stats]]:
     from pipeline.augment import read_dataset
     from pipeline.stacked.group import train_group
 
-    if job.index > 0:
-        os.environ["PIPELINE_PROGRESS"] = "0"  # one progress bar per stage: the first part's
+    _show_progress(job)
     dataset = read_dataset(Path(job.dataset_dir))
     results = train_group([dataset] * len(job.specs), job.specs, job.cfg, job.workspace, Path(job.checkpoints), job.options)
     out, stats = [], []
@@ -113,6 +151,18 @@ def _train_part(job: PartJob) -> tuple[list[TrainResult], list[Stats]]:
         stats.append((np.asarray(scaler.mean), np.asarray(scaler.std)))
         out.append(replace(result, algo=None))
     return out, stats
+
+
+def _split_part(job: PartJob) -> int:
+    """In a worker: train this part's runs to ``job.split_at`` and hand them on; the step it resumed from."""
+    from pipeline.augment import read_dataset
+    from pipeline.stacked.group import split_group
+
+    _show_progress(job)
+    dataset = read_dataset(Path(job.dataset_dir))
+    parts = [(runs, Path(folder)) for runs, folder in job.split_into]
+    datasets = [dataset] * len(job.specs)
+    return split_group(datasets, job.specs, job.cfg, job.workspace, Path(job.checkpoints), job.split_at, parts, job.options)
 
 
 def _rebuild(job: PartJob, spec: RunSpec, result: TrainResult, stats: Stats) -> TrainResult:
@@ -126,6 +176,20 @@ def _rebuild(job: PartJob, spec: RunSpec, result: TrainResult, stats: Stats) -> 
     algo.load_model(str(Path(job.export_dir) / f"{spec.run}.pt"))
     algo.set_grad_step(result.total_steps)
     return replace(result, algo=algo)
+
+
+def part_folders(checkpoints: Path, n_parts: int) -> list[Path]:
+    """Every checkpoint folder :func:`train_group_in_workers` may use for ``n_parts`` parts, nested ones first."""
+    parts = [Path(checkpoints) / f"part-{i}" for i in range(n_parts)]
+    return [parts[0] / "head", parts[-1] / "tail", *parts] if n_parts == 2 else parts
+
+
+def handover_step(cfg: TrainConfig) -> int | None:
+    """Where an odd group's larger part hands its last run on: the multiple of the epoch and checkpoint
+    intervals nearest half of ``n_steps``; ``None`` when none lies strictly inside (too few steps to split)."""
+    unit = math.lcm(cfg.n_steps_per_epoch, cfg.checkpoint_every_steps)
+    step = round(cfg.n_steps / 2 / unit) * unit
+    return step if 0 < step < cfg.n_steps else None
 
 
 @dataclass(frozen=True)
@@ -156,38 +220,74 @@ def train_group_in_workers(
     options: StackedConfig,
     workers: int,
 ) -> list[TrainResult]:
-    """Train ``specs`` on ``dataset_dir`` as :func:`worker_layout` splits them, one spawned process per part;
-    results in ``specs`` order."""
+    """Train ``specs`` on ``dataset_dir`` as :func:`worker_layout` splits them, one spawned process per part
+    (two parts of m + 1 and m runs with the hand-over of the module docstring); results in ``specs`` order."""
     layout = worker_layout(len(specs), workers, options.torch_threads)
     parts, threads = layout.parts, layout.threads
     ctx = multiprocessing.get_context("spawn")  # the stage has trained or imported torch threads: no fork
-    results: list[TrainResult] = []
+    by_run: dict[int, TrainResult] = {}
     with tempfile.TemporaryDirectory(prefix="train-export-") as export_dir:
-        jobs = [
-            PartJob(
-                index=i,
+
+        def job(index: int, runs: Sequence[int], folder: Path, split_at: int = 0, split_into: SplitInto = ()) -> PartJob:
+            return PartJob(
+                index=index,
                 dataset_dir=str(dataset_dir),
-                specs=tuple(specs[j] for j in part),
+                specs=tuple(specs[j] for j in runs),
                 cfg=cfg,
                 workspace=workspace,
-                checkpoints=str(Path(checkpoints) / f"part-{i}"),
+                checkpoints=str(folder),
                 options=replace(options, torch_threads=threads),
                 export_dir=export_dir,
+                split_at=split_at,
+                split_into=split_into,
             )
-            for i, part in enumerate(parts)
-        ]
-        with ProcessPoolExecutor(len(jobs), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(_train_part, job) for job in jobs]
-            for job, future in zip(jobs, futures, strict=True):
-                names = ", ".join(s.run for s in job.specs)
-                try:
-                    part_results, part_stats = future.result()
-                except BrokenProcessPool as exc:
-                    raise TrainWorkerError(
-                        f"train: the worker of runs {names} died (killed or out of memory); "
-                        f"its checkpoints in {job.checkpoints} are kept: rerun to resume"
-                    ) from exc
-                except Exception as exc:
-                    raise TrainWorkerError(f"train: the worker of runs {names} failed: {type(exc).__name__}: {exc}") from exc
-                results += [_rebuild(job, spec, r, st) for spec, r, st in zip(job.specs, part_results, part_stats, strict=True)]
-    return results
+
+        folders = part_folders(checkpoints, len(parts))[-len(parts) :]
+        at = handover_step(cfg)
+        handover = at is not None and len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1
+        # (job, the spec indices of its runs): the head job hands its runs on and has no results itself.
+        later: list[tuple[PartJob, list[int]]] = []
+        if handover and at is not None:
+            keep, moved = list(parts[0])[:-1], parts[0][-1]
+            tail = folders[1] / "tail"
+            into = ((tuple(range(len(keep))), str(folders[0])), ((len(keep),), str(tail)))
+            first = [(job(0, parts[0], folders[0] / "head", at, into), []), (job(1, parts[1], folders[1]), list(parts[1]))]
+            later = [(job(0, keep, folders[0]), keep), (job(1, [moved], tail), [moved])]
+        else:
+            first = [(job(i, part, folders[i]), list(part)) for i, part in enumerate(parts)]
+        progress = os.environ.get("PIPELINE_PROGRESS")
+        with ProcessPoolExecutor(len(first), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(), progress)) as pool:
+            pending: dict[Future[Any], tuple[PartJob, list[int]]] = {
+                pool.submit(_split_part if j.split_at else _train_part, j): (j, runs) for j, runs in first
+            }
+            head_start = 0
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    part, runs = pending.pop(future)
+                    output = _result(part, future)
+                    if part.split_at:
+                        head_start = int(output)
+                        for j, later_runs in later:  # part 0's rest first: it takes the worker the head freed
+                            pending[pool.submit(_train_part, j)] = (j, later_runs)
+                        continue
+                    part_results, part_stats = output
+                    for k, spec, r, st in zip(runs, part.specs, part_results, part_stats, strict=True):
+                        by_run[k] = _rebuild(part, spec, r, st)
+        if handover:
+            moved_run = parts[0][-1]  # trained by two workers: report the head's resume point, not the hand-over
+            by_run[moved_run] = replace(by_run[moved_run], resumed_from_step=head_start)
+    return [by_run[k] for k in range(len(specs))]
+
+
+def _result(job: PartJob, future: Future[Any]) -> Any:
+    """A finished job's output, or :class:`TrainWorkerError` naming its runs."""
+    try:
+        return future.result()
+    except BrokenProcessPool as exc:
+        raise TrainWorkerError(
+            f"train: the worker of runs {job.names()} died (killed or out of memory); "
+            f"its checkpoints in {job.checkpoints} are kept: rerun to resume"
+        ) from exc
+    except Exception as exc:
+        raise TrainWorkerError(f"train: the worker of runs {job.names()} failed: {type(exc).__name__}: {exc}") from exc

@@ -32,7 +32,14 @@ d3rlpy's random draws, so a run's weights equal d3rlpy's bit for bit, in a
 group of any size. bf16 autocasts the matmuls and keeps activations in
 bf16, and takes a fused Adam and cheaper dropout draws (:meth:`_masks`):
 ~2x the fp32 throughput of a 9-run group on an AMX CPU, not bit-equal to
-anything but itself (a run still equals itself trained alone).
+anything but itself. A bf16 run still equals itself trained alone or in a
+group of any size (tests/test_stacked.py), where no kernel's path depends
+on K: the fused Adam only on tensors whose per-run blocks are whole vector
+units (:func:`adam_groups`); hidden units a multiple of 32 (batch norm's
+bf16 vectors); and every product of one member above 16^3 multiply-adds
+(PyTorch sends smaller bf16 products to another kernel, and a stacked
+product's size grows with K). The paper's network (256 units, batch 256)
+meets all three; a tiny test network (16 units, batch 32) does not.
 """
 
 from __future__ import annotations
@@ -100,12 +107,8 @@ class StackedTD3PlusBC:
         # the moments, 2.8x faster, 1e-7 apart, so only where bf16 has given up bit equality anyway.
         fast = self.precision == "bf16"
         betas = (cfg.adam_betas[0], cfg.adam_betas[1])
-        self.actor_optim = torch.optim.Adam(
-            self.policy.parameters(), lr=cfg.actor_lr, betas=betas, eps=cfg.adam_eps, foreach=not fast, fused=fast
-        )
-        self.critic_optim = torch.optim.Adam(
-            self.critics.parameters(), lr=cfg.critic_lr, betas=betas, eps=cfg.adam_eps, foreach=not fast, fused=fast
-        )
+        self.actor_optim = torch.optim.Adam(adam_groups(self.policy, fast), lr=cfg.actor_lr, betas=betas, eps=cfg.adam_eps)
+        self.critic_optim = torch.optim.Adam(adam_groups(self.critics, fast), lr=cfg.critic_lr, betas=betas, eps=cfg.adam_eps)
         self.generators = [torch.Generator(device=dev) for _ in range(k)]
         self._half_rows = half_dropout_rows(dev)
         self.grad_step = 0
@@ -307,6 +310,35 @@ class StackedTD3PlusBC:
             "grad_step": self.grad_step,
         }
 
+    def run_state(self, runs: Sequence[int]) -> dict[str, Any]:
+        """:meth:`state_dict` of runs ``runs`` only, in that order: what a group of just those runs, built
+        with their specs, loads (:meth:`load_state_dict`) to go on exactly as they would have here.
+
+        Every stacked tensor (weights, batch-norm statistics, Adam moments) keeps the rows of those runs'
+        members; what all runs share (the step counters, ``bn_batches``) is kept as it is.
+        """
+        if not runs or any(not 0 <= r < self.n_runs for r in runs):
+            raise ValueError(f"runs {list(runs)} are not a non-empty subset of this group's {self.n_runs}")
+        state = self.state_dict()
+
+        def rows(members: int) -> torch.Tensor:
+            return torch.tensor([r * members + m for r in runs for m in range(members)], device=self.device)
+
+        def pick(t: torch.Tensor, members: int) -> torch.Tensor:
+            return t if t.dim() == 0 else t.index_select(0, rows(members)).clone()
+
+        for name in ("policy", "targ_policy", "critics", "targ_critics"):
+            members = getattr(self, name).n_members
+            state[name] = {key: pick(t, members) for key, t in state[name].items()}
+        for name, members in (("actor_optim", 1), ("critic_optim", self.cfg.n_critics)):
+            optim = state[name]
+            optim["state"] = {
+                i: {key: pick(t, members) if isinstance(t, torch.Tensor) else t for key, t in s.items()}
+                for i, s in optim["state"].items()
+            }
+        state["generators"] = [state["generators"][r] for r in runs]
+        return state
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for name in ("policy", "targ_policy", "critics", "targ_critics"):
             getattr(self, name).load_state_dict(state[name])
@@ -317,6 +349,30 @@ class StackedTD3PlusBC:
         for g, s in zip(self.generators, state["generators"], strict=True):
             g.set_state(s.cpu())  # generator states are CPU byte tensors, for CUDA generators too
         self.grad_step = int(state["grad_step"])
+
+
+FUSED_ALIGN = 64  # floats: a multiple of every SIMD width and of the fused Adam's 16-float task unit
+
+
+def adam_groups(module: StackedD2RL, fused: bool) -> list[dict[str, Any]]:
+    """``module``'s parameters as Adam parameter groups, in their order (so the state's indices are the
+    parameters' own): foreach everywhere, or, with ``fused``, the fused kernel wherever a member's block
+    is a multiple of :data:`FUSED_ALIGN` floats.
+
+    Why not fused everywhere: the fused CPU kernel runs a vector loop over 16-float units and a scalar
+    tail, which round differently, and a (K, 6) head bias puts some runs' elements in the tail and others
+    not, depending on K. With every member's block aligned, each element takes the vector path whatever
+    the group, so a run comes out bit-identical alone or in a group of any size (tests/test_stacked.py);
+    the unaligned tensors (the heads' biases, a few floats per run) take the foreach kernels.
+    """
+    groups: list[dict[str, Any]] = []
+    for param in module.parameters():
+        fast = fused and param[0].numel() % FUSED_ALIGN == 0
+        if groups and groups[-1]["fused"] == fast:
+            groups[-1]["params"].append(param)
+        else:
+            groups.append({"params": [param], "fused": fast, "foreach": not fast})
+    return groups
 
 
 def run_means(x: torch.Tensor) -> torch.Tensor:
