@@ -13,6 +13,8 @@ so a stacked group of K runs makes K run-steps per update. Rows:
   and bf16 (where the CPU has AMX / AVX512-BF16);
 * the largest group split over ``--workers`` processes of one thread each
   (``train.workers``: what ``train@<group>`` does on a 2-core CPU), fp32 and bf16;
+  for an odd K on 2 workers both the static split and the stage's hand-over of
+  one run half way (``pipeline/stacked/parallel.py``);
 * with ``--compile``, the largest bf16 group with ``compile: true`` (the
   ReLU / batch-norm / dropout blocks fused by ``torch.compile``; its compile
   time is printed separately).
@@ -79,29 +81,39 @@ def stacked_rate(
     return k * rate, cpu
 
 
-def _part_rate(args: tuple[int, int, str, int, int, int, object]) -> tuple[float, float, float]:
-    """In a spawned process: one part of a split group on one thread; (start, end, CPU s) of its timed updates."""
-    k, offset, precision, steps, warmup, transitions, barrier = args
+def _part_rate(args: tuple[list[tuple[int, int, int]], str, int, int, object]) -> tuple[float, float, float]:
+    """In a spawned process: one worker's share of a split group on one thread, as segments of
+    (runs, first run's index, updates) trained one after another; (start, end, CPU s) of the timed updates."""
+    segments, precision, warmup, transitions, barrier = args
     torch.set_num_threads(1)
     cfg = TrainConfig()
     data = synthetic_dataset(transitions, episode_len=40)
     sampler = TransitionSampler(data, Workspace())
     mean, std = observation_stats(sampler.observations)
-    specs = [RunSpec(run=f"bench{offset + i}", material="soft", ratio=8, alpha=1.0, seed=offset + i) for i in range(k)]
-    trainer = init_trainer(cfg, specs, Workspace(), np.stack([mean] * k), np.stack([std] * k), StackedConfig(precision=precision))
-    rngs = [np.random.default_rng(offset + i) for i in range(k)]
-    for _ in range(warmup):
-        trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
+    trainers = []
+    for k, offset, _ in segments:
+        specs = [RunSpec(run=f"bench{offset + i}", material="soft", ratio=8, alpha=1.0, seed=offset + i) for i in range(k)]
+        options = StackedConfig(precision=precision)
+        trainer = init_trainer(cfg, specs, Workspace(), np.stack([mean] * k), np.stack([std] * k), options)
+        rngs = [np.random.default_rng(offset + i) for i in range(k)]
+        for _ in range(warmup):
+            trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
+        trainers.append((trainer, rngs))
     barrier.wait()  # type: ignore[attr-defined]
     t0, c0 = time.time(), time.process_time()
-    for _ in range(steps):
-        trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
+    for (trainer, rngs), (_, _, steps) in zip(trainers, segments, strict=True):
+        for _ in range(steps):
+            trainer.update([sampler.sample(cfg.batch_size, r) for r in rngs])
     return t0, time.time(), time.process_time() - c0
 
 
-def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, transitions: int) -> Rate:
+def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, transitions: int, handover: bool) -> Rate:
     """Run-steps/s of a K-run group split over ``workers`` processes of one thread each
-    (``train.workers``, :mod:`pipeline.stacked.parallel`): all parts' updates over the wall time they span."""
+    (``train.workers``, :mod:`pipeline.stacked.parallel`): all parts' updates over the wall time they span.
+
+    ``handover``: two parts of m + 1 and m runs as the stage trains them, the larger part's last run
+    handed to the other worker half way (m + 1 runs for steps / 2, then m; m runs, then the one for
+    steps / 2). Without it, the static split (one core idles while the larger part finishes)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -109,10 +121,17 @@ def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, tr
 
     ctx = multiprocessing.get_context("spawn")
     parts = partition(k, workers)
-    barrier = ctx.Manager().Barrier(len(parts))
-    with ProcessPoolExecutor(len(parts), mp_context=ctx) as pool:
-        jobs = [(len(r), r.start, precision, steps, warmup, transitions, barrier) for r in parts]
-        spans = list(pool.map(_part_rate, jobs))
+    if handover and len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1:
+        half, (a, b) = steps // 2, parts
+        plans = [
+            [(len(a), a.start, half), (len(a) - 1, a.start, steps - half)],
+            [(len(b), b.start, steps), (1, a.stop - 1, steps - half)],
+        ]
+    else:
+        plans = [[(len(r), r.start, steps)] for r in parts]
+    barrier = ctx.Manager().Barrier(len(plans))
+    with ProcessPoolExecutor(len(plans), mp_context=ctx) as pool:
+        spans = list(pool.map(_part_rate, [(plan, precision, warmup, transitions, barrier) for plan in plans]))
     wall = max(end for _, end, _ in spans) - min(start for start, _, _ in spans)
     return k * steps / wall, sum(cpu for _, _, cpu in spans) / wall
 
@@ -154,13 +173,14 @@ def main() -> None:
             )
             print(f"  done: stacked K={k} {precision}", flush=True)
     if args.workers > 1:
+        k = max(ks)
+        odd = args.workers == 2 and k % 2 == 1 and k > 1  # the stage hands a run over (parallel.py)
         for precision in precisions:
-            k = max(ks)
-            rows.append(
-                (f"stacked, {args.workers} workers x 1 thread", k, precision, args.workers,
-                 split_rate(k, args.workers, precision, args.steps, args.warmup, args.transitions))
-            )  # fmt: skip
-            print(f"  done: stacked K={k} {precision} in {args.workers} workers", flush=True)
+            for handover in (False, True) if odd else (False,):
+                name = f"stacked, {args.workers} workers x 1 thread" + (", hand-over" if handover else "")
+                rate = split_rate(k, args.workers, precision, args.steps, args.warmup, args.transitions, handover)
+                rows.append((name, k, precision, args.workers, rate))
+                print(f"  done: {name}, K={k} {precision}", flush=True)
     compile_s = None
     if args.compile:
         options = StackedConfig(precision=precisions[-1], torch_threads=threads, compile=True)

@@ -261,11 +261,17 @@ def train_group_in_workers(
                 pool.submit(_split_part if j.split_at else _train_part, j): (j, runs) for j, runs in first
             }
             head_start = 0
+            order = {id(j): i for i, (j, _) in enumerate([*first, *later])}
+            errors: list[tuple[int, TrainWorkerError]] = []  # every part runs to its end; the first part's is raised
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
                     part, runs = pending.pop(future)
-                    output = _result(part, future)
+                    try:
+                        output = _result(part, future)
+                    except TrainWorkerError as exc:
+                        errors.append((order[id(part)], exc))
+                        continue
                     if part.split_at:
                         head_start = int(output)
                         for j, later_runs in later:  # part 0's rest first: it takes the worker the head freed
@@ -274,6 +280,8 @@ def train_group_in_workers(
                     part_results, part_stats = output
                     for k, spec, r, st in zip(runs, part.specs, part_results, part_stats, strict=True):
                         by_run[k] = _rebuild(part, spec, r, st)
+            if errors:
+                raise min(errors, key=lambda e: e[0])[1]
         if handover:
             moved_run = parts[0][-1]  # trained by two workers: report the head's resume point, not the hand-over
             by_run[moved_run] = replace(by_run[moved_run], resumed_from_step=head_start)
