@@ -165,7 +165,7 @@ train:                        # pipeline/train.py TrainConfig, shared by every t
   update_actor_interval: 2
   device: cpu
   torch_threads: 0            # 0: every core (shared by the workers below); d3rlpy is fastest at 1
-  workers: 2                  # stacked on CPU: a group's runs split over this many processes (same bits as 1)
+  workers: 2                  # stacked on CPU: a group's runs split over this many processes (same bits as 1; an odd group on 2 hands one run over half way)
   keep_checkpoints: false
   backend: stacked            # stacked: a group's runs in one process (pipeline/stacked); d3rlpy: one by one
   precision: auto             # stacked: auto = bf16 where the CPU/GPU multiplies bf16 natively (AMX here), else fp32
