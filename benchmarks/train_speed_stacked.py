@@ -117,11 +117,11 @@ def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, tr
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from pipeline.stacked.parallel import partition
+    from pipeline.stacked.parallel import hands_over, partition
 
     ctx = multiprocessing.get_context("spawn")
     parts = partition(k, workers)
-    if handover and len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1:
+    if handover and hands_over(parts):
         half, (a, b) = steps // 2, parts
         plans = [
             [(len(a), a.start, half), (len(a) - 1, a.start, steps - half)],

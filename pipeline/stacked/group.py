@@ -146,14 +146,18 @@ class _Session:
     start_step: int
     wall_before: float
     elapsed: float
+    meta: dict[str, Any]  # the group checkpoint's latest.json fields, its fingerprint included
 
-    def rng_state(self, runs: Sequence[int]) -> dict[str, Any]:
+    def checkpoint_state(self, runs: Sequence[int]) -> dict[str, Any]:
         """The checkpoint ``state`` of runs ``runs`` (all of them: a group checkpoint's)."""
-        return {
-            "samplers": [self.rngs[k].bit_generator.state for k in runs],
-            "history": [self.history[k] for k in runs],
-            "wall_s": self.wall_before + self.elapsed,
-        }
+        return _checkpoint_state(self.rngs, self.history, runs, self.wall_before + self.elapsed)
+
+
+def _checkpoint_state(
+    rngs: Sequence[np.random.Generator], history: Sequence[list[dict[str, float]]], runs: Sequence[int], wall_s: float
+) -> dict[str, Any]:
+    """A group checkpoint's ``state`` for runs ``runs``: sampler RNG states, loss histories, wall time."""
+    return {"samplers": [rngs[k].bit_generator.state for k in runs], "history": [history[k] for k in runs], "wall_s": wall_s}
 
 
 def _train(
@@ -220,16 +224,13 @@ def _train(
                     on_epoch(k, step, history[k][-1])
             epoch, epoch_t0, epoch_step0 = [], now, step
         if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
-            state = {
-                "samplers": [r.bit_generator.state for r in rngs],
-                "history": history,
-                "wall_s": wall_before + time.perf_counter() - t0,
-            }
+            state = _checkpoint_state(rngs, history, range(len(specs)), wall_before + time.perf_counter() - t0)
             save_group_checkpoint(checkpoints, trainer, state, meta)
         if after_step is not None:
             after_step(step)
     bar.close()
-    return _Session(trainer, samplers, rngs, stats, digests, history, last, start_step, wall_before, time.perf_counter() - t0)
+    elapsed = time.perf_counter() - t0
+    return _Session(trainer, samplers, rngs, stats, digests, history, last, start_step, wall_before, elapsed, meta)
 
 
 def train_group(
@@ -296,10 +297,7 @@ def split_group(
     options = options or StackedConfig()
     head = read_latest(Path(checkpoints))
     if head is None or head.get("step") != at_step:  # at_step off the checkpoint interval: a rerun starts here
-        fingerprint = group_fingerprint(cfg, specs, workspace, run.digests, run.trainer)
-        save_group_checkpoint(
-            checkpoints, run.trainer, run.rng_state(range(len(specs))), {**(checkpoint_meta or {}), "fingerprint": fingerprint}
-        )
+        save_group_checkpoint(checkpoints, run.trainer, run.checkpoint_state(range(len(specs))), run.meta)
     for runs, folder in parts:
         sub_specs = [specs[k] for k in runs]
         sub = init_trainer(
@@ -316,5 +314,5 @@ def split_group(
         if done is not None and done.get("fingerprint") == fingerprint and int(done.get("step", -1)) >= at_step:
             continue
         meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
-        save_group_checkpoint(Path(folder), sub, run.rng_state(runs), meta)
+        save_group_checkpoint(Path(folder), sub, run.checkpoint_state(runs), meta)
     return run.start_step

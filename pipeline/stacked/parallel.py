@@ -184,6 +184,11 @@ def part_folders(checkpoints: Path, n_parts: int) -> list[Path]:
     return [parts[0] / "head", parts[-1] / "tail", *parts] if n_parts == 2 else parts
 
 
+def hands_over(parts: Sequence[range]) -> bool:
+    """Whether :func:`train_group_in_workers` hands a run over: two parts of m + 1 and m runs, m >= 1."""
+    return len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1
+
+
 def handover_step(cfg: TrainConfig) -> int | None:
     """Where an odd group's larger part hands its last run on: the multiple of the epoch and checkpoint
     intervals nearest half of ``n_steps``; ``None`` when none lies strictly inside (too few steps to split)."""
@@ -244,7 +249,7 @@ def train_group_in_workers(
 
         folders = part_folders(checkpoints, len(parts))[-len(parts) :]
         at = handover_step(cfg)
-        handover = at is not None and len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1
+        handover = at is not None and hands_over(parts)
         # (job, the spec indices of its runs): the head job hands its runs on and has no results itself.
         later: list[tuple[PartJob, list[int]]] = []
         if handover and at is not None:
