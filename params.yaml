@@ -147,7 +147,7 @@ augment:                      # pipeline/augment.py AugmentConfig (paper §III-C
 train:                        # pipeline/train.py TrainConfig, shared by every train@<group>
   n_steps: 8000               # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before train.workers
   n_steps_per_epoch: 500
-  checkpoint_every_steps: 1000
+  checkpoint_every_steps: 1000  # a multiple of n_steps_per_epoch (a resume then logs the same epoch means)
   batch_size: 256
   gamma: 0.95
   actor_lr: 1.0e-4
@@ -173,12 +173,13 @@ train:                        # pipeline/train.py TrainConfig, shared by every t
 # The runs, one evaluate_sim@<key> stage each, trained by train@<material>-<ratio>
 # (train_groups). Keys are free-form run names without dots (DVC's `-S` splits
 # keys on dots: `p` stands for the decimal point). `alpha: select`: the alpha
-# its group chooses on TRAINING goals among the group's numeric-alpha runs
+# its group chooses on selection goals (validation; training goals where
+# ingest.n_val_episodes is 0, never test) among the group's numeric-alpha runs
 # (processed/models/<group>/selection.json); Table I pools, per material, the
 # runs at that alpha, one per seed (seed 0 from the sweep, seeds 1-2 here).
 # 1. augmentation sweep on soft at alpha 2.5 (Fig. 5 left); 2. alpha sweep on
 # soft 8x (Fig. 5 right; its 2.5 point is soft-8x-a2p5-s0), with the low
-# values the 3000-step budget favours; 3. the same alpha grid on elastic 8x.
+# values the short default budget favours; 3. the same alpha grid on elastic 8x.
 experiments:
   soft-1x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 1, alpha: 2.5, seed: 0, strategy: intra}
   soft-4x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 4, alpha: 2.5, seed: 0, strategy: intra}
@@ -216,7 +217,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   s_shape_ratio: 0.25         # both excursions >= straight_tol_m, the smaller >= this share of the larger: "s_shape"
   class_shortfall: s_shape_stand_in   # a balanced class short of goals (no straight goal in the default pool): nearest S-shapes stand in
   protocols: [paper, inversion, random, single]   # test-goal evaluations (Table I has every one)
-  selection_protocols: [paper, inversion]         # train-goal evaluations that tune k/gain and choose alpha
+  selection_protocols: [paper, inversion]         # selection-goal evaluations that tune k/gain and choose alpha
   single_hold_s: 15.0         # single protocol: each goal alone from the straight start, long enough for the timing law
   n_single_goals: 12          # single protocol in sim mode: the first N test goals in collection order (0: all 40)
   n_single_goals_robot: 2
@@ -228,7 +229,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
 baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 2013 diminishing rigidity)
   k: 1.0                      # per metre (paper: 1); baseline@<material> uses the (k, gain) tuned below
   gain: 1.0                   # 1/s
-  tuning:                     # grid tuned on TRAINING goals by baseline@<material> (reports/selection/<material>.json)
+  tuning:                     # grid tuned on selection goals by baseline@<material> (reports/selection/<material>.json)
     k_per_m: [1.0, 3.0, 10.0, 30.0]
     gain: [0.5, 1.0, 2.0]
   damping: 0.05

@@ -49,7 +49,11 @@ from pipeline.config import check, check_range
 
 @dataclass(frozen=True)
 class BaselineGrid:
-    """``baseline.tuning``: the (k, gain) grid tuned on training goals (every pair is evaluated).
+    """``baseline.tuning``: the (k, gain) grid tuned on selection goals (every pair is evaluated).
+
+    Selection goals are the validation episodes' where ingest wrote a
+    validation split, else the training episodes' (never test goals:
+    :func:`pipeline.evaluation.protocol.selection_split`).
 
     k spans a rope that bends within ~3 cm (30 /m) to a nearly rigid one
     (1 /m, the paper's value in our units); the gain halves or doubles the
@@ -81,7 +85,7 @@ class BaselineConfig:
     max_speed_mps: float = 0.05  # per-gripper translational speed limit of the servo command
     max_yaw_rate_rps: float = 0.3  # per-gripper yaw-rate limit of the servo command
     max_gripper_distance_m: float = 0.53  # stretching constraint (below the 0.55 m DLO length)
-    tuning: BaselineGrid = BaselineGrid()  # the grid stages/select.py tunes k and gain on, over training goals
+    tuning: BaselineGrid = BaselineGrid()  # the grid stages/select.py tunes k and gain on, over selection goals
 
     def with_gains(self, k: float, gain: float) -> BaselineConfig:
         """This config with another (k, gain), e.g. a grid point or the selected one."""

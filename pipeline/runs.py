@@ -5,8 +5,9 @@ A *run* is one params.yaml ``experiments`` entry: its key is the run name
 folder), its value the settings it trains with. Runs on the same dataset
 form a *train group* (:attr:`RunSpec.group`, ``<material>-<ratio>``), which
 ``train@<group>`` trains together (:mod:`pipeline.train_group`). A run's α
-is a number, or ``select``: the α its group chooses on TRAINING goals among
-the group's numeric-α runs. Train, evaluation and the report all read runs
+is a number, or ``select``: the α its group chooses on selection goals (validation,
+or training where there is no validation split; never test) among the
+group's numeric-α runs. Train, evaluation and the report all read runs
 through :func:`load_experiments` / :class:`RunSpec`, so they agree on what
 a valid run is (α > 0 or ``select``, ratio ≥ 1, a known material and
 strategy).
@@ -25,7 +26,7 @@ from pipeline.config import MATERIALS, ConfigError, check, check_range, from_map
 
 STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pipeline.augment
 
-SELECT = "select"  # experiments.<run>.alpha: chosen by train@<group> on training goals
+SELECT = "select"  # experiments.<run>.alpha: chosen by train@<group> on selection goals
 SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: the group's alpha choice and Table I runs
 NO_SELECTION = "no selection"  # its "source" for a group without select runs
 

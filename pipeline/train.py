@@ -95,7 +95,7 @@ class TrainConfig:
 
     n_steps: int = 3000  # gradient steps (paper: 1e6)
     n_steps_per_epoch: int = 500  # losses are averaged and logged once per epoch
-    checkpoint_every_steps: int = 1000  # full-model checkpoint interval
+    checkpoint_every_steps: int = 1000  # full-model checkpoint interval: a multiple of n_steps_per_epoch
     batch_size: int = 256
     gamma: float = 0.95  # paper's hyperparameter search
     actor_lr: float = 1e-4
@@ -149,6 +149,14 @@ class TrainConfig:
             self.backend == "stacked" or self.precision == "fp32",
             f"{prefix}.precision",
             f"{self.precision!r} needs backend 'stacked' (d3rlpy trains in fp32)",
+        )
+        # A checkpoint keeps the committed epochs' loss means, not a half epoch's losses: resumed from
+        # inside an epoch, that epoch's logged mean would cover only its second part (losses.csv, MLflow).
+        check(
+            self.checkpoint_every_steps % self.n_steps_per_epoch == 0,
+            f"{prefix}.checkpoint_every_steps",
+            f"must be a multiple of {prefix}.n_steps_per_epoch={self.n_steps_per_epoch}, got {self.checkpoint_every_steps}"
+            " (a run resumed inside an epoch would log a different mean loss for that epoch)",
         )
 
 

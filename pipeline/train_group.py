@@ -18,13 +18,13 @@ stage trains a group in (at most) two phases:
 The choice is written to ``<models>/<group>/selection.json``
 (:data:`pipeline.runs.SELECTION_FILE`, :func:`selection_record`); its ``runs`` are
 Table I's RL runs of the group (the fixed runs at the chosen α and the
-select runs, one per seed). Each candidate's train-goal metrics are kept in
+select runs, one per seed). Each candidate's selection-goal metrics are kept in
 its model folder (:data:`TRAIN_GOALS_FILE`).
 
 Incremental: ``<models>/<group>`` is a persistent DVC output. A run whose
 model folder records the same :func:`model_fingerprint` (train config, run
 spec with its resolved α, workspace, dataset digest, backend and resolved
-precision) is kept as it is, and a train-goal evaluation whose config digest
+precision) is kept as it is, and a selection-goal evaluation whose config digest
 matches is reused; so editing one run retrains that run only, and the other
 runs' folders (and their evaluations) stay untouched. Folders of runs no
 longer in the group are removed.
@@ -137,7 +137,7 @@ def read_train_goals(model_dir: Path, config_digest: str, goal_split: str = "tra
 
 
 def choose_alpha(fixed: Sequence[RunSpec], scores: Mapping[str, float | None]) -> tuple[float, list[dict[str, Any]]]:
-    """The α with the lowest mean train-goal score over its seeds (ties: the smaller α), and every candidate."""
+    """The α with the lowest mean selection-goal score over its seeds (ties: the smaller α), and every candidate."""
     by_alpha: dict[float, list[RunSpec]] = {}
     for r in fixed:
         by_alpha.setdefault(float(r.alpha or 0.0), []).append(r)
@@ -155,7 +155,7 @@ def choose_alpha(fixed: Sequence[RunSpec], scores: Mapping[str, float | None]) -
         )
     scored = [c for c in candidates if c["train_rmse_mean"] is not None]
     if not scored:
-        raise ConfigError("train group: no candidate run has a usable train-goal RMSE; cannot select alpha")
+        raise ConfigError("train group: no candidate run has a usable selection-goal RMSE; cannot select alpha")
     best = min(scored, key=lambda c: (c["train_rmse_mean"], c["alpha"]))
     return float(best["alpha"]), candidates
 

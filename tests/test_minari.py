@@ -225,7 +225,7 @@ def test_d3rlpy_trains_the_same_from_the_minari_copy(exported: tuple[Path, Path,
     from pipeline.workspace import Workspace
 
     folder, root, dataset_id = exported
-    cfg = TrainConfig(n_steps=6, n_steps_per_epoch=3, checkpoint_every_steps=100, batch_size=16, hidden_units=16, n_layers=2)
+    cfg = TrainConfig(n_steps=6, n_steps_per_epoch=3, checkpoint_every_steps=99, batch_size=16, hidden_units=16, n_layers=2)
     spec = RunSpec(run="tiny", material="soft", ratio=3, alpha=2.5, seed=0, strategy="intra", study="unit")
     own = train_policy(read_dataset(folder), cfg, spec, Workspace(), tmp_path / "own")
     copy = train_policy(read_goal_dataset(open_dataset(root, dataset_id)), cfg, spec, Workspace(), tmp_path / "copy")

@@ -56,12 +56,12 @@ from pipeline.train import (
 )
 from pipeline.workspace import Workspace
 
-TINY = TrainConfig(n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
+TINY = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
 FP32 = StackedConfig(precision="fp32", torch_threads=1)
 # bf16 runs are independent of their group where the network is not tiny (pipeline.stacked.trainer's
 # docstring): 64 units (whole bf16 vectors of batch-norm channels), batch 128 (every product of one
 # member above PyTorch's 16^3 threshold for its oneDNN kernel). TINY's 16 units and batch 32 are not.
-BF16_SAFE = TrainConfig(n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2)
+BF16_SAFE = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2)
 
 
 BIT_EXACT = blas_matches_linear(TINY.batch_size)
@@ -151,7 +151,7 @@ def test_stacked_run_is_the_d3rlpy_run_of_train_policy(datasets: list[GoalDatase
     ref = train_policy(datasets[0], TINY, _spec(0), Workspace(), tmp_path / "ref")
     (got,) = train_group([datasets[0]], [_spec(0)], TINY, Workspace(), tmp_path / "stacked", FP32)
     _assert_same_algo(ref.algo, got.algo)
-    assert [h["step"] for h in got.history] == [h["step"] for h in ref.history] == [10, 20]
+    assert [h["step"] for h in got.history] == [h["step"] for h in ref.history] == [5, 10, 15, 20]
     for name in ("critic_loss", "actor_loss", "bc_loss"):
         assert got.losses[name] == pytest.approx(ref.losses[name], rel=1e-6)
 
@@ -205,7 +205,7 @@ def test_killed_group_resumes_to_the_uninterrupted_result(datasets: list[GoalDat
     for ref, got in zip(reference, resumed, strict=True):
         assert got.resumed_from_step == 10 and got.total_steps == 20 and got.algo.grad_step == 20
         _assert_same_algo(ref.algo, got.algo)
-        assert [h["step"] for h in got.history] == [10, 20]
+        assert [h["step"] for h in got.history] == [5, 10, 15, 20]
         assert got.losses == ref.losses
     # Another group (here: another alpha) never resumes this checkpoint.
     with pytest.warns(UserWarning, match="another config"):
@@ -241,7 +241,7 @@ def test_a_split_group_goes_on_as_the_whole_group(datasets: list[GoalDataset], t
 
 def test_split_group_and_run_state_refuse_bad_requests(datasets: list[GoalDataset], tmp_path: Path) -> None:
     specs = [_spec(0), _spec(1)]
-    with pytest.raises(ValueError, match="at_step=7 must be a multiple of n_steps_per_epoch=10"):
+    with pytest.raises(ValueError, match="at_step=7 must be a multiple of n_steps_per_epoch=5"):
         split_group([datasets[0]] * 2, specs, TINY, Workspace(), tmp_path / "h", 7, [([0], tmp_path / "a")], FP32)
     with pytest.raises(ValueError, match="at_step=20 must be"):
         split_group([datasets[0]] * 2, specs, TINY, Workspace(), tmp_path / "h", 20, [([0], tmp_path / "a")], FP32)

@@ -40,7 +40,7 @@ from stages import train as train_stage
 REPO = Path(__file__).resolve().parents[1]
 TINY = TrainConfig(
     n_steps=20,
-    n_steps_per_epoch=10,
+    n_steps_per_epoch=5,
     checkpoint_every_steps=5,
     batch_size=32,
     hidden_units=16,
@@ -135,7 +135,7 @@ def test_sampler_matches_d3rlpy_transition_picker(dataset: GoalDataset) -> None:
 def test_train_exports_a_torch_only_policy_within_bounds(dataset: GoalDataset, tmp_path: Path) -> None:
     result = train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "ckpt")
     assert result.total_steps == 20 and result.algo.grad_step == 20 and result.resumed_from_step == 0
-    assert [h["step"] for h in result.history] == [10, 20]
+    assert [h["step"] for h in result.history] == [5, 10, 15, 20]
     assert {"critic_loss", "actor_loss", "bc_loss"} <= set(result.losses)
     out = tmp_path / "model"
     export_model(out, result, {"run": "tiny"}, final_metrics(result))

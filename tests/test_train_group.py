@@ -173,7 +173,7 @@ def test_choose_alpha_ignores_missing_and_nan_scores() -> None:
     assert by_alpha[2.0]["train_rmse_mean"] is None and by_alpha[2.0]["n_seeds_scored"] == 0
     assert choose_alpha(FIXED, {**scores, "a2-s1": float("inf"), "a3-s0": 0.2})[0] == 3.0
     for unusable in ({}, {r.run: None for r in FIXED}, {r.run: math.nan for r in FIXED}):
-        with pytest.raises(ConfigError, match="no candidate run has a usable train-goal RMSE"):
+        with pytest.raises(ConfigError, match="no candidate run has a usable selection-goal RMSE"):
             choose_alpha(FIXED, unusable)
 
 
@@ -609,7 +609,7 @@ def test_handover_step_is_half_way_on_both_intervals() -> None:
 
     assert handover_step(cfg(8000, 500, 1000)) == 4000
     assert handover_step(cfg(3000, 500, 1000)) == 2000  # 1.5 rounds to 2 intervals
-    assert handover_step(cfg(400, 20, 30)) == 180  # a multiple of both
+    assert handover_step(cfg(400, 20, 60)) == 180  # a multiple of both
     assert handover_step(cfg(20, 10, 20)) is None  # no multiple of 20 strictly inside
 
 
@@ -734,6 +734,14 @@ def test_stage_refusals_name_the_key(
     assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
     err = capsys.readouterr().err
     assert "train.precision" in err and "stacked" in err
+    # A checkpoint inside an epoch would make a resumed run log another mean loss for that epoch.
+    params = write_params(tmp_path / "ckpt", GROUP_RUNS)
+    data = yaml.safe_load(params.read_text())
+    data["train"]["checkpoint_every_steps"] = 15
+    params.write_text(yaml.safe_dump(data, sort_keys=False))
+    assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
+    err = capsys.readouterr().err
+    assert "train.checkpoint_every_steps" in err and "multiple of train.n_steps_per_epoch=10, got 15" in err
     # A select run needs the tracked folder's train goals.
     params = write_params(tmp_path / "sel", GROUP_RUNS, backend="d3rlpy")
     assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2

@@ -66,7 +66,7 @@ class EvaluateConfig:
     start_x_m: float = 0.5  # the DLO starts straight along this x line (paper: 0.5 m)
     sim_log_camera: bool = False  # also render and log camera frames in sim mode (slow)
     protocols: tuple[str, ...] = PROTOCOLS  # what a test-goal evaluation runs (paper always)
-    selection_protocols: tuple[str, ...] = (PAPER, INVERSION)  # what a train-goal (tuning) evaluation runs and averages
+    selection_protocols: tuple[str, ...] = (PAPER, INVERSION)  # what a selection-goal (tuning) evaluation runs and averages
     single_hold_s: float = 15.0  # hold of the single protocol: long enough for the timing law to arrive
     n_single_goals: int = 0  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
@@ -138,7 +138,7 @@ class EvaluateConfig:
         return min(n, n_pool)
 
     def protocols_for(self, goal_split: str) -> tuple[str, ...]:
-        """A test-goal evaluation runs ``protocols``; a train-goal (tuning) one ``selection_protocols``."""
+        """A test-goal evaluation runs ``protocols``; a selection-goal (tuning) one ``selection_protocols``."""
         return self.protocols if goal_split == "test" else self.selection_protocols
 
 
