@@ -199,7 +199,6 @@ class GroupTrainer:
                 },
                 "observation_layout": OBSERVATION_LAYOUT,
                 "action_layout": ACTION_LAYOUT,
-                "git_commit": experiment.git_commit()[0],
                 "versions": versions(),
             }
             metrics = final_metrics(result)

@@ -408,7 +408,7 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     for run in (LOW, HIGH, SEL):
         torch.testing.assert_close(load_policy(out / run / "policy.pt")(x), load_policy(stacked_out / run / "policy.pt")(x))
     # One finished MLflow run per trained policy, named after it, with the alpha it trained at.
-    from pipeline.experiment import find_run_id, make_client
+    from pipeline.experiment import find_run_id, git_commit, make_client
 
     for run in (LOW, HIGH, SEL):
         config = read_json(out / run / "config.json")
@@ -416,6 +416,9 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
         assert tracked_run.info.run_name == run and tracked_run.info.status == "FINISHED"
         assert tracked_run.data.tags["train_group"] == GROUP and tracked_run.data.tags["model_dir"] == str(out / run)
         assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]
+        # The commit is provenance of the MLflow run, not part of the DVC output: a model folder is a pure
+        # function of its code, params and data, so a repro at a later commit matches the committed dvc.lock.
+        assert "git_commit" not in config and tracked_run.data.tags["git_commit"] == git_commit()[0]
 
 
 def test_a_validation_split_moves_the_alpha_selection_onto_its_goals(
