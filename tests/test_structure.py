@@ -233,3 +233,13 @@ def test_deps_check_sees_transitive_imports() -> None:
 def test_modules_stay_small(path: Path) -> None:
     n = len(path.read_text().splitlines())
     assert n <= MAX_MODULE_LINES, f"{path.relative_to(REPO)} has {n} lines: split it by concept"
+
+
+def test_dvc_reads_its_lock_with_the_c_yaml_parser() -> None:
+    """dvc parses dvc.lock with ruamel's safe loader, which falls back to pure Python without
+    ruamel.yaml.clib: a no-op `dvc repro` of the default pipeline then takes about twice as long."""
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    assert yaml.Parser.__module__.startswith("ruamel.yaml.clib"), yaml.Parser
+    assert yaml.load("a: [1, 2]") == {"a": [1, 2]}
