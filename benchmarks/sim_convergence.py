@@ -41,6 +41,10 @@ gripper and the rope end it holds (the weld and fingertip mass were tuned at
 the reference included, to MuJoCo's harder friction model: the question is
 whether the friction table's creep, and with it the creep-timing error,
 goes away when friction holds (docs/results.md).
+
+``--iterations N`` caps the Newton solver's iterations of the rods under test
+only (the reference and the check rod keep MuJoCo's 100): does a cheaper,
+inexact solve (``benchmarks/sim_solver.py``) move the settled shapes?
 """
 
 from __future__ import annotations
@@ -104,12 +108,21 @@ class Settled:
 
 
 def settle(
-    cfg: SimConfig, rig: RigConfig, material: str, legs: list, frictionless: bool, opts: argparse.Namespace, rest_s: float | None
+    cfg: SimConfig,
+    rig: RigConfig,
+    material: str,
+    legs: list,
+    frictionless: bool,
+    opts: argparse.Namespace,
+    rest_s: float | None,
+    iterations: int | None = None,
 ) -> Settled:
     """Run the legs, then rest ``rest_s``, or (None) until no point moved more than ``opts.tol_mm`` over the
     last 0.5 s (checked every 0.25 s after ``opts.min_s``; at most ``opts.max_s``)."""
     r = SimRig(cfg, rig, material)
     contact_options(r.sim.model, opts)
+    if iterations:
+        r.sim.model.opt.iterations = iterations
     if frictionless:
         r.sim.model.geom_condim[:] = 1  # normal force only; read by the collision code at every step
     t0 = time.process_time()
@@ -147,7 +160,7 @@ def scenarios(motions: dict, materials, frictions: tuple) -> list[tuple[str, flo
     return [(m, mu, k) for k in motions for m in materials for mu in frictions]
 
 
-def run_set(base, rig, n, dt, cases, motions, args, rests: dict | None = None) -> dict:
+def run_set(base, rig, n, dt, cases, motions, args, rests: dict | None = None, iterations: int | None = None) -> dict:
     """Settle every case; with ``rests`` (case -> Settled) rest exactly as long as those did."""
     out = {}
     fmu = args.frictionless_mu
@@ -157,7 +170,7 @@ def run_set(base, rig, n, dt, cases, motions, args, rests: dict | None = None) -
         table = (1e-3 if fmu is None else fmu) if mu == FRICTIONLESS else mu
         cfg = dataclasses.replace(base, n_segments=n, timestep_s=dt, table_friction=table)
         rest = None if rests is None else rests[(m, mu, k)].rest_s
-        out[(m, mu, k)] = settle(cfg, rig, m, motions[k], mu == FRICTIONLESS and fmu is None, args, rest)
+        out[(m, mu, k)] = settle(cfg, rig, m, motions[k], mu == FRICTIONLESS and fmu is None, args, rest, iterations)
     return out
 
 
@@ -193,6 +206,9 @@ def main() -> None:
     parser.add_argument("--impratio", type=float, default=1.0, help="frictional-to-normal impedance ratio (the sim's: 1)")
     parser.add_argument("--noslip", type=int, default=0, help="no-slip solver iterations (the sim's: 0)")
     parser.add_argument("--frictionless-mu", type=float, default=None, help="use this elliptic-cone friction instead of condim 1")
+    parser.add_argument(
+        "--iterations", type=int, default=0, help="cap the solver iterations of the rods under test (0: MuJoCo's 100)"
+    )
     args = parser.parse_args()
     params = Params.read(args.params)
     base, rig = params.section(SimConfig, "sim"), params.section(RigConfig, "rig")
@@ -203,11 +219,12 @@ def main() -> None:
     nb_cases = scenarios({k: 0 for k in args.taut}, mats, frictions) + scenarios({k: 0 for k in args.bent}, mats, (FRICTIONLESS,))
     bk_cases = scenarios(bk_motions, mats, frictions)
     fl = "condim 1" if args.frictionless_mu is None else f"elliptic mu {args.frictionless_mu:g}"
-    print(f"contact: {args.cone} cone, impratio {args.impratio:g}, {args.noslip} no-slip iterations")
+    print(f"contact: {args.cone} cone, impratio {args.impratio:g}, {args.noslip} no-slip iterations; "
+          f"solver iterations of the rods under test: {args.iterations or 'MuJoCo default'}")  # fmt: skip
     wall0, cpu0 = time.time(), time.process_time()
 
-    def run(n, dt, cases, motions, rests=None):
-        return run_set(base, rig, n, dt, cases, motions, args, rests)
+    def run(n, dt, cases, motions, rests=None, iterations=None):
+        return run_set(base, rig, n, dt, cases, motions, args, rests, iterations)
 
     print(
         f"{len(nb_cases)} non-bifurcating scenarios ({len(args.taut)} taut motions x {len(mats)} materials x table "
@@ -250,8 +267,8 @@ def main() -> None:
     for n in args.segments:
         for dt in args.timesteps:
             try:
-                nb = run(n, dt, nb_cases, nb_motions, ref_nb)
-                bk = run(n, dt, bk_cases, bk_motions, ref_bk)
+                nb = run(n, dt, nb_cases, nb_motions, ref_nb, args.iterations)
+                bk = run(n, dt, bk_cases, bk_motions, ref_bk, args.iterations)
             except SimUnstableError as exc:
                 print(f"{n:4d} {dt * 1000:5g} | unstable: {exc}", flush=True)
                 continue
