@@ -45,6 +45,7 @@ go through :func:`open_run` or :func:`log_metrics_to_run`;
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import math
 import os
@@ -264,10 +265,25 @@ def _size_and_count(path: Path) -> tuple[int, int]:
     return sum(p.stat().st_size for p in files), len(files)
 
 
+# libyaml's parser where PyYAML was built with it: the default pipeline's dvc.lock is ~300 KB, which the
+# pure-Python parser took seconds to read, in every stage that logs its inputs.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def _lock_entries(lock_path: Path) -> list[dict[str, Any]]:
     try:
-        lock = yaml.safe_load(lock_path.read_text()) or {}
-    except (OSError, yaml.YAMLError):
+        text = lock_path.read_text()
+    except OSError:
+        return []
+    return _parse_lock_entries(text)
+
+
+@functools.lru_cache(maxsize=4)
+def _parse_lock_entries(text: str) -> list[dict[str, Any]]:
+    """The lock's out and dep records, parsed once per content of the file (read every time: cheap)."""
+    try:
+        lock = yaml.load(text, Loader=_YAML_LOADER) or {}  # noqa: S506 (a safe loader)
+    except yaml.YAMLError:
         return []
     entries: list[dict[str, Any]] = []
     stages = lock.get("stages", {}) if isinstance(lock, dict) else {}

@@ -191,6 +191,11 @@ def test_dvc_lock_digest_preferred_when_current(tmp_path: Path) -> None:
     (data / "episode_000001.parquet").write_bytes(b"more")
     digest, source = dataset_digest(data, root=tmp_path)
     assert source == "content" and digest == experiment.content_digest(data)
+    # The lock is parsed once per version of the file: a rewritten lock (a stage that ran since) is read again.
+    size = sum(p.stat().st_size for p in data.rglob("*") if p.is_file())
+    lock["stages"]["track@soft"]["outs"][0].update(md5="fedcba9876543210fedcba9876543210.dir", size=size, nfiles=3)
+    (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
+    assert dataset_digest(data, root=tmp_path) == ("fedcba9876543210fedcba9876543210.dir", "dvc.lock")
 
 
 _WORKER = textwrap.dedent(
