@@ -6,21 +6,23 @@ stages:
       deps:
       - stages/collect.py
       - pipeline/__init__.py
-      - pipeline/collect.py
-      - pipeline/collect_sessions.py
-      - pipeline/config.py
-      - pipeline/control.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/logs.py
-      - pipeline/progress.py
-      - pipeline/rig.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/sim.py
-      - pipeline/stage.py
-      - pipeline/workspace.py
+      - pipeline/collect/collection.py
+      - pipeline/collect/sessions.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
+      - pipeline/train/runs.py
       params:
       - sim
       - rig
@@ -37,22 +39,25 @@ stages:
       deps:
       - stages/ingest.py
       - pipeline/__init__.py
-      - pipeline/config.py
-      - pipeline/episodes.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/ingest.py
-      - pipeline/ingest_align.py
-      - pipeline/ingest_output.py
-      - pipeline/ingest_quality.py
-      - pipeline/ingest_sources.py
-      - pipeline/layout.py
-      - pipeline/logs.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/stage.py
-      - pipeline/workspace.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/ingest/align.py
+      - pipeline/ingest/config.py
+      - pipeline/ingest/ingestion.py
+      - pipeline/ingest/output.py
+      - pipeline/ingest/quality.py
+      - pipeline/ingest/sources.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/train/runs.py
       - raw/sim/${item}
       params:
       - logs
@@ -69,15 +74,17 @@ stages:
       deps:
       - stages/track.py
       - pipeline/__init__.py
-      - pipeline/config.py
-      - pipeline/episodes.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/layout.py
-      - pipeline/progress.py
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/stage.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
       - pipeline/tracking/__init__.py
       - pipeline/tracking/config.py
       - pipeline/tracking/episodes.py
@@ -85,7 +92,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
-      - pipeline/workspace.py
+      - pipeline/train/runs.py
       - processed/${item}/episodes
       - processed/${item}/meta
       params:
@@ -104,17 +111,19 @@ stages:
     deps:
     - stages/augment.py
     - pipeline/__init__.py
-    - pipeline/augment.py
-    - pipeline/config.py
-    - pipeline/episodes.py
-    - pipeline/experiment.py
-    - pipeline/files.py
-    - pipeline/layout.py
-    - pipeline/progress.py
-    - pipeline/runs.py
-    - pipeline/shape.py
-    - pipeline/stage.py
-    - pipeline/workspace.py
+    - pipeline/core/config.py
+    - pipeline/core/errors.py
+    - pipeline/core/files.py
+    - pipeline/core/mdp.py
+    - pipeline/core/progress.py
+    - pipeline/core/provenance.py
+    - pipeline/core/shape.py
+    - pipeline/core/workspace.py
+    - pipeline/dataset/episodes.py
+    - pipeline/dataset/relabel.py
+    - pipeline/edges/cli.py
+    - pipeline/edges/mlflow_runs.py
+    - pipeline/train/runs.py
     - processed/${item.material}/tracked
     params:
     - augment
@@ -131,11 +140,18 @@ stages:
       deps:
       - stages/train.py
       - pipeline/__init__.py
-      - pipeline/augment.py
-      - pipeline/baseline.py
-      - pipeline/config.py
-      - pipeline/control.py
-      - pipeline/episodes.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/dataset/relabel.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
@@ -145,26 +161,13 @@ stages:
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
+      - pipeline/evaluation/servo.py
       - pipeline/evaluation/tuning.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/layout.py
-      - pipeline/logs.py
-      - pipeline/networks.py
-      - pipeline/progress.py
-      - pipeline/rig.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/sim.py
-      - pipeline/stacked/__init__.py
-      - pipeline/stacked/bridge.py
-      - pipeline/stacked/group.py
-      - pipeline/stacked/nets.py
-      - pipeline/stacked/options.py
-      - pipeline/stacked/parallel.py
-      - pipeline/stacked/trainer.py
-      - pipeline/stage.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
       - pipeline/tracking/__init__.py
       - pipeline/tracking/config.py
       - pipeline/tracking/episodes.py
@@ -172,9 +175,21 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
-      - pipeline/train.py
-      - pipeline/train_group.py
-      - pipeline/workspace.py
+      - pipeline/train/checkpoints.py
+      - pipeline/train/config.py
+      - pipeline/train/d3rlpy_backend.py
+      - pipeline/train/export.py
+      - pipeline/train/groups.py
+      - pipeline/train/networks.py
+      - pipeline/train/runs.py
+      - pipeline/train/selection.py
+      - pipeline/train/stacked/__init__.py
+      - pipeline/train/stacked/bridge.py
+      - pipeline/train/stacked/group.py
+      - pipeline/train/stacked/nets.py
+      - pipeline/train/stacked/options.py
+      - pipeline/train/stacked/parallel.py
+      - pipeline/train/stacked/trainer.py
       - processed/datasets/${key}
       - processed/${item.material}/tracked
       params:
@@ -188,23 +203,24 @@ stages:
       outs:
       - processed/models/${key}:
           persist: true
-  baseline:
+  tune_baseline:
     foreach: ${materials}
     do:
-      cmd: >-
-        python -m stages.select --material ${item} --tracked processed/${item}/tracked --out reports/selection/${item}.json && python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
-        --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/sim/{policy}-${item}.json --rrd reports/rerun/sim/{policy}-${item}.rrd --log-dir processed/eval_logs/sim/{policy}-${item}
-        && python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/robot/{policy}-${item}.json
-        --rrd reports/rerun/robot/{policy}-${item}.rrd --log-dir processed/eval_logs/robot/{policy}-${item}
+      cmd: python -m stages.tune_baseline --material ${item} --tracked processed/${item}/tracked --out reports/selection/${item}.json
       deps:
-      - stages/_evaluation.py
-      - stages/baseline.py
-      - stages/select.py
+      - stages/tune_baseline.py
       - pipeline/__init__.py
-      - pipeline/baseline.py
-      - pipeline/config.py
-      - pipeline/control.py
-      - pipeline/episodes.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
@@ -214,18 +230,13 @@ stages:
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
+      - pipeline/evaluation/servo.py
       - pipeline/evaluation/tuning.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/layout.py
-      - pipeline/logs.py
-      - pipeline/progress.py
-      - pipeline/rig.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/sim.py
-      - pipeline/stage.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
       - pipeline/tracking/__init__.py
       - pipeline/tracking/config.py
       - pipeline/tracking/episodes.py
@@ -233,9 +244,66 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
-      - pipeline/viz.py
-      - pipeline/workspace.py
+      - pipeline/train/runs.py
       - processed/${item}/tracked
+      params:
+      - sim
+      - rig
+      - logs
+      - evaluate
+      - baseline
+      metrics:
+      - reports/selection/${item}.json
+  baseline:
+    foreach: ${materials}
+    do:
+      cmd: >-
+        python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
+        --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/sim/{policy}-${item}.json --rrd reports/rerun/sim/{policy}-${item}.rrd --log-dir processed/eval_logs/sim/{policy}-${item}
+        && python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/robot/{policy}-${item}.json
+        --rrd reports/rerun/robot/{policy}-${item}.rrd --log-dir processed/eval_logs/robot/{policy}-${item}
+      deps:
+      - stages/baseline.py
+      - pipeline/__init__.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/evaluation_stage.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/edges/rerun_viz.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/config.py
+      - pipeline/evaluation/evaluate.py
+      - pipeline/evaluation/metrics.py
+      - pipeline/evaluation/parallel.py
+      - pipeline/evaluation/policies.py
+      - pipeline/evaluation/protocol.py
+      - pipeline/evaluation/rollout.py
+      - pipeline/evaluation/scoring.py
+      - pipeline/evaluation/servo.py
+      - pipeline/evaluation/tuning.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
+      - pipeline/tracking/__init__.py
+      - pipeline/tracking/config.py
+      - pipeline/tracking/episodes.py
+      - pipeline/tracking/lattice.py
+      - pipeline/tracking/perception.py
+      - pipeline/tracking/postprocess.py
+      - pipeline/tracking/tracker.py
+      - pipeline/train/runs.py
+      - processed/${item}/tracked
+      - reports/selection/${item}.json
       params:
       - sim
       - rig
@@ -257,7 +325,6 @@ stages:
       - reports/rerun/robot/do_nothing-${item}.rrd
       - reports/rerun/robot/pose_oracle-${item}.rrd
       metrics:
-      - reports/selection/${item}.json
       - reports/eval/sim/baseline-${item}.json
       - reports/eval/sim/do_nothing-${item}.json
       - reports/eval/sim/pose_oracle-${item}.json
@@ -271,13 +338,21 @@ stages:
         python -m stages.evaluate_sim --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json --rrd reports/rerun/sim/${key}.rrd
         --log-dir processed/eval_logs/sim/${key}
       deps:
-      - stages/_evaluation.py
       - stages/evaluate_sim.py
       - pipeline/__init__.py
-      - pipeline/baseline.py
-      - pipeline/config.py
-      - pipeline/control.py
-      - pipeline/episodes.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/evaluation_stage.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/edges/rerun_viz.py
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
@@ -287,17 +362,12 @@ stages:
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/layout.py
-      - pipeline/logs.py
-      - pipeline/progress.py
-      - pipeline/rig.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/sim.py
-      - pipeline/stage.py
+      - pipeline/evaluation/servo.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
       - pipeline/tracking/__init__.py
       - pipeline/tracking/config.py
       - pipeline/tracking/episodes.py
@@ -305,8 +375,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
-      - pipeline/viz.py
-      - pipeline/workspace.py
+      - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
       params:
@@ -327,13 +396,21 @@ stages:
         python -m stages.evaluate_robot --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/robot/${key}.json --rrd
         reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
       deps:
-      - stages/_evaluation.py
       - stages/evaluate_robot.py
       - pipeline/__init__.py
-      - pipeline/baseline.py
-      - pipeline/config.py
-      - pipeline/control.py
-      - pipeline/episodes.py
+      - pipeline/core/config.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/episodes.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/evaluation_stage.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/edges/rerun_viz.py
       - pipeline/evaluation/__init__.py
       - pipeline/evaluation/config.py
       - pipeline/evaluation/evaluate.py
@@ -343,17 +420,12 @@ stages:
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
-      - pipeline/experiment.py
-      - pipeline/files.py
-      - pipeline/layout.py
-      - pipeline/logs.py
-      - pipeline/progress.py
-      - pipeline/rig.py
-      - pipeline/ros2_msgdefs.json
-      - pipeline/runs.py
-      - pipeline/shape.py
-      - pipeline/sim.py
-      - pipeline/stage.py
+      - pipeline/evaluation/servo.py
+      - pipeline/rawlog/contract.py
+      - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/control.py
+      - pipeline/rig/robot.py
+      - pipeline/rig/sim.py
       - pipeline/tracking/__init__.py
       - pipeline/tracking/config.py
       - pipeline/tracking/episodes.py
@@ -361,8 +433,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
-      - pipeline/viz.py
-      - pipeline/workspace.py
+      - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
       params:
@@ -384,11 +455,15 @@ stages:
     deps:
     - stages/report.py
     - pipeline/__init__.py
-    - pipeline/config.py
+    - pipeline/core/config.py
+    - pipeline/core/errors.py
+    - pipeline/core/files.py
+    - pipeline/core/provenance.py
+    - pipeline/core/shape.py
+    - pipeline/edges/cli.py
+    - pipeline/edges/mlflow_runs.py
     - pipeline/evaluation/__init__.py
     - pipeline/evaluation/config.py
-    - pipeline/experiment.py
-    - pipeline/files.py
     - pipeline/report/__init__.py
     - pipeline/report/config.py
     - pipeline/report/figures.py
@@ -399,9 +474,7 @@ stages:
     - pipeline/report/stats.py
     - pipeline/report/table1.py
     - pipeline/report/tables.py
-    - pipeline/runs.py
-    - pipeline/shape.py
-    - pipeline/stage.py
+    - pipeline/train/runs.py
     - reports/eval/sim
     - reports/eval/robot
     - processed/models

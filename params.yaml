@@ -5,7 +5,7 @@
 materials: [soft, elastic]
 ratios: [1, 4, 8]             # augmentation ratios: dvc.yaml matrix augment@<material>-<ratio> (paper: 1 2 4 6 8, profiles/paper.yaml)
 
-sim:                          # pipeline/sim.py SimConfig
+sim:                          # pipeline/rig/sim.py SimConfig
   length_m: 0.55
   diameter_m: 0.01
   n_segments: 18              # cable bodies; 18 keeps the sim ~25x real time per core
@@ -34,7 +34,7 @@ sim:                          # pipeline/sim.py SimConfig
     depth_noise_m: 0.0
     jpeg_quality: 90
 
-rig:                          # pipeline/rig.py RigConfig
+rig:                          # pipeline/rig/robot.py RigConfig
   workspace:                  # paper §IV-A safe workspace W_k
     x: [0.3, 0.6]
     y_left: [0.1, 0.3]
@@ -50,7 +50,7 @@ rig:                          # pipeline/rig.py RigConfig
     nominal_speed_mps: 0.02
     nominal_yaw_rate_rps: 0.12
 
-logs:                         # pipeline/logs.py LogConfig: the MCAP topic contract
+logs:                         # pipeline/rawlog/contract.py LogConfig: the MCAP topic contract
   rate_hz: 20.0
   camera_rate_hz: 10.0
   chunk_size_bytes: 4194304
@@ -66,7 +66,7 @@ logs:                         # pipeline/logs.py LogConfig: the MCAP topic contr
     ground_truth: /dlo/centreline_gt
     events: /episode/event
 
-collect:                      # pipeline/collect.py CollectConfig (paper §III-C)
+collect:                      # pipeline/collect/collection.py CollectConfig (paper §III-C)
   n_episodes: 170             # 90 train + 40 validation + 40 held-out test; paper preset: 1080
   seed: 0
   sessions: 2                 # independent chains, each from a fresh (straight) rig: episodes in contiguous blocks
@@ -83,7 +83,7 @@ collect:                      # pipeline/collect.py CollectConfig (paper §III-C
   camera: true                # false: no camera topics, ~4x faster (for track.source: ground_truth; profiles/data_curve.yaml)
   progress: true
 
-ingest:                       # pipeline/ingest.py IngestConfig
+ingest:                       # pipeline/ingest/ingestion.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
   n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
                               # for balanced straight/convex/concave sequences
@@ -137,14 +137,14 @@ tracker:                      # pipeline/tracking/config.py TrackerConfig (paper
   max_gap_frames: 5
   smoothing_frames: 1
 
-augment:                      # pipeline/augment.py AugmentConfig (paper §III-C)
+augment:                      # pipeline/dataset/relabel.py AugmentConfig (paper §III-C)
   strategy: intra             # intra | inter | mixed
   seed: 0
   min_cut_frames: 3
   max_future_episodes: 3
   relabel_actions: recorded   # recorded (paper, HER: goals and rewards only) | cut_pose (actions of a cut episode = pose at the cut)
 
-train:                        # pipeline/train.py TrainConfig, shared by every train@<group>
+train:                        # pipeline/train/d3rlpy_backend.py TrainConfig, shared by every train@<group>
   n_steps: 8000               # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before train.workers
   n_steps_per_epoch: 500
   checkpoint_every_steps: 1000  # a multiple of n_steps_per_epoch (a resume then logs the same epoch means)
@@ -167,7 +167,7 @@ train:                        # pipeline/train.py TrainConfig, shared by every t
   torch_threads: 0            # 0: every core (shared by the workers below); d3rlpy is fastest at 1
   workers: 2                  # stacked on CPU: a group's runs split over this many processes (same bits as 1; an odd group on 2 hands one run over half way)
   keep_checkpoints: false
-  backend: stacked            # stacked: a group's runs in one process (pipeline/stacked); d3rlpy: one by one
+  backend: stacked            # stacked: a group's runs in one process (pipeline/train/stacked); d3rlpy: one by one
   precision: auto             # stacked: auto = bf16 where the CPU/GPU multiplies bf16 natively (AMX here), else fp32
 
 # The runs, one evaluate_sim@<key> stage each, trained by train@<material>-<ratio>
@@ -196,7 +196,7 @@ experiments:
   elastic-8x-sel-s1: {study: table1, material: elastic, ratio: 8, alpha: select, seed: 1, strategy: intra}
   elastic-8x-sel-s2: {study: table1, material: elastic, ratio: 8, alpha: select, seed: 2, strategy: intra}
 
-# train@<group>: every run on one dataset, in one process (pipeline/train_group.py).
+# train@<group>: every run on one dataset, in one process (pipeline/train/groups.py).
 # The key must be the dataset's name, <material>-<ratio>.
 train_groups:
   soft-1: {material: soft, ratio: 1}
@@ -213,7 +213,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   n_random_sequences_robot: 0 # robot mode renders and tracks online: paper, inversion and single only
   orders_per_set: 2           # each random goal set is run in this many random orders
   seed: 0
-  straight_tol_m: 0.01        # every point within this of the chord: "straight" (pipeline/shape.py shape_class)
+  straight_tol_m: 0.01        # every point within this of the chord: "straight" (pipeline/core/shape.py shape_class)
   s_shape_ratio: 0.25         # both excursions >= straight_tol_m, the smaller >= this share of the larger: "s_shape"
   class_shortfall: s_shape_stand_in   # a balanced class short of goals (no straight goal in the default pool): nearest S-shapes stand in
   protocols: [paper, inversion, random, single]   # test-goal evaluations (Table I has every one)
@@ -226,7 +226,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   sim_log_camera: false
   workers: 2                  # processes the sequences are spread over; wall time only (logs are byte-identical)
 
-baseline:                     # pipeline/baseline.py BaselineConfig (Berenson 2013 diminishing rigidity)
+baseline:                     # pipeline/evaluation/servo.py BaselineConfig (Berenson 2013 diminishing rigidity)
   k: 1.0                      # per metre (paper: 1); baseline@<material> uses the (k, gain) tuned below
   gain: 1.0                   # 1/s
   tuning:                     # grid tuned on selection goals by baseline@<material> (reports/selection/<material>.json)

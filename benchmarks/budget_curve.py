@@ -33,16 +33,18 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.augment import AugmentConfig, augment_tracked, read_dataset, read_tracked  # noqa: E402
-from pipeline.config import Params  # noqa: E402
+from pipeline.core.config import Params  # noqa: E402
+from pipeline.core.workspace import Workspace  # noqa: E402
+from pipeline.dataset.relabel import AugmentConfig, augment_tracked, read_dataset, read_tracked  # noqa: E402
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy  # noqa: E402
 from pipeline.evaluation.policies import trained_source  # noqa: E402
 from pipeline.report.inputs import Evaluation, read_evaluation  # noqa: E402
 from pipeline.report.stats import bootstrap_mean, goal_matrix, paired_difference  # noqa: E402
-from pipeline.runs import RunSpec  # noqa: E402
-from pipeline.stacked import StackedConfig, export_run, init_trainer  # noqa: E402
-from pipeline.train import TrainConfig, TrainResult, TransitionSampler, export_model, observation_stats  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
+from pipeline.train.config import TrainConfig  # noqa: E402
+from pipeline.train.d3rlpy_backend import TrainResult, TransitionSampler, observation_stats  # noqa: E402
+from pipeline.train.export import export_model  # noqa: E402
+from pipeline.train.runs import RunSpec  # noqa: E402
+from pipeline.train.stacked import StackedConfig, export_run, init_trainer  # noqa: E402
 
 PROTOCOLS = ("paper", "single")
 

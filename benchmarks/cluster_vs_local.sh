@@ -42,7 +42,7 @@ for _ in $(seq 60); do curl -sf "http://127.0.0.1:$MLFLOW_PORT/health" >/dev/nul
 export MLFLOW_TRACKING_URI=http://127.0.0.1:$MLFLOW_PORT
 
 t0=$(date +%s)
-python -m stages.sweep submit --address "$RAY_ADDRESS" --workdir "$W/work" -S "$SWEEP" | tee "$W/sweep.log"
+python -m pipeline.tools.sweep submit --address "$RAY_ADDRESS" --workdir "$W/work" -S "$SWEEP" | tee "$W/sweep.log"
 echo "cluster sweep: $(( $(date +%s) - t0 )) s"
 
 # The same experiments with plain dvc exp run, one after the other, each in a fresh clone, on

@@ -23,11 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.collect import CollectConfig, collect
-from pipeline.config import load_section
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
+from pipeline.collect.collection import CollectConfig, collect
+from pipeline.core.config import load_section
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 
 def cpu_s() -> float:

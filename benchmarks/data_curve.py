@@ -1,6 +1,6 @@
 """How Table I's RL moves with the number of training episodes (issue 11, item 6; prints figures, not a test).
 
-    python -m pipeline.profile data_curve && dvc repro track@soft      # in a copy of the repo
+    python -m pipeline.tools.preset data_curve && dvc repro track@soft      # in a copy of the repo
     python benchmarks/data_curve.py --counts 90 250 1000 --selection <default run>/reports/selection/soft.json
 
 Reads the tracked folder of the ``data_curve`` profile (1040 soft episodes,
@@ -30,18 +30,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.augment import AugmentConfig, GoalDataset, TrackedSet, augment_tracked, read_tracked  # noqa: E402
-from pipeline.baseline import BaselineConfig  # noqa: E402
-from pipeline.config import Params  # noqa: E402
+from pipeline.core.config import Params  # noqa: E402
+from pipeline.core.workspace import Workspace  # noqa: E402
+from pipeline.dataset.relabel import AugmentConfig, GoalDataset, TrackedSet, augment_tracked, read_tracked  # noqa: E402
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy  # noqa: E402
 from pipeline.evaluation.policies import PolicySource, baseline_source, reference_source, trained_source  # noqa: E402
+from pipeline.evaluation.servo import BaselineConfig  # noqa: E402
 from pipeline.evaluation.tuning import apply_selection, read_selection  # noqa: E402
 from pipeline.report.inputs import Evaluation, read_evaluation  # noqa: E402
 from pipeline.report.stats import bootstrap_mean, goal_matrix, paired_difference  # noqa: E402
-from pipeline.runs import RunSpec  # noqa: E402
-from pipeline.stacked import StackedConfig, train_group  # noqa: E402
-from pipeline.train import TrainConfig, export_model  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
+from pipeline.train.config import TrainConfig  # noqa: E402
+from pipeline.train.export import export_model  # noqa: E402
+from pipeline.train.runs import RunSpec  # noqa: E402
+from pipeline.train.stacked import StackedConfig, train_group  # noqa: E402
 
 PROTOCOLS = ("paper", "single")
 
@@ -72,7 +73,7 @@ def read_setup(
 def train_and_export(
     dataset: GoalDataset, specs: list[RunSpec], cfg: TrainConfig, workspace: Workspace, folder: Path
 ) -> tuple[dict[str, Path], float]:
-    """Train ``specs`` together on ``dataset`` (:func:`pipeline.stacked.train_group`, checkpoints under
+    """Train ``specs`` together on ``dataset`` (:func:`pipeline.train.stacked.train_group`, checkpoints under
     ``folder``), export each to ``folder/<run>``; the model folders and the training wall time."""
     options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
     t0 = time.perf_counter()

@@ -20,11 +20,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.baseline import BaselineConfig
-from pipeline.config import Params
+from pipeline.core.config import Params
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy
 from pipeline.evaluation.policies import baseline_source, reference_source, trained_source
 from pipeline.evaluation.rollout import load_online_tracker
+from pipeline.evaluation.servo import BaselineConfig
 
 
 def main() -> None:

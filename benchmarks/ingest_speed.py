@@ -15,12 +15,13 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from pipeline.collect import CollectConfig, collect
-from pipeline.ingest import IngestConfig, ingest_logs
-from pipeline.ingest_sources import find_log_files
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
+from pipeline.collect.collection import CollectConfig, collect
+from pipeline.ingest.config import IngestConfig
+from pipeline.ingest.ingestion import ingest_logs
+from pipeline.ingest.sources import find_log_files
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 
 def bare_pass(files: list[Path]) -> tuple[float, int]:

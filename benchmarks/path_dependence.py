@@ -19,10 +19,10 @@ import dataclasses
 
 import numpy as np
 
-from pipeline.config import MATERIALS, Params
-from pipeline.rig import RigConfig, SimRig
-from pipeline.shape import rmse
-from pipeline.sim import SimConfig
+from pipeline.core.config import MATERIALS, Params
+from pipeline.core.shape import rmse
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 BINS_M = ((0.25, 0.35), (0.35, 0.45), (0.45, 0.545))
 

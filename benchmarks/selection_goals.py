@@ -2,7 +2,7 @@
 (prints figures; not a test).
 
     # in a copy of the repo: the data_curve profile with 170 episodes (130 train + 40 test), no camera
-    python -m pipeline.profile data_curve      # then set collect.n_episodes: 170
+    python -m pipeline.tools.preset data_curve      # then set collect.n_episodes: 170
     dvc repro track@soft
     python benchmarks/selection_goals.py --root <copy> --n-train 90 --alphas 0.1 0.3 1 2.5 --seeds 0
 
@@ -44,11 +44,11 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from data_curve import evaluate, first_train_episodes, read_setup, train_and_export  # noqa: E402
 
-from pipeline.augment import AugmentConfig, augment_tracked, read_tracked  # noqa: E402
-from pipeline.episodes import episode_path, read_info  # noqa: E402
+from pipeline.dataset.episodes import episode_path, read_info  # noqa: E402
+from pipeline.dataset.relabel import AugmentConfig, augment_tracked, read_tracked  # noqa: E402
 from pipeline.evaluation.policies import trained_source  # noqa: E402
 from pipeline.report.inputs import Evaluation  # noqa: E402
-from pipeline.runs import RunSpec  # noqa: E402
+from pipeline.train.runs import RunSpec  # noqa: E402
 
 SETS = ("train", "val", "test")
 

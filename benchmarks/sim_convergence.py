@@ -24,7 +24,7 @@ how converged the reference itself is. Two sets:
 * **buckling** (``BUCKLING_MOTIONS``): the grippers push the ends together, the
   rope buckles and which side it bows to is a bifurcation that any change of
   the discretisation can flip. Reported as the rate of flipped bows (sign of
-  :func:`pipeline.shape.signed_bow` differs from the reference's) and the RMSE
+  :func:`pipeline.core.shape.signed_bow` differs from the reference's) and the RMSE
   of the cases that did not flip.
 
 Both materials; tables frictionless and ``sim.table_friction``. *Frictionless*
@@ -56,10 +56,10 @@ import time
 import mujoco
 import numpy as np
 
-from pipeline.config import MATERIALS, Params
-from pipeline.rig import RigConfig, SimRig
-from pipeline.shape import rmse, signed_bow
-from pipeline.sim import SimConfig, SimUnstableError
+from pipeline.core.config import MATERIALS, Params
+from pipeline.core.shape import rmse, signed_bow
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig, SimUnstableError
 
 # A motion is a list of legs ((x, y, yaw) left, (x, y, yaw) right, duration s), from the straight rope
 # (ends at y = +-0.275, yaw 0). Yaw +a on the left and -a on the right bows the rope towards +x.

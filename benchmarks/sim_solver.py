@@ -31,9 +31,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from sim_speed import TOUR  # noqa: E402
 
-from pipeline.config import MATERIALS, load_section  # noqa: E402
-from pipeline.rig import RigConfig, SimRig  # noqa: E402
-from pipeline.sim import SimConfig  # noqa: E402
+from pipeline.core.config import MATERIALS, load_section  # noqa: E402
+from pipeline.rig.robot import RigConfig, SimRig  # noqa: E402
+from pipeline.rig.sim import SimConfig  # noqa: E402
 
 # One mjOption change at a time: (label, field, value).
 VARIANTS: list[tuple[str, str, object]] = [

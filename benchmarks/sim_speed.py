@@ -8,7 +8,7 @@
    each material.
 2. Rendering: milliseconds per RGB-D frame of the top-down camera (OSMesa
    unless ``MUJOCO_GL`` says otherwise).
-3. Collection throughput: a small real :func:`pipeline.collect.collect` with
+3. Collection throughput: a small real :func:`pipeline.collect.collection.collect` with
    the params file's settings (rendering, JPEG, zstd MCAP included) into a
    temporary folder, in episodes per minute of wall time and sim real-time
    factor, for each material.
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.collect import CollectConfig, collect
-from pipeline.config import MATERIALS, load_section
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig, SimRig
-from pipeline.sim import SimConfig
+from pipeline.collect.collection import CollectConfig, collect
+from pipeline.core.config import MATERIALS, load_section
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 # Feasible (left, right) gripper poses visited in a loop by the physics benchmark.
 TOUR = [

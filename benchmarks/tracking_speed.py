@@ -1,7 +1,7 @@
 """Tracking speed (frames/s on one core) and accuracy against the sim's ground truth.
 
-Per material, drives a :class:`~pipeline.rig.SimRig` through data-collection
-style motions (``pipeline.collect``'s target sampler: single-gripper, both,
+Per material, drives a :class:`~pipeline.rig.robot.SimRig` through data-collection
+style motions (``pipeline.collect.collection``'s target sampler: single-gripper, both,
 curvature inversions) plus a strongly bent sequence, records encoded frames
 at 10 Hz as ingest stores them (colour JPEG, raw uint16 mm depth, measured
 gripper poses; ``tests/tracking_harness.py``), then times the chain the
@@ -32,10 +32,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline.collect import CollectConfig, sample_mode, sample_targets  # noqa: E402
-from pipeline.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT  # noqa: E402
-from pipeline.rig import RigConfig, SimRig  # noqa: E402
-from pipeline.sim import SimConfig  # noqa: E402
+from pipeline.collect.collection import CollectConfig, sample_mode, sample_targets  # noqa: E402
+from pipeline.dataset.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT  # noqa: E402
+from pipeline.rig.robot import RigConfig, SimRig  # noqa: E402
+from pipeline.rig.sim import SimConfig  # noqa: E402
 from pipeline.tracking import CameraModel, OnlineTracker, TrackerConfig, track_episode, tracking_errors  # noqa: E402
 
 # The recording harness lives with the tests (it is not part of the pipeline).

@@ -31,13 +31,13 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.baseline import BaselineConfig  # noqa: E402
-from pipeline.config import ConfigError, Params  # noqa: E402
-from pipeline.episodes import read_info  # noqa: E402
+from pipeline.core.config import ConfigError, Params  # noqa: E402
+from pipeline.dataset.episodes import read_info  # noqa: E402
 from pipeline.evaluation.evaluate import EvaluationConfigs  # noqa: E402
 from pipeline.evaluation.policies import read_model_info, trained_source  # noqa: E402
+from pipeline.evaluation.servo import BaselineConfig  # noqa: E402
 from pipeline.evaluation.tuning import score_on_selection_goals, tune_baseline  # noqa: E402
-from pipeline.runs import SELECTION_FILE  # noqa: E402
+from pipeline.train.runs import SELECTION_FILE  # noqa: E402
 
 
 def training_goal_view(tracked: Path, out: Path) -> Path:

@@ -4,7 +4,7 @@
 
 Builds a synthetic 78-D / 6-D dataset of ``--transitions`` rows, the paper's
 D2RL actor/critic (4 x 256, batch norm, dropout 0.5, batch 256) through
-:func:`pipeline.train.make_algo`, and times ``algo.update`` on batches from
+:func:`pipeline.train.d3rlpy_backend.make_algo`, and times ``algo.update`` on batches from
 the vectorised sampler, and, for comparison, from d3rlpy's own
 ``ReplayBuffer.sample_transition_batch``. Prints steps/s and the projected
 wall time of the configured and the paper's (1e6) step budgets.
@@ -19,11 +19,12 @@ import numpy as np
 import torch
 from d3rlpy.dataset import MDPDataset
 
-from pipeline.augment import GoalDataset
-from pipeline.layout import ACTION_DIM, OBS_DIM
-from pipeline.runs import RunSpec
-from pipeline.train import TrainConfig, TransitionSampler, make_algo, observation_stats
-from pipeline.workspace import Workspace
+from pipeline.core.mdp import ACTION_DIM, OBS_DIM
+from pipeline.core.workspace import Workspace
+from pipeline.dataset.relabel import GoalDataset
+from pipeline.train.config import TrainConfig
+from pipeline.train.d3rlpy_backend import TransitionSampler, make_algo, observation_stats
+from pipeline.train.runs import RunSpec
 
 PAPER_STEPS = 1_000_000
 

@@ -6,15 +6,15 @@ The paper's network (D2RL 4 x 256, batch norm, dropout 0.5, batch 256) on a
 synthetic 78-D / 6-D dataset. A *run-step* is one gradient step of one run,
 so a stacked group of K runs makes K run-steps per update. Rows:
 
-* d3rlpy single run (``pipeline.train.make_algo`` + ``algo.update``), on
+* d3rlpy single run (``pipeline.train.d3rlpy_backend.make_algo`` + ``algo.update``), on
   ``--threads`` threads and on one thread (today's ``train.torch_threads: 1``,
   the baseline of issue 11's target of >= 5x for a 9-run sweep);
-* :func:`pipeline.stacked.init_trainer` groups of K runs, fp32 (d3rlpy's bits)
+* :func:`pipeline.train.stacked.init_trainer` groups of K runs, fp32 (d3rlpy's bits)
   and bf16 (where the CPU has AMX / AVX512-BF16);
 * the largest group split over ``--workers`` processes of one thread each
   (``train.workers``: what ``train@<group>`` does on a 2-core CPU), fp32 and bf16;
   for an odd K on 2 workers both the static split and the stage's hand-over of
-  one run half way (``pipeline/stacked/parallel.py``);
+  one run half way (``pipeline/train/stacked/parallel.py``);
 * with ``--compile``, the largest bf16 group with ``compile: true`` (the
   ReLU / batch-norm / dropout blocks fused by ``torch.compile``; its compile
   time is printed separately).
@@ -36,11 +36,12 @@ import numpy as np
 import torch
 from train_speed import synthetic_dataset
 
-from pipeline.runs import RunSpec
-from pipeline.stacked import StackedConfig, bf16_supported, cpu_bf16_flags, init_trainer
-from pipeline.stacked.options import resolve_threads
-from pipeline.train import TrainConfig, TransitionSampler, make_algo, observation_stats
-from pipeline.workspace import Workspace
+from pipeline.core.workspace import Workspace
+from pipeline.train.config import TrainConfig
+from pipeline.train.d3rlpy_backend import TransitionSampler, make_algo, observation_stats
+from pipeline.train.runs import RunSpec
+from pipeline.train.stacked import StackedConfig, bf16_supported, cpu_bf16_flags, init_trainer
+from pipeline.train.stacked.options import resolve_threads
 
 Rate = tuple[float, float]  # (calls per wall second, CPU seconds of this process per wall second)
 
@@ -109,7 +110,7 @@ def _part_rate(args: tuple[list[tuple[int, int, int]], str, int, int, object]) -
 
 def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, transitions: int, handover: bool) -> Rate:
     """Run-steps/s of a K-run group split over ``workers`` processes of one thread each
-    (``train.workers``, :mod:`pipeline.stacked.parallel`): all parts' updates over the wall time they span.
+    (``train.workers``, :mod:`pipeline.train.stacked.parallel`): all parts' updates over the wall time they span.
 
     ``handover``: two parts of m + 1 and m runs as the stage trains them, the larger part's last run
     handed to the other worker half way (m + 1 runs for steps / 2, then m; m runs, then the one for
@@ -117,7 +118,7 @@ def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, tr
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from pipeline.stacked.parallel import hands_over, partition
+    from pipeline.train.stacked.parallel import hands_over, partition
 
     ctx = multiprocessing.get_context("spawn")
     parts = partition(k, workers)

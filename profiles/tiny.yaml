@@ -1,5 +1,5 @@
 # Tiny end-to-end profile: every stage on a few minutes of CPU. Used by
-# tests/test_pipeline_e2e.py on a copy of the repo (python -m pipeline.profile tiny).
+# tests/test_pipeline_e2e.py on a copy of the repo (python -m pipeline.tools.preset tiny).
 ratios: [1, 2]
 collect:
   n_episodes: 12

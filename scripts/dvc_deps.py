@@ -5,8 +5,8 @@
 
 Each stage's deps become: its stage script(s), then every ``pipeline/``
 module (and data file next to one) that its ``python -m`` command imports,
-transitively, then its data deps as they were. The derivation is the one
-tests/test_structure.py checks, so the two cannot disagree.
+transitively, then its data deps as they were. The derivation (pipeline/tools/import_graph.py) is the
+one tests/test_structure.py checks, so the two cannot disagree.
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO))
 
-import test_structure  # noqa: E402
 from ruamel.yaml import YAML  # noqa: E402
+
+from pipeline.tools.import_graph import required_deps  # noqa: E402
 
 
 def main() -> int:
@@ -34,7 +35,7 @@ def main() -> int:
     doc = yaml.load(path.read_text())
     for stage in doc["stages"].values():
         body = stage.get("do", stage)
-        code = sorted(str(p.relative_to(REPO)) for p in test_structure.required_deps(body))
+        code = sorted(str(p.relative_to(REPO)) for p in required_deps(body))
         data = [d for d in body.get("deps", []) if not str(d).startswith(("pipeline/", "stages/"))]
         body["deps"] = [c for c in code if c.startswith("stages/")] + [c for c in code if c.startswith("pipeline/")] + data
     out = io.StringIO()

@@ -61,4 +61,4 @@ case "$KIND" in
 esac
 echo "dvc_remote: $NAME -> $URL; pushing the workspace's data"
 "$DVC" push --remote "$NAME"
-echo "dvc_remote: submit with: python -m stages.sweep submit --dvc-remote $NAME ..."
+echo "dvc_remote: submit with: python -m pipeline.tools.sweep submit --dvc-remote $NAME ..."

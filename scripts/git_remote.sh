@@ -46,7 +46,7 @@ case "$CMD" in
       echo "git_remote: added remote $NAME -> $TARGET"
     fi
     git -C "$REPO" push -q "$NAME" HEAD
-    echo "git_remote: pushed HEAD; submit with: python -m stages.sweep submit --git-remote $NAME ..."
+    echo "git_remote: pushed HEAD; submit with: python -m pipeline.tools.sweep submit --git-remote $NAME ..."
     ;;
   serve)
     mkdir -p "$TARGET"

@@ -7,9 +7,9 @@
 #   bash scripts/mlflow_ui.sh --host 0.0.0.0 --allowed-hosts myhost:5000   # expose it, deliberately
 #
 # Store: --store, else MLFLOW_TRACKING_URI when it names a local store (the
-# pipeline's rule, pipeline/experiment.py), else sqlite:///<repo>/mlflow.db.
+# pipeline's rule, pipeline/edges/mlflow_runs.py), else sqlite:///<repo>/mlflow.db.
 # Artifacts: --artifacts, else mlartifacts/ next to a SQLite file (where
-# pipeline/experiment.py puts each experiment's artifacts). The pipeline's
+# pipeline/edges/mlflow_runs.py puts each experiment's artifacts). The pipeline's
 # experiments carry their own file:// artifact location, so the UI reads
 # their artifacts straight from disk; the root here only serves experiments
 # created from the UI.

@@ -8,7 +8,7 @@
 #   bash scripts/ray_local_cluster.sh status
 #   bash scripts/ray_local_cluster.sh stop
 #
-# `start` prints `export RAY_ADDRESS=<ip>:<port>` (python -m stages.sweep submit
+# `start` prints `export RAY_ADDRESS=<ip>:<port>` (python -m pipeline.tools.sweep submit
 # reads RAY_ADDRESS) and writes <dir>/cluster.env with the address and each
 # node's node-manager port (the raylet's --node_manager_port).
 #

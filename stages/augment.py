@@ -3,7 +3,7 @@
 ``python -m stages.augment --params params.yaml --material soft --ratio 8
 --tracked processed/soft/tracked --out processed/datasets/soft-8``
 
-Reads the ``augment`` section (:class:`pipeline.augment.AugmentConfig`);
+Reads the ``augment`` section (:class:`pipeline.dataset.relabel.AugmentConfig`);
 ``--strategy`` / ``--seed`` override its keys for one dataset (a strategy
 sweep passes them from dvc.yaml's foreach). Writes ``dataset.npz``,
 ``stats.json`` and ``config.json`` into ``--out`` and logs the stats to
@@ -16,12 +16,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import experiment
-from pipeline.augment import STATS_FILE, AugmentConfig, check_ratio, run_augment
-from pipeline.config import Params, check_material, to_dict
-from pipeline.episodes import SchemaError
-from pipeline.runs import check_name
-from pipeline.stage import DataError, make_parser, run_stage
+from pipeline.core.config import Params, check_material, to_dict
+from pipeline.core.errors import DataError
+from pipeline.dataset.episodes import SchemaError
+from pipeline.dataset.relabel import STATS_FILE, AugmentConfig, check_ratio, run_augment
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import make_parser, run_stage
+from pipeline.train.runs import check_name
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -48,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     run_name = args.run_name or args.out.name
     check_name(args.study, "--study")
     check_name(run_name, "--run-name")
-    with experiment.stage_run("augment", args.study, run_name, params, inputs=[args.tracked]) as run:
+    with mlflow_runs.stage_run("augment", args.study, run_name, params, inputs=[args.tracked]) as run:
         try:
             result = run_augment(args.tracked, args.out, args.material, ratio, cfg)
         except SchemaError as exc:

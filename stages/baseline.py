@@ -4,8 +4,8 @@ ground-truth state) or through the camera + tracker loop (``--mode robot``).
 
 ``--policy`` names one or several (comma-separated) of:
 
-* ``baseline``: Berenson's diminishing-rigidity shape servo (pipeline/baseline.py),
-  with the (k, gain) that ``stages/select.py`` chose on training (or validation) goals when
+* ``baseline``: Berenson's diminishing-rigidity shape servo (pipeline/evaluation/servo.py),
+  with the (k, gain) that ``stages/tune_baseline.py`` chose on training (or validation) goals when
   ``--selection reports/selection/<material>.json`` is given, else the
   ``baseline`` section's;
 * ``do_nothing``: holds the start poses (the error a controller must remove);
@@ -28,14 +28,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.baseline import BaselineConfig
-from pipeline.config import ConfigError, flatten
-from pipeline.evaluation.config import MODES
-from pipeline.evaluation.policies import BASELINE, NON_LEARNED, PolicySource, baseline_source, reference_source
-from pipeline.evaluation.tuning import apply_selection, read_selection
-from pipeline.runs import check_name
-from pipeline.stage import make_parser, run_stage
-from stages._evaluation import (
+from pipeline.core.config import ConfigError, flatten
+from pipeline.edges.cli import make_parser, run_stage
+from pipeline.edges.evaluation_stage import (
     POLICY_FIELD,
     EvaluationRequest,
     add_evaluation_args,
@@ -44,6 +39,11 @@ from stages._evaluation import (
     record_evaluation,
     summary_line,
 )
+from pipeline.evaluation.config import MODES
+from pipeline.evaluation.policies import BASELINE, NON_LEARNED, PolicySource, baseline_source, reference_source
+from pipeline.evaluation.servo import BaselineConfig
+from pipeline.evaluation.tuning import apply_selection, read_selection
+from pipeline.train.runs import check_name
 
 
 def parse_policies(text: str, request: EvaluationRequest) -> list[str]:

@@ -6,13 +6,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import experiment
-from pipeline.collect import CollectConfig, check_against_sim, collect
-from pipeline.config import Params, check_material, flatten
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
-from pipeline.stage import make_parser, run_stage
+from pipeline.collect.collection import CollectConfig, check_against_sim, collect
+from pipeline.core.config import Params, check_material, flatten
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import make_parser, run_stage
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -33,7 +33,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         **flatten(cfg, "collect"),
         **flatten(sim_cfg.material(args.material), "material_preset"),
     }
-    with experiment.stage_run("collect", "data", f"collect-{args.material}", run_params) as run:
+    with mlflow_runs.stage_run("collect", "data", f"collect-{args.material}", run_params) as run:
         summary = collect(sim_cfg, rig_cfg, log_cfg, cfg, args.material, args.out)
         dur = summary["episode_duration_s"]
         wall = summary["wall_s"]

@@ -14,12 +14,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import experiment
-from pipeline.config import Params, check_material, flatten
-from pipeline.ingest import IngestConfig, ingest_logs
-from pipeline.ingest_quality import summary_lines
-from pipeline.logs import LogConfig
-from pipeline.stage import make_parser, run_stage
+from pipeline.core.config import Params, check_material, flatten
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import make_parser, run_stage
+from pipeline.ingest.config import IngestConfig
+from pipeline.ingest.ingestion import ingest_logs
+from pipeline.ingest.quality import summary_lines
+from pipeline.rawlog.contract import LogConfig
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -34,7 +35,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     check_material(args.material, "--material")
     source = args.source or Path("raw/sim") / args.material
     run_params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
-    with experiment.stage_run("ingest", "data", f"ingest-{args.material}", run_params, inputs=[source]) as run:
+    with mlflow_runs.stage_run("ingest", "data", f"ingest-{args.material}", run_params, inputs=[source]) as run:
         result = ingest_logs(source, args.out, log_cfg, cfg, args.material)
         info, quality, wall = result["info"], result["quality"], result["wall_s"]
         run.log_metrics(

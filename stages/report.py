@@ -23,8 +23,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import experiment
-from pipeline.config import Params, flatten
+from pipeline.core.config import Params, flatten
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import make_parser, run_stage
 from pipeline.report import (
     FIGURE_FILES,
     TRACKING_FILE,
@@ -38,7 +39,6 @@ from pipeline.report import (
     write_report,
 )
 from pipeline.report.table1 import METHODS, ci_text, selection_text
-from pipeline.stage import make_parser, run_stage
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -54,10 +54,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     data = collect_inputs(params, paths)
     check_reportable(data)
 
-    sha, dirty = experiment.git_commit()
+    sha, dirty = mlflow_runs.git_commit()
     mlflow_params = {**flatten(cfg, "report"), "mode": cfg.mode, "n_experiments": len(params.experiments)}
     inputs = [args.eval / cfg.mode, args.models, *(args.tracking / m / TRACKING_FILE for m in params.materials)]
-    with experiment.stage_run(
+    with mlflow_runs.stage_run(
         "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
     ) as run:
         prov = Provenance(sha, dirty, str(args.params))

@@ -6,10 +6,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import experiment
-from pipeline.config import Params, check_material, flatten
-from pipeline.files import atomic_write_json
-from pipeline.stage import make_parser, run_stage
+from pipeline.core.config import Params, check_material, flatten
+from pipeline.core.files import atomic_write_json
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import make_parser, run_stage
 from pipeline.tracking import TrackConfig, TrackerConfig, track_dataset
 
 
@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     check_material(args.material, "--material")
     tracker_cfg.hsv_for(args.material)
     run_params = {"material": args.material, **flatten(cfg, "track"), **flatten(tracker_cfg, "tracker")}
-    with experiment.stage_run("track", "data", f"track-{args.material}", run_params, inputs=[args.episodes]) as run:
+    with mlflow_runs.stage_run("track", "data", f"track-{args.material}", run_params, inputs=[args.episodes]) as run:
         result = track_dataset(args.episodes, args.out, cfg, tracker_cfg, args.material)
         metrics = {"material": args.material, **result["metrics"]}
         atomic_write_json(args.metrics, metrics)

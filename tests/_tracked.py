@@ -15,17 +15,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline.episodes import (
-    SHAPE,
-    TRACKED_EPISODE_SCHEMA,
-    episode_path,
-    fixed_list,
-    session_runs,
-    write_table,
-)
-from pipeline.files import atomic_write_json
-from pipeline.shape import N_POINTS
-from pipeline.workspace import Workspace
+from pipeline.core.files import atomic_write_json
+from pipeline.core.shape import N_POINTS
+from pipeline.core.workspace import Workspace
+from pipeline.dataset.episodes import SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, session_runs, write_table
 
 
 def synthetic_shape(left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -14,15 +14,15 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from pipeline.config import from_mapping
-from pipeline.episodes import SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
+from pipeline.core.config import from_mapping
+from pipeline.core.files import atomic_write_json
+from pipeline.core.shape import N_POINTS, polyline_length, resample_polyline
+from pipeline.dataset.episodes import SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
 from pipeline.evaluation.config import EvaluateConfig
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths
-from pipeline.files import atomic_write_json
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.shape import N_POINTS, polyline_length, resample_polyline
-from pipeline.sim import SimConfig
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 # Ten test goals: 2 straight, 4 convex, 4 concave (mean signed bow, m); ids 20..29.
 BOWS = (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02)

@@ -1,7 +1,7 @@
 """Writers of small, real MCAP logs in the topic contract for ingest tests.
 
 The episodes are synthetic (no physics) but every message is a real ROS 2 CDR
-message written with :class:`pipeline.logs.LogWriter`, so the files are
+message written with :class:`pipeline.rawlog.contract.LogWriter`, so the files are
 exactly what collection or a real rig produces, minus the physics.
 """
 
@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.logs import LogConfig, LogWriter
-from pipeline.sim import CameraConfig
+from pipeline.rawlog.contract import LogConfig, LogWriter
+from pipeline.rig.sim import CameraConfig
 
 RATE_HZ = 20.0
 STEP_NS = 50_000_000
@@ -132,7 +132,7 @@ class RosbagsSink:
         self._write(self.topics.camera_info, "sensor_msgs/msg/CameraInfo", info, t_ns)
 
     def write_tf_static(self, t_ns: int, rot: np.ndarray, trans: np.ndarray) -> None:
-        from pipeline.logs import rotation_to_quat
+        from pipeline.rawlog.contract import rotation_to_quat
 
         T = self.T
         qw, qx, qy, qz = rotation_to_quat(rot)
@@ -236,7 +236,7 @@ def write_wrong_schema_log(path: Path, episodes: list[int], log_cfg: LogConfig |
     carries another rig's message type (``acme_msgs/msg/GripperPose``)."""
     from mcap_ros2.writer import Writer as Ros2Writer
 
-    from pipeline.logs import STRING, msgdefs
+    from pipeline.rawlog.contract import STRING, msgdefs
 
     topics = (log_cfg or LogConfig()).topics
     path.parent.mkdir(parents=True, exist_ok=True)

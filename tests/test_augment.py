@@ -1,4 +1,4 @@
-"""pipeline.augment / stages.augment on tiny synthetic tracked datasets."""
+"""pipeline.dataset.relabel / stages.augment on tiny synthetic tracked datasets."""
 
 from __future__ import annotations
 
@@ -10,20 +10,13 @@ import pyarrow.parquet as pq
 import pytest
 from _tracked import write_tracked
 
-from pipeline.augment import (
-    AugmentConfig,
-    augment_tracked,
-    plan_dataset,
-    read_dataset,
-    read_tracked,
-    run_augment,
-)
-from pipeline.config import ConfigError, from_mapping
-from pipeline.episodes import SchemaError, episode_path
-from pipeline.layout import OBS_DIM
-from pipeline.shape import rmse
-from pipeline.stage import run_stage
-from pipeline.workspace import poses_to_action
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.mdp import OBS_DIM
+from pipeline.core.shape import rmse
+from pipeline.core.workspace import poses_to_action
+from pipeline.dataset.episodes import SchemaError, episode_path
+from pipeline.dataset.relabel import AugmentConfig, augment_tracked, plan_dataset, read_dataset, read_tracked, run_augment
+from pipeline.edges.cli import run_stage
 from stages import augment as augment_stage
 
 
@@ -288,7 +281,7 @@ def test_stage_cli_writes_dataset_stats_config(
     }
     assert config["ratio"] == 4 and config["material"] == "soft"
 
-    from pipeline.experiment import find_run_id, make_client
+    from pipeline.edges.mlflow_runs import find_run_id, make_client
 
     run = make_client().get_run(find_run_id("datasets", "soft-4", stage="augment"))
     assert run.data.params["ratio"] == "4" and run.data.params["strategy"] == "intra"

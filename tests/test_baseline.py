@@ -1,4 +1,4 @@
-"""pipeline.baseline: Berenson's diminishing-rigidity Jacobian and the damped
+"""pipeline.evaluation.servo: Berenson's diminishing-rigidity Jacobian and the damped
 least-squares servo; the servo as a policy (pipeline.evaluation.policies) and
 the baseline stage on the real rig."""
 
@@ -10,7 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.baseline import (
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.mdp import make_observation
+from pipeline.core.workspace import Workspace
+from pipeline.edges.cli import run_stage
+from pipeline.evaluation.policies import DiminishingRigidityPolicy
+from pipeline.evaluation.servo import (
     BaselineConfig,
     diminishing_rigidity_jacobian,
     geodesic_distances,
@@ -18,11 +23,6 @@ from pipeline.baseline import (
     servo_step,
     servo_twists,
 )
-from pipeline.config import ConfigError, from_mapping
-from pipeline.evaluation.policies import DiminishingRigidityPolicy
-from pipeline.layout import make_observation
-from pipeline.stage import run_stage
-from pipeline.workspace import Workspace
 from tests.evalfixtures import TINY, arc, rope_arc, write_goal_folder, write_params
 
 LEFT = np.array([0.5, 0.23, 0.0])
@@ -130,8 +130,8 @@ def test_config_errors_name_the_key() -> None:
 
 
 def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from pipeline import experiment
-    from pipeline.viz import rrd_entities
+    from pipeline.edges import mlflow_runs
+    from pipeline.edges.rerun_viz import rrd_entities
     from stages import baseline
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
@@ -149,7 +149,7 @@ def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytes
     assert per.shape == (8,) and np.isfinite(per).all() and (per < 0.2).all()
     assert list(m["protocols"]) == ["paper", "inversion", "single"]
     assert rrd_entities(rrd)["/paper/current"] == 8 * 20 + 1
-    client = experiment.make_client()
+    client = mlflow_runs.make_client()
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
     assert runs[0].info.run_name == "baseline-soft-sim"
     assert runs[0].data.metrics["eval_sim/rmse_mean"] == pytest.approx(m["rmse_mean"])
@@ -159,7 +159,7 @@ def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``--policy baseline,do_nothing,pose_oracle``: one invocation per mode, ``{policy}`` in the paths."""
-    from pipeline import experiment
+    from pipeline.edges import mlflow_runs
     from stages import baseline
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
@@ -186,7 +186,7 @@ def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     # do-nothing holds the start, so its error is each goal's distance from there; the servo removes part of it
     single = {name: np.array([g["rmse_m"] for g in m[name]["protocols"]["single"]["goals"]]) for name in m}
     assert (single["baseline"] < single["do_nothing"]).all()
-    client = experiment.make_client()
+    client = mlflow_runs.make_client()
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
     assert {r.info.run_name for r in runs} == {"baseline-soft-sim", "do_nothing-soft-sim", "pose_oracle-soft-sim"}
 

@@ -106,6 +106,6 @@ def test_stages_in_a_pipe_show_no_bar_and_no_gym_banner(stage_inputs: tuple[Path
 
 def test_other_warnings_still_show(tmp_path: Path) -> None:
     """Only gym's notice is dropped: a warning raised after importing the pipeline still reaches stderr."""
-    code = "import pipeline.train, warnings; warnings.warn('a different warning')"
+    code = "import pipeline.train.d3rlpy_backend, warnings; warnings.warn('a different warning')"
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=_env(tmp_path), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and "a different warning" in proc.stderr and BANNER not in proc.stderr

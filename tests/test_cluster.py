@@ -44,7 +44,7 @@ from pipeline.cluster.remotes import DvcRemote, exp_ref
 from pipeline.cluster.spec import SweepEntry, SweepFile, expand_sweep, load_sweep_file
 from pipeline.cluster.task import ExperimentJob, NodeInfo, run_experiment
 from pipeline.cluster.watchdog import alive, group_alive, process_start_ticks
-from pipeline.config import ConfigError
+from pipeline.core.config import ConfigError
 from tests.tiny_repo import TinyBaseline, copy_repo
 
 REPO = Path(__file__).resolve().parents[1]
@@ -367,7 +367,7 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
 
 
 def sweep_cmd(world: World, *args: str) -> list[str]:
-    return [sys.executable, "-m", "stages.sweep", "submit", "--address", world.address, "--workdir", str(world.workdir), *args]
+    return [sys.executable, "-m", "pipeline.tools.sweep", "submit", "--address", world.address, "--workdir", str(world.workdir), *args]
 
 
 def exp_show(world: World) -> dict[str, dict[str, Any]]:

@@ -1,8 +1,8 @@
-"""pipeline.collect + stages/collect.py (paper §III-C) on real MuJoCo into tmp_path.
+"""pipeline.collect.collection + stages/collect.py (paper §III-C) on real MuJoCo into tmp_path.
 
 * the scripted episodes follow the mode probabilities and stay inside the
   workspace and the feasibility bounds (sampling only, no physics);
-* a short real collection writes the MCAP topic contract of pipeline.logs,
+* a short real collection writes the MCAP topic contract of pipeline.rawlog.contract,
   checked with an independent decoder (rosbags + its standard ROS 2 Humble
   type store, not the mcap-ros2 package that wrote the files);
 * collections are deterministic in the seed, survive SIGTERM mid-episode and
@@ -37,7 +37,7 @@ from mcap.reader import make_reader
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from pipeline.collect import (
+from pipeline.collect.collection import (
     MODES,
     CollectConfig,
     CollectError,
@@ -48,11 +48,11 @@ from pipeline.collect import (
     sample_mode,
     sample_targets,
 )
-from pipeline.config import load_section
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
-from pipeline.stage import DataError
+from pipeline.core.config import load_section
+from pipeline.core.errors import DataError
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -639,9 +639,9 @@ def test_bad_params_fail_before_any_simulation(
 @pytest.mark.parametrize("material", ["soft", "elastic"])
 def test_inversion_sequence_inverts_the_curvature(material: str) -> None:
     """The predetermined semi-random sequence flips the sign of the bow (paper §III-C)."""
-    from pipeline.collect import inversion_sequence
-    from pipeline.rig import SimRig
-    from pipeline.shape import signed_bow
+    from pipeline.collect.collection import inversion_sequence
+    from pipeline.core.shape import signed_bow
+    from pipeline.rig.robot import SimRig
 
     sim, rig_cfg, cc = SimConfig(), RigConfig(), CollectConfig()
     rig = SimRig(sim, rig_cfg, material)

@@ -1,4 +1,4 @@
-"""pipeline.config: params.yaml loads into the typed sections, and every
+"""pipeline.core.config: params.yaml loads into the typed sections, and every
 unknown key, wrong type or out-of-range value is a ConfigError that names
 the dotted key."""
 
@@ -13,21 +13,12 @@ import pytest
 import yaml
 from conftest import PARAMS_FILE, override_params
 
-from pipeline.collect import CollectConfig
-from pipeline.config import (
-    ConfigError,
-    Params,
-    check_material,
-    flatten,
-    from_mapping,
-    load_section,
-    read_params,
-    to_dict,
-)
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
-from pipeline.workspace import Workspace
+from pipeline.collect.collection import CollectConfig
+from pipeline.core.config import ConfigError, Params, check_material, flatten, from_mapping, load_section, read_params, to_dict
+from pipeline.core.workspace import Workspace
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 
 SECTIONS: dict[str, type] = {"sim": SimConfig, "rig": RigConfig, "logs": LogConfig, "collect": CollectConfig}
 

@@ -1,4 +1,4 @@
-"""pipeline.control (paper Fig. 2): cubic trajectories meet their boundary
+"""pipeline.rig.control (paper Fig. 2): cubic trajectories meet their boundary
 conditions, a new target restarts from the current pose *and velocity*
 (continuous velocity), and the PD velocity controller respects its velocity
 limits and the safe workspace. The last test drives the real MuJoCo rig."""
@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.config import ConfigError
-from pipeline.control import ArmController, ControlConfig, CubicTrajectory
-from pipeline.rig import RigConfig, SimRig
-from pipeline.sim import SimConfig
-from pipeline.workspace import Workspace
+from pipeline.core.config import ConfigError
+from pipeline.core.workspace import Workspace
+from pipeline.rig.control import ArmController, ControlConfig, CubicTrajectory
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 CFG = ControlConfig()
 WS = Workspace()

@@ -10,9 +10,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
-from pipeline.env import DloShapeEnv
-from pipeline.gym_registration import ENV_ID
-from pipeline.shape import rmse
+from pipeline.core.shape import rmse
+from pipeline.interop.env import DloShapeEnv
+from pipeline.interop.registration import ENV_ID
 
 
 def test_goal_env_contract_and_reward() -> None:
@@ -64,7 +64,7 @@ def test_make_by_module_path_in_a_fresh_interpreter() -> None:
     # gymnasium 1.0 has no entry-point plugins: "module:id" imports the registering module.
     code = (
         "import gymnasium as gym; "
-        f"env = gym.make('pipeline.gym_registration:{ENV_ID}', material='elastic'); "
+        f"env = gym.make('pipeline.interop.registration:{ENV_ID}', material='elastic'); "
         "print(type(env.unwrapped).__name__, env.unwrapped.material, env.spec.id)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout

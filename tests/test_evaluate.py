@@ -12,17 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import Params
+from pipeline.core.config import Params
+from pipeline.core.files import atomic_write_json
+from pipeline.core.shape import N_POINTS, resample_polyline, rmse
+from pipeline.edges.cli import run_stage
+from pipeline.edges.rerun_viz import rrd_entities, write_evaluation_rrd
 from pipeline.evaluation.config import EvaluationError, PolicyError
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy, rescore_logs
 from pipeline.evaluation.policies import PolicySource, load_policy, policy_source
-from pipeline.files import atomic_write_json
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig, SimRig
-from pipeline.shape import N_POINTS, resample_polyline, rmse
-from pipeline.sim import CameraConfig, MaterialPreset, SimConfig
-from pipeline.stage import run_stage
-from pipeline.viz import rrd_entities, write_evaluation_rrd
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import CameraConfig, MaterialPreset, SimConfig
 from tests.evalfixtures import (
     REPO,
     TINY,
@@ -224,11 +224,12 @@ def test_robot_mode_with_the_project_tracker(tmp_path: Path, tracked: Path, mode
 def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
     tmp_path: Path, tracked: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from pipeline import config, experiment
+    from pipeline.core import config
+    from pipeline.edges import mlflow_runs
     from stages import evaluate_sim
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    with experiment.stage_run("train", "aug_sweep", "soft-aug8-s0", {"material": "soft"}) as train_run:
+    with mlflow_runs.stage_run("train", "aug_sweep", "soft-aug8-s0", {"material": "soft"}) as train_run:
         pass
     spec = {
         "run": "soft-aug8-s0",
@@ -255,7 +256,7 @@ def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
     assert m["run"] == "soft-aug8-s0" and m["train"]["alpha"] == 2.5 and m["train"]["study"] == "aug_sweep"
     assert paths.rrd.stat().st_size > 0
 
-    client = experiment.make_client()
+    client = mlflow_runs.make_client()
     exp = client.get_experiment_by_name("aug_sweep")
     runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
     own = runs["evaluate_sim-soft-aug8-s0"]

@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.core.mdp import make_observation
+from pipeline.core.shape import rmse
+from pipeline.core.workspace import poses_to_action
 from pipeline.evaluation.config import EvaluationError, PolicyError
 from pipeline.evaluation.evaluate import evaluate_policy
 from pipeline.evaluation.policies import (
@@ -22,9 +25,6 @@ from pipeline.evaluation.policies import (
     trained_source,
 )
 from pipeline.evaluation.protocol import load_goal_pool
-from pipeline.layout import make_observation
-from pipeline.shape import rmse
-from pipeline.workspace import poses_to_action
 from tests.evalfixtures import GoalSeekingPolicy, arc, decode, end_poses, out_paths, save_policy, tiny_configs, write_goal_folder
 
 

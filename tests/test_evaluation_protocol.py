@@ -13,8 +13,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.config import ConfigError, from_mapping
-from pipeline.episodes import TRACKED_EPISODE_SCHEMA, episode_path, write_table
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.shape import curvature_class, shape_class, signed_bow
+from pipeline.dataset.episodes import TRACKED_EPISODE_SCHEMA, episode_path, write_table
 from pipeline.evaluation.config import GOAL_CLASSES, EvaluateConfig, EvaluationError, check_against_logs
 from pipeline.evaluation.protocol import (
     goal_classes,
@@ -26,8 +27,7 @@ from pipeline.evaluation.protocol import (
     make_single_sequences,
     sequence_name,
 )
-from pipeline.logs import LogConfig
-from pipeline.shape import curvature_class, shape_class, signed_bow
+from pipeline.rawlog.contract import LogConfig
 from tests.evalfixtures import REPO, TEST_IDS, TINY, arc, end_poses, episode_table, s_curve, write_goal_folder
 
 

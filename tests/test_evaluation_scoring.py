@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.core.errors import DataError
+from pipeline.core.shape import N_POINTS, resample_polyline, rmse
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError
 from pipeline.evaluation.metrics import (
     build_metrics,
@@ -19,9 +21,7 @@ from pipeline.evaluation.metrics import (
     rmse_stats,
 )
 from pipeline.evaluation.scoring import GoalScore, SequenceScore, find_sequence_logs, read_sequence_log, score_sequence
-from pipeline.logs import LogConfig, LogWriter
-from pipeline.shape import N_POINTS, resample_polyline, rmse
-from pipeline.stage import DataError
+from pipeline.rawlog.contract import LogConfig, LogWriter
 from tests.evalfixtures import arc
 
 LOGS = LogConfig()

@@ -1,4 +1,4 @@
-"""pipeline.evaluation.tuning + stages/select.py: the baseline's (k, gain) tuned on TRAINING
+"""pipeline.evaluation.tuning + stages/tune_baseline.py: the baseline's (k, gain) tuned on TRAINING
 goals only, on the real rig with tiny budgets; the test episodes are garbage on disk
 and a spy on the goal loader proves that none of them is read."""
 
@@ -11,13 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from pipeline.baseline import BaselineConfig, BaselineGrid
-from pipeline.config import ConfigError, from_mapping
-from pipeline.episodes import episode_path
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.dataset.episodes import episode_path
+from pipeline.edges.cli import run_stage
 from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
+from pipeline.evaluation.servo import BaselineConfig, BaselineGrid
 from pipeline.evaluation.tuning import apply_selection, point_name, read_selection, tune_baseline
-from pipeline.stage import run_stage
 from tests.evalfixtures import BOWS, TINY, arc, tiny_configs, write_goal_folder, write_params
 
 TRAIN_IDS = tuple(range(10))
@@ -107,14 +107,14 @@ def test_the_selection_split_is_val_only_where_the_folder_lists_validation_episo
 def test_select_stage_then_baseline_with_the_selection(
     tmp_path: Path, tracked: Path, read_ids: list[int], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from stages import baseline, select
+    from stages import baseline, tune_baseline
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
     evaluate = {**TINY, "n_random_sequences": 0, "protocols": ["paper"], "selection_protocols": ["paper"]}
     params = write_params(tmp_path, {"evaluate": evaluate, "baseline": {"tuning": {"k_per_m": [1.0, 30.0], "gain": [1.0]}}})
     out = tmp_path / "reports" / "selection" / "soft.json"
     argv = ["--params", str(params), "--material", "soft", "--tracked", str(tracked), "--out", str(out)]
-    assert run_stage(select.main, argv) == 0
+    assert run_stage(tune_baseline.main, argv) == 0
     assert set(read_ids) <= set(TRAIN_IDS)
     selection = json.loads(out.read_text())
     assert selection["material"] == "soft" and len(selection["points"]) == 2

@@ -1,4 +1,4 @@
-"""pipeline.experiment: runs land in a tmp SQLite store with params, tags,
+"""pipeline.edges.mlflow_runs: runs land in a tmp SQLite store with params, tags,
 inputs and metrics; MLflow failures never fail the stage; two processes can
 log into one store at once."""
 
@@ -13,16 +13,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline import experiment
-from pipeline.experiment import (
-    ExperimentWarning,
-    RetryPolicy,
-    dataset_digest,
-    find_run_id,
-    log_metrics_to_run,
-    make_client,
-    stage_run,
-)
+from pipeline.core.provenance import dataset_digest
+from pipeline.edges import mlflow_runs
+from pipeline.edges.mlflow_runs import ExperimentWarning, RetryPolicy, find_run_id, log_metrics_to_run, make_client, stage_run
 
 FAST = RetryPolicy(attempts=3, base_delay_s=0.01, max_delay_s=0.02)
 REPO = Path(__file__).resolve().parents[1]
@@ -52,17 +45,17 @@ def _dataset(tmp_path: Path) -> Path:
 
 def test_environment_tags_reach_every_stage_run(store: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """$PIPELINE_MLFLOW_TAGS (a cluster task's node record) tags the run from its start; junk is a named error."""
-    monkeypatch.setenv(experiment.RUN_TAGS_ENV, '{"cluster.node_id": "abc", "cluster.attempt": 2}')
+    monkeypatch.setenv(mlflow_runs.RUN_TAGS_ENV, '{"cluster.node_id": "abc", "cluster.attempt": 2}')
     with stage_run("report", "env_tags", "r", params={}, tags={"own": "x"}) as run:
         pass
     tags = make_client().get_run(run.run_id).data.tags
     assert tags["cluster.node_id"] == "abc" and tags["cluster.attempt"] == "2" and tags["own"] == "x"
     for junk, what in (("{not json", "not JSON"), ("[1, 2]", "JSON object")):
-        monkeypatch.setenv(experiment.RUN_TAGS_ENV, junk)
+        monkeypatch.setenv(mlflow_runs.RUN_TAGS_ENV, junk)
         with pytest.raises(ValueError, match=rf"PIPELINE_MLFLOW_TAGS: .*{what}"):
-            experiment.env_tags()
-    monkeypatch.setenv(experiment.RUN_TAGS_ENV, "")
-    assert experiment.env_tags() == {}
+            mlflow_runs.env_tags()
+    monkeypatch.setenv(mlflow_runs.RUN_TAGS_ENV, "")
+    assert mlflow_runs.env_tags() == {}
 
 
 def test_stage_run_records_params_tags_inputs_metrics(store: str, store_dir: Path, tmp_path: Path) -> None:
@@ -94,7 +87,7 @@ def test_stage_run_records_params_tags_inputs_metrics(store: str, store_dir: Pat
         ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
     ).stdout.strip()
     assert tags["mlflow.source.git.commit"] == head
-    digest = experiment.content_digest(data)
+    digest = mlflow_runs.content_digest(data)
     assert tags[f"input.{data.resolve().as_posix()}"] == digest
     assert tags[f"input_source.{data.resolve().as_posix()}"] == "content"
     assert got.inputs.dataset_inputs[0].dataset.digest == digest
@@ -190,7 +183,7 @@ def test_dvc_lock_digest_preferred_when_current(tmp_path: Path) -> None:
     # The data changed since DVC recorded it: the lock is stale, hash content.
     (data / "episode_000001.parquet").write_bytes(b"more")
     digest, source = dataset_digest(data, root=tmp_path)
-    assert source == "content" and digest == experiment.content_digest(data)
+    assert source == "content" and digest == mlflow_runs.content_digest(data)
     # The lock is parsed once per version of the file: a rewritten lock (a stage that ran since) is read again.
     size = sum(p.stat().st_size for p in data.rglob("*") if p.is_file())
     lock["stages"]["track@soft"]["outs"][0].update(md5="fedcba9876543210fedcba9876543210.dir", size=size, nfiles=3)
@@ -201,7 +194,7 @@ def test_dvc_lock_digest_preferred_when_current(tmp_path: Path) -> None:
 _WORKER = textwrap.dedent(
     """
     import sys, warnings
-    from pipeline.experiment import ExperimentWarning, stage_run
+    from pipeline.edges.mlflow_runs import ExperimentWarning, stage_run
     warnings.simplefilter("error", ExperimentWarning)  # a swallowed MLflow failure fails this worker
     name = sys.argv[1]
     with stage_run("train", "concurrent", name, params={"worker": name, "material": "soft"}) as run:
@@ -261,7 +254,7 @@ def test_sigkilled_stage_run_is_marked_killed_on_next_start(store: str, tmp_path
     script = textwrap.dedent(
         """
         import sys, time
-        from pipeline.experiment import stage_run
+        from pipeline.edges.mlflow_runs import stage_run
         with stage_run("track", "stale_runs", sys.argv[1], {"n": 1}) as run:
             print(run.run_id, flush=True)
             time.sleep(600)
@@ -297,7 +290,7 @@ def test_sigkilled_stage_run_is_marked_killed_on_next_start(store: str, tmp_path
 def test_names_that_would_escape_the_artifact_folder_are_refused(
     store: str, store_dir: Path, study: str, run_name: str, key: str
 ) -> None:
-    from pipeline.config import ConfigError
+    from pipeline.core.config import ConfigError
 
     before = set(store_dir.parent.iterdir())
     with pytest.raises(ConfigError, match=rf"^{key}.*must be a plain name"):

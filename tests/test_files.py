@@ -1,4 +1,4 @@
-"""pipeline.files: atomic writes leave the old file or the new one, never a mix or a
+"""pipeline.core.files: atomic writes leave the old file or the new one, never a mix or a
 stray temporary file; finished files follow the umask; a staged folder replaces
 its target only on success."""
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.files import atomic_write, atomic_write_json, file_digest, replace_dir, staged_dir, tree_digest
+from pipeline.core.files import atomic_write, atomic_write_json, file_digest, replace_dir, staged_dir, tree_digest
 
 
 @pytest.fixture
@@ -88,7 +88,7 @@ def test_a_killed_runs_staging_folder_is_removed_by_the_next_run_but_a_live_one_
     import time
 
     script = (
-        "import sys, time\nfrom pathlib import Path\nfrom pipeline.files import staged_dir\n"
+        "import sys, time\nfrom pathlib import Path\nfrom pipeline.core.files import staged_dir\n"
         "with staged_dir(Path(sys.argv[1])) as tmp:\n"
         "    (tmp / 'half.parquet').write_bytes(b'x')\n    print('staged', flush=True)\n    time.sleep(600)\n"
     )

@@ -22,13 +22,14 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from pipeline.config import ConfigError, from_mapping
-from pipeline.episodes import RAW_EPISODE_SCHEMA, column_array, list_episodes, read_table
-from pipeline.ingest import IngestConfig, ingest_logs
-from pipeline.ingest_output import STAGING_PREFIX
-from pipeline.ingest_quality import summary_lines
-from pipeline.logs import LogConfig
-from pipeline.stage import DataError
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.errors import DataError
+from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, column_array, list_episodes, read_table
+from pipeline.ingest.config import IngestConfig
+from pipeline.ingest.ingestion import ingest_logs
+from pipeline.ingest.output import STAGING_PREFIX
+from pipeline.ingest.quality import summary_lines
+from pipeline.rawlog.contract import LogConfig
 from tests.logfixtures import write_log, write_wrong_schema_log
 
 REPO = Path(__file__).resolve().parents[1]
@@ -299,7 +300,7 @@ def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path:
 def test_fast_cdr_decoders_match_the_generic_decoder(tmp_path: Path) -> None:
     from mcap_ros2.decoder import DecoderFactory
 
-    from pipeline.logs import FAST_DECODERS
+    from pipeline.rawlog.contract import FAST_DECODERS
 
     path = write_log(tmp_path / "a.mcap", [0], frames_per_episode=4)
     factory = DecoderFactory()

@@ -1,4 +1,4 @@
-"""pipeline.minari_export / stages.export_minari on tiny tracked datasets: real Minari files in tmp_path."""
+"""pipeline.interop.minari / pipeline.tools.export_minari on tiny tracked datasets: real Minari files in tmp_path."""
 
 from __future__ import annotations
 
@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 from _tracked import write_tracked
 
-from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, read_tracked, run_augment
-from pipeline.env import DloShapeEnv
-from pipeline.episodes import SchemaError
-from pipeline.experiment import git_commit
-from pipeline.files import tree_digest
-from pipeline.layout import GOAL_SLICE, POSE_SLICE, SHAPE_SLICE
-from pipeline.minari_export import (
+from pipeline.core.files import tree_digest
+from pipeline.core.mdp import GOAL_SLICE, POSE_SLICE, SHAPE_SLICE
+from pipeline.core.provenance import git_commit
+from pipeline.core.workspace import poses_to_action
+from pipeline.dataset.episodes import SchemaError
+from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, read_tracked, run_augment
+from pipeline.edges.cli import run_stage
+from pipeline.interop.env import DloShapeEnv
+from pipeline.interop.minari import (
     augmented_id,
     export_augmented,
     export_held_out,
@@ -25,9 +27,7 @@ from pipeline.minari_export import (
     read_goal_dataset,
     read_held_out,
 )
-from pipeline.stage import run_stage
-from pipeline.workspace import poses_to_action
-from stages import export_minari
+from pipeline.tools import export_minari
 
 TEST_IDS = (8, 9)
 
@@ -87,7 +87,7 @@ def test_episodes_are_the_project_transitions(
         assert ep.id == e and len(ep) == n
         for key, arr in obs.items():
             assert arr.dtype == np.float32 and arr.shape[0] == n + 1, key
-        # Entries 0..n-1 are the rows' g || s, split with pipeline.layout.
+        # Entries 0..n-1 are the rows' g || s, split with pipeline.core.mdp.
         assert np.array_equal(obs["desired_goal"][:n], rows["observations"][:, GOAL_SLICE])
         assert np.array_equal(obs["achieved_goal"][:n], rows["observations"][:, SHAPE_SLICE])
         assert np.array_equal(obs["observation"][:n, :36], rows["observations"][:, SHAPE_SLICE])
@@ -220,9 +220,10 @@ def test_cli_exports_and_reports_errors_in_one_line(
 
 
 def test_d3rlpy_trains_the_same_from_the_minari_copy(exported: tuple[Path, Path, str], tmp_path: Path) -> None:
-    from pipeline.runs import RunSpec
-    from pipeline.train import TrainConfig, train_policy
-    from pipeline.workspace import Workspace
+    from pipeline.core.workspace import Workspace
+    from pipeline.train.config import TrainConfig
+    from pipeline.train.d3rlpy_backend import train_policy
+    from pipeline.train.runs import RunSpec
 
     folder, root, dataset_id = exported
     cfg = TrainConfig(n_steps=6, n_steps_per_epoch=3, checkpoint_every_steps=99, batch_size=16, hidden_units=16, n_layers=2)

@@ -2,7 +2,7 @@
 their ratio and alpha params and RMSE metrics.
 
 A temporary SQLite store gets three aug_sweep train runs made the way the
-pipeline makes them (pipeline.experiment.stage_run with the sweep axes as
+pipeline makes them (pipeline.edges.mlflow_runs.stage_run with the sweep axes as
 top-level params, eval_sim/* metrics added as evaluate_sim adds them). The
 UI is started through the script on a free localhost port with
 MLFLOW_TRACKING_URI pointing at that store, and headless Chromium (Debian's
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import experiment
+from pipeline.edges import mlflow_runs
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "mlflow_ui.sh"
@@ -84,7 +84,7 @@ def free_port() -> int:
 
 @pytest.fixture
 def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
-    from stages._evaluation import record_evaluation
+    from pipeline.edges.evaluation_stage import record_evaluation
 
     uri = f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
@@ -92,7 +92,7 @@ def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
     for ratio, mean, std in SWEEP:
         name = f"soft-{ratio}x-a2p5-s0"
         params = {"material": "soft", "ratio": ratio, "alpha": 2.5, "seed": 0, "strategy": "intra", "train": {"n_steps": 40}}
-        with experiment.stage_run("train", STUDY, name, params) as run:
+        with mlflow_runs.stage_run("train", STUDY, name, params) as run:
             pass
         assert run.run_id is not None
         # What evaluate_sim records: its own run, nested under the train run, and the
@@ -102,7 +102,7 @@ def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
         out_json.write_text(json.dumps(metrics))
         record_evaluation(metrics, "evaluate_sim", STUDY, f"evaluate_sim-{name}", {"run": name}, [], out_json, run.run_id)
         runs.append(SweepRun(name, run.run_id, ratio, 2.5, mean, std))
-    exp = experiment.make_client().get_experiment_by_name(STUDY)
+    exp = mlflow_runs.make_client().get_experiment_by_name(STUDY)
     return SweepStore(uri, str(exp.experiment_id), tuple(runs))
 
 

@@ -110,11 +110,11 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
 
 
 def test_mcap_reader_change_marks_every_scored_stage_dirty(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
-    """Evaluation scores come from the MCAP logs decoded by pipeline/logs.py's LogReader:
+    """Evaluation scores come from the MCAP logs decoded by pipeline/rawlog/contract.py's LogReader:
     a change there must make every evaluation (and ingest, which reads the same way) stale."""
     root, env, _ = tiny_repo
     dvc = str(VENV_BIN / "dvc")
-    logs = root / "pipeline" / "logs.py"
+    logs = root / "pipeline" / "rawlog" / "contract.py"
     original = logs.read_bytes()
     try:
         logs.write_bytes(original + b"\n# a reader change\n")
@@ -126,7 +126,7 @@ def test_mcap_reader_change_marks_every_scored_stage_dirty(tiny_repo: tuple[Path
         assert expected <= set(status), f"not marked stale: {sorted(expected - set(status))}"
         for stage in expected:
             changed = [c for c in status[stage] if isinstance(c, dict) and "changed deps" in c]
-            assert changed and "pipeline/logs.py" in changed[0]["changed deps"], (stage, status[stage])
+            assert changed and "pipeline/rawlog/contract.py" in changed[0]["changed deps"], (stage, status[stage])
     finally:
         logs.write_bytes(original)
     assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}

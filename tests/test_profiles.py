@@ -8,19 +8,19 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.augment import AugmentConfig
-from pipeline.collect import CollectConfig, check_against_sim
-from pipeline.config import ConfigError, Params, load_section
+from pipeline.collect.collection import CollectConfig, check_against_sim
+from pipeline.core.config import ConfigError, Params, load_section
+from pipeline.dataset.relabel import AugmentConfig
 from pipeline.evaluation.config import EvaluateConfig
-from pipeline.ingest import IngestConfig
-from pipeline.logs import LogConfig
-from pipeline.profile import apply_profile
-from pipeline.rig import RigConfig
-from pipeline.runs import load_experiments
-from pipeline.sim import SimConfig
+from pipeline.ingest.config import IngestConfig
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
+from pipeline.tools.preset import apply_profile
 from pipeline.tracking import TrackConfig, TrackerConfig
-from pipeline.train import TrainConfig
-from pipeline.train_group import group_runs, load_groups
+from pipeline.train.config import TrainConfig
+from pipeline.train.groups import group_runs, load_groups
+from pipeline.train.runs import load_experiments
 
 REPO = Path(__file__).resolve().parents[1]
 SECTIONS = {

@@ -3,8 +3,8 @@
 The evaluation files are made by pipeline.evaluation.metrics' own summary
 (``summarise`` over GoalScore/SequenceScore) and writer (``write_outputs``),
 so they have exactly the format the evaluate stages write (every protocol);
-the tracking and training files follow stages/track.py and pipeline/train.py
-(file names from pipeline.runs), under ``<models>/<group>/<run>/``, with one
+the tracking and training files follow stages/track.py and pipeline/train/d3rlpy_backend.py
+(file names from pipeline.train.runs), under ``<models>/<group>/<run>/``, with one
 ``<models>/<group>/selection.json`` per train group as ``train@<group>``
 writes it. Broken inputs are real broken files (absent, truncated JSON, keys
 missing).
@@ -28,8 +28,10 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import experiment
-from pipeline.config import ConfigError, Params
+from pipeline.core.config import ConfigError, Params
+from pipeline.core.shape import N_POINTS, curvature_class, rmse, signed_bow
+from pipeline.edges import mlflow_runs
+from pipeline.edges.cli import run_stage
 from pipeline.evaluation.config import EvaluateConfig
 from pipeline.evaluation.metrics import EvaluationResult, summarise, write_outputs
 from pipeline.evaluation.policies import oracle_reachability
@@ -38,9 +40,7 @@ from pipeline.report.config import load_report_params
 from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation, read_rl_choice
 from pipeline.report.selection import SELECTION_FILE, RlChoice
 from pipeline.report.table1 import selection_text, table1
-from pipeline.runs import LOSSES_FILE, METRICS_FILE, load_experiments
-from pipeline.shape import N_POINTS, curvature_class, rmse, signed_bow
-from pipeline.stage import run_stage
+from pipeline.train.runs import LOSSES_FILE, METRICS_FILE, load_experiments
 from stages import report as report_stage
 
 REPO = Path(__file__).resolve().parents[1]
@@ -425,7 +425,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert manifest["table1"]["rl_selection"]["soft"]["runs"] == SELECTIONS["soft-8"][1]
 
     # MLflow: the report's own run, with the page, figures and tables as artifacts.
-    client = experiment.make_client()
+    client = mlflow_runs.make_client()
     exp = client.get_experiment_by_name("report")
     (run,) = client.search_runs([exp.experiment_id], filter_string="attributes.run_name = 'report-sim'")
     assert run.info.status == "FINISHED" and run.data.tags["git_commit"] == sha
@@ -583,7 +583,7 @@ def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
     """The report reads only files DVC tracks: an MLflow train run's loss history is not a fallback."""
     run_name = "soft-1x-a2p5-s0"
     (inputs.models_dir / "soft-1" / run_name / LOSSES_FILE).unlink()
-    with experiment.stage_run("train", "aug_sweep", run_name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
+    with mlflow_runs.stage_run("train", "aug_sweep", run_name, {"material": "soft", "ratio": 1, "alpha": 2.5}) as run:
         for step in (20, 40, 60):
             run.log_metrics({"losses/critic_loss": 1.0 / step}, step=step)
 
@@ -611,7 +611,7 @@ def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
 def test_experiment_with_alpha_zero_is_refused_naming_the_key(
     tmp_path: Path, write_params: Callable[..., Path], capsys: pytest.CaptureFixture
 ) -> None:
-    """The report loads experiments with pipeline.runs, as train does: TD3+BC needs alpha > 0."""
+    """The report loads experiments with pipeline.train.runs, as train does: TD3+BC needs alpha > 0."""
     experiments = {**EXPERIMENTS, "soft-8x-a0-s0": {**EXPERIMENTS["soft-8x-a3p0-s0"], "alpha": 0}}
     params = write_params(tmp_path, {"experiments": experiments, "report": REPORT})
     with pytest.raises(ConfigError, match=r"^experiments\.soft-8x-a0-s0\.alpha: must be > 0 or 'select', got 0"):
@@ -693,7 +693,7 @@ def test_missing_selection_json_renders_a_missing_rl_cell_naming_the_file(
     assert "<td>soft-8x-sel-s2</td><td>alpha_sweep</td><td>soft</td><td>8x</td><td>select</td>" in page
     manifest = json.loads((out / "report_manifest.json").read_text())
     assert manifest["n_missing"] == 1 and manifest["inputs"]["selections"]["soft-8"].startswith("missing")
-    client = experiment.make_client()
+    client = mlflow_runs.make_client()
     exp_id = client.get_experiment_by_name("report").experiment_id  # the store is shared: this test's run is the last
     run = client.search_runs([exp_id], "attributes.run_name = 'report-sim'", order_by=["attributes.start_time DESC"])[0]
     assert "table1/soft/rl_alpha" not in run.data.metrics and run.data.metrics["table1/elastic/rl_alpha"] == 3.0

@@ -1,4 +1,4 @@
-"""pipeline.sim + pipeline.rig with real MuJoCo: the DLO keeps its length, its
+"""pipeline.rig.sim + pipeline.rig.robot with real MuJoCo: the DLO keeps its length, its
 ends follow the grippers, it stays on the table, the two materials give
 different shapes for the same motion (paper Fig. 6), the shape depends on the
 path taken to the same gripper poses (Fig. 3), the state round-trips exactly,
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from pipeline.rig import RigConfig, SimRig
-from pipeline.shape import N_POINTS, polyline_length, rmse, signed_bow
-from pipeline.sim import SimConfig
+from pipeline.core.shape import N_POINTS, polyline_length, rmse, signed_bow
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 SIM = SimConfig()
 RIG = RigConfig()

@@ -1,4 +1,4 @@
-"""pipeline.stacked: K TD3+BC runs in one process, against d3rlpy's TD3PlusBC as the reference.
+"""pipeline.train.stacked: K TD3+BC runs in one process, against d3rlpy's TD3PlusBC as the reference.
 
 Tiny networks (D2RL 2 x 16, batch norm and dropout 0.5 on, batch 32) on the
 tiny augmented datasets of tests/_tracked.py, as tests/test_train.py uses.
@@ -28,10 +28,15 @@ import torch
 from _numerics import blas_matches_linear
 from _tracked import write_tracked
 
-from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, run_augment
-from pipeline.config import ConfigError, from_mapping
-from pipeline.runs import RunSpec
-from pipeline.stacked import (
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.workspace import Workspace
+from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, run_augment
+from pipeline.train.checkpoints import read_latest
+from pipeline.train.config import TrainConfig
+from pipeline.train.d3rlpy_backend import TrainResult, TransitionSampler, make_algo, observation_stats, train_policy
+from pipeline.train.export import export_model, final_metrics
+from pipeline.train.runs import RunSpec
+from pipeline.train.stacked import (
     StackedConfig,
     StackedTD3PlusBC,
     bf16_supported,
@@ -43,22 +48,10 @@ from pipeline.stacked import (
     split_group,
     train_group,
 )
-from pipeline.train import (
-    TrainConfig,
-    TrainResult,
-    TransitionSampler,
-    export_model,
-    final_metrics,
-    make_algo,
-    observation_stats,
-    read_latest,
-    train_policy,
-)
-from pipeline.workspace import Workspace
 
 TINY = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
 FP32 = StackedConfig(precision="fp32", torch_threads=1)
-# bf16 runs are independent of their group where the network is not tiny (pipeline.stacked.trainer's
+# bf16 runs are independent of their group where the network is not tiny (pipeline.train.stacked.trainer's
 # docstring): 64 units (whole bf16 vectors of batch-norm channels), batch 128 (every product of one
 # member above PyTorch's 16^3 threshold for its oneDNN kernel). TINY's 16 units and batch 32 are not.
 BF16_SAFE = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2)
@@ -147,7 +140,7 @@ def test_updates_match_d3rlpy_td3plusbc(datasets: list[GoalDataset], n_runs: int
 
 
 def test_stacked_run_is_the_d3rlpy_run_of_train_policy(datasets: list[GoalDataset], tmp_path: Path) -> None:
-    """A group of one reproduces pipeline.train.train_policy: same init, sampler, random stream, bits."""
+    """A group of one reproduces pipeline.train.d3rlpy_backend.train_policy: same init, sampler, random stream, bits."""
     ref = train_policy(datasets[0], TINY, _spec(0), Workspace(), tmp_path / "ref")
     (got,) = train_group([datasets[0]], [_spec(0)], TINY, Workspace(), tmp_path / "stacked", FP32)
     _assert_same_algo(ref.algo, got.algo)
@@ -368,7 +361,7 @@ def test_zero_threads_means_the_cores_this_process_is_given(monkeypatch: pytest.
     """A cluster task's OMP_NUM_THREADS (its num_cpus) bounds torch_threads: 0 and the training workers."""
     import os
 
-    from pipeline.stacked.options import available_cores, resolve_threads
+    from pipeline.train.stacked.options import available_cores, resolve_threads
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     assert resolve_threads(StackedConfig(torch_threads=0)) == 1 and available_cores() == 1

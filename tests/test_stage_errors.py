@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from _tracked import write_tracked
 
-from pipeline.stage import run_stage
+from pipeline.edges.cli import run_stage
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -15,13 +15,22 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from pipeline.collect import CollectConfig, collect
-from pipeline.episodes import RAW_EPISODE_SCHEMA, TRACKED_EPISODE_SCHEMA, column_array, list_episodes, read_table, write_table
-from pipeline.ingest import IngestConfig, ingest_logs
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig
-from pipeline.sim import SimConfig
-from pipeline.stage import DataError, run_stage
+from pipeline.collect.collection import CollectConfig, collect
+from pipeline.core.errors import DataError
+from pipeline.dataset.episodes import (
+    RAW_EPISODE_SCHEMA,
+    TRACKED_EPISODE_SCHEMA,
+    column_array,
+    list_episodes,
+    read_table,
+    write_table,
+)
+from pipeline.edges.cli import run_stage
+from pipeline.ingest.config import IngestConfig
+from pipeline.ingest.ingestion import ingest_logs
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig
+from pipeline.rig.sim import SimConfig
 from pipeline.tracking import OnlineTracker, TrackConfig, TrackerConfig, track_dataset
 from pipeline.tracking.episodes import plan_blocks
 from stages import track as track_stage

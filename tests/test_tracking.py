@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.config import ConfigError, from_mapping
-from pipeline.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT
-from pipeline.rig import RigConfig, SimRig
-from pipeline.sim import SimConfig
-from pipeline.stage import DataError
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.errors import DataError
+from pipeline.dataset.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 from pipeline.tracking import (
     CameraModel,
     Frame,

@@ -1,4 +1,4 @@
-"""pipeline.train / stages.train: tiny-budget TD3+BC runs on a tiny augmented dataset."""
+"""pipeline.train.d3rlpy_backend / stages.train: tiny-budget TD3+BC runs on a tiny augmented dataset."""
 
 from __future__ import annotations
 
@@ -19,22 +19,16 @@ from _tracked import write_tracked
 from d3rlpy.dataset import MDPDataset
 from torch import nn
 
-from pipeline.augment import AugmentConfig, GoalDataset, read_dataset, run_augment
-from pipeline.config import ConfigError, from_mapping
-from pipeline.networks import D2RLEncoder, D2RLEncoderFactory, D2RLEncoderWithAction, Dropout
-from pipeline.runs import RunSpec
-from pipeline.stage import run_stage
-from pipeline.train import (
-    LATEST,
-    TrainConfig,
-    TransitionSampler,
-    export_model,
-    final_metrics,
-    load_policy,
-    read_latest,
-    train_policy,
-)
-from pipeline.workspace import Workspace
+from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.workspace import Workspace
+from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, run_augment
+from pipeline.edges.cli import run_stage
+from pipeline.train.checkpoints import LATEST, read_latest
+from pipeline.train.config import TrainConfig
+from pipeline.train.d3rlpy_backend import TransitionSampler, train_policy
+from pipeline.train.export import export_model, final_metrics, load_policy
+from pipeline.train.networks import D2RLEncoder, D2RLEncoderFactory, D2RLEncoderWithAction, Dropout
+from pipeline.train.runs import RunSpec
 from stages import train as train_stage
 
 REPO = Path(__file__).resolve().parents[1]
@@ -100,7 +94,7 @@ def test_dropout_keeps_half_and_rescales() -> None:
 
 
 def test_paper_network_and_optimiser_in_d3rlpy(dataset: GoalDataset, tmp_path: Path) -> None:
-    from pipeline.train import make_algo, observation_stats
+    from pipeline.train.d3rlpy_backend import make_algo, observation_stats
 
     algo = make_algo(TrainConfig(), SPEC, Workspace(), *observation_stats(dataset.rows["observations"]))
     cfg = algo.config
@@ -164,7 +158,7 @@ def test_train_exports_a_torch_only_policy_within_bounds(dataset: GoalDataset, t
     np.testing.assert_allclose(act[:9], expected, atol=1e-5)
     lo, hi = Workspace().action_bounds()
     assert np.all(act >= lo - 1e-6) and np.all(act <= hi + 1e-6)
-    # The full model reloads with d3rlpy (D2RL type registered by pipeline.train).
+    # The full model reloads with d3rlpy (D2RL type registered by pipeline.train.d3rlpy_backend).
     again = d3rlpy.load_learnable(str(out / "model.d3"))
     np.testing.assert_allclose(again.predict(obs), expected, atol=1e-6)
     assert load_policy(out / "policy.pt")(torch.from_numpy(obs)).shape == (9, 6)
@@ -356,11 +350,11 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     selection = json.loads((out / "selection.json").read_text())
     assert selection["group"] == "soft-2" and selection["alpha"] is None and selection["runs"] == []  # no select run
 
-    from pipeline.experiment import make_client
+    from pipeline.edges.mlflow_runs import make_client
 
     client = make_client(store)
     assert "mlflow_run_id" not in config  # a DVC output: evaluations find the run by study and name
-    from pipeline.experiment import find_run_id
+    from pipeline.edges.mlflow_runs import find_run_id
 
     run = client.get_run(find_run_id(config["run"]["study"], config["run"]["run"], stage="train"))
     assert run.info.status == "FINISHED"
@@ -415,7 +409,7 @@ def test_stage_errors_name_key_or_file(
 
 
 def test_losses_csv_has_one_row_per_epoch() -> None:
-    from pipeline.train import losses_csv
+    from pipeline.train.export import losses_csv
 
     text = losses_csv(
         [

@@ -1,4 +1,4 @@
-"""pipeline.train_group + stages/train.py: a train group's runs on one dataset, the alpha its
+"""pipeline.train.groups + stages/train.py: a train group's runs on one dataset, the alpha its
 ``select`` runs take, chosen on TRAINING goals, and the incremental model folder.
 
 Real components throughout: a tiny goal-relabelled dataset, real d3rlpy and
@@ -26,26 +26,17 @@ import yaml
 from _numerics import assert_same_or_close, blas_matches_linear
 from _tracked import write_tracked
 
-from pipeline.augment import AugmentConfig, run_augment
-from pipeline.config import ConfigError, Params
-from pipeline.episodes import episode_path
+from pipeline.core.config import ConfigError, Params
+from pipeline.dataset.episodes import episode_path
+from pipeline.dataset.relabel import AugmentConfig, run_augment
+from pipeline.edges.cli import run_stage
 from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
-from pipeline.runs import NO_SELECTION, SELECTION_FILE, RunSpec
-from pipeline.stage import run_stage
-from pipeline.train import TrainConfig, load_policy
-from pipeline.train_group import (
-    BY_TRAIN_GOALS,
-    TRAIN_GOALS_FILE,
-    TrainGroupConfig,
-    choose_alpha,
-    group_runs,
-    load_groups,
-    remove_strays,
-    reusable,
-    selection_record,
-    table_runs,
-)
+from pipeline.train.config import TrainConfig
+from pipeline.train.export import load_policy
+from pipeline.train.groups import TrainGroupConfig, group_runs, load_groups, remove_strays, reusable
+from pipeline.train.runs import NO_SELECTION, SELECTION_FILE, RunSpec
+from pipeline.train.selection import BY_TRAIN_GOALS, TRAIN_GOALS_FILE, choose_alpha, selection_record, table_runs
 from stages import train as train_stage
 from tests.evalfixtures import BOWS, TEST_IDS, TINY, arc, write_goal_folder
 
@@ -299,7 +290,7 @@ def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path, goal_sp
     """The stage in-process, with spies on the goal loader, both training backends and the evaluation
     (which must be on ``goal_split`` goals)."""
     import pipeline.evaluation.evaluate as evaluate
-    import pipeline.stacked as stacked
+    import pipeline.train.stacked as stacked
 
     calls = Calls([], [], [])
     with pytest.MonkeyPatch.context() as mp:
@@ -408,7 +399,8 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     for run in (LOW, HIGH, SEL):
         torch.testing.assert_close(load_policy(out / run / "policy.pt")(x), load_policy(stacked_out / run / "policy.pt")(x))
     # One finished MLflow run per trained policy, named after it, with the alpha it trained at.
-    from pipeline.experiment import find_run_id, git_commit, make_client
+    from pipeline.core.provenance import git_commit
+    from pipeline.edges.mlflow_runs import find_run_id, make_client
 
     for run in (LOW, HIGH, SEL):
         config = read_json(out / run / "config.json")
@@ -476,7 +468,7 @@ def test_two_workers_write_the_same_model_folders(
 def test_a_failing_worker_names_its_runs(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
     """A worker that cannot train (its dataset folder vanished after the stage read it) fails the stage
     with one error naming the runs of its part; nothing is exported."""
-    import pipeline.stacked.parallel as parallel
+    import pipeline.train.stacked.parallel as parallel
 
     broken = tmp_path / "dataset-gone"
     params = write_params(tmp_path / "p", {LOW: run_entry(1.0), HIGH: run_entry(3.0)}, workers=2)
@@ -560,7 +552,7 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
     runs to half way and hands its second to part 1, which trains it on after its own run. Every model
     file is byte-identical to the one-process stage's, uninterrupted, and after a SIGKILL that came
     after the hand-over and a rerun that resumes every part."""
-    from pipeline.stacked import bf16_supported
+    from pipeline.train.stacked import bf16_supported
 
     runs = {LOW: run_entry(1.0), MID: run_entry(2.0), HIGH: run_entry(3.0)}
     precision = "bf16" if bf16_supported("cpu") else "fp32"
@@ -605,7 +597,7 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
 
 
 def test_handover_step_is_half_way_on_both_intervals() -> None:
-    from pipeline.stacked.parallel import handover_step
+    from pipeline.train.stacked.parallel import handover_step
 
     def cfg(n: int, epoch: int, every: int) -> TrainConfig:
         return TrainConfig(n_steps=n, n_steps_per_epoch=epoch, checkpoint_every_steps=every)
@@ -617,7 +609,7 @@ def test_handover_step_is_half_way_on_both_intervals() -> None:
 
 
 def test_partition_is_contiguous_and_balanced() -> None:
-    from pipeline.stacked.parallel import partition
+    from pipeline.train.stacked.parallel import partition
 
     assert partition(5, 2) == [range(0, 3), range(3, 5)]
     assert partition(1, 2) == [range(0, 1)]
@@ -627,7 +619,7 @@ def test_partition_is_contiguous_and_balanced() -> None:
 
 def test_worker_layout_shares_out_the_given_cores(monkeypatch: pytest.MonkeyPatch) -> None:
     """torch_threads 0: no more processes than OMP_NUM_THREADS cores, and their threads between them; n: n each."""
-    from pipeline.stacked.parallel import worker_layout
+    from pipeline.train.stacked.parallel import worker_layout
 
     monkeypatch.setenv("OMP_NUM_THREADS", "4")
     shared = worker_layout(9, 2, 0)

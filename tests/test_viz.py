@@ -1,4 +1,4 @@
-"""pipeline.viz + stages.view_episode: Rerun recordings of dataset episodes and
+"""pipeline.edges.rerun_viz + pipeline.tools.view_episode: Rerun recordings of dataset episodes and
 evaluation logs, written to real .rrd files and read back."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from pipeline.episodes import RAW_EPISODE_SCHEMA, SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
+from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
+from pipeline.edges.cli import run_stage
+from pipeline.edges.rerun_viz import rrd_entities, table_view, write_episode_rrd, write_evaluation_rrd
 from pipeline.evaluation.scoring import GoalWindow, SequenceLog, score_sequence
-from pipeline.stage import run_stage
-from pipeline.viz import rrd_entities, table_view, write_episode_rrd, write_evaluation_rrd
 from tests.evalfixtures import arc, episode_table, write_goal_folder
 
 
@@ -67,7 +67,7 @@ def test_table_view_matches_the_camera_image_orientation() -> None:
 
 
 def test_view_episode_writes_an_rrd_with_every_stream(material: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from stages import view_episode
+    from pipeline.tools import view_episode
 
     out = tmp_path / "ep3.rrd"
     assert run_stage(view_episode.main, [str(material / "tracked"), "--episode", "3", "--save", str(out)]) == 0
@@ -87,7 +87,7 @@ def test_view_episode_writes_an_rrd_with_every_stream(material: Path, tmp_path: 
 def test_view_episode_missing_episode_is_a_clean_error(
     material: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from stages import view_episode
+    from pipeline.tools import view_episode
 
     assert run_stage(view_episode.main, [str(material / "tracked"), "--episode", "99", "--save", str(tmp_path / "x.rrd")]) == 2
     assert "episode_000099.parquet: no episode 99" in capsys.readouterr().err
@@ -161,7 +161,7 @@ def test_viewer_listens_only_where_asked(bind: str, expected: set[str]) -> None:
     the second case shows the check sees an all-interfaces listener when one is asked for."""
     import inspect
 
-    from pipeline.viz import LOCALHOST, start_viewer, write_episode_rrd
+    from pipeline.edges.rerun_viz import LOCALHOST, start_viewer, write_episode_rrd
 
     assert inspect.signature(write_episode_rrd).parameters["bind"].default == LOCALHOST == "127.0.0.1"
     port = _free_port()

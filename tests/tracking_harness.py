@@ -1,8 +1,8 @@
 """Recorded sim sequences for tracking tests and ``benchmarks/tracking_speed.py``.
 
-:func:`record_sim_sequence` drives a :class:`~pipeline.rig.SimRig` through
+:func:`record_sim_sequence` drives a :class:`~pipeline.rig.robot.SimRig` through
 waypoints and keeps one frame per period encoded as the ingest stage stores
-it (:data:`~pipeline.episodes.RAW_EPISODE_SCHEMA`: colour JPEG, raw
+it (:data:`~pipeline.dataset.episodes.RAW_EPISODE_SCHEMA`: colour JPEG, raw
 little-endian uint16 mm depth), with the measured gripper poses and the sim's
 ground-truth shape. :meth:`SimSequence.frames` decodes them with the
 production :func:`pipeline.tracking.decode_frame`, so what the tests track
@@ -18,12 +18,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.rig import SimRig
+from pipeline.rig.robot import SimRig
 from pipeline.tracking import Frame, decode_frame
 
 
 def encode_frame(rgb: np.ndarray, depth_m: np.ndarray, jpeg_quality: int = 90) -> tuple[bytes, bytes]:
-    """(color_jpeg, depth_mm) as collection logs a frame and ingest stores it (``pipeline.collect``)."""
+    """(color_jpeg, depth_mm) as collection logs a frame and ingest stores it (``pipeline.collect.collection``)."""
     depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
     ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     assert ok, "OpenCV failed to encode a JPEG"

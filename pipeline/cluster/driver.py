@@ -56,7 +56,7 @@ from pipeline.cluster.remotes import (
 )
 from pipeline.cluster.spec import ExperimentSpec, expand_sweep, load_sweep_file, with_resources
 from pipeline.cluster.task import ExperimentJob, ExperimentResult, NodeInfo, TransientError, run_experiment
-from pipeline.config import ConfigError
+from pipeline.core.config import ConfigError
 
 FORWARDED_ENV = ("MLFLOW_TRACKING_URI", "MUJOCO_GL")  # from the submitting shell to every node's stages
 POLL_S = 1.0
@@ -64,7 +64,7 @@ POLL_S = 1.0
 
 @dataclass(frozen=True)
 class SweepOptions:
-    """What ``python -m stages.sweep submit`` was asked (see its --help)."""
+    """What ``python -m pipeline.tools.sweep submit`` was asked (see its --help)."""
 
     address: str
     overrides: tuple[str, ...] = ()

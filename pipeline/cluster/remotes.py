@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.cluster.procs import CommandError, dvc_command, run_captured
-from pipeline.config import ConfigError
+from pipeline.core.config import ConfigError
 
 # Settings never copied to the nodes (DVC's remote options holding secrets).
 _SECRET = re.compile(r"secret|password|token|key_id|credential|passphrase|private_key", re.IGNORECASE)

@@ -33,7 +33,7 @@ vary across the sweep (all values when nothing varies):
 (the run and field of an ``experiments.<run>.<field>`` key, the last part of
 any other key, the value with ``.`` written ``p`` as in the run names),
 prefixed by the sweep's ``name``. Names are plain
-(:func:`pipeline.runs.check_name`), at most :data:`MAX_NAME` characters and
+(:func:`pipeline.train.runs.check_name`), at most :data:`MAX_NAME` characters and
 unique within the sweep, else ConfigError. A name is what makes a retry
 idempotent (the experiment ref it pushes), so it is fixed here, at submit
 time, never on the node.
@@ -48,8 +48,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import ConfigError, check, from_mapping, parse_yaml
-from pipeline.runs import check_name
+from pipeline.core.config import ConfigError, check, from_mapping, parse_yaml
+from pipeline.train.runs import check_name
 
 DEFAULT_PARAMS_FILE = "params.yaml"  # DVC's default params file: -S without a file prefix
 MAX_NAME = 80  # git ref components may be longer; names also label tqdm bars and MLflow tags

@@ -38,7 +38,7 @@ it inside a Ray task) takes an :class:`ExperimentJob` and the
    ``cluster.node_id``, ``cluster.node_ip``, ``cluster.host``,
    ``cluster.attempt``, ``cluster.sweep``, ``dvc.exp_name`` and
    ``dvc.baseline_rev`` from its start (``$PIPELINE_MLFLOW_TAGS``,
-   :func:`pipeline.experiment.env_tags`: no run id passes through a DVC
+   :func:`pipeline.edges.mlflow_runs.env_tags`: no run id passes through a DVC
    output); once pushed, the runs with this attempt's tags get
    ``dvc.exp_rev`` (best effort: a failure is a warning in the log).
 
@@ -71,7 +71,7 @@ import yaml
 from pipeline.cluster.procs import CommandError, dvc_command, log_tail, run_captured, run_logged
 from pipeline.cluster.remotes import DvcRemote, exp_ref, remote_refs
 from pipeline.cluster.spec import ExperimentSpec, hydra_value
-from pipeline.experiment import RUN_TAGS_ENV
+from pipeline.edges.mlflow_runs import RUN_TAGS_ENV
 
 RECORD_SECTION = "cluster"  # params.yaml section of the node record
 DVC_REMOTE_NAME = "sweep"
@@ -125,7 +125,7 @@ Report = Callable[[str], None]
 def _env(job: ExperimentJob) -> dict[str, str]:
     env = {**os.environ, **job.env}
     # The stages size their thread pools and worker counts by OMP_NUM_THREADS when it is set
-    # (pipeline.stacked.options.resolve_threads): the experiment's CPUs, not the node's cores.
+    # (pipeline.train.stacked.options.resolve_threads): the experiment's CPUs, not the node's cores.
     env.setdefault("OMP_NUM_THREADS", str(max(1, int(job.experiment.resources.num_cpus))))
     # `python` in dvc.yaml's commands must be the interpreter Ray runs (the node's venv).
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "/usr/bin:/bin")])
@@ -253,16 +253,16 @@ def tag_exp_rev(log: Path, tags: Mapping[str, str], rev: str, tracking_uri: str 
         return []
     from mlflow.entities import RunTag, ViewType
 
-    from pipeline import experiment
+    from pipeline.edges import mlflow_runs
 
     keys = ("cluster.sweep", "dvc.exp_name", "cluster.attempt")
     where = " and ".join(f"tags.`{k}` = '{tags[k]}'" for k in keys)
     try:
-        client = experiment.make_client(tracking_uri)
-        ids = [e.experiment_id for e in experiment.with_retry(partial(client.search_experiments, view_type=ViewType.ALL))]
-        runs = experiment.with_retry(partial(client.search_runs, ids, filter_string=where, max_results=10_000)) if ids else []
+        client = mlflow_runs.make_client(tracking_uri)
+        ids = [e.experiment_id for e in mlflow_runs.with_retry(partial(client.search_experiments, view_type=ViewType.ALL))]
+        runs = mlflow_runs.with_retry(partial(client.search_runs, ids, filter_string=where, max_results=10_000)) if ids else []
         for run in runs:
-            experiment.with_retry(partial(client.log_batch, run.info.run_id, tags=[RunTag("dvc.exp_rev", rev)]))
+            mlflow_runs.with_retry(partial(client.log_batch, run.info.run_id, tags=[RunTag("dvc.exp_rev", rev)]))
     except Exception as exc:  # noqa: BLE001 - tagging never fails an experiment
         with open(log, "a") as fh:
             fh.write(f"warning: MLflow tag dvc.exp_rev not set: {exc}\n")

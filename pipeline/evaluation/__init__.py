@@ -21,7 +21,7 @@ own, left out of the balanced sets. The policy is queried at
 ``policy_rate_hz`` (2 Hz); its 6-D action becomes the desired gripper poses
 that the robot's 50 Hz trajectory generator + controller track. Every
 sequence is recorded as one 20 Hz MCAP log in the topic contract of
-:mod:`pipeline.logs`, and the RMSE (eq. 2) of each goal is computed **from
+:mod:`pipeline.rawlog.contract`, and the RMSE (eq. 2) of each goal is computed **from
 that log** at the end of the goal's window, so logs recorded elsewhere are
 scored the same way. Every policy (a training run's, the baseline, the
 ``do_nothing`` and ``pose_oracle`` references) goes through the same path.
@@ -57,7 +57,7 @@ Module map
   else training goals).
 
 ``config``, ``protocol``, ``scoring`` and ``metrics`` are light (no MuJoCo,
-OpenCV or torch): the report and :mod:`pipeline.viz` import them. The
-command line and MLflow are at the edge, in ``stages/_evaluation.py``. This
+OpenCV or torch): the report and :mod:`pipeline.edges.rerun_viz` import them. The
+command line and MLflow are at the edge, in ``pipeline/edges/evaluation_stage.py``. This
 file imports nothing, so importing a light submodule stays light.
 """

@@ -18,13 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from pipeline.config import ConfigError, check, check_range, to_dict
-from pipeline.stage import DataError
+from pipeline.core.config import ConfigError, check, check_range, to_dict
+from pipeline.core.errors import DataError
 
 if TYPE_CHECKING:
-    from pipeline.logs import LogConfig
+    from pipeline.rawlog.contract import LogConfig
 
-CLASSES = ("straight", "convex", "concave")  # the balanced classes of the sequences (pipeline.shape.shape_class)
+CLASSES = ("straight", "convex", "concave")  # the balanced classes of the sequences (pipeline.core.shape.shape_class)
 S_SHAPE = "s_shape"  # neither straight, convex nor concave: left out of the balanced sequences
 GOAL_CLASSES = (*CLASSES, S_SHAPE)
 PAPER = "paper"  # the first held-out goals in collection order (its log is paper.mcap): Table I
@@ -60,7 +60,7 @@ class EvaluateConfig:
     n_random_sequences_robot: int = 2  # the same in robot mode (renders + tracks: ~4x slower)
     orders_per_set: int = 2  # random sequences share a goal set in groups of this many orders
     seed: int = 0  # seed of the random sequences (same for every policy)
-    straight_tol_m: float = 0.01  # every point within this of the chord is "straight" (pipeline.shape.shape_class)
+    straight_tol_m: float = 0.01  # every point within this of the chord is "straight" (pipeline.core.shape.shape_class)
     s_shape_ratio: float = 0.25  # both excursions >= straight_tol_m and the smaller >= this share of the larger: "s_shape"
     class_shortfall: str = "s_shape_stand_in"  # a class short of goals: "error", or the S-shapes nearest to it stand in
     start_x_m: float = 0.5  # the DLO starts straight along this x line (paper: 0.5 m)

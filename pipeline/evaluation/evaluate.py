@@ -10,9 +10,9 @@ scores logs recorded elsewhere into the same outputs.
 
 Side effects stay with the caller: a Rerun writer (``write_rrd``), the online
 tracker and the robot are passed in; nothing here opens an MLflow run or
-parses arguments (``stages/_evaluation.py`` does). :class:`EvaluationConfigs`
+parses arguments (``pipeline/edges/evaluation_stage.py`` does). :class:`EvaluationConfigs`
 holds the params sections an evaluation reads, loaded once from a
-:class:`~pipeline.config.Params`.
+:class:`~pipeline.core.config.Params`.
 
 A test-goal evaluation runs ``evaluate.protocols`` (paper, inversion, random,
 single); a selection-goal one (``goal_split="train"`` or ``"val"``, for tuning only) runs
@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import Params, check_material
+from pipeline.core.config import Params, check_material
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, check_against_logs, check_mode, resolved_config
 from pipeline.evaluation.metrics import EvaluationResult, score_logs, write_outputs
 from pipeline.evaluation.parallel import Rollout, RolloutJob, run_rollouts
@@ -45,9 +45,9 @@ from pipeline.evaluation.policies import PolicySource
 from pipeline.evaluation.protocol import goal_classes, load_goal_pool, make_sequences, stand_ins
 from pipeline.evaluation.rollout import EvalRobot, OnlineTracker
 from pipeline.evaluation.scoring import RrdWriter, find_sequence_logs
-from pipeline.logs import LogConfig
-from pipeline.rig import RigConfig, SimRig
-from pipeline.sim import SimConfig
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 logger = logging.getLogger("pipeline.evaluation")
 
@@ -99,7 +99,7 @@ def evaluate_policy(
     """Roll out the protocols' sequences, score them from their logs, write the outputs.
 
     The robot is ``robot`` if given, else the simulated ``rig`` (a new
-    :class:`~pipeline.rig.SimRig` of the source's material in each of
+    :class:`~pipeline.rig.robot.SimRig` of the source's material in each of
     ``evaluate.workers`` processes when neither is given;
     :mod:`~pipeline.evaluation.parallel`). A simulated rig also provides the
     ground truth: sim mode feeds it to the policy, robot mode only logs it

@@ -46,12 +46,12 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.files import atomic_write_json
+from pipeline.core.shape import rmse
 from pipeline.evaluation.config import INVERSION, PAPER, PROTOCOLS, RANDOM, SINGLE, EvaluateConfig, EvaluationError
 from pipeline.evaluation.protocol import sequence_name
 from pipeline.evaluation.scoring import GoalScore, RrdWriter, SequenceLog, SequenceScore, read_sequence_log, score_sequence
-from pipeline.files import atomic_write_json
-from pipeline.logs import LogConfig
-from pipeline.shape import rmse
+from pipeline.rawlog.contract import LogConfig
 
 
 def rmse_stats(values: Iterable[float]) -> dict[str, float | None]:

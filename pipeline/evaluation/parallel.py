@@ -1,7 +1,7 @@
 """Evaluation sequences over worker processes (``evaluate.workers``).
 
 A protocol's sequences are independent: each starts from the straight reset
-(:meth:`pipeline.rig.SimRig.reset_straight` resets the physics, the solver's
+(:meth:`pipeline.rig.robot.SimRig.reset_straight` resets the physics, the solver's
 warm start, the arm controllers and the rig clock), a policy is a function of
 its observation, the online tracker is reset at every start, and the depth
 noise of a simulated camera is seeded per sequence (``[evaluate.seed,
@@ -31,6 +31,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.core.files import staged_dir
+from pipeline.core.progress import progress_bar
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError
 from pipeline.evaluation.policies import Policy, PolicySource
 from pipeline.evaluation.protocol import Goal, SequenceSpec
@@ -44,11 +46,9 @@ from pipeline.evaluation.rollout import (
     TrackedSource,
     run_sequence,
 )
-from pipeline.files import staged_dir
-from pipeline.logs import LogConfig
-from pipeline.progress import progress_bar
-from pipeline.rig import RigConfig, SimRig
-from pipeline.sim import SimConfig
+from pipeline.rawlog.contract import LogConfig
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 # What the forkserver imports once, so that a worker starts fast. Third-party only: the
 # forkserver of Python 3.11 imports with its own sys.path (the working directory first), so

@@ -1,7 +1,7 @@
 """What evaluation can evaluate: policies and the sources that name and build them.
 
 A :class:`Policy` maps a batch of raw 78-D observations ``g || s``
-(:mod:`pipeline.layout`, eq. 3) to a batch of 6-D desired gripper poses
+(:mod:`pipeline.core.mdp`, eq. 3) to a batch of 6-D desired gripper poses
 ``[xl, yl, xr, yr, yaw_l, yaw_r]``. Four kinds share the protocol, so one
 rollout loop, controller and set of limits serve them all:
 
@@ -9,7 +9,7 @@ rollout loop, controller and set of limits serve them all:
   scalers inside; :func:`load_policy`), with its run spec read from
   ``config.json`` (:func:`read_model_info`);
 * Berenson's diminishing-rigidity servo (:class:`DiminishingRigidityPolicy`,
-  the math in :mod:`pipeline.baseline`), the paper's baseline (§IV-A);
+  the math in :mod:`pipeline.evaluation.servo`), the paper's baseline (§IV-A);
 * two reference policies that bound the numbers from below and above:
   :func:`do_nothing` holds the start poses (it returns the measured poses of
   its observation), so its RMSE is the distance of each goal from where the
@@ -40,14 +40,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from pipeline.baseline import BaselineConfig, servo_step
-from pipeline.config import to_dict
+from pipeline.core.config import to_dict
+from pipeline.core.mdp import ACTION_DIM, OBS_DIM, SHAPE_DIM, split_observation
+from pipeline.core.workspace import Workspace, poses_to_action
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.metrics import reachability
 from pipeline.evaluation.protocol import Goal
-from pipeline.layout import ACTION_DIM, OBS_DIM, SHAPE_DIM, split_observation
-from pipeline.runs import CONFIG_FILE, POLICY_FILE
-from pipeline.workspace import Workspace, poses_to_action
+from pipeline.evaluation.servo import BaselineConfig, servo_step
+from pipeline.train.runs import CONFIG_FILE, POLICY_FILE
 
 TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
 REFERENCE_POLICIES = ("do_nothing", "pose_oracle")
@@ -122,7 +122,7 @@ def load_policy(model: Path) -> TorchScriptPolicy:
 
 
 def read_model_info(model: Path) -> dict[str, Any]:
-    """The run spec of ``<model>/config.json`` (pipeline.train: ``run`` holds material,
+    """The run spec of ``<model>/config.json`` (pipeline.train.d3rlpy_backend: ``run`` holds material,
     ratio, alpha, seed, strategy, study; ``mlflow_run_id`` the training run), flattened;
     ``{}`` when absent."""
     path = Path(model) / CONFIG_FILE

@@ -7,7 +7,7 @@ Goals come only from one split of a tracked folder (:func:`load_goal_pool`):
 folder has one (``ingest.n_val_episodes``), else ``split.train``
 (:func:`selection_split`). Each
 episode's goal (its final shape) becomes a :class:`Goal`, classified by
-:func:`pipeline.shape.shape_class` with ``straight_tol_m``: *straight* when
+:func:`pipeline.core.shape.shape_class` with ``straight_tol_m``: *straight* when
 every point is within the tolerance of the chord, *s_shape* when the shape
 leaves the chord by the tolerance on both sides, else *convex* (+x) or
 *concave*. S-shapes are in the pool (the single protocol runs them) but in no
@@ -63,15 +63,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import ConfigError
-from pipeline.episodes import (
-    TRACKED_EPISODE_SCHEMA,
-    SchemaError,
-    column_array,
-    episode_path,
-    read_info,
-    read_table,
-)
+from pipeline.core.config import ConfigError
+from pipeline.core.mdp import SHAPE_DIM
+from pipeline.core.shape import N_POINTS, S_SHAPE_RATIO, chord_excursions, shape_class, signed_bow
+from pipeline.dataset.episodes import TRACKED_EPISODE_SCHEMA, SchemaError, column_array, episode_path, read_info, read_table
 from pipeline.evaluation.config import (
     CLASSES,
     GOAL_CLASSES,
@@ -84,8 +79,6 @@ from pipeline.evaluation.config import (
     EvaluateConfig,
     EvaluationError,
 )
-from pipeline.layout import SHAPE_DIM
-from pipeline.shape import N_POINTS, S_SHAPE_RATIO, chord_excursions, shape_class, signed_bow
 
 
 @dataclass(frozen=True)
@@ -94,7 +87,7 @@ class Goal:
 
     episode: int
     shape: np.ndarray  # (18, 2)
-    curvature: str  # one of GOAL_CLASSES (pipeline.shape.shape_class)
+    curvature: str  # one of GOAL_CLASSES (pipeline.core.shape.shape_class)
     bow_m: float
     end_left: np.ndarray | None = None  # (x, y, yaw) measured at the episode's last frame
     end_right: np.ndarray | None = None

@@ -18,7 +18,7 @@ simulated robot's frames, as collection does.
 Log contract
 ------------
 Every sequence is one 20 Hz MCAP log (``<log_dir>/<sequence name>.mcap``) in
-the topic contract of :mod:`pipeline.logs`: measured and commanded poses at
+the topic contract of :mod:`pipeline.rawlog.contract`: measured and commanded poses at
 every tick, the ground-truth centreline when the robot is simulated, camera
 frames (``camera_rate_hz``) when the shape source needs them or
 ``sim_log_camera`` is set. Events on the events topic (JSON, each with
@@ -52,21 +52,21 @@ from typing import TYPE_CHECKING, Any, Protocol
 import cv2
 import numpy as np
 
+from pipeline.core.mdp import ACTION_DIM, make_observation
+from pipeline.core.workspace import Workspace, action_to_poses
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.policies import Policy
 from pipeline.evaluation.protocol import SequenceSpec, check_shape
-from pipeline.layout import ACTION_DIM, make_observation
-from pipeline.logs import LogConfig, LogWriter
-from pipeline.rig import RobotObservation
-from pipeline.sim import CameraConfig, SimUnstableError
-from pipeline.workspace import Workspace, action_to_poses
+from pipeline.rawlog.contract import LogConfig, LogWriter
+from pipeline.rig.robot import RobotObservation
+from pipeline.rig.sim import CameraConfig, SimUnstableError
 
 if TYPE_CHECKING:
-    from pipeline.config import Params
+    from pipeline.core.config import Params
 
 
 class EvalRobot(Protocol):
-    """A :class:`pipeline.rig.Robot` that can also be brought to the straight start."""
+    """A :class:`pipeline.rig.robot.Robot` that can also be brought to the straight start."""
 
     def observe(self, with_camera: bool = False) -> RobotObservation: ...
 
@@ -223,7 +223,7 @@ def _t_ns(obs: RobotObservation) -> int:
 
 
 class SequenceLogger:
-    """The 20 Hz tick of one evaluation log (topic contract of pipeline.logs)."""
+    """The 20 Hz tick of one evaluation log (topic contract of pipeline.rawlog.contract)."""
 
     def __init__(self, writer: LogWriter, ctx: RolloutContext, episode: int) -> None:
         self.writer, self.ctx, self.episode = writer, ctx, episode

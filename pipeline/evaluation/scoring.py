@@ -4,7 +4,7 @@ The score is computed **from the log** (:func:`read_sequence_log`,
 :func:`score_sequence`), so logs recorded elsewhere (a real rig, the
 ``--score-logs`` path) are scored the same way as this pipeline's. Classes
 (the goal's when its event lacks one, the reached shape's, the start's) are
-:func:`pipeline.shape.shape_class` with ``straight_tol_m``, as the goals'.
+:func:`pipeline.core.shape.shape_class` with ``straight_tol_m``, as the goals'.
 
 Goal j's window ends at the next goal event (the ``end`` event for the last
 one); its score uses the last shape sample at or before that time. The
@@ -14,7 +14,7 @@ carry the ground-truth score under ``ground_truth`` when the log has it.
 
 The metrics built from these scores are in :mod:`~pipeline.evaluation.metrics`.
 
-Light enough for :mod:`pipeline.viz` and the report: MCAP and numpy, no
+Light enough for :mod:`pipeline.edges.rerun_viz` and the report: MCAP and numpy, no
 MuJoCo, OpenCV or torch.
 """
 
@@ -28,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.errors import DataError
+from pipeline.core.shape import N_POINTS, S_SHAPE_RATIO, resample_polyline, rmse, shape_class, signed_bow
 from pipeline.evaluation.config import GOAL_CLASSES, PAPER, RANDOM, EvaluationError
 from pipeline.evaluation.protocol import check_shape, sequence_name
-from pipeline.logs import LogConfig, LogReader, pose_from_msg
-from pipeline.shape import N_POINTS, S_SHAPE_RATIO, resample_polyline, rmse, shape_class, signed_bow
-from pipeline.stage import DataError
+from pipeline.rawlog.contract import LogConfig, LogReader, pose_from_msg
 
 
 @dataclass
@@ -286,5 +286,5 @@ def score_sequence(
     return SequenceScore(log.kind, log.index, log.set_index, log.order_index, source, log.path, tuple(scores))
 
 
-# What the stage passes in to draw an evaluation (pipeline.viz.write_evaluation_rrd).
+# What the stage passes in to draw an evaluation (pipeline.edges.rerun_viz.write_evaluation_rrd).
 RrdWriter = Callable[[Sequence[SequenceLog], Sequence[SequenceScore], Path], Path]

@@ -1,6 +1,6 @@
 """Tuning the baseline on selection goals only: never on a test goal (issue 10, "fair tuning").
 
-Berenson's servo has two knobs that matter (:mod:`pipeline.baseline`): the
+Berenson's servo has two knobs that matter (:mod:`pipeline.evaluation.servo`): the
 rigidity constant ``k`` (per metre) and the servo ``gain``. The paper sets
 k = 1 "after a non-exhaustive tuning" without saying on which goals; here
 every point of the documented grid ``baseline.tuning`` (k in {1, 3, 10, 30}
@@ -26,7 +26,7 @@ RMSE per protocol (the ``train_episodes`` key lists the selection goals'
 episodes, whichever split they are), the choice and the resolved config; a pure function of
 its inputs (no wall times), so DVC sees an unchanged file as unchanged.
 :func:`apply_selection` reads such a file back into a
-:class:`~pipeline.baseline.BaselineConfig`.
+:class:`~pipeline.evaluation.servo.BaselineConfig`.
 """
 
 from __future__ import annotations
@@ -37,12 +37,12 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from pipeline.baseline import BaselineConfig
-from pipeline.config import to_dict
+from pipeline.core.config import to_dict
 from pipeline.evaluation.config import SELECTION_SPLITS, EvaluationError, resolved_config
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy
 from pipeline.evaluation.policies import baseline_source
 from pipeline.evaluation.protocol import selection_split
+from pipeline.evaluation.servo import BaselineConfig
 
 SELECTION_MODE = "sim"  # tuning observes the simulator's state: no tracker in the loop
 
@@ -148,7 +148,7 @@ def read_selection(path: Path, material: str) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError as exc:
-        raise EvaluationError(f"{path}: baseline selection not found (run stages/select.py first)") from exc
+        raise EvaluationError(f"{path}: baseline selection not found (run stages/tune_baseline.py first)") from exc
     except (OSError, ValueError) as exc:
         raise EvaluationError(f"{path}: unreadable baseline selection ({exc})") from exc
     selected = data.get("selected") if isinstance(data, Mapping) else None

@@ -17,7 +17,7 @@ is tuned or re-run):
 * ``<models>/<group>/<run>/metrics.json`` (final losses, steps, wall time)
   and ``<models>/<group>/<run>/losses.csv`` (``step`` + one column per loss,
   per epoch) of the train stage, ``<group>`` the run's train group
-  (``<material>-<ratio>``; file names from :mod:`pipeline.runs`);
+  (``<material>-<ratio>``; file names from :mod:`pipeline.train.runs`);
 * ``<models>/<group>/selection.json`` of every train group: the α that
   ``train@<group>`` chose on TRAINING goals and the runs, one per seed, it
   names for it (:mod:`~pipeline.report.selection`). Table I's RL for a
@@ -45,11 +45,11 @@ Bad input never stops the report: a file that is absent, unreadable, not
 JSON or missing keys becomes a :class:`~pipeline.report.inputs.Missing`
 entry, shown as "missing" (with the reason) in the tables, figures and HTML.
 Only when not one input is usable does :func:`check_reportable` raise a
-:class:`~pipeline.stage.DataError`.
+:class:`~pipeline.core.errors.DataError`.
 
 Params: the ``report`` section (:class:`~pipeline.report.config.ReportConfig`),
-plus ``experiments`` (:func:`pipeline.runs.load_experiments`) and
-``materials``, all from the stage's one :class:`~pipeline.config.Params`.
+plus ``experiments`` (:func:`pipeline.train.runs.load_experiments`) and
+``materials``, all from the stage's one :class:`~pipeline.core.config.Params`.
 
 Modules, in import order (each imports only those above it):
 

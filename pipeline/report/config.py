@@ -1,13 +1,13 @@
 """What the report is made with: its params (``report``, ``experiments``, ``materials``) and provenance.
 
 Contract: :func:`load_report_params` takes the stage's one
-:class:`~pipeline.config.Params` (params.yaml read once) and returns a
+:class:`~pipeline.core.config.Params` (params.yaml read once) and returns a
 validated :class:`ReportParams`. The ``report`` section is
 :class:`ReportConfig`; the ``experiments`` go through
-:func:`pipeline.runs.load_experiments`, the spec train and evaluation use,
+:func:`pipeline.train.runs.load_experiments`, the spec train and evaluation use,
 so a run the train stage would refuse (α = 0, say) is refused here too,
 with ``experiments.<run>.<key>`` in the error. ``report.rl_groups`` names,
-per material, the train group (:attr:`pipeline.runs.RunSpec.group`) whose
+per material, the train group (:attr:`pipeline.train.runs.RunSpec.group`) whose
 ``selection.json`` gives Table I's RL runs (:mod:`~pipeline.report.selection`);
 each must be the group of some ``experiments`` run of that material.
 :class:`Provenance` is the git commit, time and MLflow run the HTML page and
@@ -20,9 +20,9 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline.config import MATERIALS, Params, check, check_range
+from pipeline.core.config import MATERIALS, Params, check, check_range
 from pipeline.evaluation.config import MODES
-from pipeline.runs import RunSpec, check_name, load_experiments
+from pipeline.train.runs import RunSpec, check_name, load_experiments
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class SweepConfig:
 class ReportConfig:
     """The ``report`` section of params.yaml."""
 
-    # material -> the train group (<material>-<ratio>, pipeline.runs.RunSpec.group) of Table I's RL:
+    # material -> the train group (<material>-<ratio>, pipeline.train.runs.RunSpec.group) of Table I's RL:
     # its train stage's selection.json names the runs (one per seed, at the alpha it chose on train goals)
     rl_groups: dict[str, str]
     mode: str = "sim"  # which evaluations: <eval>/<mode>/ (one of pipeline.evaluation.config.MODES)

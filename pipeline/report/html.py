@@ -17,13 +17,13 @@ from typing import Any
 
 import yaml
 
-from pipeline.config import to_dict
+from pipeline.core.config import to_dict
 from pipeline.report.config import Provenance
 from pipeline.report.figures import FIGURE_FILES, Figures
 from pipeline.report.inputs import TRACKING_KEYS, Missing, ReportData
 from pipeline.report.table1 import TABLE1_HEADER, reachability_text, selection_text, table1_rows
 from pipeline.report.tables import fmt, mean_std, run_rows, value_range
-from pipeline.runs import SELECT
+from pipeline.train.runs import SELECT
 
 
 def _img(png: bytes, alt: str) -> str:

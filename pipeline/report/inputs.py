@@ -12,8 +12,8 @@ Contract
 * ``<tracking>/<material>/tracking_metrics.json`` (:func:`read_tracking`);
 * ``<models>/<group>/<run>/metrics.json`` (:func:`read_train_metrics`) and
   ``<models>/<group>/<run>/losses.csv`` (:func:`read_loss_csv`) of every
-  run, ``<group>`` its train group (:attr:`pipeline.runs.RunSpec.group`),
-  file names from :mod:`pipeline.runs`;
+  run, ``<group>`` its train group (:attr:`pipeline.train.runs.RunSpec.group`),
+  file names from :mod:`pipeline.train.runs`;
 * ``<models>/<group>/selection.json`` of every train group
   (:func:`read_rl_choice`, checked by
   :func:`~pipeline.report.selection.parse_selection`): the runs and α its
@@ -27,7 +27,7 @@ stage), so the report is a function of files ``dvc.yaml`` lists as its deps.
 A file that is absent, unreadable, not JSON, of another material or mode, or
 missing keys becomes a :class:`Missing` (path and reason); only
 :func:`check_reportable` turns "nothing usable at all" into a
-:class:`~pipeline.stage.DataError`.
+:class:`~pipeline.core.errors.DataError`.
 """
 
 from __future__ import annotations
@@ -42,11 +42,11 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.errors import DataError
+from pipeline.core.shape import N_POINTS
 from pipeline.report.config import ReportConfig, ReportParams
 from pipeline.report.selection import SELECTION_FILE, RlChoice, parse_selection, resolved_alpha
-from pipeline.runs import LOSSES_FILE, METRICS_FILE, RunSpec
-from pipeline.shape import N_POINTS
-from pipeline.stage import DataError
+from pipeline.train.runs import LOSSES_FILE, METRICS_FILE, RunSpec
 
 STAT_KEYS = ("mean", "std", "min", "max")
 EVAL_STAT_KEYS = ("rmse_mean", "rmse_std", "rmse_min", "rmse_max")

@@ -7,7 +7,7 @@ files for ``dvc plots``, :func:`plot_files`, swapped in as one folder),
 ``report_manifest.json`` (:func:`manifest`: resolved config, provenance, the
 status of every input, each train group's ``selection.json`` among them, and
 Table I's RL selection) and ``index.html``. Each file goes through
-:mod:`pipeline.files`, so a killed stage leaves old or new files, never a
+:mod:`pipeline.core.files`, so a killed stage leaves old or new files, never a
 half-written one. :func:`table1_metrics` flattens Table I for the stage's
 MLflow run.
 """
@@ -20,8 +20,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import to_dict
-from pipeline.files import atomic_write_bytes, atomic_write_json, atomic_write_text, replace_dir
+from pipeline.core.config import to_dict
+from pipeline.core.files import atomic_write_bytes, atomic_write_json, atomic_write_text, replace_dir
 from pipeline.report.config import Provenance, SweepConfig
 from pipeline.report.figures import make_figures
 from pipeline.report.html import render_html

@@ -5,7 +5,7 @@ where ``ingest.n_val_episodes`` made a validation split (``goal_split: val``);
 never test goals.
 
 Contract: ``report.rl_groups[material]`` names a train group
-(``<material>-<ratio>``, :attr:`pipeline.runs.RunSpec.group`). That group's
+(``<material>-<ratio>``, :attr:`pipeline.train.runs.RunSpec.group`). That group's
 train stage, ``train@<group>``, chooses the α of the group's ``select``
 runs among its numeric-α runs, on their evaluations on TRAINING goals, and
 writes ``<models>/<group>/selection.json`` (:data:`SELECTION_FILE`)::
@@ -47,7 +47,7 @@ from typing import Any
 
 from pipeline.evaluation.config import SELECTION_SPLITS
 from pipeline.report.config import ReportParams
-from pipeline.runs import SELECT, SELECTION_FILE, RunSpec
+from pipeline.train.runs import SELECT, SELECTION_FILE, RunSpec
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from pipeline.report.inputs import (
     number,
     reference_name,
 )
-from pipeline.runs import RunSpec
+from pipeline.train.runs import RunSpec
 
 
 def fmt(value: float | None, digits: int = 3) -> str:

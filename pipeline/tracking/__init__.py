@@ -11,19 +11,19 @@ Per frame, RGB-D in, the paper's state out:
    steps, its end cross-sections pulled to the measured gripper poses.
 4. The mean of each cross-section gives M centreline points, and
 5. ``n_points`` points evenly spaced by arc length with z dropped give the
-   shape (``pipeline.shape``).
+   shape (``pipeline.core.shape``).
 
 Tracking is temporal: the lattice starts straight between the grippers and
 is carried from frame to frame; lost frames hold the last good shape and
 trigger a re-initialisation from the observed cloud. Per episode,
 post-processing rejects jumps, fills short gaps, optionally smooths, and
-flags each frame's quality (:mod:`pipeline.episodes` ``TRACK_*``).
+flags each frame's quality (:mod:`pipeline.dataset.episodes` ``TRACK_*``).
 
-Contract. In: ingested episodes (:data:`~pipeline.episodes.RAW_EPISODE_SCHEMA`:
+Contract. In: ingested episodes (:data:`~pipeline.dataset.episodes.RAW_EPISODE_SCHEMA`:
 JPEG colour, raw little-endian uint16 mm depth, measured gripper poses, the
 camera calibration in ``meta/info.json``), or live decoded frames in
 ``evaluate_robot``. Out: tracked episodes
-(:data:`~pipeline.episodes.TRACKED_EPISODE_SCHEMA`) and the ``track`` stage's
+(:data:`~pipeline.dataset.episodes.TRACKED_EPISODE_SCHEMA`) and the ``track`` stage's
 metrics (frame quality counts; ``mean_mm``/``p95_mm``/``max_mm`` against the
 sim's ground truth where the recording has it). Params: ``tracker``
 (:class:`TrackerConfig`) and ``track`` (:class:`TrackConfig`).

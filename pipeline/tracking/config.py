@@ -8,9 +8,9 @@
   with it (camera or ground-truth source, worker processes, the lost-frame
   budget of an episode).
 * :class:`CameraModel`: the calibration a frame is deprojected with, from the
-  sim's :class:`~pipeline.sim.CameraConfig` or an ingested ``meta/info.json``.
+  sim's :class:`~pipeline.rig.sim.CameraConfig` or an ingested ``meta/info.json``.
 
-Light on purpose (numpy and :mod:`pipeline.config` only). Range checks sit in
+Light on purpose (numpy and :mod:`pipeline.core.config` only). Range checks sit in
 each ``validate()`` and name the dotted key.
 """
 
@@ -21,11 +21,11 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from pipeline.config import ConfigError, check, check_interval, check_range
-from pipeline.shape import N_POINTS
+from pipeline.core.config import ConfigError, check, check_interval, check_range
+from pipeline.core.shape import N_POINTS
 
 if TYPE_CHECKING:
-    from pipeline.sim import CameraConfig
+    from pipeline.rig.sim import CameraConfig
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ class TrackerConfig:
         check_range(self.length_m, f"{prefix}.length_m", lo=0.05, hi=5.0)
         check_range(self.radius_m, f"{prefix}.radius_m", lo=5e-4, hi=0.05)
         check_range(self.n_sections, f"{prefix}.n_sections", lo=4, hi=500)
-        # The episode schema and the observation layout (pipeline/layout.py) are built on N_POINTS.
+        # The episode schema and the observation layout (pipeline/core/mdp.py) are built on N_POINTS.
         check(
             self.n_points == N_POINTS,
             f"{prefix}.n_points",

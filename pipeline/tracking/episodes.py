@@ -11,7 +11,7 @@ per-frame quality flag, plus ``meta/info.json`` (split carried over) and
 
 Tracking is temporal across each session, as on the robot: the lattice is
 initialised straight at the first frame of every session (a session starts
-with the rope straight, :mod:`pipeline.logs`) and carried from episode to
+with the rope straight, :mod:`pipeline.rawlog.contract`) and carried from episode to
 episode inside it, since there is no reset between them. The episodes are
 first split by session (``session`` of each episode in ``meta/info.json``;
 none there: one session), so that no block spans a session's start; with
@@ -40,7 +40,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.episodes import (
+from pipeline.core.errors import DataError
+from pipeline.core.files import atomic_write_json, staged_dir
+from pipeline.core.progress import progress_bar
+from pipeline.core.shape import N_POINTS
+from pipeline.dataset.episodes import (
     RAW_EPISODE_SCHEMA,
     TRACK_FILLED,
     TRACK_LOST,
@@ -58,10 +62,6 @@ from pipeline.episodes import (
     session_runs,
     write_table,
 )
-from pipeline.files import atomic_write_json, staged_dir
-from pipeline.progress import progress_bar
-from pipeline.shape import N_POINTS
-from pipeline.stage import DataError
 from pipeline.tracking.config import CameraModel, TrackConfig, TrackerConfig
 from pipeline.tracking.perception import Frame, decode_frame
 from pipeline.tracking.postprocess import postprocess, tracking_errors

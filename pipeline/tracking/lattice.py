@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from scipy.linalg import cho_solve_banded, cholesky_banded
 from scipy.spatial import cKDTree
 
-from pipeline.shape import resample_polyline
+from pipeline.core.shape import resample_polyline
 from pipeline.tracking.config import TrackerConfig
 
 

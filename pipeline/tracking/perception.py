@@ -1,7 +1,7 @@
 """Steps 1 and 2 of DLO tracking (paper §III-A): an RGB-D frame -> the DLO's table-frame points.
 
 * :func:`decode_frame` - one ingested frame as the episodes store it
-  (:data:`~pipeline.episodes.RAW_EPISODE_SCHEMA`: ``color_jpeg`` a JPEG,
+  (:data:`~pipeline.dataset.episodes.RAW_EPISODE_SCHEMA`: ``color_jpeg`` a JPEG,
   ``depth_mm`` raw little-endian uint16 millimetres aligned to colour) ->
   (rgb uint8 HxWx3, depth float32 metres). Errors name the frame.
 * :func:`segment_dlo` - HSV thresholding of the DLO colour (OpenCV); a hue
@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from pipeline.stage import DataError
+from pipeline.core.errors import DataError
 from pipeline.tracking.config import CameraModel, HsvRange, TrackerConfig
 
 Frame = tuple[np.ndarray, np.ndarray]  # (rgb uint8 HxWx3, depth float32 metres)

@@ -4,7 +4,7 @@
 shapes and statuses of :class:`~pipeline.tracking.tracker.FrameResult`):
 jump/outlier rejection against a running median, linear gap filling of short
 gaps, optional smoothing, and the per-frame quality codes of
-:mod:`pipeline.episodes` (``TRACK_OK``, ``TRACK_FILLED``, ``TRACK_REINIT``,
+:mod:`pipeline.dataset.episodes` (``TRACK_OK``, ``TRACK_FILLED``, ``TRACK_REINIT``,
 ``TRACK_LOST``).
 
 :func:`tracking_errors` is the one accuracy measure of tracking: per-point
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.episodes import TRACK_FILLED, TRACK_LOST
+from pipeline.dataset.episodes import TRACK_FILLED, TRACK_LOST
 from pipeline.tracking.config import TrackerConfig
 
 

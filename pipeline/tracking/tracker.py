@@ -5,7 +5,7 @@ from frame to frame. It starts straight between the grippers (the paper's
 rest-shape initialisation); before each fit the carried centreline is moved
 with the grippers and re-seated at even spacing. The mean of each
 cross-section gives M centreline points, and ``n_points`` points evenly
-spaced by arc length with z dropped give the shape (``pipeline.shape``).
+spaced by arc length with z dropped give the shape (``pipeline.core.shape``).
 
 Loss handling: a frame with fewer than ``min_points`` segmented points is
 LOST. When a fit's residual (a high quantile of the observed points'
@@ -35,14 +35,14 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from pipeline.episodes import TRACK_LOST, TRACK_OK, TRACK_REINIT
-from pipeline.shape import resample_polyline
+from pipeline.core.shape import resample_polyline
+from pipeline.dataset.episodes import TRACK_LOST, TRACK_OK, TRACK_REINIT
 from pipeline.tracking.config import CameraModel, TrackerConfig
 from pipeline.tracking.lattice import fit_lattice, gripper_targets, lay_along, make_lattice
 from pipeline.tracking.perception import Frame, observe_dlo
 
 if TYPE_CHECKING:
-    from pipeline.sim import CameraConfig
+    from pipeline.rig.sim import CameraConfig
 
 
 @dataclass(frozen=True)

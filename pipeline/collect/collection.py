@@ -1,0 +1,534 @@
+"""Scripted data collection (paper §III-C, "Data Collection") into raw MCAP logs.
+
+Per episode, with probability ``p_left``/``p_right``/``p_both`` (0.3 each) a
+new pose is sampled for the left, right or both grippers inside the safe
+workspace; with ``p_inversion`` (0.1) a predetermined semi-random sequence
+inverts the DLO's curvature. Motions are point to point with the controller's
+distance-dependent timing law. Targets are rejected unless the grippers stay
+between ``min_gripper_distance_m`` and ``max_gripper_distance_m`` apart (no
+overstretching: the maximum is below the DLO length) and the DLO's largest
+possible bow stays inside the camera's field of view. The episode ends when
+the motion completes and the rope has settled; its final shape is the goal.
+
+Sessions. The episodes 0..n-1 are split into ``sessions`` contiguous blocks
+(``np.array_split`` sizes), like days at a real rig. Each session starts
+from a fresh rig (the straight DLO it has after construction, its clock at
+0); inside a session there is no reset between episodes: episode k+1 starts
+where k ended. Episode k's RNG is ``default_rng([seed, k])`` whatever the
+session split or the number of processes, and the sessions are recorded in
+up to ``workers`` processes (:mod:`pipeline.collect.sessions`; ``spawn``: a
+MuJoCo/OSMesa context is never forked); the files do not depend on
+``workers``. With ``sessions: 1`` the whole collection is one chain. Every
+episode's start event carries ``"session": s`` and the file's ``rig``
+metadata ``"session": "s"`` (:mod:`pipeline.rawlog.contract`): that is how ingest,
+tracking and augmentation know where a chain starts.
+
+Camera. Every ``logs.camera_rate_hz`` tick an episode renders and logs the
+camera topics; rendering is about 3/4 of collection's time. ``camera:
+false`` logs everything else (poses, commands, the ground-truth centreline,
+events) and no camera topic: for ``track.source: ground_truth`` with
+``ingest.require_camera: false`` (the data-scale profile,
+``profiles/data_curve.yaml``). The physics and the sampled targets do not
+depend on it.
+
+Output: ``<out>/episode_XXXXXX.mcap`` (one episode per file, the topic
+contract of :mod:`pipeline.rawlog.contract`), ``episode_XXXXXX.state.npz`` (the sim
+state at the episode's end, for resuming) and ``collect.json`` (summary,
+with ``sessions``: each session's first and last episode, and each episode's
+``session``). Only the calling process writes ``collect.json``; workers
+report every finished episode through a queue, as it finishes. A rerun with
+the same config resumes each session after its own last finished episode
+(episode and state file present) if that episode is still in the same
+session with the same first episode (more episodes, or another number of
+sessions, move the boundaries); any other changed config restarts cleanly. A
+failing session stops the others after their current episode and is one
+:class:`CollectError` naming the material, session and episode; what
+finished is kept in ``collect.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.collect.sessions import CollectError, Session, failure_message, plan_sessions, record_in_workers
+from pipeline.core.config import check, check_range, to_dict
+from pipeline.core.errors import DataError
+from pipeline.core.files import atomic_write_json
+from pipeline.core.progress import progress_bar
+from pipeline.core.shape import signed_bow
+from pipeline.rawlog.contract import LogConfig, LogWriter
+from pipeline.rig.robot import SIDES, RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
+
+MODES = ("left", "right", "both", "inversion")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    n_episodes: int = 230
+    seed: int = 0
+    sessions: int = 2  # independent chains, each from a fresh (straight) rig, episodes split in contiguous blocks
+    workers: int = 2  # processes recording sessions in parallel; the output does not depend on it
+    p_left: float = 0.3
+    p_right: float = 0.3
+    p_both: float = 0.3
+    p_inversion: float = 0.1
+    settle_s: float = 1.0
+    max_motion_s: float = 30.0
+    min_gripper_distance_m: float = 0.25
+    max_gripper_distance_m: float = 0.545
+    fov_margin_m: float = 0.03
+    camera: bool = True  # render and log the camera topics; false: ground truth only (track.source: ground_truth)
+    progress: bool = True
+
+    def validate(self, prefix: str) -> None:
+        check_range(self.n_episodes, f"{prefix}.n_episodes", lo=0)
+        check_range(self.seed, f"{prefix}.seed", lo=0)
+        check_range(self.sessions, f"{prefix}.sessions", lo=1)
+        check_range(self.workers, f"{prefix}.workers", lo=1)
+        for name in ("p_left", "p_right", "p_both", "p_inversion"):
+            check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
+        total = self.p_left + self.p_right + self.p_both + self.p_inversion
+        terms = " + ".join(f"{getattr(self, n):g}" for n in ("p_left", "p_right", "p_both", "p_inversion"))
+        check(
+            abs(total - 1.0) < 1e-6,
+            f"{prefix}.p_left/p_right/p_both/p_inversion",
+            f"mode probabilities must sum to 1, got {terms} = {total:g}",
+        )
+        check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0)
+        check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5)
+        check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)
+        check(
+            self.min_gripper_distance_m < self.max_gripper_distance_m,
+            f"{prefix}.min_gripper_distance_m",
+            f"inverted bounds: {self.min_gripper_distance_m} >= max_gripper_distance_m {self.max_gripper_distance_m}",
+        )
+        check_range(self.fov_margin_m, f"{prefix}.fov_margin_m", lo=0.0)
+
+
+def check_against_sim(cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig, log_cfg: LogConfig) -> None:
+    """Cross-section checks that need more than one params section."""
+    check(
+        cfg.max_gripper_distance_m <= sim_cfg.length_m,
+        "collect.max_gripper_distance_m",
+        f"{cfg.max_gripper_distance_m} m would overstretch the {sim_cfg.length_m} m DLO",
+    )
+    # SimRig checks this too, but only once the output folder has been prepared.
+    steps = 1.0 / (rig_cfg.control.rate_hz * sim_cfg.timestep_s)
+    check(abs(steps - round(steps)) < 1e-6, "rig.control.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
+    steps = 1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)
+    check(abs(steps - round(steps)) < 1e-6, "logs.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
+    ratio = log_cfg.rate_hz / log_cfg.camera_rate_hz
+    check(abs(ratio - round(ratio)) < 1e-6, "logs.camera_rate_hz", "must divide logs.rate_hz")
+
+
+def fov_bounds(sim_cfg: SimConfig) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Table-plane x and y ranges seen by the camera."""
+    cam = sim_cfg.camera
+    half_v = cam.position[2] * math.tan(math.radians(cam.fovy_deg) / 2)
+    half_h = half_v * cam.width / cam.height
+    # Image vertical is world x, horizontal is world y.
+    return (cam.position[0] - half_v, cam.position[0] + half_v), (cam.position[1] - half_h, cam.position[1] + half_h)
+
+
+def max_bow_m(chord_m: float, length_m: float) -> float:
+    """Bow height of a parabolic arc of arc length L over chord c: L ~ c + 8h^2/(3c)."""
+    return math.sqrt(max(0.0, 3.0 * chord_m * (length_m - chord_m) / 8.0))
+
+
+def feasible(left: np.ndarray, right: np.ndarray, cfg: CollectConfig, sim_cfg: SimConfig) -> bool:
+    d = float(np.linalg.norm(left[:2] - right[:2]))
+    if not cfg.min_gripper_distance_m <= d <= cfg.max_gripper_distance_m:
+        return False
+    (x0, x1), (y0, y1) = fov_bounds(sim_cfg)
+    m = cfg.fov_margin_m
+    h = max_bow_m(d, sim_cfg.length_m)
+    mid = 0.5 * (left[:2] + right[:2])
+    if mid[0] - h < x0 + m or mid[0] + h > x1 - m:
+        return False
+    return all(y0 + m <= p[1] <= y1 - m for p in (left, right))
+
+
+def sample_mode(rng: np.random.Generator, cfg: CollectConfig) -> str:
+    p = np.array([cfg.p_left, cfg.p_right, cfg.p_both, cfg.p_inversion])
+    return str(MODES[int(rng.choice(4, p=p / p.sum()))])
+
+
+def sample_targets(
+    rng: np.random.Generator,
+    mode: str,
+    left: np.ndarray,
+    right: np.ndarray,
+    bow_m: float,
+    cfg: CollectConfig,
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Waypoints (left, right) of one episode."""
+    ws = rig_cfg.workspace
+    if mode == "inversion":
+        return inversion_sequence(rng, bow_m, cfg, sim_cfg, rig_cfg)
+    for _ in range(1000):
+        new_l = rng.uniform(*ws.pose_bounds("left")) if mode in ("left", "both") else left
+        new_r = rng.uniform(*ws.pose_bounds("right")) if mode in ("right", "both") else right
+        if feasible(new_l, new_r, cfg, sim_cfg):
+            return [(np.asarray(new_l), np.asarray(new_r))]
+    # The fixed gripper can leave no feasible pose for the other: move both.
+    return sample_targets(rng, "both", left, right, bow_m, cfg, sim_cfg, rig_cfg)
+
+
+def inversion_sequence(
+    rng: np.random.Generator, bow_m: float, cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The predetermined semi-random curvature inversion.
+
+    1. Stretch the DLO almost straight (grippers ``max_gripper_distance_m``
+       apart) with both grippers yawed towards the *opposite* side of the
+       current bow: the clamped end tangents now prefer the new side;
+    2. compress it with the same yaw, so that it buckles to the new side.
+
+    Amplitudes (x, compression, yaw) are random. Sweeping the grippers across
+    the bow instead works for a soft rope but not for a stiff cord; stretching
+    first works for both (measured with ``inversion_success`` in collect.json).
+    """
+    ws = rig_cfg.workspace
+    side = -np.sign(bow_m) if abs(bow_m) > 0.01 else rng.choice([-1.0, 1.0])
+    xm = rng.uniform(0.42, 0.5)
+    half = 0.5 * min(cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.0, 0.002)
+    yaw = rng.uniform(0.55, 0.78)
+    stretch_l = ws.clip_pose(np.array([xm, half, side * yaw]), "left")
+    stretch_r = ws.clip_pose(np.array([xm, -half, -side * yaw]), "right")
+    comp_l, comp_r = stretch_l, stretch_r
+    for _ in range(1000):
+        y = rng.uniform(0.13, 0.2)
+        x = xm + rng.uniform(-0.02, 0.02)
+        comp_l = ws.clip_pose(np.array([x, y, side * yaw]), "left")
+        comp_r = ws.clip_pose(np.array([x, -y, -side * yaw]), "right")
+        if feasible(comp_l, comp_r, cfg, sim_cfg):
+            break
+    return [(stretch_l, stretch_r), (comp_l, comp_r)]
+
+
+# Modules whose code shapes the recorded messages: a resume after any of them
+# changed would mix two versions of the data, so the digest covers them too.
+_RECORDING_MODULES = (
+    "rig/sim.py",
+    "rig/control.py",
+    "rig/robot.py",
+    "collect/collection.py",
+    "collect/sessions.py",
+    "rawlog/contract.py",
+    "rawlog/ros2_msgdefs.json",
+)
+
+
+def config_digest(*cfgs: object) -> str:
+    h = hashlib.sha256(json.dumps([to_dict(c) for c in cfgs], sort_keys=True).encode())
+    here = Path(__file__).parents[1]  # pipeline/
+    for name in _RECORDING_MODULES:
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def episode_file(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / f"episode_{k:06d}.mcap"
+
+
+def _state_file(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / f"episode_{k:06d}.state.npz"
+
+
+_EPISODE_NAME = re.compile(r"episode_(\d{6})\.")
+
+
+@dataclass
+class EpisodeRecord:
+    episode: int
+    session: int
+    mode: str
+    duration_s: float
+    n_targets: int
+    bow_start_m: float
+    bow_end_m: float
+
+
+class EpisodeRecorder:
+    """Runs one episode on the rig, logging the topic contract at fixed rates."""
+
+    def __init__(
+        self, rig: SimRig, sim_cfg: SimConfig, log_cfg: LogConfig, rng: np.random.Generator, camera: bool = True
+    ) -> None:
+        self.rig, self.sim_cfg, self.log_cfg, self.rng, self.camera = rig, sim_cfg, log_cfg, rng, camera
+        self.steps_per_log = int(round(1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)))
+        self.logs_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
+        self.K = sim_cfg.camera.intrinsics()
+        self.tick = 0
+
+    def log_tick(self, writer: LogWriter) -> None:
+        rig, topics = self.rig, self.log_cfg.topics
+        t_ns = rig.time_ns()
+        left, right = rig.measured_poses()
+        dl, dr = rig.desired_poses()
+        z = self.sim_cfg.diameter_m / 2
+        writer.write_pose(topics.left_pose, t_ns, left, z)
+        writer.write_pose(topics.right_pose, t_ns, right, z)
+        writer.write_pose(topics.left_cmd, t_ns, dl, z)
+        writer.write_pose(topics.right_cmd, t_ns, dr, z)
+        writer.write_centreline(t_ns, rig.sim.centreline())
+        # Camera ticks are counted from the episode's start, so that every frame
+        # of the 10 Hz episode grid has an image taken at its own instant.
+        tick, self.tick = self.tick, self.tick + 1
+        if self.camera and tick % self.logs_per_camera == 0:
+            rgb, depth = rig.sim.render_rgbd()
+            noise = self.sim_cfg.camera.depth_noise_m
+            if noise > 0:
+                depth = depth + self.rng.normal(0.0, noise, depth.shape).astype(np.float32)
+            depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+            ok, jpeg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.sim_cfg.camera.jpeg_quality])
+            assert ok
+            writer.write_camera(t_ns, jpeg.tobytes(), depth_mm, self.K)
+
+    def run_for(self, writer: LogWriter, duration_s: float, until_done: bool) -> None:
+        n = max(1, int(math.ceil(duration_s / (self.steps_per_log * self.sim_cfg.timestep_s))))
+        for _ in range(n):
+            self.rig.advance(self.steps_per_log)
+            self.log_tick(writer)
+            if until_done and self.rig.motion_done():
+                return
+
+
+@dataclass(frozen=True)
+class _SessionJob:
+    """What a worker needs to record (the rest of) one session."""
+
+    sim_cfg: SimConfig
+    rig_cfg: RigConfig
+    log_cfg: LogConfig
+    cfg: CollectConfig
+    material: str
+    out_dir: Path
+    session: Session
+    start: int  # first episode to record; > session.first resumes from the state file of start - 1
+
+
+def _restore(rig: SimRig, path: Path) -> None:
+    """Put ``rig`` in the state saved at the end of an episode."""
+    try:
+        saved = np.load(path)
+        sim_state, step_count = saved["sim_state"], int(saved["step_count"])
+        arms = {side: saved[f"arm_{side}"] for side in SIDES}
+    except (OSError, ValueError, KeyError) as exc:
+        raise DataError(f"cannot resume from {path} ({exc}); delete it to record that episode again") from exc
+    rig.sim.set_state(sim_state)
+    rig.step_count = step_count
+    rig.sync_arms_from_sim()
+    for side in SIDES:
+        arm = rig.arms[side]
+        arm.pose, arm.velocity, arm.desired, arm._last_error = (arms[side][i].copy() for i in range(4))
+
+
+def _record_session(job: _SessionJob, report: Callable[[EpisodeRecord], None], stop: Callable[[], bool]) -> None:
+    """Record episodes ``job.start``..``last`` of one session on its own rig; ``report`` gets each finished one.
+
+    Any failure is a :class:`CollectError` naming the session and the episode being recorded.
+    """
+    s, k = job.session, job.start
+    try:
+        rig = SimRig(job.sim_cfg, job.rig_cfg, job.material)
+        try:
+            if job.start > s.first:
+                _restore(rig, _state_file(job.out_dir, job.start - 1))
+            for k in range(job.start, s.last + 1):
+                if stop():
+                    return
+                report(run_episode(rig, job.sim_cfg, job.rig_cfg, job.log_cfg, job.cfg, job.material, k, job.out_dir, s.index))
+        finally:
+            rig.sim.close()
+    except Exception as exc:
+        raise CollectError(failure_message(job.material, s.index, k, f"{type(exc).__name__}: {exc}")) from exc
+
+
+def _done_episodes(out_dir: Path, manifest_path: Path, digest: str, plan: list[Session]) -> dict[int, dict]:
+    """The finished episodes of a previous run that this one keeps: per session, the prefix of
+    episodes recorded in the same session (same index, same first episode) with both files present."""
+    if not manifest_path.exists():
+        return {}
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("config_digest") != digest:
+        return {}
+    old = {r["episode"]: r for r in manifest.get("episodes", [])}
+    old_first = {d["session"]: d["first_episode"] for d in manifest.get("sessions", [])}
+    done: dict[int, dict] = {}
+    for s in plan:
+        if old_first.get(s.index) != s.first:
+            continue
+        for k in range(s.first, s.last + 1):
+            rec = old.get(k)
+            if rec is None or rec.get("session") != s.index:
+                break
+            if not (episode_file(out_dir, k).exists() and _state_file(out_dir, k).exists()):
+                break
+            done[k] = rec
+    return done
+
+
+def collect(
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+    log_cfg: LogConfig,
+    cfg: CollectConfig,
+    material: str,
+    out_dir: Path,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+) -> dict:
+    """Collect ``cfg.n_episodes`` episodes in ``cfg.sessions`` sessions into ``out_dir``, resuming if possible.
+
+    ``on_episode`` is called in this process for every episode as it finishes (sessions
+    recorded in parallel report in the order they finish).
+    """
+    check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
+    sim_cfg.material(material)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Not in the digest: progress and workers never change a file; n_episodes and sessions move the
+    # session boundaries, which _done_episodes checks per episode (same session, same first episode).
+    digest = config_digest(
+        sim_cfg,
+        rig_cfg,
+        log_cfg,
+        {**to_dict(cfg), "n_episodes": None, "sessions": None, "progress": None, "workers": None},
+        material,
+    )
+    manifest_path = out_dir / "collect.json"
+    plan = plan_sessions(cfg.n_episodes, cfg.sessions)
+    for partial in out_dir.glob("*.partial"):
+        partial.unlink()  # an interrupted episode; it is recollected identically
+    done = _done_episodes(out_dir, manifest_path, digest, plan)
+    for old in out_dir.glob("episode_*"):
+        m = _EPISODE_NAME.match(old.name)
+        if m is None or int(m.group(1)) not in done or old.name.endswith(".tmp.npz"):
+            old.unlink()
+    records: dict[int, dict] = dict(done)
+
+    def write_manifest() -> None:
+        finished = [records[k] for k in sorted(records)]
+        durations = np.array([r["duration_s"] for r in finished]) if finished else np.zeros(0)
+        modes = {m: sum(r["mode"] == m for r in finished) for m in MODES}
+        inv = [r for r in finished if r["mode"] == "inversion"]
+        inverted = sum(np.sign(r["bow_start_m"]) != np.sign(r["bow_end_m"]) and abs(r["bow_end_m"]) > 0.01 for r in inv)
+        atomic_write_json(
+            manifest_path,
+            {
+                "material": material,
+                "config_digest": digest,
+                "n_episodes": len(finished),
+                "episode_duration_s": {
+                    "mean": float(durations.mean()) if finished else None,
+                    "std": float(durations.std()) if finished else None,
+                    "min": float(durations.min()) if finished else None,
+                    "max": float(durations.max()) if finished else None,
+                },
+                "mode_counts": modes,
+                "inversion_success": (inverted / len(inv)) if inv else None,
+                "sessions": [s.as_dict() for s in plan],
+                "episodes": finished,
+            },
+        )
+
+    jobs = []
+    for s in plan:
+        start = s.first
+        while start <= s.last and start in done:
+            start += 1
+        if start <= s.last:
+            jobs.append(_SessionJob(sim_cfg, rig_cfg, log_cfg, cfg, material, out_dir, s, start))
+    progress = progress_bar(
+        cfg.n_episodes, f"collect {material}", "ep", initial=len(done), enabled=None if cfg.progress else False
+    )
+
+    def on_record(rec: EpisodeRecord) -> None:
+        records[rec.episode] = rec.__dict__
+        write_manifest()
+        if on_episode is not None:
+            on_episode(rec)
+        progress.update(1)
+
+    t_wall = time.perf_counter()
+    n_workers = min(cfg.workers, len(jobs))
+    try:
+        write_manifest()
+        if n_workers > 1:
+            record_in_workers(_record_session, jobs, n_workers, material, on_record)
+        else:
+            for job in jobs:
+                _record_session(job, on_record, lambda: False)
+    finally:
+        progress.close()
+    write_manifest()
+    summary = json.loads(manifest_path.read_text())
+    summary["wall_s"] = time.perf_counter() - t_wall
+    summary["resumed_from"] = len(done)
+    return summary
+
+
+def _arm_state(rig: SimRig, side: str) -> np.ndarray:
+    arm = rig.arms[side]
+    return np.stack([arm.pose, arm.velocity, arm.desired, arm._last_error])
+
+
+def run_episode(
+    rig: SimRig,
+    sim_cfg: SimConfig,
+    rig_cfg: RigConfig,
+    log_cfg: LogConfig,
+    cfg: CollectConfig,
+    material: str,
+    k: int,
+    out_dir: Path,
+    session: int = 0,
+) -> EpisodeRecord:
+    """One episode of ``session`` into its own MCAP file (``.partial`` until complete)."""
+    rng = np.random.default_rng([cfg.seed, k])
+    recorder = EpisodeRecorder(rig, sim_cfg, log_cfg, rng, cfg.camera)
+    mode = sample_mode(rng, cfg)
+    left, right = rig.measured_poses()
+    bow_start = signed_bow(rig.sim.shape())
+    targets = sample_targets(rng, mode, left, right, bow_start, cfg, sim_cfg, rig_cfg)
+    path = episode_file(out_dir, k)
+    t0 = rig.time_s
+    with LogWriter(path, log_cfg) as writer:
+        writer._writer.add_metadata("rig", {"source": "sim", "material": material, "episode": str(k), "session": str(session)})
+        t_ns = rig.time_ns()
+        rot, trans = sim_cfg.camera.optical_pose()
+        writer.write_tf_static(t_ns, rot, trans)
+        writer.write_event(t_ns, {"type": "start", "episode": k, "mode": mode, "session": session})
+        for i, (tl, tr) in enumerate(targets):
+            rig.send_desired(tl, tr)
+            dl, dr = rig.desired_poses()
+            writer.write_event(rig.time_ns(), {"type": "target", "episode": k, "left": dl.tolist(), "right": dr.tolist()})
+            if i == 0:
+                recorder.log_tick(writer)  # the episode's first frame already carries its command
+            recorder.run_for(writer, cfg.max_motion_s, until_done=True)
+        recorder.run_for(writer, cfg.settle_s, until_done=False)
+        writer.write_event(rig.time_ns(), {"type": "end", "episode": k})
+        writer.commit()
+    state_path = _state_file(out_dir, k)
+    tmp = state_path.with_name(state_path.name + ".tmp.npz")
+    np.savez(
+        tmp,
+        sim_state=rig.sim.get_state(),
+        step_count=rig.step_count,
+        **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},  # type: ignore[arg-type]
+    )
+    tmp.replace(state_path)
+    return EpisodeRecord(k, session, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))

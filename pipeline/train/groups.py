@@ -1,0 +1,300 @@
+"""Train groups: every run on one dataset, trained together by ``train@<group>``, and the α they select.
+
+A *train group* is the set of ``experiments`` runs that share a dataset
+(:attr:`pipeline.train.runs.RunSpec.group`, ``<material>-<ratio>``); params.yaml
+lists the groups under ``train_groups`` (:class:`TrainGroupConfig`). The
+stage trains a group in (at most) two phases:
+
+1. the *fixed* runs, those with a numeric α (the sweeps' points), all at
+   once: stacked into one process by the ``stacked`` backend
+   (:mod:`pipeline.train.stacked`), one after another by ``d3rlpy``;
+2. when the group has *select* runs (``alpha: select``, e.g. Table I's
+   extra seeds): every fixed run is evaluated in the sim on the **selection
+   goals** (``split.train``, or ``split.val`` where ``ingest.n_val_episodes``
+   made one: :func:`pipeline.evaluation.protocol.selection_split`;
+   ``evaluate.selection_protocols``; never a test goal), the α with the lowest mean ``selection_rmse_m`` over its seeds is
+   chosen (ties: the smaller α), and the select runs are trained at it.
+
+The choice is written to ``<models>/<group>/selection.json``
+(:data:`pipeline.train.runs.SELECTION_FILE`, :func:`selection_record`); its ``runs`` are
+Table I's RL runs of the group (the fixed runs at the chosen α and the
+select runs, one per seed). Each candidate's selection-goal metrics are kept in
+its model folder (:data:`TRAIN_GOALS_FILE`).
+
+Incremental: ``<models>/<group>`` is a persistent DVC output. A run whose
+model folder records the same :func:`model_fingerprint` (train config, run
+spec with its resolved α, workspace, dataset digest, backend and resolved
+precision) is kept as it is, and a selection-goal evaluation whose config digest
+matches is reused; so editing one run retrains that run only, and the other
+runs' folders (and their evaluations) stay untouched. Folders of runs no
+longer in the group are removed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from pipeline.core.config import MATERIALS, ConfigError, Params, check, check_range, from_mapping, to_dict
+from pipeline.core.errors import DataError
+from pipeline.core.mdp import ACTION_LAYOUT, OBSERVATION_LAYOUT
+from pipeline.core.workspace import Workspace
+from pipeline.dataset.relabel import CONFIG_FILE as DATASET_CONFIG_FILE
+from pipeline.dataset.relabel import STATS_FILE, GoalDataset
+from pipeline.edges import mlflow_runs
+from pipeline.train.checkpoints import clear_checkpoints, dataset_fingerprint, run_fingerprint
+from pipeline.train.config import TrainConfig, learning_config
+from pipeline.train.d3rlpy_backend import TrainResult, train_policy
+from pipeline.train.export import export_model, final_metrics, perf_metrics, versions
+from pipeline.train.runs import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    POLICY_FILE,
+    SELECT,
+    RunSpec,
+    check_name,
+    load_experiments,
+)
+
+log = logging.getLogger("pipeline.train")
+
+
+@dataclass(frozen=True)
+class TrainGroupConfig:
+    """One ``train_groups`` entry: the dataset its runs share."""
+
+    material: str
+    ratio: float
+
+    def validate(self, prefix: str) -> None:
+        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+
+    @property
+    def name(self) -> str:
+        return f"{self.material}-{self.ratio:g}"
+
+
+def load_groups(params: Params) -> dict[str, TrainGroupConfig]:
+    """The ``train_groups`` section; a key must be its dataset's name (``soft-8``)."""
+    raw = params.raw("train_groups")
+    check(
+        isinstance(raw, Mapping) and len(raw) > 0,
+        "train_groups",
+        "must map group names (<material>-<ratio>) to {material, ratio}",
+    )
+    groups: dict[str, TrainGroupConfig] = {}
+    for key, entry in raw.items():
+        prefix = f"train_groups.{key}"
+        check_name(str(key), prefix)
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{prefix}: expected a mapping {{material, ratio}}, got {type(entry).__name__}")
+        group = from_mapping(TrainGroupConfig, dict(entry), prefix)
+        check(str(key) == group.name, prefix, f"must be named after its dataset, {group.name!r}")
+        groups[str(key)] = group
+    return groups
+
+
+def group_runs(params: Params, group: str) -> tuple[list[RunSpec], list[RunSpec]]:
+    """(fixed runs, select runs) of ``group``, each by name; every run must belong to a listed group."""
+    groups = load_groups(params)
+    if group not in groups:
+        raise ConfigError(f"--group: {group!r} is not in train_groups (known: {', '.join(groups)})")
+    runs = load_experiments(params.raw("experiments"))
+    for run in runs.values():
+        check(
+            run.group in groups,
+            f"experiments.{run.run}",
+            f"its dataset {run.group!r} has no train group: add it to train_groups",
+        )
+    members = sorted((r for r in runs.values() if r.group == group), key=lambda r: r.run)
+    check(len(members) > 0, f"train_groups.{group}", "no experiments run trains on this dataset")
+    fixed = [r for r in members if not r.selects_alpha]
+    select = [r for r in members if r.selects_alpha]
+    if select:
+        check(
+            len(fixed) > 0,
+            f"experiments.{select[0].run}.alpha",
+            f"{SELECT!r} needs runs with a numeric alpha in group {group!r} to choose from",
+        )
+        seeds = [r.seed for r in select]
+        check(
+            len(set(seeds)) == len(seeds), f"experiments.{select[0].run}.seed", f"select runs of {group!r} repeat a seed: {seeds}"
+        )
+    return fixed, select
+
+
+def digest(value: Any) -> str:
+    return hashlib.md5(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def reusable(model_dir: Path, fingerprint: str) -> bool:
+    """A finished model folder trained with exactly this fingerprint."""
+    try:
+        config = json.loads((Path(model_dir) / CONFIG_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(config, Mapping) and config.get("fingerprint") == fingerprint and (Path(model_dir) / POLICY_FILE).is_file()
+
+
+def resolve(spec: RunSpec, alpha: float) -> RunSpec:
+    """A select run at the chosen α."""
+    return replace(spec, alpha=alpha) if spec.selects_alpha else spec
+
+
+def remove_strays(group_dir: Path, keep: Sequence[str]) -> list[str]:
+    """Remove run folders of ``group_dir`` that are no longer in the group; their names."""
+    removed: list[str] = []
+    if not Path(group_dir).is_dir():
+        return removed
+    for child in sorted(Path(group_dir).iterdir()):
+        if child.is_dir() and child.name not in keep and not child.name.startswith("."):
+            shutil.rmtree(child)
+            removed.append(child.name)
+    return removed
+
+
+def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
+    """The dataset was built for this run: same material, ratio and relabelling strategy."""
+    path = dataset_dir / DATASET_CONFIG_FILE
+    try:
+        built = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{path}: dataset config not found (run the augment stage)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"{path}: unreadable dataset config ({exc})") from None
+    key = f"experiments.{spec.run}"
+    strategy = (built.get("augment") or {}).get("strategy")
+    check(
+        strategy == spec.strategy,
+        f"{key}.strategy",
+        f"{spec.strategy!r} differs from the dataset's augment.strategy {strategy!r} ({path})",
+    )
+    check(
+        built.get("material") == spec.material,
+        f"{key}.material",
+        f"{spec.material!r} differs from the dataset's {built.get('material')!r} ({path})",
+    )
+    ratio = built.get("ratio")
+    check(
+        ratio is not None and float(ratio) == spec.ratio,
+        f"{key}.ratio",
+        f"{spec.ratio:g} differs from the dataset's {ratio!r} ({path})",
+    )
+
+
+class GroupTrainer:
+    """Trains and exports runs of one group, skipping those whose folder is up to date."""
+
+    def __init__(self, params: Params, dataset: GoalDataset, dataset_dir: Path, out: Path, checkpoints: Path) -> None:
+        self.cfg = params.section(TrainConfig, "train")
+        self.workspace = params.section(Workspace, "rig.workspace", optional=True)
+        self.dataset, self.dataset_dir, self.out, self.checkpoints = dataset, dataset_dir, out, checkpoints
+        self.dataset_digest = dataset_fingerprint(dataset)
+        self.precision = self._precision()
+
+    def _precision(self) -> str:
+        if self.cfg.backend != "stacked":
+            return "fp32"
+        from pipeline.train.stacked import StackedConfig, resolve_precision
+
+        return resolve_precision(self.options(StackedConfig), "train.precision")
+
+    def options(self, cls: Any) -> Any:
+        return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
+
+    def fingerprint(self, spec: RunSpec) -> str:
+        run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
+        return digest({"run": run, "backend": self.cfg.backend, "precision": self.precision})
+
+    def train(self, specs: Sequence[RunSpec], phase: str) -> None:
+        todo = [s for s in specs if not reusable(self.out / s.run, self.fingerprint(s))]
+        for s in specs:
+            if s not in todo:
+                log.info("%s: up to date, kept", s.run)
+        if not todo:
+            return
+        checkpoints = self.checkpoints / phase
+        workers = 1
+        if self.cfg.device == "cpu" and self.cfg.backend == "stacked":
+            from pipeline.train.stacked.parallel import worker_layout
+
+            workers = len(worker_layout(len(todo), self.cfg.workers, self.cfg.torch_threads).parts)
+        if workers > 1:
+            from pipeline.train.stacked import StackedConfig
+            from pipeline.train.stacked.parallel import train_group_in_workers
+
+            results = train_group_in_workers(
+                self.dataset_dir, todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig), self.cfg.workers
+            )
+        elif self.cfg.backend == "stacked":
+            from pipeline.train.stacked import StackedConfig, train_group
+
+            results = train_group(
+                [self.dataset] * len(todo), todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig)
+            )
+        else:
+            results = [train_policy(self.dataset, self.cfg, s, self.workspace, checkpoints / s.run) for s in todo]
+        for spec, result in zip(todo, results, strict=True):
+            self.export(spec, result)
+        if not self.cfg.keep_checkpoints:
+            clear_checkpoints(checkpoints)
+            for sub in todo:
+                clear_checkpoints(checkpoints / sub.run)
+            if workers > 1:
+                from pipeline.train.stacked.parallel import part_folders
+
+                for folder in part_folders(checkpoints, workers):
+                    clear_checkpoints(folder)
+
+    def export(self, spec: RunSpec, result: TrainResult) -> None:
+        model_dir = self.out / spec.run
+        run_digest, digest_source = mlflow_runs.dataset_digest(self.dataset_dir)
+        run_params = {
+            **spec.params(),
+            "train": to_dict(self.cfg),  # MLflow: the execution keys too
+            "workspace": to_dict(self.workspace),
+            "precision_resolved": self.precision,
+        }
+        tags = {"model_dir": str(model_dir), "train_group": spec.group}
+        with mlflow_runs.stage_run("train", spec.study, spec.run, run_params, tags=tags, inputs=[self.dataset_dir]) as run:
+            for row in result.history:
+                metrics = {f"{'perf' if k.startswith('time_') else 'losses'}/{k}": v for k, v in row.items() if k != "step"}
+                run.log_metrics(metrics, step=int(row["step"]))
+            stats_path = self.dataset_dir / STATS_FILE
+            config = {
+                "train": learning_config(self.cfg),  # no execution keys: the folder is a function of what is learnt
+                "run": to_dict(spec),
+                "workspace": to_dict(self.workspace),
+                "train_group": spec.group,
+                "precision": self.precision,
+                "fingerprint": self.fingerprint(spec),
+                "dataset": {
+                    "path": str(self.dataset_dir),
+                    "digest": run_digest,
+                    "digest_source": digest_source,
+                    "n_transitions": self.dataset.n_transitions,
+                    "n_episodes": self.dataset.n_episodes,
+                    "stats": str(stats_path) if stats_path.exists() else None,
+                },
+                "observation_layout": OBSERVATION_LAYOUT,
+                "action_layout": ACTION_LAYOUT,
+                "versions": versions(),
+            }
+            final = final_metrics(result)
+            export_model(model_dir, result, config, final)
+            run.log_metrics(
+                {**{f"final/{k}": v for k, v in final["losses"].items()}, **perf_metrics(result)},
+                step=result.total_steps,
+            )
+            for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):
+                run.log_artifact(model_dir / name)
+        print(
+            f"{model_dir}: {result.total_steps} steps at alpha {spec.alpha:g}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s"
+        )

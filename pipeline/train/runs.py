@@ -1,0 +1,111 @@
+"""A training run's spec and its model folder's file names, defined once.
+
+A *run* is one params.yaml ``experiments`` entry: its key is the run name
+(the ``evaluate_sim@<run>`` stage and the ``processed/models/<group>/<run>``
+folder), its value the settings it trains with. Runs on the same dataset
+form a *train group* (:attr:`RunSpec.group`, ``<material>-<ratio>``), which
+``train@<group>`` trains together (:mod:`pipeline.train.groups`). A run's α
+is a number, or ``select``: the α its group chooses on selection goals (validation,
+or training where there is no validation split; never test) among the
+group's numeric-α runs. Train, evaluation and the report all read runs
+through :func:`load_experiments` / :class:`RunSpec`, so they agree on what
+a valid run is (α > 0 or ``select``, ratio ≥ 1, a known material and
+strategy).
+
+Light on purpose (no torch): the report imports it.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pipeline.core.config import MATERIALS, ConfigError, check, check_range, from_mapping
+
+STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pipeline.dataset.relabel
+
+SELECT = "select"  # experiments.<run>.alpha: chosen by train@<group> on selection goals
+SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: the group's alpha choice and Table I runs
+NO_SELECTION = "no selection"  # its "source" for a group without select runs
+
+# processed/models/<group>/<run>/
+POLICY_FILE = "policy.pt"  # TorchScript actor with the scalers inside: what evaluation loads
+MODEL_FILE = "model.d3"  # d3rlpy export, for d3rlpy users
+CONFIG_FILE = "config.json"  # resolved config and provenance of the run
+METRICS_FILE = "metrics.json"  # final losses and throughput
+LOSSES_FILE = "losses.csv"  # training curves, one row per epoch
+
+# Run, study and experiment names end up in paths and MLflow names: plain names only.
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
+
+
+def check_name(name: str, key: str) -> str:
+    """A plain name (letters, digits, ``_`` and ``-``; not ``.`` or ``..``), or ConfigError naming ``key``."""
+    check(
+        isinstance(name, str) and bool(_NAME.match(name)),
+        key,
+        f"must be a plain name ([A-Za-z0-9_-], no dots or slashes), got {name!r}",
+    )
+    return name
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run: the sweep axes it trains with."""
+
+    run: str
+    material: str
+    ratio: float  # augmentation ratio of its dataset (1 = none)
+    alpha: float | None  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3); None: "select"
+    seed: int
+    strategy: str = "intra"  # must equal the dataset's augment.strategy
+    study: str = "train"  # MLflow experiment
+
+    def validate(self, prefix: str = "train") -> None:
+        check_name(self.run, f"{prefix}.run")
+        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+        if self.alpha is not None:
+            check_range(self.alpha, f"{prefix}.alpha")
+            check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0 or {SELECT!r}, got {self.alpha!r}")
+        check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
+        check(self.strategy in STRATEGIES, f"{prefix}.strategy", f"must be one of {list(STRATEGIES)}, got {self.strategy!r}")
+        check_name(self.study, f"{prefix}.study")
+
+    @property
+    def group(self) -> str:
+        """Its train group and dataset name: ``soft-8`` (``processed/datasets/<group>``, ``processed/models/<group>``)."""
+        return f"{self.material}-{self.ratio:g}"
+
+    @property
+    def selects_alpha(self) -> bool:
+        return self.alpha is None
+
+    def params(self) -> dict[str, Any]:
+        """The run's MLflow params (the sweep axes at top level)."""
+        ratio = int(self.ratio) if float(self.ratio).is_integer() else self.ratio
+        alpha = SELECT if self.alpha is None else self.alpha
+        return {"material": self.material, "ratio": ratio, "alpha": alpha, "seed": self.seed, "strategy": self.strategy}
+
+
+def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
+    """One ``experiments`` entry (without its name) as a RunSpec; errors name ``prefix.<key>``."""
+    if not isinstance(entry, Mapping):
+        raise ConfigError(f"{prefix}: expected a mapping, got {type(entry).__name__}")
+    check("run" not in entry, f"{prefix}.run", "unknown key (the run name is the entry's key)")
+    values = dict(entry)
+    if values.get("alpha") == SELECT:
+        values["alpha"] = None
+    elif "alpha" in values:
+        check(values["alpha"] is not None, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got null")
+    return from_mapping(RunSpec, {"run": name, **values}, prefix)
+
+
+def load_experiments(raw: Any, key: str = "experiments") -> dict[str, RunSpec]:
+    """The ``experiments`` section: run name -> RunSpec, each validated."""
+    if raw is None:
+        return {}
+    check(isinstance(raw, Mapping), key, "must map run names to their settings")
+    return {str(name): load_run(str(name), entry, f"{key}.{name}") for name, entry in raw.items()}
