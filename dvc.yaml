@@ -6,22 +6,29 @@ stages:
       deps:
       - stages/collect.py
       - pipeline/__init__.py
+      - pipeline/collect/__init__.py
       - pipeline/collect/collection.py
       - pipeline/collect/sessions.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/mlflow_runs.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       params:
       - sim
@@ -39,24 +46,31 @@ stages:
       deps:
       - stages/ingest.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/mlflow_runs.py
+      - pipeline/ingest/__init__.py
       - pipeline/ingest/align.py
       - pipeline/ingest/config.py
       - pipeline/ingest/ingestion.py
       - pipeline/ingest/output.py
       - pipeline/ingest/quality.py
       - pipeline/ingest/sources.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - raw/sim/${item}
       params:
@@ -74,7 +88,9 @@ stages:
       deps:
       - stages/track.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -82,7 +98,9 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/mlflow_runs.py
       - pipeline/tracking/__init__.py
@@ -92,6 +110,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - processed/${item}/episodes
       - processed/${item}/meta
@@ -111,7 +130,9 @@ stages:
     deps:
     - stages/augment.py
     - pipeline/__init__.py
+    - pipeline/core/__init__.py
     - pipeline/core/config.py
+    - pipeline/core/digests.py
     - pipeline/core/errors.py
     - pipeline/core/files.py
     - pipeline/core/mdp.py
@@ -119,10 +140,13 @@ stages:
     - pipeline/core/provenance.py
     - pipeline/core/shape.py
     - pipeline/core/workspace.py
+    - pipeline/dataset/__init__.py
     - pipeline/dataset/episodes.py
     - pipeline/dataset/relabel.py
+    - pipeline/edges/__init__.py
     - pipeline/edges/cli.py
     - pipeline/edges/mlflow_runs.py
+    - pipeline/train/__init__.py
     - pipeline/train/runs.py
     - processed/${item.material}/tracked
     params:
@@ -140,7 +164,9 @@ stages:
       deps:
       - stages/train.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -148,8 +174,10 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
       - pipeline/dataset/relabel.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/mlflow_runs.py
       - pipeline/evaluation/__init__.py
@@ -163,8 +191,10 @@ stages:
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/servo.py
       - pipeline/evaluation/tuning.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -175,6 +205,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/checkpoints.py
       - pipeline/train/config.py
       - pipeline/train/d3rlpy_backend.py
@@ -210,7 +241,9 @@ stages:
       deps:
       - stages/tune_baseline.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -218,7 +251,9 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/mlflow_runs.py
       - pipeline/evaluation/__init__.py
@@ -232,8 +267,10 @@ stages:
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/servo.py
       - pipeline/evaluation/tuning.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -244,6 +281,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - processed/${item}/tracked
       params:
@@ -265,7 +303,9 @@ stages:
       deps:
       - stages/baseline.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -273,7 +313,9 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/evaluation_stage.py
       - pipeline/edges/mlflow_runs.py
@@ -289,8 +331,10 @@ stages:
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/servo.py
       - pipeline/evaluation/tuning.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -301,6 +345,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - processed/${item}/tracked
       - reports/selection/${item}.json
@@ -340,7 +385,9 @@ stages:
       deps:
       - stages/evaluate_sim.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -348,7 +395,9 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/evaluation_stage.py
       - pipeline/edges/mlflow_runs.py
@@ -363,8 +412,10 @@ stages:
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/servo.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -375,6 +426,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
@@ -398,7 +450,9 @@ stages:
       deps:
       - stages/evaluate_robot.py
       - pipeline/__init__.py
+      - pipeline/core/__init__.py
       - pipeline/core/config.py
+      - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
@@ -406,7 +460,9 @@ stages:
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
       - pipeline/dataset/episodes.py
+      - pipeline/edges/__init__.py
       - pipeline/edges/cli.py
       - pipeline/edges/evaluation_stage.py
       - pipeline/edges/mlflow_runs.py
@@ -421,8 +477,10 @@ stages:
       - pipeline/evaluation/rollout.py
       - pipeline/evaluation/scoring.py
       - pipeline/evaluation/servo.py
+      - pipeline/rawlog/__init__.py
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
+      - pipeline/rig/__init__.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -433,6 +491,7 @@ stages:
       - pipeline/tracking/perception.py
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
+      - pipeline/train/__init__.py
       - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
@@ -455,11 +514,14 @@ stages:
     deps:
     - stages/report.py
     - pipeline/__init__.py
+    - pipeline/core/__init__.py
     - pipeline/core/config.py
+    - pipeline/core/digests.py
     - pipeline/core/errors.py
     - pipeline/core/files.py
     - pipeline/core/provenance.py
     - pipeline/core/shape.py
+    - pipeline/edges/__init__.py
     - pipeline/edges/cli.py
     - pipeline/edges/mlflow_runs.py
     - pipeline/evaluation/__init__.py
@@ -474,6 +536,7 @@ stages:
     - pipeline/report/stats.py
     - pipeline/report/table1.py
     - pipeline/report/tables.py
+    - pipeline/train/__init__.py
     - pipeline/train/runs.py
     - reports/eval/sim
     - reports/eval/robot

@@ -144,31 +144,33 @@ augment:                      # pipeline/dataset/relabel.py AugmentConfig (paper
   max_future_episodes: 3
   relabel_actions: recorded   # recorded (paper, HER: goals and rewards only) | cut_pose (actions of a cut episode = pose at the cut)
 
-train:                        # pipeline/train/d3rlpy_backend.py TrainConfig, shared by every train@<group>
-  n_steps: 8000               # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before train.workers
-  n_steps_per_epoch: 500
-  checkpoint_every_steps: 1000  # a multiple of n_steps_per_epoch (a resume then logs the same epoch means)
-  batch_size: 256
-  gamma: 0.95
-  actor_lr: 1.0e-4
-  critic_lr: 1.0e-4
-  adam_betas: [0.9, 0.999]
-  adam_eps: 1.0e-8
-  hidden_units: 256           # D2RL: 4 x 256, ReLU, batch norm, dropout 0.5
-  n_layers: 4
-  batch_norm: true
-  dropout: 0.5
-  tau: 0.005
-  n_critics: 2
-  target_smoothing_sigma: 0.2
-  target_smoothing_clip: 0.5
-  update_actor_interval: 2
-  device: cpu
-  torch_threads: 0            # 0: every core (shared by the workers below); d3rlpy is fastest at 1
-  workers: 2                  # stacked on CPU: a group's runs split over this many processes (same bits as 1; an odd group on 2 hands one run over half way)
-  keep_checkpoints: false
-  backend: stacked            # stacked: a group's runs in one process (pipeline/train/stacked); d3rlpy: one by one
-  precision: auto             # stacked: auto = bf16 where the CPU/GPU multiplies bf16 natively (AMX here), else fp32
+train:                        # pipeline/train/config.py TrainConfig, shared by every train@<group>
+  td3plusbc:                  # TD3PlusBCHyperparams: what a run learns (its fingerprint); d3rlpy TD3PlusBCConfig names
+    n_steps: 8000             # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before execution.workers
+    n_steps_per_epoch: 500
+    checkpoint_every_steps: 1000  # a multiple of n_steps_per_epoch (a resume then logs the same epoch means)
+    batch_size: 256
+    gamma: 0.95
+    actor_learning_rate: 1.0e-4
+    critic_learning_rate: 1.0e-4
+    adam_betas: [0.9, 0.999]
+    adam_eps: 1.0e-8
+    hidden_units: 256         # D2RL: 4 x 256, ReLU, batch norm, dropout 0.5
+    n_layers: 4
+    batch_norm: true
+    dropout: 0.5
+    tau: 0.005
+    n_critics: 2
+    target_smoothing_sigma: 0.2
+    target_smoothing_clip: 0.5
+    update_actor_interval: 2
+  execution:                  # RunExecution: how the runs are computed (not in the learning config)
+    backend: stacked          # stacked: a group's runs in one process (pipeline/train/stacked); d3rlpy: one by one
+    precision: auto           # stacked: auto = bf16 where the CPU/GPU multiplies bf16 natively (AMX here), else fp32
+    device: cpu
+    torch_threads: 0          # 0: every core (shared by the workers below); d3rlpy is fastest at 1
+    workers: 2                # stacked on CPU: a group's runs split over this many processes (same bits as 1; an odd group on 2 hands one run over half way)
+    keep_checkpoints: false
 
 # The runs, one evaluate_sim@<key> stage each, trained by train@<material>-<ratio>
 # (train_groups). Keys are free-form run names without dots (DVC's `-S` splits
@@ -247,8 +249,8 @@ report:                       # pipeline/report/config.py ReportConfig (Table I,
   rl_groups:                  # Table I's RL per material: the runs its train group selected (paper: 8x, alpha 3.0)
     soft: soft-8
     elastic: elastic-8
-  aug_sweep: {studies: [aug_sweep], material: soft, alpha: 2.5}                # Fig. 5 left, by ratio
-  alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 8}   # Fig. 5 right, by alpha
+  aug_sweep: {studies: [aug_sweep], material: soft, ratio: null, alpha: 2.5}    # Fig. 5 left, by ratio (null: every ratio)
+  alpha_sweep: {studies: [alpha_sweep, aug_sweep], material: soft, ratio: 8, alpha: null}  # Fig. 5 right, by alpha (null: every alpha)
   experiment: report          # MLflow experiment of the report run
   n_bootstrap: 2000           # bootstrap replicates of every Table I interval (seeds x goals)
   bootstrap_seed: 0

@@ -71,12 +71,12 @@ def main() -> int:
         help="rebuild the dataset with this augment.relabel_actions (default: the stage's dataset as it is)",
     )
     parser.add_argument("--n-bootstrap", type=int, default=2000)
-    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None, help="override train.precision")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None, help="override train.execution.precision")
     args = parser.parse_args()
     params = Params.read(REPO / "params.yaml")
-    cfg = dataclasses.replace(params.section(TrainConfig, "train"), n_steps=max(args.steps))
-    if args.precision is not None:
-        cfg = dataclasses.replace(cfg, precision=args.precision)
+    train = params.section(TrainConfig, "train")
+    cfg = dataclasses.replace(train.td3plusbc, n_steps=max(args.steps))
+    run = train.execution if args.precision is None else dataclasses.replace(train.execution, precision=args.precision)
     workspace = params.section(Workspace, "rig.workspace", optional=True)
     cfgs = EvaluationConfigs.from_params(params)
     cfgs = dataclasses.replace(cfgs, evaluate=dataclasses.replace(cfgs.evaluate, protocols=PROTOCOLS))
@@ -92,7 +92,7 @@ def main() -> int:
         for s in args.seeds
     ]
     work = args.work or Path(tempfile.mkdtemp(prefix="budget-curve-"))
-    options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
+    options = StackedConfig(precision=run.precision, device=run.device, torch_threads=run.torch_threads)
     samplers = [TransitionSampler(dataset, workspace) for _ in specs]
     mean, std = observation_stats(samplers[0].observations)
     trainer = init_trainer(cfg, specs, workspace, np.stack([mean] * len(specs)), np.stack([std] * len(specs)), options)

@@ -7,7 +7,7 @@ export MUJOCO_GL=osmesa
 python - <<'PY'
 import yaml
 p = yaml.safe_load(open("params.yaml"))
-p["train"].update(n_steps=15000, n_steps_per_epoch=1000, checkpoint_every_steps=5000)
+p["train"]["td3plusbc"].update(n_steps=15000, n_steps_per_epoch=1000, checkpoint_every_steps=5000)
 yaml.safe_dump(p, open("/tmp/probe_params.yaml", "w"), sort_keys=False)
 PY
 RUN=soft-8x-a3p0-s0-15k

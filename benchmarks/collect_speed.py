@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import os
 import resource
 import tempfile
@@ -25,6 +24,7 @@ from pathlib import Path
 
 from pipeline.collect.collection import CollectConfig, collect
 from pipeline.core.config import load_section
+from pipeline.core.digests import file_digest
 from pipeline.rawlog.contract import LogConfig
 from pipeline.rig.robot import RigConfig
 from pipeline.rig.sim import SimConfig
@@ -37,7 +37,7 @@ def cpu_s() -> float:
 
 
 def digests(folder: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+    return {p.name: file_digest(p) for p in sorted(folder.iterdir()) if p.is_file()}
 
 
 def main() -> None:

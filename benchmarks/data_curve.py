@@ -9,7 +9,7 @@ the **first N training episodes** (``augment`` section as in params.yaml),
 trains the seeds together with the stacked trainer (the ``train`` section:
 same steps, batch and network at every N), and evaluates every seed on the
 same 40 test goals with the ``paper`` and ``single`` protocols. The tuned
-baseline (``--selection``: a k/gain selection made on training goals, by
+baseline (``--selection``: a k/gain selection made on selection goals, by
 default the default run's), ``do_nothing`` and ``pose_oracle`` are
 evaluated once on the same goals. Prints per N RL's mean RMSE with its
 two-way bootstrap CI over seeds x goals and the paired RL - baseline
@@ -58,12 +58,12 @@ def first_train_episodes(tracked: TrackedSet, n: int) -> TrackedSet:
 def read_setup(
     root: Path, steps: int | None, protocols: tuple[str, ...] | None
 ) -> tuple[Params, TrainConfig, Workspace, EvaluationConfigs]:
-    """``root``'s params: the train section (``steps`` overriding ``n_steps``), the workspace, and the
+    """``root``'s params: the train section (``steps`` overriding ``td3plusbc.n_steps``), the workspace, and the
     evaluation sections with ``protocols`` as the test protocols (None: ``evaluate.selection_protocols``)."""
     params = Params.read(root / "params.yaml")
     cfg = params.section(TrainConfig, "train")
     if steps is not None:
-        cfg = dataclasses.replace(cfg, n_steps=steps)
+        cfg = dataclasses.replace(cfg, td3plusbc=dataclasses.replace(cfg.td3plusbc, n_steps=steps))
     workspace = params.section(Workspace, "rig.workspace", optional=True)
     cfgs = EvaluationConfigs.from_params(params)
     chosen = tuple(cfgs.evaluate.selection_protocols) if protocols is None else protocols
@@ -75,9 +75,10 @@ def train_and_export(
 ) -> tuple[dict[str, Path], float]:
     """Train ``specs`` together on ``dataset`` (:func:`pipeline.train.stacked.train_group`, checkpoints under
     ``folder``), export each to ``folder/<run>``; the model folders and the training wall time."""
-    options = StackedConfig(precision=cfg.precision, device=cfg.device, torch_threads=cfg.torch_threads)
+    run = cfg.execution
+    options = StackedConfig(precision=run.precision, device=run.device, torch_threads=run.torch_threads)
     t0 = time.perf_counter()
-    results = train_group([dataset] * len(specs), specs, cfg, workspace, folder / "checkpoints", options)
+    results = train_group([dataset] * len(specs), specs, cfg.td3plusbc, workspace, folder / "checkpoints", options)
     wall = time.perf_counter() - t0
     models = {}
     for spec, result in zip(specs, results, strict=True):
@@ -107,10 +108,12 @@ def main() -> int:
     parser.add_argument("--material", default="soft")
     parser.add_argument("--counts", type=int, nargs="+", default=[90, 250, 1000])
     parser.add_argument("--ratio", type=float, default=8.0)
-    parser.add_argument("--alpha", type=float, default=0.1, help="the default run's alpha selected on training goals")
+    parser.add_argument("--alpha", type=float, default=0.1, help="the alpha the default run selected on its selection goals")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=None, help="default: train.n_steps")
-    parser.add_argument("--selection", type=Path, default=None, help="the baseline's k/gain selection (train goals)")
+    parser.add_argument("--steps", type=int, default=None, help="default: train.td3plusbc.n_steps")
+    parser.add_argument(
+        "--selection", type=Path, default=None, help="the baseline's k/gain selection (reports/selection/<material>.json)"
+    )
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--n-bootstrap", type=int, default=2000)
     args = parser.parse_args()
@@ -152,12 +155,12 @@ def main() -> int:
         t_eval = time.perf_counter() - t2
         print(
             f"N={n}: {dataset.n_episodes} relabelled episodes, {dataset.n_transitions} transitions; "
-            f"dataset {t_data:.0f} s, train {len(specs)} x {cfg.n_steps} steps {t_train:.0f} s, evaluate {t_eval:.0f} s",
+            f"dataset {t_data:.0f} s, train {len(specs)} x {cfg.td3plusbc.n_steps} steps {t_train:.0f} s, evaluate {t_eval:.0f} s",
             flush=True,
         )
         rows.append((n, evals))
 
-    print(f"\n{args.material} {args.ratio:g}x alpha {args.alpha:g}, seeds {args.seeds}, {cfg.n_steps} steps; RMSE in m")
+    print(f"\n{args.material} {args.ratio:g}x alpha {args.alpha:g}, seeds {args.seeds}, {cfg.td3plusbc.n_steps} steps; RMSE in m")
     for p in PROTOCOLS:
         base = matrix([references["baseline"]], p)
         refs = "  ".join(f"{name} {matrix([ev], p).values.mean():.4f}" for name, ev in references.items())

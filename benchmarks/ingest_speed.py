@@ -45,9 +45,9 @@ def main() -> None:
     mb = sum(p.stat().st_size for p in files) / 1e6
     # Warm-up (imports, decoder compilation) on one file, excluded from both timings.
     bare_pass(files[:1])
-    ingest_logs(files[0], tmp / "warm", LogConfig(), IngestConfig(n_test_episodes=0), "soft")
+    ingest_logs(files[0], tmp / "warm", LogConfig(), IngestConfig(n_test_episodes=0, n_val_episodes=0), "soft")
     bare_s, n_msgs = bare_pass(files)
-    result = ingest_logs(source, tmp / "out", LogConfig(), IngestConfig(n_test_episodes=1), "soft")
+    result = ingest_logs(source, tmp / "out", LogConfig(), IngestConfig(n_test_episodes=1, n_val_episodes=0), "soft")
     ingest_s = result["wall_s"]
     frames = result["info"]["total_frames"]
     print(f"files: {len(files)}  MCAP: {mb:.1f} MB  messages: {n_msgs}  frames (10 Hz): {frames}")

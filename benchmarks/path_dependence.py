@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from pipeline.core.config import MATERIALS, Params
+from pipeline.core.config import Params
 from pipeline.core.shape import rmse
 from pipeline.rig.robot import RigConfig, SimRig
 from pipeline.rig.sim import SimConfig
@@ -59,7 +59,7 @@ def main() -> None:
         f"path dependence: RMSE (mm) between shapes reached at the same gripper poses by two routes; {args.pairs} pairs per bin"
     )
     print(f"{'material':8} {'friction':>8} " + " ".join(f"{f'{lo:.2f}-{hi:.2f} m':>22}" for lo, hi in BINS_M))
-    for material in MATERIALS:
+    for material in params.materials():
         for mu in args.frictions:
             cfg = dataclasses.replace(sim, table_friction=mu)
             cells = []

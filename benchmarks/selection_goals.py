@@ -6,10 +6,10 @@
     dvc repro track@soft
     python benchmarks/selection_goals.py --root <copy> --n-train 90 --alphas 0.1 0.3 1 2.5 --seeds 0
 
-The default pipeline chooses α on the goals of its own training episodes
-(``split.train``, ``evaluate.selection_protocols``); in the default run of
-docs/results.md that chose soft α = 2.5, the best on training goals and the
-worst on test goals. The question here is whether that is selection on seen
+Before ``ingest.n_val_episodes`` the default pipeline chose α on the goals of
+its own training episodes (``split.train``, ``evaluate.selection_protocols``;
+it now chooses on validation goals); the default run of that time chose soft
+α = 2.5, the best on training goals and the worst on test goals. The question here is whether that is selection on seen
 goals (then goals of held-out *validation* episodes, which no run trains on,
 would rank the α values as the test goals do) or noise.
 
@@ -85,7 +85,7 @@ def main() -> int:
     parser.add_argument("--ratio", type=float, default=8.0)
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.3, 1.0, 2.5])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--steps", type=int, default=None, help="default: train.n_steps")
+    parser.add_argument("--steps", type=int, default=None, help="default: train.td3plusbc.n_steps")
     parser.add_argument("--work", type=Path, default=None)
     args = parser.parse_args()
     params, cfg, workspace, cfgs = read_setup(args.root, args.steps, None)  # the selection protocols
@@ -130,7 +130,7 @@ def main() -> int:
     t_eval = time.perf_counter() - t1
 
     print(f"\n{args.material} {args.ratio:g}x, {dataset.n_episodes} relabelled episodes from {args.n_train} training episodes; "
-          f"dataset {t_data:.0f} s, {len(specs)} runs x {cfg.n_steps} steps ({cfg.precision}) {t_train:.0f} s, "
+          f"dataset {t_data:.0f} s, {len(specs)} runs x {cfg.td3plusbc.n_steps} steps ({cfg.execution.precision}) {t_train:.0f} s, "
           f"evaluations {t_eval:.0f} s")  # fmt: skip
     print("selection_rmse_m (m), mean over seeds " + str(args.seeds))
     by_alpha = {a: {n: float(np.mean([scores[s.run][n] for s in specs if s.alpha == a])) for n in SETS} for a in args.alphas}

@@ -56,7 +56,7 @@ import time
 import mujoco
 import numpy as np
 
-from pipeline.core.config import MATERIALS, Params
+from pipeline.core.config import Params, check_material
 from pipeline.core.shape import rmse, signed_bow
 from pipeline.rig.robot import RigConfig, SimRig
 from pipeline.rig.sim import SimConfig, SimUnstableError
@@ -196,7 +196,7 @@ def main() -> None:
     parser.add_argument("--taut", nargs="*", default=["taut C", "taut hook", "taut turned C"], choices=list(NB_TAUT))
     parser.add_argument("--bent", nargs="*", default=list(NB_BENT), choices=list(NB_BENT))
     parser.add_argument("--buckling", nargs="*", default=["buckle", "squeeze"], choices=list(BUCKLING_MOTIONS))
-    parser.add_argument("--materials", nargs="+", default=list(MATERIALS), choices=list(MATERIALS))
+    parser.add_argument("--materials", nargs="+", default=None, help="default: params.yaml's materials")
     parser.add_argument("--min-s", type=float, default=1.0, help="shortest rest after the last leg")
     parser.add_argument("--max-s", type=float, default=4.0, help="longest rest after the last leg")
     parser.add_argument("--tol-mm", type=float, default=0.5, help="settled: no point moved more over the last 0.5 s")
@@ -212,7 +212,7 @@ def main() -> None:
     args = parser.parse_args()
     params = Params.read(args.params)
     base, rig = params.section(SimConfig, "sim"), params.section(RigConfig, "rig")
-    mats = args.materials
+    mats = [check_material(m, params.materials(), "--materials") for m in args.materials or params.materials()]
     frictions = (FRICTIONLESS, base.table_friction)
     nb_motions = {**{k: NB_TAUT[k] for k in args.taut}, **{k: NB_BENT[k] for k in args.bent}}
     bk_motions = {k: BUCKLING_MOTIONS[k] for k in args.buckling}

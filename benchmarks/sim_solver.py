@@ -31,7 +31,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from sim_speed import TOUR  # noqa: E402
 
-from pipeline.core.config import MATERIALS, load_section  # noqa: E402
+from pipeline.core.config import Params, load_section  # noqa: E402
 from pipeline.rig.robot import RigConfig, SimRig  # noqa: E402
 from pipeline.rig.sim import SimConfig  # noqa: E402
 
@@ -100,10 +100,11 @@ def main() -> None:
     args = parser.parse_args()
     sim_cfg = load_section(SimConfig, "sim", args.params)
     rig_cfg = load_section(RigConfig, "rig", args.params)
+    materials = Params.read(args.params).materials()
     print(f"n_segments={sim_cfg.n_segments}  timestep={sim_cfg.timestep_s} s  {args.steps} steps per setting")
 
     print("\nprofile (MuJoCo timers, us per step)")
-    for material in MATERIALS:
+    for material in materials:
         t = profile(sim_cfg, rig_cfg, material, args.steps)
         share = t["constraint"] / t["step"]
         print(
@@ -111,7 +112,7 @@ def main() -> None:
         )
 
     print("\nsolver options, one at a time (shape: RMSE to the default setting's, mm, every 100 steps)")
-    for material in MATERIALS:
+    for material in materials:
         rig = SimRig(sim_cfg, rig_cfg, material)
         opt = rig.sim.model.opt
         print(

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.collect.collection import CollectConfig, collect
-from pipeline.core.config import MATERIALS, load_section
+from pipeline.core.config import Params, load_section
 from pipeline.rawlog.contract import LogConfig
 from pipeline.rig.robot import RigConfig, SimRig
 from pipeline.rig.sim import SimConfig
@@ -79,6 +79,7 @@ def main() -> None:
     sim_cfg = load_section(SimConfig, "sim", args.params)
     rig_cfg = load_section(RigConfig, "rig", args.params)
     log_cfg = load_section(LogConfig, "logs", args.params)
+    materials = Params.read(args.params).materials()
     collect_cfg = dataclasses.replace(
         load_section(CollectConfig, "collect", args.params), n_episodes=args.episodes, progress=False
     )
@@ -87,16 +88,16 @@ def main() -> None:
     )
 
     print(f"\nphysics + controller, no rendering ({args.sim_seconds:g} sim s per material)")
-    for material in MATERIALS:
+    for material in materials:
         per_cpu, per_wall = physics_rtf(sim_cfg, rig_cfg, material, args.sim_seconds)
         print(f"  {material:8s} real-time factor {per_cpu:6.1f} x per core (CPU time)   {per_wall:6.1f} x wall")
 
     print(f"\nrendering {sim_cfg.camera.width}x{sim_cfg.camera.height} RGB-D")
-    for material in MATERIALS:
+    for material in materials:
         print(f"  {material:8s} {render_ms(sim_cfg, rig_cfg, material):6.1f} ms/frame")
 
     print(f"\ncollection with rendering + MCAP logging ({args.episodes} episodes per material)")
-    for material in MATERIALS:
+    for material in materials:
         with tempfile.TemporaryDirectory() as tmp:
             cpu0 = time.process_time()
             summary = collect(sim_cfg, rig_cfg, log_cfg, collect_cfg, material, Path(tmp))

@@ -64,7 +64,7 @@ def alpha_choices(root: Path, group_dir: Path, view: Path, cfgs: EvaluationConfi
             model = group_dir / run
             score = score_on_selection_goals(trained_source(run, model, material, read_model_info(model)), view, cfgs)
             scores.append(score["selection_rmse_m"])
-        rows.append({"alpha": cand["alpha"], "val": cand["train_rmse_mean"], "train": sum(scores) / len(scores)})
+        rows.append({"alpha": cand["alpha"], "val": cand["selection_rmse_m_mean"], "train": sum(scores) / len(scores)})
     return {"recorded": selection["alpha"], "goal_split": selection["goal_split"], "rows": rows}
 
 

@@ -22,7 +22,7 @@ from d3rlpy.dataset import MDPDataset
 from pipeline.core.mdp import ACTION_DIM, OBS_DIM
 from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import GoalDataset
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import TransitionSampler, make_algo, observation_stats
 from pipeline.train.runs import RunSpec
 
@@ -62,24 +62,24 @@ def main() -> None:
     parser.add_argument("--hidden-units", type=int, default=256)
     parser.add_argument("--n-layers", type=int, default=4)
     parser.add_argument("--transitions", type=int, default=20_000)
-    parser.add_argument("--budget", type=int, default=TrainConfig().n_steps, help="configured n_steps to project")
+    parser.add_argument("--budget", type=int, default=TD3PlusBCHyperparams().n_steps, help="configured n_steps to project")
     parser.add_argument("--skip-d3rlpy-sampler", action="store_true")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = TrainConfig(batch_size=args.batch_size, hidden_units=args.hidden_units, n_layers=args.n_layers, device=args.device)
+    cfg = TD3PlusBCHyperparams(batch_size=args.batch_size, hidden_units=args.hidden_units, n_layers=args.n_layers)
     spec = RunSpec(run="bench", material="soft", ratio=8, alpha=2.5, seed=0)
     data = synthetic_dataset(args.transitions, episode_len=40)
-    algo = make_algo(cfg, spec, Workspace(), *observation_stats(data.rows["observations"]))
+    algo = make_algo(cfg, spec, Workspace(), *observation_stats(data.rows["observations"]), args.device)
     sampler = TransitionSampler(data, Workspace())
     rng = np.random.default_rng(0)
 
     rate = time_steps(algo.update, lambda: sampler.sample(cfg.batch_size, rng), args.steps, args.warmup)
     print(
         f"network: D2RL {cfg.n_layers}x{cfg.hidden_units}, batch norm, dropout {cfg.dropout}; "
-        f"batch {cfg.batch_size}; device {cfg.device}; torch threads {torch.get_num_threads()}"
+        f"batch {cfg.batch_size}; device {args.device}; torch threads {torch.get_num_threads()}"
     )
     print(f"vectorised sampler : {rate:7.1f} gradient steps/s ({1000 / rate:.1f} ms/step)")
     print(f"  {args.budget} steps (configured): {args.budget / rate / 60:.1f} min")

@@ -7,12 +7,12 @@ synthetic 78-D / 6-D dataset. A *run-step* is one gradient step of one run,
 so a stacked group of K runs makes K run-steps per update. Rows:
 
 * d3rlpy single run (``pipeline.train.d3rlpy_backend.make_algo`` + ``algo.update``), on
-  ``--threads`` threads and on one thread (today's ``train.torch_threads: 1``,
+  ``--threads`` threads and on one thread (today's ``train.execution.torch_threads: 1``,
   the baseline of issue 11's target of >= 5x for a 9-run sweep);
 * :func:`pipeline.train.stacked.init_trainer` groups of K runs, fp32 (d3rlpy's bits)
   and bf16 (where the CPU has AMX / AVX512-BF16);
 * the largest group split over ``--workers`` processes of one thread each
-  (``train.workers``: what ``train@<group>`` does on a 2-core CPU), fp32 and bf16;
+  (``train.execution.workers``: what ``train@<group>`` does on a 2-core CPU), fp32 and bf16;
   for an odd K on 2 workers both the static split and the stage's hand-over of
   one run half way (``pipeline/train/stacked/parallel.py``);
 * with ``--compile``, the largest bf16 group with ``compile: true`` (the
@@ -37,7 +37,7 @@ import torch
 from train_speed import synthetic_dataset
 
 from pipeline.core.workspace import Workspace
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import TransitionSampler, make_algo, observation_stats
 from pipeline.train.runs import RunSpec
 from pipeline.train.stacked import StackedConfig, bf16_supported, cpu_bf16_flags, init_trainer
@@ -57,7 +57,9 @@ def timed(update: Callable[[], object], steps: int, warmup: int) -> Rate:
     return steps / wall, cpu / wall
 
 
-def d3rlpy_rate(cfg: TrainConfig, sampler: TransitionSampler, mean: np.ndarray, std: np.ndarray, steps: int, warmup: int) -> Rate:
+def d3rlpy_rate(
+    cfg: TD3PlusBCHyperparams, sampler: TransitionSampler, mean: np.ndarray, std: np.ndarray, steps: int, warmup: int
+) -> Rate:
     spec = RunSpec(run="bench", material="soft", ratio=8, alpha=2.5, seed=0)
     algo = make_algo(cfg, spec, Workspace(), mean, std)
     rng = np.random.default_rng(0)
@@ -65,7 +67,7 @@ def d3rlpy_rate(cfg: TrainConfig, sampler: TransitionSampler, mean: np.ndarray, 
 
 
 def stacked_rate(
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     sampler: TransitionSampler,
     mean: np.ndarray,
     std: np.ndarray,
@@ -87,7 +89,7 @@ def _part_rate(args: tuple[list[tuple[int, int, int]], str, int, int, object]) -
     (runs, first run's index, updates) trained one after another; (start, end, CPU s) of the timed updates."""
     segments, precision, warmup, transitions, barrier = args
     torch.set_num_threads(1)
-    cfg = TrainConfig()
+    cfg = TD3PlusBCHyperparams()
     data = synthetic_dataset(transitions, episode_len=40)
     sampler = TransitionSampler(data, Workspace())
     mean, std = observation_stats(sampler.observations)
@@ -110,7 +112,7 @@ def _part_rate(args: tuple[list[tuple[int, int, int]], str, int, int, object]) -
 
 def split_rate(k: int, workers: int, precision: str, steps: int, warmup: int, transitions: int, handover: bool) -> Rate:
     """Run-steps/s of a K-run group split over ``workers`` processes of one thread each
-    (``train.workers``, :mod:`pipeline.train.stacked.parallel`): all parts' updates over the wall time they span.
+    (``train.execution.workers``, :mod:`pipeline.train.stacked.parallel`): all parts' updates over the wall time they span.
 
     ``handover``: two parts of m + 1 and m runs as the stage trains them, the larger part's last run
     handed to the other worker half way (m + 1 runs for steps / 2, then m; m runs, then the one for
@@ -151,7 +153,7 @@ def main() -> None:
     args = parser.parse_args()
 
     threads = resolve_threads(StackedConfig(torch_threads=args.threads))
-    cfg = TrainConfig()  # the paper's network and batch
+    cfg = TD3PlusBCHyperparams()  # the paper's network and batch
     data = synthetic_dataset(args.transitions, episode_len=40)
     sampler = TransitionSampler(data, Workspace())
     mean, std = observation_stats(sampler.observations)

@@ -1,7 +1,7 @@
 # Paper-scale preset (Laezza et al., §IV-A): 1000 training episodes per material,
 # 1e6 TD3+BC gradient steps per run, the full alpha sweep. Apply with
 #   python -m pipeline.tools.preset paper && dvc repro
-# and train on a GPU machine (set train.device: cuda, train.torch_threads: 0).
+# and train on a GPU machine (set train.execution.device: cuda, train.execution.torch_threads: 0).
 # The held-out pool is 40 episodes rather than the paper's 10, so that balanced
 # straight/convex/concave sequences can be drawn from it (random sequences).
 # As in the default (not in the paper), 40 validation episodes before the test
@@ -13,11 +13,13 @@ ingest:
   n_test_episodes: 40
   n_val_episodes: 40
 train:
-  n_steps: 1000000
-  n_steps_per_epoch: 10000
-  checkpoint_every_steps: 50000
-  device: cpu
-  torch_threads: 0
+  td3plusbc:
+    n_steps: 1000000
+    n_steps_per_epoch: 10000
+    checkpoint_every_steps: 50000
+  execution:
+    device: cpu
+    torch_threads: 0
 evaluate:
   n_random_sequences: 20
   n_random_sequences_robot: 2

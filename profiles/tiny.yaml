@@ -15,11 +15,13 @@ ingest:
 track:
   workers: 1
 train:
-  workers: 1   # a worker process starts slower (torch, d3rlpy) than 40 tiny steps take
-  n_steps: 40
-  n_steps_per_epoch: 20
-  checkpoint_every_steps: 20
-  hidden_units: 32
+  td3plusbc:
+    n_steps: 40
+    n_steps_per_epoch: 20
+    checkpoint_every_steps: 20
+    hidden_units: 32
+  execution:
+    workers: 1   # a worker process starts slower (torch, d3rlpy) than 40 tiny steps take
 experiments:
   soft-2x-a2p5-s0: {study: aug_sweep, material: soft, ratio: 2, alpha: 2.5, seed: 0, strategy: intra}
   soft-2x-a3p0-s0: {study: alpha_sweep, material: soft, ratio: 2, alpha: 3.0, seed: 0, strategy: intra}

@@ -36,8 +36,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--study", default="datasets", help="MLflow experiment")
     parser.add_argument("--run-name", default=None, help="MLflow run name (default: the output folder name)")
     args = parser.parse_args(argv)
-    cfg = Params.read(args.params).section(AugmentConfig, "augment", {"strategy": args.strategy, "seed": args.seed})
-    check_material(args.material, "augment.material")
+    params_file = Params.read(args.params)
+    cfg = params_file.section(AugmentConfig, "augment", {"strategy": args.strategy, "seed": args.seed})
+    check_material(args.material, params_file.materials(), "augment.material")
     ratio = check_ratio(args.ratio)
     params = {
         "material": args.material,

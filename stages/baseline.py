@@ -72,7 +72,8 @@ def make_source(
     if selection is None:
         return source
     chosen = {k: selection["selected"][k] for k in ("k_per_m", "gain", "selection_rmse_m")}
-    return replace(source, info={**source.info, "selection": {**chosen, "train_episodes": selection.get("train_episodes")}})
+    goals = {k: selection.get(k) for k in ("goal_split", "selection_episodes")}  # the goals it was tuned on
+    return replace(source, info={**source.info, "selection": {**chosen, **goals}})
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -25,7 +25,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rig_cfg = params.section(RigConfig, "rig")
     log_cfg = params.section(LogConfig, "logs")
     cfg = params.section(CollectConfig, "collect")
-    check_material(args.material, "--material")
+    check_material(args.material, params.materials(), "--material")
     sim_cfg.material(args.material)
     check_against_sim(cfg, sim_cfg, rig_cfg, log_cfg)
     run_params = {

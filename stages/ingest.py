@@ -32,7 +32,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = Params.read(args.params)
     log_cfg = params.section(LogConfig, "logs")
     cfg = params.section(IngestConfig, "ingest")
-    check_material(args.material, "--material")
+    check_material(args.material, params.materials(), "--material")
     source = args.source or Path("raw/sim") / args.material
     run_params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
     with mlflow_runs.stage_run("ingest", "data", f"ingest-{args.material}", run_params, inputs=[source]) as run:

@@ -9,7 +9,7 @@ Reads ``<eval>/<mode>/<run>.json`` (every ``experiments`` run,
 ``<tracking>/<material>/tracking_metrics.json``,
 ``<models>/<group>/<run>/metrics.json`` and ``losses.csv``, and each train
 group's ``<models>/<group>/selection.json``: the runs and α ``train@<group>``
-chose on training goals, which Table I pools (``report.rl_groups``). Files DVC
+chose on selection goals, which Table I pools (``report.rl_groups``). Files DVC
 tracks, nothing else; the report chooses no α itself. A missing or broken
 input shows as "missing"; the
 stage fails (exit 2) only when none is usable. Records its own MLflow run

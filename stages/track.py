@@ -23,7 +23,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = Params.read(args.params)
     cfg = params.section(TrackConfig, "track")
     tracker_cfg = params.section(TrackerConfig, "tracker")
-    check_material(args.material, "--material")
+    check_material(args.material, params.materials(), "--material")
     tracker_cfg.hsv_for(args.material)
     run_params = {"material": args.material, **flatten(cfg, "track"), **flatten(tracker_cfg, "tracker")}
     with mlflow_runs.stage_run("track", "data", f"track-{args.material}", run_params, inputs=[args.episodes]) as run:

@@ -5,20 +5,23 @@
 --out processed/models/soft-8 --checkpoints processed/checkpoints/soft-8``
 
 The group's runs are the ``experiments`` entries on this dataset
-(:mod:`pipeline.train.groups`). Shared hyperparameters come from the
-``train`` section (:class:`pipeline.train.config.TrainConfig`; ``train.backend``
+(:mod:`pipeline.train.groups`). Shared hyperparameters come from
+``train.td3plusbc``, how they run from ``train.execution``
+(:class:`pipeline.train.config.TrainConfig`; ``train.execution.backend``
 ``stacked`` trains a phase's runs in one process, ``d3rlpy`` one after
 another), the workspace bounds from ``rig.workspace``, each run's own values
 from its ``experiments.<run>`` entry. Runs with ``alpha: select`` are
-trained after the others, at the α chosen on the TRAINING goals of
-``--tracked`` (``selection.json``); ``--tracked`` is read only then, and
-only its ``split.train`` episodes.
+trained after the others, at the α chosen on the selection goals of
+``--tracked`` (``selection.json``): its ``split.val`` episodes where it has a
+validation split, else its ``split.train`` ones; never a test goal.
+``--tracked`` is read only then, and only those episodes.
 
 Outputs: ``<out>/<run>/`` per run (policy.pt, model.d3, config.json,
-metrics.json, losses.csv; train_goals.json for a selection candidate) and
+metrics.json, losses.csv; selection_goals.json for a selection candidate) and
 ``<out>/selection.json``. A run whose folder already holds its fingerprint
 is kept (the folder is a persistent DVC output), so an edit retrains only
-the runs it changes. Checkpoints go to ``--checkpoints`` (outside the
+the runs it changes; files an older version wrote there are removed
+(:data:`pipeline.train.runs.RETIRED_RUN_FILES`). Checkpoints go to ``--checkpoints`` (outside the
 outputs, so a killed ``dvc repro`` resumes). MLflow: one run per trained
 policy, named after it, in its study's experiment, with its per-epoch
 losses and timings. No timing or MLflow id goes into a model folder (a DVC
@@ -42,7 +45,7 @@ from pipeline.dataset.relabel import read_dataset
 from pipeline.edges.cli import make_parser, run_stage
 from pipeline.train.groups import GroupTrainer, check_dataset_matches, group_runs, load_groups, remove_strays, resolve
 from pipeline.train.runs import SELECTION_FILE
-from pipeline.train.selection import choose_alpha, selection_configs, selection_record, train_goal_scores
+from pipeline.train.selection import choose_alpha, selection_configs, selection_goal_scores, selection_record
 
 log = logging.getLogger("stages.train")
 
@@ -79,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     protocols: tuple[str, ...] = ()
     split = "train"
     if select:
-        scores, episodes, protocols, split = train_goal_scores(params, fixed, args.out, args.tracked)
+        scores, episodes, protocols, split = selection_goal_scores(params, fixed, args.out, args.tracked)
         choice = choose_alpha(fixed, scores)
         alpha = choice[0]
         print(f"{args.group}: alpha {alpha:g} chosen on {split} goals ({', '.join(f'{r.run}: {scores[r.run]}' for r in fixed)})")

@@ -1,6 +1,6 @@
-"""First step of DVC stage ``baseline@<material>``: tune the baseline's k (per metre) and gain
-on selection goals (pipeline/evaluation/tuning.py): the TRAINING goals, or the VALIDATION
-goals where ``ingest.n_val_episodes`` made a validation split; never on a test goal.
+"""DVC stage ``tune_baseline@<material>``: tune the baseline's k (per metre) and gain
+on selection goals (pipeline/evaluation/tuning.py): the VALIDATION goals where
+``ingest.n_val_episodes`` made a validation split, else the TRAINING goals; never a test goal.
 
 ``python -m stages.tune_baseline --material soft --tracked processed/soft/tracked
 --out reports/selection/soft.json``

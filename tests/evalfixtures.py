@@ -152,7 +152,7 @@ def save_policy(folder: Path, module: torch.nn.Module, info: dict[str, Any] | No
 
 
 def tiny_cfg(**over: Any) -> EvaluateConfig:
-    return from_mapping(EvaluateConfig, {**TINY, **over}, "evaluate")
+    return from_mapping(EvaluateConfig, {"workers": 1, **TINY, **over}, "evaluate")  # in this process unless asked
 
 
 def tiny_configs(sim_cfg: SimConfig | None = None, **over: Any) -> EvaluationConfigs:

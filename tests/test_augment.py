@@ -243,7 +243,9 @@ def test_stage_cli_writes_dataset_stats_config(
 ) -> None:
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
     params = tmp_path / "params.yaml"
-    params.write_text("augment:\n  strategy: intra\n  seed: 0\n  min_cut_frames: 2\n  max_future_episodes: 3\n")
+    params.write_text(
+        "materials: [soft]\naugment:\n  strategy: intra\n  seed: 0\n  min_cut_frames: 2\n  max_future_episodes: 3\n"
+    )
     out = tmp_path / "datasets" / "soft-4"
 
     def cli(ratio: str = "4", tracked: Path = tracked_dir, *extra: str) -> list[str]:

@@ -59,10 +59,10 @@ def stage_inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     # d3rlpy: the backend that draws a progress bar (the stacked one has none yet).
-    params["train"].update(
+    params["train"]["td3plusbc"].update(
         n_steps=60, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=16, n_layers=2, batch_size=32,
-        backend="d3rlpy", precision="fp32", torch_threads=1,
     )  # fmt: skip
+    params["train"]["execution"].update(backend="d3rlpy", precision="fp32", torch_threads=1)
     params["augment"]["min_cut_frames"] = 2
     params["experiments"] = {
         "soft-2x-a2p5-s0": {"study": "cli", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"}

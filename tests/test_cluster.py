@@ -63,24 +63,24 @@ RAYLET_OFFSETS = (1, 21, 41)  # node-manager ports from the base port: head, wor
 
 
 def test_minus_s_sweeps_expand_like_dvc_queue() -> None:
-    specs = expand_sweep([f"{ALPHA}=2.5,3.5", "train.n_steps=20"])
+    specs = expand_sweep([f"{ALPHA}=2.5,3.5", "train.td3plusbc.n_steps=20"])
     assert [s.name for s in specs] == [f"{RUN}-alpha2p5", f"{RUN}-alpha3p5"]
-    assert specs[1].overrides == (f"{ALPHA}=3.5", "train.n_steps=20")
+    assert specs[1].overrides == (f"{ALPHA}=3.5", "train.td3plusbc.n_steps=20")
     assert specs[0].resources.num_cpus == 1 and specs[0].resources.num_gpus == 0
 
 
 def test_sweep_file_grid_entries_and_resources(tmp_path: Path) -> None:
     path = tmp_path / "sweep.yaml"
     path.write_text(
-        "name: al\nresources: {num_cpus: 2}\nset: {train.n_steps: 100}\n"
+        "name: al\nresources: {num_cpus: 2}\nset: {train.td3plusbc.n_steps: 100}\n"
         f"grid: {{{ALPHA}: [1.0, 2.0]}}\n"
-        "experiments:\n  - {name: gpu, set: {train.device: 'cuda:0'}, resources: {num_cpus: 4, num_gpus: 1}}\n"
+        "experiments:\n  - {name: gpu, set: {train.execution.device: 'cuda:0'}, resources: {num_cpus: 4, num_gpus: 1}}\n"
         "  - {set: {augment.strategy: inter}}\n"
     )
     specs = {s.name: s for s in expand_sweep([], load_sweep_file(path))}
     assert set(specs) == {f"gpu-{RUN}-alpha1p0", f"gpu-{RUN}-alpha2p0", f"al-{RUN}-alpha1p0", f"al-{RUN}-alpha2p0"}
     gpu = specs[f"gpu-{RUN}-alpha2p0"]
-    assert gpu.overrides == ("train.n_steps=100", f"{ALPHA}=2.0", "train.device='cuda:0'")
+    assert gpu.overrides == ("train.td3plusbc.n_steps=100", f"{ALPHA}=2.0", "train.execution.device='cuda:0'")
     assert (gpu.resources.num_cpus, gpu.resources.num_gpus) == (4.0, 1.0)
     assert specs[f"al-{RUN}-alpha1p0"].resources.num_cpus == 2.0
 
@@ -91,7 +91,7 @@ def test_bad_sweeps_are_named_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"resources\.num_cpu: unknown key"):
         load_sweep_file(bad)
     with pytest.raises(ConfigError, match="-S"):
-        expand_sweep(["train.n_steps=[1"])
+        expand_sweep(["train.td3plusbc.n_steps=[1"])
     twins = SweepFile(experiments=(SweepEntry(name="a"), SweepEntry(name="a")))
     with pytest.raises(ConfigError, match="'a' is given to two experiments"):
         expand_sweep([], twins)
@@ -367,7 +367,17 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
 
 
 def sweep_cmd(world: World, *args: str) -> list[str]:
-    return [sys.executable, "-m", "pipeline.tools.sweep", "submit", "--address", world.address, "--workdir", str(world.workdir), *args]
+    return [
+        sys.executable,
+        "-m",
+        "pipeline.tools.sweep",
+        "submit",
+        "--address",
+        world.address,
+        "--workdir",
+        str(world.workdir),
+        *args,
+    ]
 
 
 def exp_show(world: World) -> dict[str, dict[str, Any]]:
@@ -499,7 +509,7 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, swee
     table = {name: metrics(shown[name])["reports/table1.json"] for name in names}
     rl = {name: table[name]["soft"]["rl"]["paper"]["mean"] for name in names}
     assert all(0.0 < v < 0.5 for v in rl.values()), rl
-    # Table I's RL follows the group's choice on train goals: it moves with RUN's alpha only where that alpha won.
+    # Table I's RL follows the group's choice on selection goals: it moves with RUN's alpha only where that alpha won.
     chosen = {name: table[name]["soft"]["rl_selection"]["alpha"] for name in names}
     for name, alpha in zip(names, (3.5, 4.0), strict=True):
         assert chosen[name] in (OTHER_ALPHA, alpha), chosen

@@ -164,9 +164,20 @@ def test_file_errors_name_the_file_or_section(tmp_path: Path, repo_params: dict[
 
 
 def test_unknown_material_is_named(repo_params: dict[str, Any]) -> None:
-    with pytest.raises(ConfigError, match=r"^--material: unknown material 'rubber'"):
-        check_material("rubber", "--material")
-    assert check_material("elastic") == "elastic"
+    materials = Params(repo_params).materials()  # params.yaml's materials: the one list of them
+    assert materials == tuple(repo_params["materials"])
+    with pytest.raises(ConfigError, match=r"^--material: unknown material 'rubber' \(known: soft, elastic\)"):
+        check_material("rubber", materials, "--material")
+    assert check_material("elastic", materials) == "elastic"
+    for bad, why in (
+        ([], "must be a non-empty list"),
+        ("soft", "must be a non-empty list"),
+        (["soft", "soft"], "names a material twice"),
+    ):
+        with pytest.raises(ConfigError, match=rf"^materials: {why}"):
+            Params({**repo_params, "materials": bad}).materials()
+    with pytest.raises(ConfigError, match=r"^materials: missing section"):
+        Params({k: v for k, v in repo_params.items() if k != "materials"}).materials()
     sim = _load(repo_params, "sim", {})
     with pytest.raises(
         ConfigError, match=r"^sim\.materials\.rubber: no preset for material 'rubber' in params \(known: soft, elastic\)"

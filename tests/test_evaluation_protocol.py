@@ -104,7 +104,7 @@ def test_s_shapes_are_left_out_of_the_balanced_sequences_but_run_alone(tmp_path:
     # ids 0..10: an S first, then the default classes; the S has a mean bow of 0 (old "straight")
     shapes = [s_curve(0.05), *(arc(b) for b in (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02))]
     folder = write_goal_folder(tmp_path / "t", shapes=shapes, ids=tuple(range(11)))
-    cfg = EvaluateConfig(n_random_sequences=4, orders_per_set=2, single_hold_s=3.0)
+    cfg = EvaluateConfig(n_random_sequences=4, orders_per_set=2, single_hold_s=3.0, n_single_goals=0)
     pool = load_goal_pool(folder, cfg.straight_tol_m)
     assert pool[0].curvature == "s_shape" and goal_classes(pool)["s_shape"] == 1
     assert [g.episode for g in make_paper_sequence(pool, cfg).goals] == [1, 2, 3, 4, 5, 6, 7, 8]
@@ -143,8 +143,8 @@ def test_protocols_and_their_mode_budgets(tracked: Path) -> None:
     assert [s.kind for s in robot] == ["paper", "inversion", "single"] and robot[-1].goals[0].episode == 20
     assert [s.kind for s in make_sequences(pool, cfg, "sim", cfg.protocols_for("train"))] == ["paper", "inversion"]
     assert cfg.protocols_for("test") == ("paper", "inversion", "random", "single")
-    every = make_sequences(pool, EvaluateConfig(n_random_sequences=0), "sim", ["single", "paper"])
-    assert [s.kind for s in every] == ["paper"] + ["single"] * 10  # every goal by default, protocols in fixed order
+    every = make_sequences(pool, EvaluateConfig(n_random_sequences=0, n_single_goals=0), "sim", ["single", "paper"])
+    assert [s.kind for s in every] == ["paper"] + ["single"] * 10  # n_single_goals 0: every goal; protocols in fixed order
     assert sequence_name("inversion", 0) == "inversion" and sequence_name("single", 3) == "single_002"
 
 
@@ -179,7 +179,7 @@ def test_random_sequences_are_balanced_seeded_and_grouped_in_order_sets(tracked:
     assert [[g.episode for g in s.goals] for s in robot] == [[g.episode for g in s.goals] for s in seqs[:3]]
 
 
-def test_train_goals_only_on_request(tracked: Path) -> None:
+def test_training_goals_only_on_request(tracked: Path) -> None:
     assert [g.episode for g in load_goal_pool(tracked, 0.01, "train")] == [0, 1]
     with pytest.raises(ConfigError, match="--goal-split"):
         load_goal_pool(tracked, 0.01, "validation")

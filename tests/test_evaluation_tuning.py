@@ -49,12 +49,13 @@ def read_ids(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 GRID = BaselineGrid(k_per_m=(1.0, 10.0), gain=(0.5, 2.0))
 
 
-def test_tuning_evaluates_the_grid_on_train_goals_only(tmp_path: Path, tracked: Path, read_ids: list[int]) -> None:
+def test_tuning_evaluates_the_grid_on_selection_goals_only(tmp_path: Path, tracked: Path, read_ids: list[int]) -> None:
+    """Without a split.val the selection goals are the training goals: no test episode is opened."""
     cfgs = tiny_configs(selection_protocols=["paper", "inversion"])
     cfg = BaselineConfig(tuning=GRID)
     selection = tune_baseline(cfg, "soft", tracked, cfgs, tmp_path / "points")
     assert read_ids and set(read_ids) <= set(TRAIN_IDS)  # not one test episode opened
-    assert selection["goal_split"] == "train" and selection["train_episodes"] == list(TRAIN_IDS)
+    assert selection["goal_split"] == "train" and selection["selection_episodes"] == list(TRAIN_IDS)
     assert selection["grid"] == {"k_per_m": [1.0, 10.0], "gain": [0.5, 2.0]}
     assert [(p["k_per_m"], p["gain"]) for p in selection["points"]] == [(1.0, 0.5), (1.0, 2.0), (10.0, 0.5), (10.0, 2.0)]
     for p in selection["points"]:
@@ -85,7 +86,7 @@ def test_tuning_uses_the_validation_goals_where_there_are_some(tmp_path: Path, r
     cfgs = tiny_configs(selection_protocols=["paper"])
     selection = tune_baseline(BaselineConfig(tuning=BaselineGrid(k_per_m=(1.0, 10.0), gain=(1.0,))), "soft", folder, cfgs)
     assert read_ids and set(read_ids) <= set(val_ids)
-    assert selection["goal_split"] == "val" and selection["train_episodes"] == list(val_ids)
+    assert selection["goal_split"] == "val" and selection["selection_episodes"] == list(val_ids)
     assert "on val goals" in selection["criterion"] and all(p["n_goals"] == 8 for p in selection["points"])
     path = tmp_path / "sel.json"
     path.write_text(json.dumps(selection))
@@ -127,7 +128,8 @@ def test_select_stage_then_baseline_with_the_selection(
     assert run_stage(baseline.main, argv) == 0
     m = json.loads(metrics_path.read_text())
     assert (m["baseline"]["k"], m["baseline"]["gain"]) == (selection["selected"]["k_per_m"], selection["selected"]["gain"])
-    assert m["selection"]["train_episodes"] == list(TRAIN_IDS) and m["goal_split"] == "test"
+    assert m["selection"]["selection_episodes"] == list(TRAIN_IDS) and m["goal_split"] == "test"
+    assert m["selection"]["goal_split"] == "train"  # tuned on the training goals (no split.val here)
 
 
 def test_selection_files_are_checked(tmp_path: Path) -> None:

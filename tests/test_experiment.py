@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.core.provenance import dataset_digest
+from pipeline.core.digests import input_digest, tree_digest
 from pipeline.edges import mlflow_runs
 from pipeline.edges.mlflow_runs import ExperimentWarning, RetryPolicy, find_run_id, log_metrics_to_run, make_client, stage_run
 
@@ -87,7 +87,7 @@ def test_stage_run_records_params_tags_inputs_metrics(store: str, store_dir: Pat
         ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
     ).stdout.strip()
     assert tags["mlflow.source.git.commit"] == head
-    digest = mlflow_runs.content_digest(data)
+    digest = tree_digest(data)
     assert tags[f"input.{data.resolve().as_posix()}"] == digest
     assert tags[f"input_source.{data.resolve().as_posix()}"] == "content"
     assert got.inputs.dataset_inputs[0].dataset.digest == digest
@@ -179,16 +179,16 @@ def test_dvc_lock_digest_preferred_when_current(tmp_path: Path) -> None:
         },
     }
     (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
-    assert dataset_digest(data, root=tmp_path) == ("0123456789abcdef0123456789abcdef.dir", "dvc.lock")
+    assert input_digest(data, root=tmp_path) == ("0123456789abcdef0123456789abcdef.dir", "dvc.lock")
     # The data changed since DVC recorded it: the lock is stale, hash content.
     (data / "episode_000001.parquet").write_bytes(b"more")
-    digest, source = dataset_digest(data, root=tmp_path)
-    assert source == "content" and digest == mlflow_runs.content_digest(data)
+    digest, source = input_digest(data, root=tmp_path)
+    assert source == "content" and digest == tree_digest(data)
     # The lock is parsed once per version of the file: a rewritten lock (a stage that ran since) is read again.
     size = sum(p.stat().st_size for p in data.rglob("*") if p.is_file())
     lock["stages"]["track@soft"]["outs"][0].update(md5="fedcba9876543210fedcba9876543210.dir", size=size, nfiles=3)
     (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
-    assert dataset_digest(data, root=tmp_path) == ("fedcba9876543210fedcba9876543210.dir", "dvc.lock")
+    assert input_digest(data, root=tmp_path) == ("fedcba9876543210fedcba9876543210.dir", "dvc.lock")
 
 
 _WORKER = textwrap.dedent(

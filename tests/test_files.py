@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.core.files import atomic_write, atomic_write_json, file_digest, replace_dir, staged_dir, tree_digest
+from pipeline.core.files import atomic_write, atomic_write_json, replace_dir, staged_dir
 
 
 @pytest.fixture
@@ -68,17 +68,6 @@ def test_staged_dir_swaps_in_only_on_success(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["episodes"]  # no staging folder left behind
     replace_dir(target, {"c.parquet": b"new"})
     assert [p.name for p in target.iterdir()] == ["c.parquet"]
-
-
-def test_digests_are_content_digests(tmp_path: Path) -> None:
-    (tmp_path / "a").mkdir()
-    (tmp_path / "a" / "x").write_bytes(b"1")
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "x").write_bytes(b"1")
-    assert tree_digest(tmp_path / "a") == tree_digest(tmp_path / "b")
-    (tmp_path / "b" / "x").write_bytes(b"2")
-    assert tree_digest(tmp_path / "a") != tree_digest(tmp_path / "b")
-    assert file_digest(tmp_path / "a" / "x") == "6b86b273ff34fce19d6b804eff5a3f5747ada4eaa22f1d49c01e52ddb7875b4b"  # sha256("1")
 
 
 def test_a_killed_runs_staging_folder_is_removed_by_the_next_run_but_a_live_one_is_kept(tmp_path: Path) -> None:

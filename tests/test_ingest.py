@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import signal
@@ -23,6 +22,7 @@ from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from pipeline.core.config import ConfigError, from_mapping
+from pipeline.core.digests import file_digest
 from pipeline.core.errors import DataError
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, column_array, list_episodes, read_table
 from pipeline.ingest.config import IngestConfig
@@ -34,7 +34,7 @@ from tests.logfixtures import write_log, write_wrong_schema_log
 
 REPO = Path(__file__).resolve().parents[1]
 LOGS = LogConfig()
-CFG = IngestConfig(n_test_episodes=1, min_episode_frames=5, min_train_episodes=1)
+CFG = IngestConfig(n_test_episodes=1, n_val_episodes=0, min_episode_frames=5, min_train_episodes=1)
 DAY_NS = 86_400 * 10**9
 
 
@@ -49,7 +49,7 @@ def quality(out: Path) -> dict:
 def digests(folder: Path) -> dict[str, str]:
     """Every file under ``folder``, hidden ones included -> its sha256."""
     files = sorted(p for p in folder.rglob("*") if p.is_file())
-    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+    return {p.relative_to(folder).as_posix(): file_digest(p) for p in files}
 
 
 def assert_consistent(out: Path) -> None:
@@ -77,8 +77,8 @@ def mlflow_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
 
 
 def write_params(path: Path, **ingest_keys: object) -> Path:
-    ingest_section = {"n_test_episodes": 1, "min_episode_frames": 5, "min_train_episodes": 1, **ingest_keys}
-    path.write_text(yaml.safe_dump({"logs": {}, "ingest": ingest_section}))
+    ingest_section = {"n_test_episodes": 1, "n_val_episodes": 0, "min_episode_frames": 5, "min_train_episodes": 1, **ingest_keys}
+    path.write_text(yaml.safe_dump({"materials": ["soft", "elastic"], "logs": {}, "ingest": ingest_section}))
     return path
 
 
@@ -431,7 +431,7 @@ def test_recordings_with_the_same_indices_are_all_kept_and_renumbered_by_start_t
     # Day 2 is a bare file that sorts first by name; day 1 a rosbag2 folder (rosbags' own writer).
     write_log(src / "a_day2.mcap", [0, 1, 2], start_ns=2 * DAY_NS)
     write_log(src / "unused.mcap", [0, 1, 2], rosbags_dir=src / "b_day1", start_ns=DAY_NS)
-    result = ingest(src, out, IngestConfig(n_test_episodes=2, min_episode_frames=5))
+    result = ingest(src, out, IngestConfig(n_test_episodes=2, n_val_episodes=0, min_episode_frames=5))
     info = result["info"]
     bag, bare = str(src / "b_day1"), str(src / "a_day2.mcap")
     assert [(e["recording"], e["source_index"]) for e in info["episodes"]] == [(bag, i) for i in range(3)] + [
@@ -619,7 +619,7 @@ def test_a_split_that_leaves_too_few_training_episodes_is_refused_naming_both_ke
     ingest(src, out)
     before = digests(out)
     for n_test, n_train in ((2, 1), (40, 0)):
-        cfg = IngestConfig(n_test_episodes=n_test, min_episode_frames=5, min_train_episodes=2)
+        cfg = IngestConfig(n_test_episodes=n_test, n_val_episodes=0, min_episode_frames=5, min_train_episodes=2)
         with pytest.raises(ConfigError) as exc:
             ingest(src, out, cfg)
         assert str(exc.value) == (
@@ -645,7 +645,7 @@ def test_a_validation_split_sits_between_the_training_and_the_test_episodes(tmp_
     (so a split without validation is byte-identical to what it always was)."""
     src = tmp_path / "raw"
     write_log(src / "a.mcap", [0, 1, 2, 3, 4, 5])
-    ingest(src, tmp_path / "plain", IngestConfig(n_test_episodes=2, min_episode_frames=5))
+    ingest(src, tmp_path / "plain", IngestConfig(n_test_episodes=2, n_val_episodes=0, min_episode_frames=5))
     assert json.loads((tmp_path / "plain" / "meta" / "info.json").read_text())["split"] == {"train": [0, 1, 2, 3], "test": [4, 5]}
     ingest(src, tmp_path / "val", IngestConfig(n_test_episodes=2, n_val_episodes=2, min_episode_frames=5))
     split = json.loads((tmp_path / "val" / "meta" / "info.json").read_text())["split"]

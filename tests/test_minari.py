@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from _tracked import write_tracked
 
-from pipeline.core.files import tree_digest
+from pipeline.core.digests import tree_digest
 from pipeline.core.mdp import GOAL_SLICE, POSE_SLICE, SHAPE_SLICE
 from pipeline.core.provenance import git_commit
 from pipeline.core.workspace import poses_to_action
@@ -221,12 +221,15 @@ def test_cli_exports_and_reports_errors_in_one_line(
 
 def test_d3rlpy_trains_the_same_from_the_minari_copy(exported: tuple[Path, Path, str], tmp_path: Path) -> None:
     from pipeline.core.workspace import Workspace
-    from pipeline.train.config import TrainConfig
+    from pipeline.train.config import RunExecution, TD3PlusBCHyperparams, TrainConfig
     from pipeline.train.d3rlpy_backend import train_policy
     from pipeline.train.runs import RunSpec
 
     folder, root, dataset_id = exported
-    cfg = TrainConfig(n_steps=6, n_steps_per_epoch=3, checkpoint_every_steps=99, batch_size=16, hidden_units=16, n_layers=2)
+    hp = TD3PlusBCHyperparams(
+        n_steps=6, n_steps_per_epoch=3, checkpoint_every_steps=99, batch_size=16, hidden_units=16, n_layers=2
+    )
+    cfg = TrainConfig(hp, RunExecution(backend="d3rlpy", precision="fp32", torch_threads=1, workers=1))
     spec = RunSpec(run="tiny", material="soft", ratio=3, alpha=2.5, seed=0, strategy="intra", study="unit")
     own = train_policy(read_dataset(folder), cfg, spec, Workspace(), tmp_path / "own")
     copy = train_policy(read_goal_dataset(open_dataset(root, dataset_id)), cfg, spec, Workspace(), tmp_path / "copy")

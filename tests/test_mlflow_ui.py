@@ -91,7 +91,14 @@ def sweep_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SweepStore:
     runs = []
     for ratio, mean, std in SWEEP:
         name = f"soft-{ratio}x-a2p5-s0"
-        params = {"material": "soft", "ratio": ratio, "alpha": 2.5, "seed": 0, "strategy": "intra", "train": {"n_steps": 40}}
+        params = {
+            "material": "soft",
+            "ratio": ratio,
+            "alpha": 2.5,
+            "seed": 0,
+            "strategy": "intra",
+            "train": {"td3plusbc": {"n_steps": 40}},
+        }
         with mlflow_runs.stage_run("train", STUDY, name, params) as run:
             pass
         assert run.run_id is not None

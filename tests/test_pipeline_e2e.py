@@ -50,7 +50,9 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         assert set(result["protocols"]) == set(params["evaluate"]["protocols"])
     for group in params["train_groups"]:
         selection = json.loads((root / "processed/models" / group / "selection.json").read_text())
-        select_runs = [r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group]
+        select_runs = [
+            r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group
+        ]
         assert selection["selected_runs"] == select_runs
         for run_name in select_runs:
             config = json.loads((root / "processed/models" / group / run_name / "config.json").read_text())
@@ -97,10 +99,12 @@ def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str
     alpha_after = json.loads(selection_path.read_text())["alpha"]
     robot_runs = params["robot_runs"]
     # Only the edited run is retrained, so only its evaluation reruns; the select
-    # runs of its group follow if the alpha chosen on training goals moved.
+    # runs of its group follow if the alpha chosen on selection goals moved.
     followers = [edited]
     if alpha_after != alpha_before:
-        followers += [r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group]
+        followers += [
+            r for r, s in params["experiments"].items() if s["alpha"] == "select" and f"{s['material']}-{s['ratio']}" == group
+        ]
     expected = {f"train@{g}" for g in groups} | {f"evaluate_sim@{r}" for r in followers} | {"report"}
     expected |= {f"evaluate_robot@{r}" for r in followers if r in robot_runs}
     assert rerun == expected

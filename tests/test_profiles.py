@@ -50,7 +50,7 @@ def test_profile_loads(tmp_path: Path, profile: str | None) -> None:
     check_against_sim(cfgs["collect"], cfgs["sim"], cfgs["rig"], cfgs["logs"])
     data = yaml.safe_load(params.read_text())
     loaded = Params.read(params)
-    runs = load_experiments(data["experiments"])
+    runs = load_experiments(data["experiments"], loaded.materials())
     for run, spec in runs.items():
         assert spec.material in data["materials"] and spec.ratio in data["ratios"], run
     # Every run trains in a listed group, whose dataset the augment matrix builds.

@@ -47,8 +47,9 @@ REPO = Path(__file__).resolve().parents[1]
 TOL_M = 0.01
 PATTERN = ("convex", "concave", "straight", "convex", "concave", "straight", "convex", "concave")
 
+MATERIALS = ("soft", "elastic")  # as params.yaml, which write_params starts from
 # The paper's runs plus a second seed of 4x and of Table I's soft setting (seeds of a setting are pooled),
-# and a "select" run per Table I group: trained at the alpha its group's train stage chose on train goals.
+# and a "select" run per Table I group: trained at the alpha its group's train stage chose on selection goals.
 EXPERIMENTS = {
     "soft-1x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 1, "alpha": 2.5, "seed": 0, "strategy": "intra"},
     "soft-2x-a2p5-s0": {"study": "aug_sweep", "material": "soft", "ratio": 2, "alpha": 2.5, "seed": 0, "strategy": "intra"},
@@ -72,7 +73,7 @@ EXPERIMENTS = {
 }
 GROUPS = ("soft-1", "soft-2", "soft-4", "soft-8", "elastic-8")  # RunSpec.group of the runs above
 REPORT = {"rl_groups": {"soft": "soft-8", "elastic": "elastic-8"}, "mode": "sim"}
-# What train@<group> chose (on train goals) for the groups with select runs: Table I's RL runs, by seed.
+# What train@<group> chose (on selection goals) for the groups with select runs: Table I's RL runs, by seed.
 SELECTIONS = {
     "soft-8": (3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s1", "soft-8x-sel-s2"]),
     "elastic-8": (3.0, ["elastic-8x-a3p0-s0", "elastic-8x-sel-s1"]),
@@ -84,13 +85,13 @@ TRACKING = {
 
 
 def run_group(run: str) -> str:
-    return load_experiments({run: EXPERIMENTS[run]})[run].group
+    return load_experiments({run: EXPERIMENTS[run]}, MATERIALS)[run].group
 
 
 def selection_doc(group: str, alpha: float | None = None, runs: list[str] | None = None) -> dict[str, Any]:
-    """A selection.json as train@<group> writes it: candidates (numeric-alpha runs, made-up train-goal
-    RMSEs lowest at the chosen alpha), the chosen alpha and Table I's runs; "no selection" without alpha."""
-    specs = {k: v for k, v in load_experiments(EXPERIMENTS).items() if v.group == group}
+    """A selection.json as train@<group> writes it: candidates (numeric-alpha runs, made-up selection-goal
+    RMSEs (on training goals) lowest at the chosen alpha), the chosen alpha and Table I's runs; "no selection" without alpha."""
+    specs = {k: v for k, v in load_experiments(EXPERIMENTS, MATERIALS).items() if v.group == group}
     first = next(iter(specs.values()))
     doc: dict[str, Any] = {
         "group": group, "material": first.material, "ratio": first.ratio, "strategy": first.strategy,
@@ -99,15 +100,16 @@ def selection_doc(group: str, alpha: float | None = None, runs: list[str] | None
     if alpha is None:
         return {**doc, "candidates": [], "alpha": None, "source": "no selection", "runs": [], "selected_runs": [], "notes": []}
     candidates = []
-    for a in sorted({r.alpha for r in specs.values() if r.alpha is not None}):
+    for a in sorted({r.fixed_alpha for r in specs.values() if not r.selects_alpha}):
         names = sorted(r.run for r in specs.values() if r.alpha == a)
         scores = {n: 0.01 * (1 + abs(a - alpha)) for n in names}
         candidates.append(
-            {"alpha": a, "runs": names, "train_rmse": scores, "train_rmse_mean": float(np.mean(list(scores.values()))),
+            {"alpha": a, "runs": names, "selection_rmse_m_by_run": scores,
+             "selection_rmse_m_mean": float(np.mean(list(scores.values()))),
              "n_seeds_scored": len(names)}
         )  # fmt: skip
     runs = runs or []
-    selected = [n for n, r in specs.items() if r.alpha is None]  # every select run (trained at alpha)
+    selected = [n for n, r in specs.items() if r.selects_alpha]  # every select run (trained at alpha)
     return {
         **doc, "candidates": candidates, "alpha": alpha, "source": "train-goal evaluations", "runs": runs,
         "selected_runs": selected, "notes": [],
@@ -631,7 +633,7 @@ def test_experiment_with_alpha_zero_is_refused_naming_the_key(
 
 
 def test_table1_pools_exactly_the_runs_of_selection_json(inputs: Inputs, store: str) -> None:
-    """train@soft-8 chose alpha 1 on train goals; on the test goals alpha 3 is best (build_inputs).
+    """train@soft-8 chose alpha 1 on selection goals; on the test goals alpha 3 is best (build_inputs).
     The report follows the file: it pools exactly the runs listed there and chooses nothing itself."""
     runs = ["soft-8x-a1p0-s0", "soft-8x-sel-s2"]
     doc = selection_doc("soft-8", 1.0, runs)
@@ -817,14 +819,14 @@ def test_rl_group_without_select_runs_has_a_missing_rl_cell(inputs: Inputs) -> N
     assert "(train group soft-4 selected no α (no selection))" in (inputs.out / "table1.md").read_text()
 
 
-def test_report_opens_no_train_goal_evaluation(inputs: Inputs, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Table I's alpha is chosen by train@<group>: the report reads no train-goal evaluation
+def test_report_opens_no_selection_goal_evaluation(inputs: Inputs, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Table I's alpha is chosen by train@<group>: the report reads no selection-goal evaluation
     (reports/eval/sim-train is not an input any more, even where such files lie) and no flag names one."""
     import builtins
     import pathlib
 
     decoy = inputs.eval_dir / "sim-train"
-    for run in EXPERIMENTS:  # train-goal files that would choose alpha 1 if they were read
+    for run in EXPERIMENTS:  # training-goal evaluations that would choose alpha 1 if they were read
         err = 0.01 if "a1p0" in run else 0.05
         write_evaluation(decoy / f"{run}.json", "soft", run, [err] * 8, [[err] * 8] * 4, extra={"goal_split": "train"})
     opened: list[Path] = []
@@ -863,7 +865,7 @@ def test_report_opens_no_train_goal_evaluation(inputs: Inputs, monkeypatch: pyte
     table = json.loads((inputs.out / "table1.json").read_text())
     assert table["soft"]["rl_selection"]["alpha"] == 3.0 and table["soft"]["runs"]["rl"] == SELECTIONS["soft-8"][1]
 
-    # The flag that pointed the report at train-goal evaluations is gone.
+    # The flag that pointed the report at training-goal evaluations is gone.
     with pytest.raises(SystemExit) as exit_info:
         run_stage(report_stage.main, [*inputs.argv(), "--train-eval", str(decoy)])
     assert exit_info.value.code == 2

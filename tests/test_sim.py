@@ -19,7 +19,7 @@ from pipeline.rig.sim import SimConfig
 SIM = SimConfig()
 RIG = RigConfig()
 RADIUS_M = SIM.diameter_m / 2
-MATERIALS = ("soft", "elastic")
+MATERIALS = tuple(SIM.materials)  # the sim's preset table (params.yaml: sim.materials)
 
 Waypoint = tuple[list[float], list[float]]
 

@@ -17,6 +17,7 @@ is ``rtol`` 1e-5 with ``atol`` 1e-6, about 5x the measured.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -32,7 +33,7 @@ from pipeline.core.config import ConfigError, from_mapping
 from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, run_augment
 from pipeline.train.checkpoints import read_latest
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import RunExecution, TD3PlusBCHyperparams, TrainConfig
 from pipeline.train.d3rlpy_backend import TrainResult, TransitionSampler, make_algo, observation_stats, train_policy
 from pipeline.train.export import export_model, final_metrics
 from pipeline.train.runs import RunSpec
@@ -49,12 +50,15 @@ from pipeline.train.stacked import (
     train_group,
 )
 
-TINY = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
+TINY = TD3PlusBCHyperparams(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=32, hidden_units=16, n_layers=2)
+D3RLPY_1_THREAD = RunExecution(backend="d3rlpy", precision="fp32", torch_threads=1, workers=1)  # the reference runs
 FP32 = StackedConfig(precision="fp32", torch_threads=1)
 # bf16 runs are independent of their group where the network is not tiny (pipeline.train.stacked.trainer's
 # docstring): 64 units (whole bf16 vectors of batch-norm channels), batch 128 (every product of one
 # member above PyTorch's 16^3 threshold for its oneDNN kernel). TINY's 16 units and batch 32 are not.
-BF16_SAFE = TrainConfig(n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2)
+BF16_SAFE = TD3PlusBCHyperparams(
+    n_steps=20, n_steps_per_epoch=5, checkpoint_every_steps=5, batch_size=128, hidden_units=64, n_layers=2
+)
 
 
 BIT_EXACT = blas_matches_linear(TINY.batch_size)
@@ -116,7 +120,9 @@ def test_updates_match_d3rlpy_td3plusbc(datasets: list[GoalDataset], n_runs: int
     for spec in specs:
         d3rlpy.seed(spec.seed)
         algos.append(make_algo(TINY, spec, ws, mean, std))
-    trainer = StackedTD3PlusBC(TINY, [s.alpha for s in specs], np.stack([mean] * n_runs), np.stack([std] * n_runs), ws, FP32)
+    trainer = StackedTD3PlusBC(
+        TINY, [s.fixed_alpha for s in specs], np.stack([mean] * n_runs), np.stack([std] * n_runs), ws, FP32
+    )
     for k, algo in enumerate(algos):
         import_run(trainer, k, algo)
         trainer.generators[k].manual_seed(100 + k)
@@ -141,7 +147,7 @@ def test_updates_match_d3rlpy_td3plusbc(datasets: list[GoalDataset], n_runs: int
 
 def test_stacked_run_is_the_d3rlpy_run_of_train_policy(datasets: list[GoalDataset], tmp_path: Path) -> None:
     """A group of one reproduces pipeline.train.d3rlpy_backend.train_policy: same init, sampler, random stream, bits."""
-    ref = train_policy(datasets[0], TINY, _spec(0), Workspace(), tmp_path / "ref")
+    ref = train_policy(datasets[0], TrainConfig(TINY, D3RLPY_1_THREAD), _spec(0), Workspace(), tmp_path / "ref")
     (got,) = train_group([datasets[0]], [_spec(0)], TINY, Workspace(), tmp_path / "stacked", FP32)
     _assert_same_algo(ref.algo, got.algo)
     assert [h["step"] for h in got.history] == [h["step"] for h in ref.history] == [5, 10, 15, 20]
@@ -187,11 +193,9 @@ def test_killed_group_resumes_to_the_uninterrupted_result(datasets: list[GoalDat
     reference = train_group(data, specs, TINY, Workspace(), tmp_path / "ref", FP32)
     ckpt = tmp_path / "ckpt"
     with pytest.raises(Crash):
-        train_group(
-            data, specs, TINY, Workspace(), ckpt, FP32, checkpoint_meta={"mlflow_run_id": "abc"}, after_step=_crash_at(12)
-        )
+        train_group(data, specs, TINY, Workspace(), ckpt, FP32, after_step=_crash_at(12))
     latest = read_latest(ckpt)
-    assert latest is not None and latest["step"] == 10 and latest["mlflow_run_id"] == "abc"
+    assert latest is not None and latest["step"] == 10 and "fingerprint" in latest
     assert [p.name for p in ckpt.glob("step_*")] == ["step_000000010.pt"]
     torch.load(ckpt / latest["checkpoint"], weights_only=True)  # tensors and plain values only
     resumed = train_group(data, specs, TINY, Workspace(), ckpt, FP32)
@@ -209,7 +213,7 @@ def test_killed_group_resumes_to_the_uninterrupted_result(datasets: list[GoalDat
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_a_split_group_goes_on_as_the_whole_group(datasets: list[GoalDataset], tmp_path: Path, precision: str) -> None:
     """split_group hands a 3-run group on at step 10 as groups of (r0, r2) and (r1): each goes on from its
-    folder to the whole group's bits, losses and history (what train.workers: 2 does to an odd group)."""
+    folder to the whole group's bits, losses and history (what train.execution.workers: 2 does to an odd group)."""
     if precision == "bf16" and not bf16_supported("cpu"):
         pytest.skip("no bf16 on this CPU")
     options = StackedConfig(precision=precision, torch_threads=1)
@@ -311,7 +315,7 @@ def test_export_writes_todays_model_folder(datasets: list[GoalDataset], tmp_path
 
 @pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU has neither amx_bf16 nor avx512_bf16")
 def test_bf16_group_trains_without_nan(datasets: list[GoalDataset], tmp_path: Path) -> None:
-    cfg = TrainConfig(**{**TINY.__dict__, "n_steps": 40})
+    cfg = dataclasses.replace(TINY, n_steps=40)
     bf16 = StackedConfig(precision="bf16", torch_threads=1)
     results = train_group(datasets, [_spec(0), _spec(1, ratio=3)], cfg, Workspace(), tmp_path / "ckpt", bf16)
     fp32 = train_group(datasets, [_spec(0), _spec(1, ratio=3)], cfg, Workspace(), tmp_path / "ckpt32", FP32)
@@ -325,7 +329,7 @@ def test_bf16_group_trains_without_nan(datasets: list[GoalDataset], tmp_path: Pa
 
 def test_compiled_blocks_train_as_the_native_kernels(datasets: list[GoalDataset], tmp_path: Path) -> None:
     """``compile: true`` fuses ReLU, batch norm and dropout (torch.compile): the same runs, to rounding."""
-    cfg = TrainConfig(**{**TINY.__dict__, "n_steps": 10})
+    cfg = dataclasses.replace(TINY, n_steps=10)
     specs = [_spec(0), _spec(1, ratio=3)]
     compiled = StackedConfig(precision="fp32", torch_threads=1, compile=True)
     got = train_group(datasets, specs, cfg, Workspace(), tmp_path / "compiled", compiled)

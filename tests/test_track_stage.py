@@ -43,7 +43,7 @@ def ingested(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("track")
     cfg = CollectConfig(n_episodes=4, sessions=2, workers=2, progress=False)  # sessions 0: episodes 0-1, 1: 2-3
     collect(SimConfig(), RigConfig(), LogConfig(), cfg, "soft", root / "raw")
-    ingest_logs(root / "raw", root / "processed", LogConfig(), IngestConfig(n_test_episodes=1), "soft")
+    ingest_logs(root / "raw", root / "processed", LogConfig(), IngestConfig(n_test_episodes=1, n_val_episodes=0), "soft")
     return root / "processed"
 
 

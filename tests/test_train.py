@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -24,7 +25,7 @@ from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, run_augment
 from pipeline.edges.cli import run_stage
 from pipeline.train.checkpoints import LATEST, read_latest
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import RunExecution, TD3PlusBCHyperparams, TrainConfig
 from pipeline.train.d3rlpy_backend import TransitionSampler, train_policy
 from pipeline.train.export import export_model, final_metrics, load_policy
 from pipeline.train.networks import D2RLEncoder, D2RLEncoderFactory, D2RLEncoderWithAction, Dropout
@@ -33,12 +34,15 @@ from stages import train as train_stage
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = TrainConfig(
-    n_steps=20,
-    n_steps_per_epoch=5,
-    checkpoint_every_steps=5,
-    batch_size=32,
-    hidden_units=16,
-    n_layers=2,
+    td3plusbc=TD3PlusBCHyperparams(
+        n_steps=20,
+        n_steps_per_epoch=5,
+        checkpoint_every_steps=5,
+        batch_size=32,
+        hidden_units=16,
+        n_layers=2,
+    ),
+    execution=RunExecution(backend="d3rlpy", precision="fp32", torch_threads=1, workers=1),  # train_policy: d3rlpy
 )
 SPEC = RunSpec(run="tiny", material="soft", ratio=2, alpha=2.5, seed=0, strategy="intra", study="unit")
 
@@ -96,7 +100,7 @@ def test_dropout_keeps_half_and_rescales() -> None:
 def test_paper_network_and_optimiser_in_d3rlpy(dataset: GoalDataset, tmp_path: Path) -> None:
     from pipeline.train.d3rlpy_backend import make_algo, observation_stats
 
-    algo = make_algo(TrainConfig(), SPEC, Workspace(), *observation_stats(dataset.rows["observations"]))
+    algo = make_algo(TD3PlusBCHyperparams(), SPEC, Workspace(), *observation_stats(dataset.rows["observations"]))
     cfg = algo.config
     assert (cfg.gamma, cfg.batch_size, cfg.alpha) == (0.95, 256, 2.5)
     assert cfg.actor_learning_rate == cfg.critic_learning_rate == 1e-4
@@ -189,7 +193,9 @@ def test_injected_crash_resumes_from_last_checkpoint(dataset: GoalDataset, tmp_p
     for name, value in resumed.algo.impl.modules.policy.state_dict().items():
         torch.testing.assert_close(value, ref_state[name], rtol=0, atol=0, msg=name)
     # A checkpoint from another config is not resumed.
-    other = train_policy(dataset, TrainConfig(**{**TINY.__dict__, "gamma": 0.9}), SPEC, Workspace(), ckpt)
+    other = train_policy(
+        dataset, dataclasses.replace(TINY, td3plusbc=dataclasses.replace(TINY.td3plusbc, gamma=0.9)), SPEC, Workspace(), ckpt
+    )
     assert other.resumed_from_step == 0
 
 
@@ -233,7 +239,7 @@ def test_planted_pickle_in_a_checkpoint_does_not_run(dataset: GoalDataset, tmp_p
     with pytest.warns(UserWarning, match=r"unusable checkpoint .*refusing to unpickle") as caught:
         result = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
     assert not marker.exists(), "the planted payload ran"
-    assert len(caught) >= 1 and result.resumed_from_step == 0 and result.total_steps == TINY.n_steps
+    assert len(caught) >= 1 and result.resumed_from_step == 0 and result.total_steps == TINY.td3plusbc.n_steps
     _assert_same_policy(train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "fresh"), result)
 
 
@@ -257,7 +263,7 @@ def test_corrupt_checkpoint_starts_over_with_a_warning(dataset: GoalDataset, tmp
     path.write_bytes({"random": os.urandom(len(data)), "truncated": data[: len(data) // 2], "empty": b""}[damage])
     with pytest.warns(UserWarning, match=r"unusable checkpoint"):
         result = train_policy(dataset, TINY, SPEC, Workspace(), ckpt)
-    assert result.resumed_from_step == 0 and result.total_steps == TINY.n_steps
+    assert result.resumed_from_step == 0 and result.total_steps == TINY.td3plusbc.n_steps
     _assert_same_policy(train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "fresh"), result)
     (ckpt / "latest.json").write_text("[1, 2")  # and an unreadable latest.json
     with pytest.warns(UserWarning, match=r"unusable checkpoint \(latest\.json is not a JSON object\)"):
@@ -267,31 +273,39 @@ def test_corrupt_checkpoint_starts_over_with_a_warning(dataset: GoalDataset, tmp
 def test_config_errors_name_the_key() -> None:
     with pytest.raises(ConfigError, match=r"train\.alpha"):
         from_mapping(RunSpec, {**SPEC.__dict__, "alpha": 0.0}, "train")
-    with pytest.raises(ConfigError, match=r"train\.backend"):
-        from_mapping(TrainConfig, {"backend": "jax"}, "train")
-    with pytest.raises(ConfigError, match=r"train\.precision"):
-        from_mapping(TrainConfig, {"backend": "d3rlpy", "precision": "bf16"}, "train")
+    with pytest.raises(ConfigError, match=r"train\.execution\.backend"):
+        from_mapping(TrainConfig, {"execution": {"backend": "jax"}}, "train")
+    with pytest.raises(ConfigError, match=r"train\.execution\.precision: 'bf16' needs train\.execution\.backend 'stacked'"):
+        from_mapping(TrainConfig, {"execution": {"backend": "d3rlpy", "precision": "bf16"}}, "train")
     with pytest.raises(ConfigError, match=r"train\.run"):
         from_mapping(RunSpec, {**SPEC.__dict__, "run": ".."}, "train")
-    with pytest.raises(ConfigError, match=r"train\.dropout"):
-        from_mapping(TrainConfig, {"dropout": 1.0}, "train")
-    with pytest.raises(ConfigError, match=r"train\.learning_rate"):
-        from_mapping(TrainConfig, {"learning_rate": 1e-3}, "train")
-    with pytest.raises(ConfigError, match=r"train\.workers: must be >= 1, got 0"):
-        from_mapping(TrainConfig, {"workers": 0}, "train")
+    with pytest.raises(ConfigError, match=r"train\.td3plusbc\.dropout"):
+        from_mapping(TrainConfig, {"td3plusbc": {"dropout": 1.0}}, "train")
+    with pytest.raises(ConfigError, match=r"train\.td3plusbc\.actor_lr: unknown key"):  # d3rlpy's name: actor_learning_rate
+        from_mapping(TrainConfig, {"td3plusbc": {"actor_lr": 1e-3}}, "train")
+    with pytest.raises(ConfigError, match=r"train\.n_steps: unknown key \(allowed: execution, td3plusbc\)"):
+        from_mapping(TrainConfig, {"n_steps": 10}, "train")
+    with pytest.raises(ConfigError, match=r"train\.execution\.workers: must be >= 1, got 0"):
+        from_mapping(TrainConfig, {"execution": {"workers": 0}}, "train")
+    with pytest.raises(ConfigError, match=r"train\.td3plusbc\.checkpoint_every_steps: must be a multiple of train\.td3plusbc\.n"):
+        from_mapping(TrainConfig, {"td3plusbc": {"n_steps_per_epoch": 10, "checkpoint_every_steps": 15}}, "train")
 
 
 PARAMS = """
+materials: [soft, elastic]
 train:
-  n_steps: {n_steps}
-  n_steps_per_epoch: 50
-  checkpoint_every_steps: 50
-  batch_size: 32
-  hidden_units: 16
-  n_layers: 2
-  torch_threads: 1
-  backend: {backend}
-  precision: fp32
+  td3plusbc:
+    n_steps: {n_steps}
+    n_steps_per_epoch: 50
+    checkpoint_every_steps: 50
+    batch_size: 32
+    hidden_units: 16
+    n_layers: 2
+  execution:
+    torch_threads: 1
+    workers: 1
+    backend: {backend}
+    precision: fp32
 experiments:
   soft-2-a2p5-s0: {{study: unit_train, material: soft, ratio: {ratio}, alpha: {alpha}, seed: 0, strategy: {strategy}}}
 train_groups:
@@ -343,8 +357,8 @@ def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatc
     metrics = json.loads((model / "metrics.json").read_text())
     config = json.loads((model / "config.json").read_text())
     assert metrics["total_steps"] == 300 and "resumed_from_step" not in metrics  # MLflow has it (below)
-    assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300
-    assert config["train"]["backend"] == backend and config["train_group"] == "soft-2"
+    assert config["run"]["alpha"] == 2.5 and config["train"]["n_steps"] == 300  # train: the learning config
+    assert config["backend"] == backend and config["train_group"] == "soft-2" and "torch_threads" not in config["train"]
     leftovers = [p for p in checkpoints.rglob("*") if p.is_file()] if checkpoints.exists() else []
     assert not leftovers  # cleared after a finished run
     selection = json.loads((out / "selection.json").read_text())

@@ -1,5 +1,6 @@
 """pipeline.train.groups + stages/train.py: a train group's runs on one dataset, the alpha its
-``select`` runs take, chosen on TRAINING goals, and the incremental model folder.
+``select`` runs take, chosen on selection goals (training goals here, validation goals where the
+tracked folder has a split.val), and the incremental model folder.
 
 Real components throughout: a tiny goal-relabelled dataset, real d3rlpy and
 stacked training at a tiny budget, real sim evaluations of the candidates on
@@ -32,11 +33,11 @@ from pipeline.dataset.relabel import AugmentConfig, run_augment
 from pipeline.edges.cli import run_stage
 from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.export import load_policy
-from pipeline.train.groups import TrainGroupConfig, group_runs, load_groups, remove_strays, reusable
-from pipeline.train.runs import NO_SELECTION, SELECTION_FILE, RunSpec
-from pipeline.train.selection import BY_TRAIN_GOALS, TRAIN_GOALS_FILE, choose_alpha, selection_record, table_runs
+from pipeline.train.groups import TrainGroupConfig, group_runs, load_groups, remove_strays, resolve, reusable
+from pipeline.train.runs import NO_SELECTION, RETIRED_RUN_FILES, SELECT, SELECTION_FILE, SELECTION_GOALS_FILE, Alpha, RunSpec
+from pipeline.train.selection import choose_alpha, selection_record, selection_source, table_runs
 from stages import train as train_stage
 from tests.evalfixtures import BOWS, TEST_IDS, TINY, arc, write_goal_folder
 
@@ -56,12 +57,12 @@ GROUP_RUNS = {LOW: run_entry(1.0), HIGH: run_entry(3.0), SEL: run_entry("select"
 # --------------------------------------------------------------------------- unit: the group's rules
 
 
-def spec(run: str, alpha: float | None, seed: int, material: str = "soft", ratio: float = 8) -> RunSpec:
+def spec(run: str, alpha: Alpha, seed: int, material: str = "soft", ratio: float = 8) -> RunSpec:
     return RunSpec(run=run, material=material, ratio=ratio, alpha=alpha, seed=seed)
 
 
 def params_of(groups: Any, experiments: dict[str, Any] | None = None) -> Params:
-    data: dict[str, Any] = {"experiments": experiments or {}}
+    data: dict[str, Any] = {"materials": ["soft", "elastic"], "experiments": experiments or {}}
     if groups is not None:
         data["train_groups"] = groups
     return Params(data)
@@ -105,7 +106,11 @@ def test_group_runs_splits_fixed_and_select_runs() -> None:
     params = params_of({**SOFT8, "elastic-8": {"material": "elastic", "ratio": 8}}, experiments)
     fixed, select = group_runs(params, "soft-8")
     assert [r.run for r in fixed] == ["a", "b"] and [r.alpha for r in fixed] == [1.0, 2.5]
-    assert [r.run for r in select] == ["s1", "s2"] and all(r.selects_alpha and r.alpha is None for r in select)
+    assert [r.run for r in select] == ["s1", "s2"] and all(r.selects_alpha and r.alpha == SELECT for r in select)
+    assert [r.fixed_alpha for r in fixed] == [1.0, 2.5] and resolve(select[0], 2.0).fixed_alpha == 2.0
+    with pytest.raises(ValueError, match="'select' must be resolved"):
+        select[0].fixed_alpha  # noqa: B018 (the property raises)
+    assert select[0].params()["alpha"] == SELECT  # MLflow's param, as in params.yaml
     assert [r.run for r in group_runs(params, "elastic-8")[0]] == ["e"] and group_runs(params, "elastic-8")[1] == []
 
 
@@ -126,7 +131,7 @@ def test_group_runs_refusals_name_the_key() -> None:
         ({"a": soft8(1.0)}, "soft-4", r"^--group: 'soft-4' is not in train_groups \(known: soft-8\)"),
         ({"a": soft8(None)}, "soft-8", r"^experiments\.a\.alpha: must be a number > 0 or 'select', got null"),
         ({"a": soft8(0.0)}, "soft-8", r"^experiments\.a\.alpha"),
-        ({"a": soft8("best")}, "soft-8", r"^experiments\.a\.alpha"),
+        ({"a": soft8("best")}, "soft-8", r"^experiments\.a\.alpha: must be a number > 0 or 'select', got 'best'"),
     ):
         with pytest.raises(ConfigError, match=message):
             group_runs(params_of(SOFT8, experiments), group)
@@ -144,8 +149,8 @@ def test_choose_alpha_takes_the_lowest_mean_over_seeds() -> None:
     alpha, candidates = choose_alpha(FIXED, scores)
     assert alpha == 2.0
     assert [c["alpha"] for c in candidates] == [1.0, 2.0, 3.0]
-    assert candidates[0]["runs"] == ["a1-s0", "a1-s1"] and candidates[0]["train_rmse_mean"] == pytest.approx(0.3)
-    assert candidates[1]["train_rmse"] == {"a2-s0": 0.25, "a2-s1": 0.26} and candidates[1]["n_seeds_scored"] == 2
+    assert candidates[0]["runs"] == ["a1-s0", "a1-s1"] and candidates[0]["selection_rmse_m_mean"] == pytest.approx(0.3)
+    assert candidates[1]["selection_rmse_m_by_run"] == {"a2-s0": 0.25, "a2-s1": 0.26} and candidates[1]["n_seeds_scored"] == 2
 
 
 def test_choose_alpha_ties_go_to_the_smaller_alpha() -> None:
@@ -160,8 +165,8 @@ def test_choose_alpha_ignores_missing_and_nan_scores() -> None:
     alpha, candidates = choose_alpha(FIXED, scores)
     assert alpha == 1.0
     by_alpha = {c["alpha"]: c for c in candidates}
-    assert by_alpha[1.0]["train_rmse"] == {"a1-s1": 0.3} and by_alpha[1.0]["n_seeds_scored"] == 1
-    assert by_alpha[2.0]["train_rmse_mean"] is None and by_alpha[2.0]["n_seeds_scored"] == 0
+    assert by_alpha[1.0]["selection_rmse_m_by_run"] == {"a1-s1": 0.3} and by_alpha[1.0]["n_seeds_scored"] == 1
+    assert by_alpha[2.0]["selection_rmse_m_mean"] is None and by_alpha[2.0]["n_seeds_scored"] == 0
     assert choose_alpha(FIXED, {**scores, "a2-s1": float("inf"), "a3-s0": 0.2})[0] == 3.0
     for unusable in ({}, {r.run: None for r in FIXED}, {r.run: math.nan for r in FIXED}):
         with pytest.raises(ConfigError, match="no candidate run has a usable selection-goal RMSE"):
@@ -169,7 +174,7 @@ def test_choose_alpha_ignores_missing_and_nan_scores() -> None:
 
 
 def test_table_runs_one_per_seed() -> None:
-    select = [spec("sel-s2", None, 2), spec("sel-s1", None, 1), spec("sel-s0", None, 0)]
+    select = [spec("sel-s2", SELECT, 2), spec("sel-s1", SELECT, 1), spec("sel-s0", SELECT, 0)]
     # Seeds 0 and 1 have a fixed run at the chosen alpha: those win; sel-s2 fills seed 2; other alphas never count.
     assert table_runs(FIXED, select, 2.0) == ["a2-s0", "a2-s1", "sel-s2"]
     assert table_runs(FIXED, select, 3.0) == ["a3-s0", "sel-s1", "sel-s2"]
@@ -177,24 +182,24 @@ def test_table_runs_one_per_seed() -> None:
     assert table_runs([spec("x", 0.1 + 0.2, 4)], select[:1], 0.3) == ["sel-s2", "x"]  # alpha compared with isclose
     # Two runs on one seed: one row (fixed before select, then by name).
     twins = [spec("b-s0", 2.0, 0), spec("a-s0", 2.0, 0)]
-    assert table_runs(twins, [spec("s-s0", None, 0)], 2.0) == ["a-s0"]
+    assert table_runs(twins, [spec("s-s0", SELECT, 0)], 2.0) == ["a-s0"]
 
 
 def test_selection_record_with_and_without_select_runs() -> None:
     cfg = TrainGroupConfig("soft", 8)
-    select = [spec("sel-s1", None, 1)]
+    select = [spec("sel-s1", SELECT, 1)]
     choice = choose_alpha(FIXED, {"a1-s0": 0.3, "a2-s0": 0.2, "a2-s1": 0.2})
     record = selection_record("soft-8", cfg, FIXED, select, ("paper", "inversion"), choice, [0, 1, 2])
-    assert record["alpha"] == 2.0 and record["source"] == BY_TRAIN_GOALS and record["goal_split"] == "train"
+    assert record["alpha"] == 2.0 and record["source"] == selection_source("train") and record["goal_split"] == "train"
     assert record["runs"] == ["a2-s0", "a2-s1"] and record["selected_runs"] == ["sel-s1"]
-    assert record["protocols"] == ["paper", "inversion"] and record["train_episodes"] == [0, 1, 2]
+    assert record["protocols"] == ["paper", "inversion"] and record["selection_episodes"] == [0, 1, 2]
     assert record["candidates"] == choice[1] and (record["material"], record["ratio"]) == ("soft", 8)
     assert "wall" not in json.dumps(record)  # a DVC output: a function of its inputs only
     none = selection_record("soft-8", cfg, FIXED, [], (), None)
     assert (none["alpha"], none["source"], none["runs"], none["candidates"]) == (None, NO_SELECTION, [], [])
     on_val = selection_record("soft-8", cfg, FIXED, select, ("paper",), choice, [7, 8], goal_split="val")
     assert (on_val["goal_split"], on_val["source"], on_val["alpha"]) == ("val", "val-goal evaluations", 2.0)
-    assert "on val goals" in on_val["criterion"] and on_val["train_episodes"] == [7, 8]
+    assert "on val goals" in on_val["criterion"] and on_val["selection_episodes"] == [7, 8]
 
 
 def test_reusable_and_remove_strays(tmp_path: Path) -> None:
@@ -210,8 +215,11 @@ def test_reusable_and_remove_strays(tmp_path: Path) -> None:
     for name in ("old", ".run.staging.1.x"):
         (tmp_path / "g" / name).mkdir()
     (tmp_path / "g" / SELECTION_FILE).write_text("{}")
+    for name in (*RETIRED_RUN_FILES, SELECTION_GOALS_FILE):  # an older version's selection-goal cache goes
+        (model / name).write_text("{}")
     assert remove_strays(tmp_path / "g", ["run"]) == ["old"]
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == [".run.staging.1.x", "run", SELECTION_FILE]
+    assert sorted(p.name for p in model.iterdir()) == ["config.json", "policy.pt", SELECTION_GOALS_FILE]
     assert remove_strays(tmp_path / "missing", []) == []
 
 
@@ -257,10 +265,10 @@ def write_params(
     ``workers: 1`` by default: the spies of :func:`run_group` see training in this process only.
     One thread per training process, so a run's bits do not depend on ``workers``."""
     data = yaml.safe_load((REPO / "params.yaml").read_text())
-    data["train"].update(
+    data["train"]["td3plusbc"].update(
         n_steps=20, n_steps_per_epoch=10, checkpoint_every_steps=10, batch_size=32, hidden_units=16, n_layers=2,
-        torch_threads=1, workers=workers, backend=backend, precision=precision,
     )  # fmt: skip
+    data["train"]["execution"].update(torch_threads=1, workers=workers, backend=backend, precision=precision)
     data["evaluate"].update({**TINY, "selection_protocols": ["paper", "inversion"]})
     data["experiments"] = experiments
     data["train_groups"] = groups or {GROUP: {"material": "soft", "ratio": 2}}
@@ -290,11 +298,12 @@ def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path, goal_sp
     """The stage in-process, with spies on the goal loader, both training backends and the evaluation
     (which must be on ``goal_split`` goals)."""
     import pipeline.evaluation.evaluate as evaluate
+    import pipeline.train.groups as groups
     import pipeline.train.stacked as stacked
 
     calls = Calls([], [], [])
     with pytest.MonkeyPatch.context() as mp:
-        read_table, train_group, train_policy = protocol.read_table, stacked.train_group, train_stage.train_policy
+        read_table, train_group, train_policy = protocol.read_table, stacked.train_group, groups.train_policy
         evaluate_policy = evaluate.evaluate_policy
 
         def spy_read(path: Path, schema: Any) -> Any:
@@ -316,7 +325,7 @@ def run_group(params: Path, dataset_dir: Path, tracked: Path, out: Path, goal_sp
 
         mp.setattr(protocol, "read_table", spy_read)
         mp.setattr(stacked, "train_group", spy_group)
-        mp.setattr(train_stage, "train_policy", spy_policy)
+        mp.setattr(groups, "train_policy", spy_policy)  # GroupTrainer's d3rlpy backend
         mp.setattr(evaluate, "evaluate_policy", spy_evaluate)
         argv = ["--params", str(params), "--group", GROUP, "--dataset", str(dataset_dir)]
         argv += ["--tracked", str(tracked), "--out", str(out)]
@@ -336,11 +345,11 @@ def check_group(out: Path, tracked: Path, backend: str) -> dict[str, Any]:
     """The outputs of a finished stage with GROUP_RUNS: two candidates, one select run at the chosen alpha."""
     assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE])  # no MLflow id in an output
     selection = read_json(out / SELECTION_FILE)
-    assert selection["group"] == GROUP and selection["goal_split"] == "train" and selection["source"] == BY_TRAIN_GOALS
+    assert selection["group"] == GROUP and selection["goal_split"] == "train" and selection["source"] == selection_source("train")
     assert selection["protocols"] == ["paper", "inversion"]
     candidates = {c["alpha"]: c for c in selection["candidates"]}
     assert set(candidates) == {1.0, 3.0} and candidates[1.0]["runs"] == [LOW] and candidates[3.0]["runs"] == [HIGH]
-    scores = {a: c["train_rmse_mean"] for a, c in candidates.items()}
+    scores = {a: c["selection_rmse_m_mean"] for a, c in candidates.items()}
     assert all(0.0 < s < 1.0 for s in scores.values()), scores
     best = min(scores, key=lambda a: (scores[a], a))
     assert selection["alpha"] == best
@@ -349,14 +358,14 @@ def check_group(out: Path, tracked: Path, backend: str) -> dict[str, Any]:
     # The select run was trained at exactly that alpha, with its own seed, on the group's dataset.
     config = read_json(out / SEL / "config.json")
     assert config["run"]["alpha"] == selection["alpha"] and config["run"]["seed"] == 1 and config["run"]["run"] == SEL
-    assert config["train_group"] == GROUP and config["train"]["backend"] == backend and config["precision"] == "fp32"
+    assert config["train_group"] == GROUP and config["backend"] == backend and config["precision"] == "fp32"
     assert read_json(out / SEL / "metrics.json")["total_steps"] == 20
-    assert not (out / SEL / TRAIN_GOALS_FILE).exists()  # not a candidate
+    assert not (out / SEL / SELECTION_GOALS_FILE).exists()  # not a candidate
     for run, alpha in ((LOW, 1.0), (HIGH, 3.0)):
         assert read_json(out / run / "config.json")["run"]["alpha"] == alpha
-        goals = read_json(out / run / TRAIN_GOALS_FILE)
+        goals = read_json(out / run / SELECTION_GOALS_FILE)
         assert goals["goal_split"] == "train" and goals["goal_episodes"] == list(TRAIN_IDS)
-        assert goals["selection_rmse_m"] == candidates[alpha]["train_rmse"][run]
+        assert goals["selection_rmse_m"] == candidates[alpha]["selection_rmse_m_by_run"][run]
         assert set(goals["protocols"]) == {"paper", "inversion"}
     obs = torch.zeros(3, 78)
     for run in (LOW, HIGH, SEL):
@@ -417,7 +426,7 @@ def test_a_validation_split_moves_the_alpha_selection_onto_its_goals(
     tmp_path: Path, dataset_dir: Path, stacked_group: tuple[Path, Path, Calls]
 ) -> None:
     """The same trained group, now with a tracked folder that has a split.val (ingest.n_val_episodes > 0):
-    the candidates are not retrained, their cached train-goal scores are not reused, and the α is chosen
+    the candidates are not retrained, their cached training-goal scores are not reused, and the α is chosen
     on the validation goals alone (training and test episodes are garbage on disk)."""
     params, trained, _ = stacked_group
     out = tmp_path / "models" / GROUP
@@ -434,9 +443,9 @@ def test_a_validation_split_moves_the_alpha_selection_onto_its_goals(
     assert calls.read and set(calls.read) <= set(val_ids)
     selection = read_json(out / SELECTION_FILE)
     assert (selection["goal_split"], selection["source"]) == ("val", "val-goal evaluations")
-    assert selection["train_episodes"] == list(val_ids) and "on val goals" in selection["criterion"]
+    assert selection["selection_episodes"] == list(val_ids) and "on val goals" in selection["criterion"]
     for run in (LOW, HIGH):
-        goals = read_json(out / run / TRAIN_GOALS_FILE)
+        goals = read_json(out / run / SELECTION_GOALS_FILE)
         assert goals["goal_split"] == "val" and goals["goal_episodes"] == list(val_ids)
     assert read_json(out / SEL / "config.json")["run"]["alpha"] == selection["alpha"]
 
@@ -449,7 +458,7 @@ def model_files(out: Path) -> dict[str, bytes]:
 def test_two_workers_write_the_same_model_folders(
     tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]
 ) -> None:
-    """train.workers: 2 splits the fixed runs over two processes: every file of every run folder is
+    """train.execution.workers: 2 splits the fixed runs over two processes: every file of every run folder is
     byte-identical to the one-process stage's, and the workers' checkpoints are cleared."""
     _, one_process, _ = stacked_group
     params = write_params(tmp_path / "p", GROUP_RUNS, workers=2)
@@ -508,7 +517,7 @@ def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
     def params_at(folder: Path) -> Path:
         path = write_params(folder, runs, workers=2)
         data = yaml.safe_load(path.read_text())
-        data["train"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20)
+        data["train"]["td3plusbc"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20)
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return path
 
@@ -548,7 +557,7 @@ MID = "soft-2x-a2p0-s0"
 
 
 def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
-    """3 runs on train.workers: 2 (in bf16 where the CPU has it, the default's numerics): part 0 trains 2
+    """3 runs on train.execution.workers: 2 (in bf16 where the CPU has it, the default's numerics): part 0 trains 2
     runs to half way and hands its second to part 1, which trains it on after its own run. Every model
     file is byte-identical to the one-process stage's, uninterrupted, and after a SIGKILL that came
     after the hand-over and a rerun that resumes every part."""
@@ -561,7 +570,9 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
         path = write_params(folder, runs, precision=precision, workers=workers)
         data = yaml.safe_load(path.read_text())
         # 64 units and batch 128: a bf16 run is independent of its group from this size up (tests/test_stacked.py)
-        data["train"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=64, batch_size=128)
+        data["train"]["td3plusbc"].update(
+            n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=64, batch_size=128
+        )
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return path
 
@@ -599,8 +610,8 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
 def test_handover_step_is_half_way_on_both_intervals() -> None:
     from pipeline.train.stacked.parallel import handover_step
 
-    def cfg(n: int, epoch: int, every: int) -> TrainConfig:
-        return TrainConfig(n_steps=n, n_steps_per_epoch=epoch, checkpoint_every_steps=every)
+    def cfg(n: int, epoch: int, every: int) -> TD3PlusBCHyperparams:
+        return TD3PlusBCHyperparams(n_steps=n, n_steps_per_epoch=epoch, checkpoint_every_steps=every)
 
     assert handover_step(cfg(8000, 500, 1000)) == 4000
     assert handover_step(cfg(3000, 500, 1000)) == 2000  # 1.5 rounds to 2 intervals
@@ -643,9 +654,9 @@ def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls]
         protocol.load_goal_pool(tracked, 0.01, "test")
     assert calls.read and set(calls.read) <= set(TRAIN_IDS)
     selection = read_json(out / SELECTION_FILE)
-    assert selection["train_episodes"] == list(TRAIN_IDS) and not set(selection["train_episodes"]) & set(split["test"])
+    assert selection["selection_episodes"] == list(TRAIN_IDS) and not set(selection["selection_episodes"]) & set(split["test"])
     for run in (LOW, HIGH):
-        assert not set(read_json(out / run / TRAIN_GOALS_FILE)["goal_episodes"]) & set(split["test"])
+        assert not set(read_json(out / run / SELECTION_GOALS_FILE)["goal_episodes"]) & set(split["test"])
 
 
 def test_stage_is_incremental(tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]) -> None:
@@ -662,7 +673,7 @@ def test_stage_is_incremental(tmp_path: Path, dataset_dir: Path, tracked: Path, 
     assert policies(out) == before and read_json(out / SELECTION_FILE) == selection
     # torch_threads and workers are execution, not learning (not in the fingerprint): still nothing to do.
     data = yaml.safe_load(params.read_text())
-    data["train"].update(torch_threads=2, workers=2)
+    data["train"]["execution"].update(torch_threads=2, workers=2)
     params.write_text(yaml.safe_dump(data, sort_keys=False))
     assert run_group(params, dataset_dir, tracked, out)[1].trained == []
 
@@ -716,7 +727,7 @@ def test_group_without_select_runs_needs_no_tracked_folder(tmp_path: Path, datas
     assert run_stage(train_stage.main, argv) == 0
     selection = read_json(out / SELECTION_FILE)
     assert (selection["alpha"], selection["source"], selection["runs"]) == (None, NO_SELECTION, [])
-    assert not (out / LOW / TRAIN_GOALS_FILE).exists()
+    assert not (out / LOW / SELECTION_GOALS_FILE).exists()
 
 
 def test_stage_refusals_name_the_key(
@@ -728,16 +739,16 @@ def test_stage_refusals_name_the_key(
     params = write_params(tmp_path / "bf16", GROUP_RUNS, backend="d3rlpy", precision="bf16")
     assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
     err = capsys.readouterr().err
-    assert "train.precision" in err and "stacked" in err
+    assert "train.execution.precision" in err and "stacked" in err
     # A checkpoint inside an epoch would make a resumed run log another mean loss for that epoch.
     params = write_params(tmp_path / "ckpt", GROUP_RUNS)
     data = yaml.safe_load(params.read_text())
-    data["train"]["checkpoint_every_steps"] = 15
+    data["train"]["td3plusbc"]["checkpoint_every_steps"] = 15
     params.write_text(yaml.safe_dump(data, sort_keys=False))
     assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
     err = capsys.readouterr().err
-    assert "train.checkpoint_every_steps" in err and "multiple of train.n_steps_per_epoch=10, got 15" in err
-    # A select run needs the tracked folder's train goals.
+    assert "train.td3plusbc.checkpoint_every_steps" in err and "multiple of train.td3plusbc.n_steps_per_epoch=10, got 15" in err
+    # A select run needs the tracked folder's selection goals.
     params = write_params(tmp_path / "sel", GROUP_RUNS, backend="d3rlpy")
     assert run_stage(train_stage.main, ["--params", str(params), *base]) == 2
     assert "--tracked" in capsys.readouterr().err

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -278,8 +277,3 @@ def summary_lines(results: Sequence[ExperimentResult]) -> list[str]:
             lines.append(f"  error: {r.error}")
             lines += [f"  | {line}" for line in r.log_tail.splitlines()]
     return lines
-
-
-def print_summary(results: Sequence[ExperimentResult], out: TextIO | None = None) -> None:
-    for line in summary_lines(results):
-        print(line, file=out or sys.stdout)

@@ -17,12 +17,12 @@ Sweep file (YAML, every key optional; :func:`load_sweep_file`)::
     resources: {num_cpus: 1, num_gpus: 0}   # per experiment (Ray task resources)
     max_retries: 3                   # Ray retries of an experiment whose node was lost
     set:                             # one value per key, in every experiment (-S key=value)
-      train.n_steps: 6000
+      train.td3plusbc.n_steps: 6000
     grid:                            # a list of values per key; their cartesian product
       experiments.soft-8x-a3p0-s0.alpha: [1.0, 2.0, 3.0, 3.5]
     experiments:                     # explicit experiments, each crossed with the grid
       - name: soft-gpu
-        set: {train.device: cuda}
+        set: {train.execution.device: cuda}
         resources: {num_cpus: 4, num_gpus: 1}
 
 Keys may name another params file as ``<file>:<key>``, as with ``-S``.
@@ -41,7 +41,6 @@ time, never on the node.
 
 from __future__ import annotations
 
-import hashlib
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -49,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.core.config import ConfigError, check, from_mapping, parse_yaml
+from pipeline.core.digests import name_digest
 from pipeline.train.runs import check_name
 
 DEFAULT_PARAMS_FILE = "params.yaml"  # DVC's default params file: -S without a file prefix
@@ -194,8 +194,7 @@ def _fit(name: str) -> str:
     """``name`` cut to MAX_NAME characters, a digest of the whole keeping it unique."""
     if len(name) <= MAX_NAME:
         return name
-    digest = hashlib.sha1(name.encode()).hexdigest()[:8]
-    return f"{name[: MAX_NAME - 9].rstrip('-_')}-{digest}"
+    return f"{name[: MAX_NAME - 9].rstrip('-_')}-{name_digest(name)}"
 
 
 def _derive_names(combos: Sequence[tuple[str, ...]], prefix: str | None) -> list[str]:

@@ -48,7 +48,6 @@ finished is kept in ``collect.json``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
@@ -62,6 +61,7 @@ import numpy as np
 
 from pipeline.collect.sessions import CollectError, Session, failure_message, plan_sessions, record_in_workers
 from pipeline.core.config import check, check_range, to_dict
+from pipeline.core.digests import config_and_code_digest
 from pipeline.core.errors import DataError
 from pipeline.core.files import atomic_write_json
 from pipeline.core.progress import progress_bar
@@ -75,7 +75,7 @@ MODES = ("left", "right", "both", "inversion")
 
 @dataclass(frozen=True)
 class CollectConfig:
-    n_episodes: int = 230
+    n_episodes: int = 170  # 90 train + 40 validation + 40 held-out test (paper preset: 1080)
     seed: int = 0
     sessions: int = 2  # independent chains, each from a fresh (straight) rig, episodes split in contiguous blocks
     workers: int = 2  # processes recording sessions in parallel; the output does not depend on it
@@ -232,12 +232,10 @@ _RECORDING_MODULES = (
 )
 
 
-def config_digest(*cfgs: object) -> str:
-    h = hashlib.sha256(json.dumps([to_dict(c) for c in cfgs], sort_keys=True).encode())
+def recording_code() -> list[Path]:
+    """The files of :data:`_RECORDING_MODULES`: with the configs, what ``collect.json``'s ``config_digest`` covers."""
     here = Path(__file__).parents[1]  # pipeline/
-    for name in _RECORDING_MODULES:
-        h.update((here / name).read_bytes())
-    return h.hexdigest()[:16]
+    return [here / name for name in _RECORDING_MODULES]
 
 
 def episode_file(out_dir: Path, k: int) -> Path:
@@ -402,12 +400,15 @@ def collect(
     out_dir.mkdir(parents=True, exist_ok=True)
     # Not in the digest: progress and workers never change a file; n_episodes and sessions move the
     # session boundaries, which _done_episodes checks per episode (same session, same first episode).
-    digest = config_digest(
-        sim_cfg,
-        rig_cfg,
-        log_cfg,
-        {**to_dict(cfg), "n_episodes": None, "sessions": None, "progress": None, "workers": None},
-        material,
+    digest = config_and_code_digest(
+        [
+            sim_cfg,
+            rig_cfg,
+            log_cfg,
+            {**to_dict(cfg), "n_episodes": None, "sessions": None, "progress": None, "workers": None},
+            material,
+        ],
+        recording_code(),
     )
     manifest_path = out_dir / "collect.json"
     plan = plan_sessions(cfg.n_episodes, cfg.sessions)

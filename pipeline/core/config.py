@@ -15,15 +15,13 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 
 T = TypeVar("T")
-
-MATERIALS = ("soft", "elastic")
 
 
 class ConfigError(ValueError):
@@ -224,6 +222,21 @@ class Params:
         merged = {**data, **{k: v for k, v in (overrides or {}).items() if v is not None}}
         return from_mapping(cls, merged, name)
 
+    def materials(self) -> tuple[str, ...]:
+        """``materials``: the DLOs the pipeline collects, trains on and evaluates (dvc.yaml's matrix).
+
+        The one home of the material names: a stage, run or group naming a
+        material checks it against this list (:func:`check_material`).
+        """
+        raw = self.raw("materials")
+        check(
+            isinstance(raw, list) and len(raw) > 0 and all(isinstance(m, str) and m for m in raw),
+            "materials",
+            f"must be a non-empty list of material names, got {raw!r}",
+        )
+        check(len(set(raw)) == len(raw), "materials", f"names a material twice: {raw}")
+        return tuple(raw)
+
 
 _ABSENT = object()
 
@@ -260,6 +273,7 @@ def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def check_material(material: str, key: str = "material") -> str:
-    check(material in MATERIALS, key, f"unknown material {material!r} (known: {', '.join(MATERIALS)})")
+def check_material(material: str, known: Sequence[str], key: str = "material") -> str:
+    """``material`` if it is one of ``known`` (:meth:`Params.materials`, or a sim's preset table); else ConfigError naming ``key``."""
+    check(material in known, key, f"unknown material {material!r} (known: {', '.join(known)})")
     return material

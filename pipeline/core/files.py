@@ -1,4 +1,4 @@
-"""File writes that never leave a half-written output, and content digests.
+"""File writes that never leave a half-written output.
 
 Every output of the pipeline is written through :func:`atomic_write` (a
 temporary name in the same folder, then ``os.replace``), so a killed stage
@@ -8,14 +8,11 @@ writers pick their format from it (d3rlpy's ``save_policy``). Finished files
 get the permissions of a plain ``open()`` under the current umask, not
 ``mkstemp``'s 0600, so a team can read a shared checkout.
 
-Digests: :func:`file_digest` and :func:`tree_digest` (md5 to match the
-digests DVC writes into ``dvc.lock``, sha256 for the provenance of source
-recordings).
+Content digests live in :mod:`pipeline.core.digests`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -26,8 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-_CHUNK = 1 << 20
 
 
 def _umask() -> int:
@@ -140,26 +135,3 @@ def replace_dir(target: Path, files: Mapping[str, bytes]) -> None:
         for rel, content in files.items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             (tmp / rel).write_bytes(content)
-
-
-def file_digest(path: Path, algorithm: str = "sha256") -> str:
-    h = hashlib.new(algorithm)
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_CHUNK), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def tree_digest(path: Path, algorithm: str = "md5") -> str:
-    """Digest of a file, or of a folder's sorted ``(relative path, file digest)`` list.
-
-    Not DVC's ``.dir`` hash (that one hashes DVC's JSON manifest), but just as
-    stable: equal contents give equal digests.
-    """
-    path = Path(path)
-    if path.is_file():
-        return file_digest(path, algorithm)
-    h = hashlib.new(algorithm)
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        h.update(f"{f.relative_to(path).as_posix()}\0{file_digest(f, algorithm)}\n".encode())
-    return h.hexdigest()

@@ -19,9 +19,6 @@ class NullBar:
     def update(self, n: int = 1) -> None:
         pass
 
-    def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
-        pass
-
     def close(self) -> None:
         pass
 

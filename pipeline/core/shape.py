@@ -72,7 +72,6 @@ def chord_deviations(shape: np.ndarray) -> np.ndarray:
     return (shape - a) @ normal
 
 
-SHAPE_CLASSES = ("straight", "convex", "concave", "s_shape")
 S_SHAPE_RATIO = 0.25  # the smaller excursion of an S is at least this share of the larger
 
 

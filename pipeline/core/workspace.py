@@ -8,7 +8,6 @@ yaw in [-pi/4, pi/4] rad. The action vector follows eq. (3):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +20,7 @@ class Workspace:
     x: tuple[float, float] = (0.3, 0.6)
     y_left: tuple[float, float] = (0.1, 0.3)
     y_right: tuple[float, float] = (-0.3, -0.1)
-    yaw: tuple[float, float] = (-math.pi / 4, math.pi / 4)
+    yaw: tuple[float, float] = (-0.7853981634, 0.7853981634)  # pi/4 to 10 decimals, as params.yaml states it
 
     def validate(self, prefix: str) -> None:
         for name in ("x", "y_left", "y_right", "yaw"):

@@ -62,7 +62,7 @@ class EvaluationRequest:
 
     @property
     def reported(self) -> bool:
-        """Only test-goal results are a policy's evaluation; train-goal ones are for tuning."""
+        """Only test-goal results are a policy's evaluation; selection-goal ones (train or val) are for tuning."""
         return self.goal_split == "test"
 
     def run_name(self, name: str) -> str:

@@ -8,7 +8,7 @@ study, created on first use) and yields a :class:`StageRun` with
 ``log_metrics``, ``log_params``, ``set_tags``, ``log_artifact``,
 ``log_dict`` and ``run_id``. On entry it records
 
-* ``params`` flattened to dotted keys (``train.batch_size``);
+* ``params`` flattened to dotted keys (``train.td3plusbc.batch_size``);
 * tags ``stage``, ``study``, the git commit (``mlflow.source.git.commit``,
   ``git_commit``) and whether the working tree was dirty (``git_dirty``);
 * every path in ``inputs`` as an MLflow dataset input whose digest is the
@@ -60,8 +60,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from pipeline.core.config import flatten
+from pipeline.core.digests import input_digest
 from pipeline.core.files import pid_alive
-from pipeline.core.provenance import REPO_ROOT, dataset_digest, git_commit, relative_path
+from pipeline.core.provenance import REPO_ROOT, git_commit, relative_path
 from pipeline.train.runs import check_name
 
 if TYPE_CHECKING:
@@ -343,7 +344,7 @@ class StageRun:
 
         datasets, tags = [], {}
         for path in inputs:
-            digest, source = dataset_digest(Path(path))
+            digest, source = input_digest(Path(path))
             rel = relative_path(Path(path))
             datasets.append(
                 DatasetInput(

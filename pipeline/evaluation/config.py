@@ -56,8 +56,8 @@ class EvaluateConfig:
     n_shapes: int = 8  # goals per sequence; must equal len(sequence_pattern)
     sequence_pattern: tuple[str, ...] = DEFAULT_PATTERN  # class of each inversion position; its counts make every sequence
     policy_rate_hz: float = 2.0  # policy queries per second (paper: 2 Hz)
-    n_random_sequences: int = 20  # random balanced sequences in sim mode (beyond the paper)
-    n_random_sequences_robot: int = 2  # the same in robot mode (renders + tracks: ~4x slower)
+    n_random_sequences: int = 6  # random balanced sequences in sim mode (beyond the paper)
+    n_random_sequences_robot: int = 0  # the same in robot mode (renders + tracks online: ~4x slower)
     orders_per_set: int = 2  # random sequences share a goal set in groups of this many orders
     seed: int = 0  # seed of the random sequences (same for every policy)
     straight_tol_m: float = 0.01  # every point within this of the chord is "straight" (pipeline.core.shape.shape_class)
@@ -68,10 +68,10 @@ class EvaluateConfig:
     protocols: tuple[str, ...] = PROTOCOLS  # what a test-goal evaluation runs (paper always)
     selection_protocols: tuple[str, ...] = (PAPER, INVERSION)  # what a selection-goal (tuning) evaluation runs and averages
     single_hold_s: float = 15.0  # hold of the single protocol: long enough for the timing law to arrive
-    n_single_goals: int = 0  # single protocol in sim mode: the first N goals in collection order (0: every goal)
+    n_single_goals: int = 12  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
     reachable_tol_m: float = 0.03  # a goal the pose oracle ends farther from than this is flagged unreachable
-    workers: int = 1  # processes the sequences are spread over (pipeline.evaluation.parallel); changes wall time only
+    workers: int = 2  # processes the sequences are spread over (pipeline.evaluation.parallel); changes wall time only
 
     def validate(self, prefix: str) -> None:
         check_range(self.hold_s, f"{prefix}.hold_s", lo=0.1, hi=600.0)
@@ -117,10 +117,6 @@ class EvaluateConfig:
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0, hi=100_000)
         check_range(self.reachable_tol_m, f"{prefix}.reachable_tol_m", lo=1e-4, hi=1.0)
         check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
-
-    @property
-    def queries_per_goal(self) -> int:
-        return int(round(self.hold_s * self.policy_rate_hz))
 
     def queries(self, hold_s: float) -> int:
         """Policy queries in a hold of ``hold_s``."""

@@ -79,10 +79,8 @@ class EvaluationConfigs:
         return cls(sim_cfg, params.section(RigConfig, "rig"), log_cfg, cfg)
 
     def check_material(self, material: str, key: str) -> str:
-        """A known material that the sim has a preset for."""
-        check_material(material, key)
-        self.sim.material(material)
-        return material
+        """A material the sim has a preset for (``sim.materials``: the evaluation simulates it)."""
+        return check_material(material, tuple(self.sim.materials), key)
 
 
 def evaluate_policy(

@@ -23,8 +23,8 @@ atomically, after :func:`check_finite`), in metres:
   ``std``, ``min``, ``max``, ``n_goals`` (scored goals), ``n_episodes``
   (distinct goals), ``n_sequences``, ``inversion_success``;
 * ``selection_rmse_m``: the mean over the protocols run of their ``mean``,
-  what tuning on train goals minimises (:mod:`~pipeline.evaluation.tuning`,
-  the report's α choice);
+  what the baseline's tuning and the α selection minimise on the selection
+  goals (:mod:`~pipeline.evaluation.tuning`, :mod:`pipeline.train.selection`);
 * robot mode with a ground truth in the logs: ``ground_truth``, the same
   scored on the simulator's state, and the tracking error at the scored
   instants.
@@ -146,7 +146,7 @@ def protocol_metrics(scores: Sequence[SequenceScore], straight_tol_m: float) -> 
 
 
 def selection_rmse(protocols: Mapping[str, Mapping[str, Any]]) -> float | None:
-    """Mean over the protocols run of their mean RMSE: what tuning on train goals minimises."""
+    """Mean over the protocols run of their mean RMSE: what tuning and α selection minimise on the selection goals."""
     means = [p["mean"] for p in protocols.values() if p.get("mean") is not None]
     return float(np.mean(means)) if means else None
 

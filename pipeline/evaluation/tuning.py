@@ -21,9 +21,9 @@ Input: a tracked folder (only its ``meta/info.json`` and its selection
 episodes are read, through :func:`~pipeline.evaluation.protocol.load_goal_pool`),
 the ``baseline`` section and the evaluation sections. Output
 (:func:`tune_baseline`, written by the stage as
-``reports/selection/<material>.json``): the grid, every point's train-goal
-RMSE per protocol (the ``train_episodes`` key lists the selection goals'
-episodes, whichever split they are), the choice and the resolved config; a pure function of
+``reports/selection/<material>.json``): the grid, every point's selection-goal
+RMSE per protocol, the selection goals' split and episodes (``goal_split``,
+``selection_episodes``), the choice and the resolved config; a pure function of
 its inputs (no wall times), so DVC sees an unchanged file as unchanged.
 :func:`apply_selection` reads such a file back into a
 :class:`~pipeline.evaluation.servo.BaselineConfig`.
@@ -131,7 +131,7 @@ def tune_baseline(
         "material": material,
         "mode": SELECTION_MODE,
         "goal_split": split,
-        "train_episodes": episodes,
+        "selection_episodes": episodes,
         "protocols": list(cfgs.evaluate.selection_protocols),
         "criterion": f"lowest selection_rmse_m: mean over the protocols of their mean RMSE on {split} goals",
         "grid": {"k_per_m": list(cfg.tuning.k_per_m), "gain": list(cfg.tuning.gain)},

@@ -10,8 +10,8 @@ from pipeline.core.config import check_range
 @dataclass(frozen=True)
 class IngestConfig:
     fps: float = 10.0
-    n_test_episodes: int = 30
-    n_val_episodes: int = 0
+    n_test_episodes: int = 40  # held-out test pool: the last episodes
+    n_val_episodes: int = 40  # validation pool just before the test pool (0: select on training goals)
     min_train_episodes: int = 2
     max_state_gap_s: float = 0.5
     min_episode_frames: int = 10

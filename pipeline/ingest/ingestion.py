@@ -59,8 +59,9 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.digests import file_digest
 from pipeline.core.errors import DataError
-from pipeline.core.files import atomic_write_json, file_digest
+from pipeline.core.files import atomic_write_json
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, session_runs, write_table
 from pipeline.ingest.align import FEATURES, EpisodeBuffer, build_episode
 from pipeline.ingest.config import IngestConfig

@@ -72,7 +72,7 @@ Dataset metadata (``dataset.storage.metadata``), besides Minari's own keys:
 (the relabelling config), ``source`` / ``source_digest`` /
 ``source_digest_from`` (the exported dataset or tracked folder; the digest is
 the ``dvc.lock`` md5 when the lock lists the path unchanged, else a content
-md5, :func:`pipeline.core.provenance.dataset_digest`), ``tracked`` /
+md5, :func:`pipeline.core.digests.input_digest`), ``tracked`` /
 ``tracked_digest``, ``git_commit`` / ``git_dirty``, and the layouts and the
 reward formula as text.
 
@@ -106,10 +106,11 @@ import numpy as np
 from minari.data_collector import EpisodeBuffer
 from minari.namespace import NAMESPACE_METADATA_FILENAME
 
-from pipeline.core.config import check, check_material
+from pipeline.core.config import check
+from pipeline.core.digests import input_digest
 from pipeline.core.files import atomic_write_json, staged_dir
 from pipeline.core.mdp import ACTION_LAYOUT, GOAL_SLICE, OBSERVATION_LAYOUT, SHAPE_DIM, make_observations
-from pipeline.core.provenance import dataset_digest, git_commit
+from pipeline.core.provenance import git_commit
 from pipeline.dataset.episodes import SchemaError, episode_path
 from pipeline.dataset.relabel import (
     CONFIG_FILE,
@@ -126,6 +127,7 @@ from pipeline.dataset.relabel import (
     read_tracked_episode,
 )
 from pipeline.interop.registration import ENV_ID
+from pipeline.train.runs import check_name
 
 NAMESPACE = "dlo"
 DATA_FORMAT = "hdf5"  # Minari's default; h5py already comes with d3rlpy
@@ -158,13 +160,13 @@ def ratio_label(ratio: float) -> str:
 def augmented_id(material: str, ratio: float, strategy: str, version: int = 0) -> str:
     """``dlo/<material>-<ratio>x-<strategy>-v<version>``, e.g. ``dlo/soft-8x-intra-v0``."""
     check(version >= 0, "--version", f"must be >= 0, got {version}")
-    return f"{NAMESPACE}/{check_material(material)}-{ratio_label(ratio)}-{strategy}-v{version}"
+    return f"{NAMESPACE}/{check_name(material, 'material')}-{ratio_label(ratio)}-{strategy}-v{version}"
 
 
 def held_out_id(material: str, version: int = 0) -> str:
     """``dlo/<material>-test-v<version>``, e.g. ``dlo/soft-test-v0``."""
     check(version >= 0, "--version", f"must be >= 0, got {version}")
-    return f"{NAMESPACE}/{check_material(material)}-{TEST_SPLIT}-v{version}"
+    return f"{NAMESPACE}/{check_name(material, 'material')}-{TEST_SPLIT}-v{version}"
 
 
 def read_held_out(tracked: TrackedSet) -> TrackedSet:
@@ -285,8 +287,8 @@ def episode_metadata(dataset: GoalDataset) -> list[dict[str, Any]]:
 
 def provenance(source: Path, tracked: Path) -> dict[str, Any]:
     """Digests of the exported source and of its tracked folder, and the git commit of the code."""
-    source_digest, source_from = dataset_digest(source)
-    tracked_digest, tracked_from = dataset_digest(tracked)
+    source_digest, source_from = input_digest(source)
+    tracked_digest, tracked_from = input_digest(tracked)
     sha, dirty = git_commit()
     return {
         "source": str(source),

@@ -19,10 +19,11 @@ is tuned or re-run):
   per epoch) of the train stage, ``<group>`` the run's train group
   (``<material>-<ratio>``; file names from :mod:`pipeline.train.runs`);
 * ``<models>/<group>/selection.json`` of every train group: the α that
-  ``train@<group>`` chose on TRAINING goals and the runs, one per seed, it
+  ``train@<group>`` chose on selection goals (validation where the tracked
+  folder has a validation split, else training; never test) and the runs, one per seed, it
   names for it (:mod:`~pipeline.report.selection`). Table I's RL for a
   material pools exactly the runs of its ``report.rl_groups`` group's file.
-  The report chooses nothing itself: it reads no train-goal metric and no
+  The report chooses nothing itself: it reads no selection-goal metric and no
   test metric to choose.
 
 Outputs (:func:`write_report`, every file written atomically) under ``<out>``:

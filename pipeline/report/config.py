@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline.core.config import MATERIALS, Params, check, check_range
+from pipeline.core.config import Params, check, check_material, check_range
 from pipeline.evaluation.config import MODES
 from pipeline.train.runs import RunSpec, check_name, load_experiments
 
@@ -36,7 +36,7 @@ class SweepConfig:
 
     def validate(self, prefix: str) -> None:
         check(len(self.studies) > 0, f"{prefix}.studies", "must name at least one study")
-        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        check_name(self.material, f"{prefix}.material")  # one of params.yaml's materials: load_report_params
         if self.ratio is not None:
             check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
         if self.alpha is not None:
@@ -45,11 +45,11 @@ class SweepConfig:
     def selects(self, run: RunSpec) -> bool:
         """Whether ``run`` is one of this panel's points; a ``select`` run (α chosen by its group) never is."""
         return (
-            run.alpha is not None
+            not run.selects_alpha
             and run.study in self.studies
             and run.material == self.material
             and (self.ratio is None or math.isclose(run.ratio, self.ratio))
-            and (self.alpha is None or math.isclose(run.alpha, self.alpha))
+            and (self.alpha is None or math.isclose(run.fixed_alpha, self.alpha))
         )
 
 
@@ -58,7 +58,7 @@ class ReportConfig:
     """The ``report`` section of params.yaml."""
 
     # material -> the train group (<material>-<ratio>, pipeline.train.runs.RunSpec.group) of Table I's RL:
-    # its train stage's selection.json names the runs (one per seed, at the alpha it chose on train goals)
+    # its train stage's selection.json names the runs (one per seed, at the alpha it chose on selection goals)
     rl_groups: dict[str, str]
     mode: str = "sim"  # which evaluations: <eval>/<mode>/ (one of pipeline.evaluation.config.MODES)
     # Fig. 5 left: soft at alpha 2.5 over the augmentation ratios.
@@ -75,9 +75,7 @@ class ReportConfig:
         check_range(self.bootstrap_seed, f"{prefix}.bootstrap_seed", lo=0)
         check(len(self.rl_groups) > 0, f"{prefix}.rl_groups", "must name the RL train group of at least one material")
         for material, group in self.rl_groups.items():
-            key = f"{prefix}.rl_groups.{material}"
-            check(material in MATERIALS, key, f"unknown material (known: {', '.join(MATERIALS)})")
-            check_name(group, key)
+            check_name(group, f"{prefix}.rl_groups.{material}")
         check_name(self.experiment, f"{prefix}.experiment")
 
 
@@ -94,21 +92,18 @@ class ReportParams:
 def load_report_params(params: Params) -> ReportParams:
     """``report``, ``experiments`` and ``materials`` of the params file; ConfigError names the key."""
     cfg = params.section(ReportConfig, "report")
-    experiments = load_experiments(params.raw("experiments", None))
-    materials = params.raw("materials", list(MATERIALS))
-    check(
-        isinstance(materials, list) and all(m in MATERIALS for m in materials),
-        "materials",
-        f"must be a list of {list(MATERIALS)}",
-    )
+    materials = params.materials()
+    experiments = load_experiments(params.raw("experiments", None), materials)
+    for name in ("aug_sweep", "alpha_sweep"):
+        check_material(getattr(cfg, name).material, materials, f"report.{name}.material")
     groups = sorted({r.group for r in experiments.values()})
     for material, group in cfg.rl_groups.items():
         key = f"report.rl_groups.{material}"
+        check(material in materials, key, f"unknown material (known: {', '.join(materials)})")
         runs = [r for r in experiments.values() if r.group == group]
         check(bool(runs), key, f"no experiments run is in train group {group!r} (groups: {', '.join(groups) or 'none'})")
         check(runs[0].material == material, key, f"train group {group!r} trains on {runs[0].material}, not {material}")
-        check(material in materials, key, f"material {material!r} is not in materials {materials}")
-    return ReportParams(cfg, experiments, tuple(materials), dict(params.data))
+    return ReportParams(cfg, experiments, materials, dict(params.data))
 
 
 @dataclass(frozen=True)

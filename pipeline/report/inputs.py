@@ -17,11 +17,11 @@ Contract
 * ``<models>/<group>/selection.json`` of every train group
   (:func:`read_rl_choice`, checked by
   :func:`~pipeline.report.selection.parse_selection`): the runs and α its
-  ``train@<group>`` chose on training goals, which Table I pools for the
+  ``train@<group>`` chose on selection goals, which Table I pools for the
   groups of ``report.rl_groups``, and the α of its ``select`` runs.
 
 Nothing else: a run without ``losses.csv`` has a missing training curve,
-and no train-goal evaluation is opened (the α was chosen by the train
+and no selection-goal evaluation is opened (the α was chosen by the train
 stage), so the report is a function of files ``dvc.yaml`` lists as its deps.
 
 A file that is absent, unreadable, not JSON, of another material or mode, or

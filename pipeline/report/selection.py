@@ -1,17 +1,18 @@
 """Which RL runs Table I shows: those ``train@<group>`` chose on selection goals, as its ``selection.json`` lists them.
 
-Selection goals are the TRAINING goals, or the held-out VALIDATION goals
-where ``ingest.n_val_episodes`` made a validation split (``goal_split: val``);
-never test goals.
+Selection goals are the held-out VALIDATION goals where
+``ingest.n_val_episodes`` made a validation split (``goal_split: val``), else
+the TRAINING goals (``goal_split: train``); never test goals.
 
 Contract: ``report.rl_groups[material]`` names a train group
 (``<material>-<ratio>``, :attr:`pipeline.train.runs.RunSpec.group`). That group's
 train stage, ``train@<group>``, chooses the α of the group's ``select``
-runs among its numeric-α runs, on their evaluations on TRAINING goals, and
+runs among its numeric-α runs, on their evaluations on the selection goals, and
 writes ``<models>/<group>/selection.json`` (:data:`SELECTION_FILE`)::
 
     {"group", "material", "ratio", "strategy", "goal_split": "train" | "val", "protocols",
-     "candidates": [{"alpha", "runs", "train_rmse", "train_rmse_mean", "n_seeds_scored"}, ...],
+     "selection_episodes", "criterion",
+     "candidates": [{"alpha", "runs", "selection_rmse_m_by_run", "selection_rmse_m_mean", "n_seeds_scored"}, ...],
      "alpha", "source", "runs", "selected_runs", "notes"}
 
 ``runs`` are Table I's RL runs, one per seed, by seed: the group's
@@ -21,7 +22,7 @@ both have counts once, the numeric run's; ``selected_runs`` lists every
 without ``select`` runs writes ``"source": "no selection"``, ``"alpha":
 null`` and no runs or candidates.
 
-The report chooses nothing. It reads no train-goal metric and no test
+The report chooses nothing. It reads no selection-goal metric and no test
 metric to choose: the choice is the train stage's, and the report pools
 exactly the runs the file lists (Table I; Fig. 6 shows the first).
 :func:`parse_selection` only checks that the file is the group's (its
@@ -59,8 +60,8 @@ class RlChoice:
     strategy: str
     alpha: float | None  # None: the group has no select runs, nothing was chosen
     runs: tuple[str, ...]  # one per seed, by seed
-    source: str  # how train@<group> chose: "train-goal evaluations", "no selection"...
-    candidates: tuple[dict[str, Any], ...]  # per alpha: its runs, their train-goal scores, the mean
+    source: str  # how train@<group> chose: "val-goal evaluations", "train-goal evaluations", "no selection"
+    candidates: tuple[dict[str, Any], ...]  # per alpha: its runs, their selection-goal scores, the mean
     notes: tuple[str, ...] = ()
 
     def as_json(self) -> dict[str, Any]:
@@ -155,8 +156,8 @@ def parse_selection(data: Mapping[str, Any], params: ReportParams, group: str) -
     seeds: dict[int, str] = {}
     for name in runs:
         run = params.experiments[name]
-        if alpha is not None and run.alpha is not None and not math.isclose(run.alpha, alpha):
-            return f"runs lists {name!r}, which trains at α={run.alpha:g}, not the chosen α={alpha:g}"
+        if alpha is not None and not run.selects_alpha and not math.isclose(run.fixed_alpha, alpha):
+            return f"runs lists {name!r}, which trains at α={run.fixed_alpha:g}, not the chosen α={alpha:g}"
         if run.seed in seeds:
             return f"runs lists {seeds[run.seed]!r} and {name!r}, both seed {run.seed}: Table I pools one run per seed"
         seeds[run.seed] = name
@@ -183,6 +184,6 @@ def parse_selection(data: Mapping[str, Any], params: ReportParams, group: str) -
 
 def resolved_alpha(run: RunSpec, choice: RlChoice | Any) -> float | None:
     """The α ``run`` trains at: its own, or (a ``select`` run) the one its group's ``choice`` records; None: unknown."""
-    if run.alpha is not None:
-        return run.alpha
+    if not run.selects_alpha:
+        return run.fixed_alpha
     return choice.alpha if isinstance(choice, RlChoice) else None

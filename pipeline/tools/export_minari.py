@@ -24,7 +24,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline.core.config import ConfigError, check_material
+from pipeline.core.config import ConfigError, Params, check_material
 from pipeline.core.errors import DataError
 from pipeline.dataset.episodes import SchemaError
 from pipeline.dataset.relabel import CONFIG_FILE
@@ -44,6 +44,7 @@ def _check_dataset_material(folder: Path, material: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"), help="its materials name the known ones")
     parser.add_argument("--material", required=True)
     parser.add_argument("--tracked", type=Path, required=True, help="processed/<material>/tracked")
     parser.add_argument(
@@ -54,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--version", type=int, default=0, help="dataset version, the -vN of the ids")
     add_debug_flag(parser)
     args = parser.parse_args(argv)
-    check_material(args.material, "--material")
+    check_material(args.material, Params.read(args.params).materials(), "--material")
     if not args.dataset and not args.test:
         raise ConfigError("nothing to export: give --dataset and/or --test")
     for folder in args.dataset:

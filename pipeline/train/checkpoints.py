@@ -8,7 +8,6 @@ continues from there, so a killed run ends with the same weights as an uninterru
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 import random
@@ -25,33 +24,28 @@ import torch
 from d3rlpy.algos import TD3PlusBC
 
 from pipeline.core.config import to_dict
+from pipeline.core.digests import json_digest
 from pipeline.core.files import atomic_write, atomic_write_json
 from pipeline.core.workspace import Workspace
-from pipeline.dataset.relabel import GoalDataset
-from pipeline.train.config import TrainConfig, learning_config
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.runs import RunSpec
 
 LATEST = "latest.json"
 
 
-def dataset_fingerprint(dataset: GoalDataset) -> str:
-    h = hashlib.md5()
-    for name in sorted(dataset.rows):
-        arr = np.ascontiguousarray(dataset.rows[name])
-        h.update(f"{name}{arr.dtype}{arr.shape}".encode())
-        h.update(arr.tobytes())
-    return h.hexdigest()
+def run_fingerprint(hp: TD3PlusBCHyperparams, spec: RunSpec, workspace: Workspace, dataset_digest: str) -> str:
+    """What a checkpoint must match to be resumed (names/study and bookkeeping excluded): the
+    learning config (:func:`pipeline.train.config.learning_config`), never ``train.execution``.
 
-
-def run_fingerprint(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, dataset_digest: str) -> str:
-    """What a checkpoint must match to be resumed (names/study and bookkeeping excluded)."""
+    ``dataset_digest``: :func:`pipeline.core.digests.arrays_digest` of the dataset's rows.
+    """
     what = {
-        "train": learning_config(cfg),
+        "train": to_dict(hp),
         "run": spec.params(),
         "workspace": to_dict(workspace),
         "dataset": dataset_digest,
     }
-    return hashlib.md5(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
+    return json_digest(what)
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,8 @@ d3rlpy costs more than the gradient step of this small network on CPU.
 Resumability: every ``checkpoint_every_steps`` the full model (d3rlpy
 ``save``: networks, target networks, Adam states, scalers), the step count
 and the RNG states (torch, sampler) are written, then ``latest.json`` is
-replaced atomically. A later call with the same fingerprint (config, run
-spec, dataset digest) continues from there, so a killed run ends with the
+replaced atomically. A later call with the same fingerprint (learning
+config, run spec, dataset digest, device) continues from there, so a killed run ends with the
 same step count, and the same weights, as an uninterrupted one.
 """
 
@@ -45,10 +45,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import d3rlpy
 import numpy as np
@@ -56,23 +55,23 @@ import torch
 from d3rlpy.algos import TD3PlusBC, TD3PlusBCConfig
 from d3rlpy.base import LearnableConfigWithShape
 from d3rlpy.dataset import TransitionMiniBatch
-from d3rlpy.logging import D3RLPyLogger, LoggerAdapterFactory, NoopAdapterFactory
+from d3rlpy.logging import D3RLPyLogger, NoopAdapterFactory
 from d3rlpy.optimizers import AdamFactory
 from d3rlpy.preprocessing import MinMaxActionScaler, StandardObservationScaler
 
+from pipeline.core.digests import arrays_digest, json_digest
 from pipeline.core.mdp import ACTION_DIM, OBS_DIM
 from pipeline.core.progress import progress_bar
 from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import GoalDataset
 from pipeline.train.checkpoints import (
-    dataset_fingerprint,
     load_checkpoint,
     restore_rng,
     rng_state,
     run_fingerprint,
     save_checkpoint,
 )
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams, TrainConfig
 from pipeline.train.networks import D2RLEncoderFactory
 from pipeline.train.runs import RunSpec
 
@@ -83,36 +82,43 @@ def observation_stats(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return obs.mean(axis=0), obs.std(axis=0)
 
 
-def make_algo(cfg: TrainConfig, spec: RunSpec, workspace: Workspace, obs_mean: np.ndarray, obs_std: np.ndarray) -> TD3PlusBC:
-    if spec.alpha is None:
-        raise ValueError(f"{spec.run}: alpha 'select' must be resolved (pipeline.train.groups.resolve) before training")
-    """A built (not yet trained) d3rlpy TD3+BC with D2RL networks and both scalers."""
+def make_algo(
+    hp: TD3PlusBCHyperparams,
+    spec: RunSpec,
+    workspace: Workspace,
+    obs_mean: np.ndarray,
+    obs_std: np.ndarray,
+    device: str = "cpu",
+) -> TD3PlusBC:
+    """A built (not yet trained) d3rlpy TD3+BC with D2RL networks and both scalers (``spec`` at a numeric α),
+    on ``device`` (``train.execution.device``)."""
+    alpha = spec.fixed_alpha  # a select run must be resolved (pipeline.train.groups.resolve) before training
     encoder = D2RLEncoderFactory(
-        hidden_units=cfg.hidden_units,
-        n_layers=cfg.n_layers,
-        use_batch_norm=cfg.batch_norm,
-        dropout_rate=cfg.dropout,
+        hidden_units=hp.hidden_units,
+        n_layers=hp.n_layers,
+        use_batch_norm=hp.batch_norm,
+        dropout_rate=hp.dropout,
     )
-    optim = AdamFactory(betas=tuple(cfg.adam_betas), eps=cfg.adam_eps)
+    optim = AdamFactory(betas=tuple(hp.adam_betas), eps=hp.adam_eps)
     lo, hi = workspace.action_bounds()
     algo = TD3PlusBCConfig(
-        actor_learning_rate=cfg.actor_lr,
-        critic_learning_rate=cfg.critic_lr,
+        actor_learning_rate=hp.actor_learning_rate,
+        critic_learning_rate=hp.critic_learning_rate,
         actor_optim_factory=optim,
         critic_optim_factory=optim,
         actor_encoder_factory=encoder,
         critic_encoder_factory=encoder,
-        batch_size=cfg.batch_size,
-        gamma=cfg.gamma,
-        tau=cfg.tau,
-        n_critics=cfg.n_critics,
-        target_smoothing_sigma=cfg.target_smoothing_sigma,
-        target_smoothing_clip=cfg.target_smoothing_clip,
-        alpha=spec.alpha,
-        update_actor_interval=cfg.update_actor_interval,
+        batch_size=hp.batch_size,
+        gamma=hp.gamma,
+        tau=hp.tau,
+        n_critics=hp.n_critics,
+        target_smoothing_sigma=hp.target_smoothing_sigma,
+        target_smoothing_clip=hp.target_smoothing_clip,
+        alpha=alpha,
+        update_actor_interval=hp.update_actor_interval,
         observation_scaler=StandardObservationScaler(mean=np.asarray(obs_mean), std=np.asarray(obs_std)),
         action_scaler=MinMaxActionScaler(minimum=lo, maximum=hi),
-    ).create(device=cfg.device)
+    ).create(device=device)
     algo.create_impl((OBS_DIM,), ACTION_DIM)
     return algo
 
@@ -180,29 +186,31 @@ def train_policy(
     spec: RunSpec,
     workspace: Workspace,
     checkpoints: Path,
-    logger_adapter: LoggerAdapterFactory | None = None,
-    checkpoint_meta: Mapping[str, Any] | None = None,
     after_step: StepHook | None = None,
 ) -> TrainResult:
-    """Train (or resume) TD3+BC on ``dataset`` for ``cfg.n_steps`` gradient steps in total.
+    """Train (or resume) TD3+BC on ``dataset`` for ``cfg.td3plusbc.n_steps`` gradient steps in total.
 
-    ``checkpoint_meta`` is stored in ``latest.json`` (the stage keeps the
-    MLflow run id there); ``after_step`` is called after every step, after
-    any checkpoint of that step (tests inject failures through it).
+    ``after_step`` is called after every step, after any checkpoint of that
+    step (tests inject failures through it). d3rlpy's logger adapter is a
+    no-op: the train stage logs the returned history to MLflow itself.
     """
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    fingerprint = run_fingerprint(cfg, spec, workspace, dataset_fingerprint(dataset))
+    hp = cfg.td3plusbc
+    if cfg.execution.torch_threads:
+        torch.set_num_threads(cfg.execution.torch_threads)
+    # The device changes the numerics: a checkpoint of another device's run is not resumed.
+    fingerprint = json_digest(
+        {"run": run_fingerprint(hp, spec, workspace, arrays_digest(dataset.rows)), "device": cfg.execution.device}
+    )
     sampler = TransitionSampler(dataset, workspace)
     rng = np.random.default_rng(spec.seed)
     d3rlpy.seed(spec.seed)
-    algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
-    ckpt = load_checkpoint(checkpoints, fingerprint, algo, cfg.device)
+    algo = make_algo(hp, spec, workspace, *observation_stats(sampler.observations), cfg.execution.device)
+    ckpt = load_checkpoint(checkpoints, fingerprint, algo, cfg.execution.device)
     if ckpt is None:
         if any(Path(checkpoints).glob("step_*")):
             # A failed load may have filled some modules: rebuild, exactly as a fresh run does.
             d3rlpy.seed(spec.seed)
-            algo = make_algo(cfg, spec, workspace, *observation_stats(sampler.observations))
+            algo = make_algo(hp, spec, workspace, *observation_stats(sampler.observations), cfg.execution.device)
         step, wall_before = 0, 0.0
     else:
         step, wall_before = ckpt.step, float(ckpt.state.get("wall_s", 0.0))
@@ -210,9 +218,9 @@ def train_policy(
     start_step = step
     logger = D3RLPyLogger(
         algo=algo,
-        adapter_factory=logger_adapter or NoopAdapterFactory(),
+        adapter_factory=NoopAdapterFactory(),
         experiment_name=spec.run,
-        n_steps_per_epoch=cfg.n_steps_per_epoch,
+        n_steps_per_epoch=hp.n_steps_per_epoch,
         with_timestamp=False,
     )
     if ckpt is None:
@@ -221,27 +229,27 @@ def train_policy(
         logger.adapter.write_params(
             LearnableConfigWithShape(observation_shape=(OBS_DIM,), action_size=ACTION_DIM, config=algo.config).serialize_to_dict()
         )
-    meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+    meta = {"fingerprint": fingerprint}
     # Per-epoch losses survive a resume (kept in the checkpoint state).
     history: list[dict[str, float]] = [] if ckpt is None else list(ckpt.state.get("history", []))
     losses: dict[str, float] = {}
     t0 = time.perf_counter()
     epoch_t0, epoch_step0 = t0, step
-    bar = progress_bar(cfg.n_steps, f"train {spec.run}", "step", initial=step)
-    while step < cfg.n_steps:
+    bar = progress_bar(hp.n_steps, f"train {spec.run}", "step", initial=step)
+    while step < hp.n_steps:
         with logger.measure_time("step"):
-            loss = algo.update(sampler.sample(cfg.batch_size, rng))
+            loss = algo.update(sampler.sample(hp.batch_size, rng))
         for name, value in loss.items():
             logger.add_metric(name, value)
         step += 1
         bar.update(1)
-        if step % cfg.n_steps_per_epoch == 0 or step == cfg.n_steps:
+        if step % hp.n_steps_per_epoch == 0 or step == hp.n_steps:
             now = time.perf_counter()
             logger.add_metric("time_steps_per_s", (step - epoch_step0) / max(now - epoch_t0, 1e-9))
-            losses = logger.commit(math.ceil(step / cfg.n_steps_per_epoch), step)
+            losses = logger.commit(math.ceil(step / hp.n_steps_per_epoch), step)
             history.append({"step": step, **losses})
             epoch_t0, epoch_step0 = now, step
-        if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
+        if step % hp.checkpoint_every_steps == 0 and step < hp.n_steps:
             wall = wall_before + time.perf_counter() - t0
             save_checkpoint(checkpoints, algo, step, {**rng_state(rng, wall), "history": list(history)}, meta)
         if after_step is not None:

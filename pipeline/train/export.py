@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import platform
 import tempfile
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 from d3rlpy.algos import TD3PlusBC
 
+from pipeline.core.digests import policy_archive_digest
 from pipeline.core.files import atomic_write, atomic_write_bytes, atomic_write_json, staged_dir
 from pipeline.train.d3rlpy_backend import TrainResult
 from pipeline.train.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, POLICY_FILE
@@ -55,8 +55,7 @@ def policy_bytes(algo: TD3PlusBC) -> bytes:
         _save_policy(algo, str(path))
         with zipfile.ZipFile(path) as src:
             records = [(i.filename, src.read(i)) for i in src.infolist() if not i.filename.endswith(".debug_pkl")]
-    digest = hashlib.sha256(b"".join(n.encode() + b"\0" + data for n, data in records if not n.endswith("serialization_id")))
-    sid = str(int(digest.hexdigest()[:32], 16) % 10**40).zfill(40).encode()
+    sid = str(int(policy_archive_digest(records)[:32], 16) % 10**40).zfill(40).encode()
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as dst:
         for name, data in records:

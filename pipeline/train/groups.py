@@ -19,20 +19,20 @@ The choice is written to ``<models>/<group>/selection.json``
 (:data:`pipeline.train.runs.SELECTION_FILE`, :func:`selection_record`); its ``runs`` are
 Table I's RL runs of the group (the fixed runs at the chosen α and the
 select runs, one per seed). Each candidate's selection-goal metrics are kept in
-its model folder (:data:`TRAIN_GOALS_FILE`).
+its model folder (:data:`pipeline.train.runs.SELECTION_GOALS_FILE`).
 
 Incremental: ``<models>/<group>`` is a persistent DVC output. A run whose
-model folder records the same :func:`model_fingerprint` (train config, run
-spec with its resolved α, workspace, dataset digest, backend and resolved
-precision) is kept as it is, and a selection-goal evaluation whose config digest
+model folder records the same :meth:`GroupTrainer.fingerprint` (learning
+config ``train.td3plusbc``, run spec with its resolved α, workspace, dataset
+digest, backend, resolved precision and device) is kept as it is, and a selection-goal evaluation whose config digest
 matches is reused; so editing one run retrains that run only, and the other
 runs' folders (and their evaluations) stay untouched. Folders of runs no
-longer in the group are removed.
+longer in the group are removed, and so are files of the kept folders that
+no code writes any more (:data:`pipeline.train.runs.RETIRED_RUN_FILES`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import shutil
@@ -41,14 +41,15 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.core.config import MATERIALS, ConfigError, Params, check, check_range, from_mapping, to_dict
+from pipeline.core.config import ConfigError, Params, check, check_material, check_range, from_mapping, to_dict
+from pipeline.core.digests import arrays_digest, input_digest, json_digest
 from pipeline.core.errors import DataError
 from pipeline.core.mdp import ACTION_LAYOUT, OBSERVATION_LAYOUT
 from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import CONFIG_FILE as DATASET_CONFIG_FILE
 from pipeline.dataset.relabel import STATS_FILE, GoalDataset
 from pipeline.edges import mlflow_runs
-from pipeline.train.checkpoints import clear_checkpoints, dataset_fingerprint, run_fingerprint
+from pipeline.train.checkpoints import clear_checkpoints, run_fingerprint
 from pipeline.train.config import TrainConfig, learning_config
 from pipeline.train.d3rlpy_backend import TrainResult, train_policy
 from pipeline.train.export import export_model, final_metrics, perf_metrics, versions
@@ -56,6 +57,7 @@ from pipeline.train.runs import (
     CONFIG_FILE,
     METRICS_FILE,
     POLICY_FILE,
+    RETIRED_RUN_FILES,
     SELECT,
     RunSpec,
     check_name,
@@ -73,7 +75,7 @@ class TrainGroupConfig:
     ratio: float
 
     def validate(self, prefix: str) -> None:
-        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        check_name(self.material, f"{prefix}.material")
         check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
 
     @property
@@ -89,6 +91,7 @@ def load_groups(params: Params) -> dict[str, TrainGroupConfig]:
         "train_groups",
         "must map group names (<material>-<ratio>) to {material, ratio}",
     )
+    materials = params.materials()
     groups: dict[str, TrainGroupConfig] = {}
     for key, entry in raw.items():
         prefix = f"train_groups.{key}"
@@ -96,6 +99,7 @@ def load_groups(params: Params) -> dict[str, TrainGroupConfig]:
         if not isinstance(entry, Mapping):
             raise ConfigError(f"{prefix}: expected a mapping {{material, ratio}}, got {type(entry).__name__}")
         group = from_mapping(TrainGroupConfig, dict(entry), prefix)
+        check_material(group.material, materials, f"{prefix}.material")
         check(str(key) == group.name, prefix, f"must be named after its dataset, {group.name!r}")
         groups[str(key)] = group
     return groups
@@ -106,7 +110,7 @@ def group_runs(params: Params, group: str) -> tuple[list[RunSpec], list[RunSpec]
     groups = load_groups(params)
     if group not in groups:
         raise ConfigError(f"--group: {group!r} is not in train_groups (known: {', '.join(groups)})")
-    runs = load_experiments(params.raw("experiments"))
+    runs = load_experiments(params.raw("experiments"), params.materials())
     for run in runs.values():
         check(
             run.group in groups,
@@ -130,10 +134,6 @@ def group_runs(params: Params, group: str) -> tuple[list[RunSpec], list[RunSpec]
     return fixed, select
 
 
-def digest(value: Any) -> str:
-    return hashlib.md5(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()
-
-
 def reusable(model_dir: Path, fingerprint: str) -> bool:
     """A finished model folder trained with exactly this fingerprint."""
     try:
@@ -149,14 +149,21 @@ def resolve(spec: RunSpec, alpha: float) -> RunSpec:
 
 
 def remove_strays(group_dir: Path, keep: Sequence[str]) -> list[str]:
-    """Remove run folders of ``group_dir`` that are no longer in the group; their names."""
+    """Remove run folders of ``group_dir`` that are no longer in the group (their names are returned)
+    and the :data:`~pipeline.train.runs.RETIRED_RUN_FILES` of the kept ones (a kept folder, a persistent
+    DVC output, would otherwise carry an older version's files for good)."""
     removed: list[str] = []
     if not Path(group_dir).is_dir():
         return removed
     for child in sorted(Path(group_dir).iterdir()):
-        if child.is_dir() and child.name not in keep and not child.name.startswith("."):
+        if not child.is_dir() or child.name.startswith("."):
+            continue
+        if child.name not in keep:
             shutil.rmtree(child)
             removed.append(child.name)
+            continue
+        for name in RETIRED_RUN_FILES:
+            (child / name).unlink(missing_ok=True)
     return removed
 
 
@@ -194,24 +201,31 @@ class GroupTrainer:
 
     def __init__(self, params: Params, dataset: GoalDataset, dataset_dir: Path, out: Path, checkpoints: Path) -> None:
         self.cfg = params.section(TrainConfig, "train")
+        self.execution = self.cfg.execution
         self.workspace = params.section(Workspace, "rig.workspace", optional=True)
         self.dataset, self.dataset_dir, self.out, self.checkpoints = dataset, dataset_dir, out, checkpoints
-        self.dataset_digest = dataset_fingerprint(dataset)
+        self.dataset_digest = arrays_digest(dataset.rows)
         self.precision = self._precision()
 
     def _precision(self) -> str:
-        if self.cfg.backend != "stacked":
+        if self.execution.backend != "stacked":
             return "fp32"
         from pipeline.train.stacked import StackedConfig, resolve_precision
 
-        return resolve_precision(self.options(StackedConfig), "train.precision")
+        return resolve_precision(self.options(StackedConfig), "train.execution.precision")
 
     def options(self, cls: Any) -> Any:
-        return cls(precision=self.cfg.precision, device=self.cfg.device, torch_threads=self.cfg.torch_threads)
+        run = self.execution
+        return cls(precision=run.precision, device=run.device, torch_threads=run.torch_threads)
 
     def fingerprint(self, spec: RunSpec) -> str:
-        run = run_fingerprint(self.cfg, spec, self.workspace, self.dataset_digest)
-        return digest({"run": run, "backend": self.cfg.backend, "precision": self.precision})
+        run = run_fingerprint(self.cfg.td3plusbc, spec, self.workspace, self.dataset_digest)
+        # The execution keys that change the numbers; the others (threads, workers) never do.
+        return json_digest({"run": run, **self.numerics()})
+
+    def numerics(self) -> dict[str, str]:
+        """What of ``train.execution`` a trained run's bits depend on (with the precision resolved)."""
+        return {"backend": self.execution.backend, "precision": self.precision, "device": self.execution.device}
 
     def train(self, specs: Sequence[RunSpec], phase: str) -> None:
         todo = [s for s in specs if not reusable(self.out / s.run, self.fingerprint(s))]
@@ -222,28 +236,34 @@ class GroupTrainer:
             return
         checkpoints = self.checkpoints / phase
         workers = 1
-        if self.cfg.device == "cpu" and self.cfg.backend == "stacked":
+        if self.execution.device == "cpu" and self.execution.backend == "stacked":
             from pipeline.train.stacked.parallel import worker_layout
 
-            workers = len(worker_layout(len(todo), self.cfg.workers, self.cfg.torch_threads).parts)
+            workers = len(worker_layout(len(todo), self.execution.workers, self.execution.torch_threads).parts)
         if workers > 1:
             from pipeline.train.stacked import StackedConfig
             from pipeline.train.stacked.parallel import train_group_in_workers
 
             results = train_group_in_workers(
-                self.dataset_dir, todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig), self.cfg.workers
+                self.dataset_dir,
+                todo,
+                self.cfg.td3plusbc,
+                self.workspace,
+                checkpoints,
+                self.options(StackedConfig),
+                self.execution.workers,
             )
-        elif self.cfg.backend == "stacked":
+        elif self.execution.backend == "stacked":
             from pipeline.train.stacked import StackedConfig, train_group
 
             results = train_group(
-                [self.dataset] * len(todo), todo, self.cfg, self.workspace, checkpoints, self.options(StackedConfig)
+                [self.dataset] * len(todo), todo, self.cfg.td3plusbc, self.workspace, checkpoints, self.options(StackedConfig)
             )
         else:
             results = [train_policy(self.dataset, self.cfg, s, self.workspace, checkpoints / s.run) for s in todo]
         for spec, result in zip(todo, results, strict=True):
             self.export(spec, result)
-        if not self.cfg.keep_checkpoints:
+        if not self.execution.keep_checkpoints:
             clear_checkpoints(checkpoints)
             for sub in todo:
                 clear_checkpoints(checkpoints / sub.run)
@@ -255,7 +275,7 @@ class GroupTrainer:
 
     def export(self, spec: RunSpec, result: TrainResult) -> None:
         model_dir = self.out / spec.run
-        run_digest, digest_source = mlflow_runs.dataset_digest(self.dataset_dir)
+        run_digest, digest_source = input_digest(self.dataset_dir)
         run_params = {
             **spec.params(),
             "train": to_dict(self.cfg),  # MLflow: the execution keys too
@@ -269,11 +289,11 @@ class GroupTrainer:
                 run.log_metrics(metrics, step=int(row["step"]))
             stats_path = self.dataset_dir / STATS_FILE
             config = {
-                "train": learning_config(self.cfg),  # no execution keys: the folder is a function of what is learnt
+                "train": learning_config(self.cfg),  # train.td3plusbc: the folder is a function of what is learnt
                 "run": to_dict(spec),
                 "workspace": to_dict(self.workspace),
                 "train_group": spec.group,
-                "precision": self.precision,
+                **self.numerics(),  # and of these execution keys (in its fingerprint), not of threads or workers
                 "fingerprint": self.fingerprint(spec),
                 "dataset": {
                     "path": str(self.dataset_dir),
@@ -296,5 +316,5 @@ class GroupTrainer:
             for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):
                 run.log_artifact(model_dir / name)
         print(
-            f"{model_dir}: {result.total_steps} steps at alpha {spec.alpha:g}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s"
+            f"{model_dir}: {result.total_steps} steps at alpha {spec.fixed_alpha:g}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s"
         )

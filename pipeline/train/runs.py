@@ -18,15 +18,17 @@ Light on purpose (no torch): the report imports it.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, TypeGuard
 
-from pipeline.core.config import MATERIALS, ConfigError, check, check_range, from_mapping
+from pipeline.core.config import ConfigError, check, check_material, check_range, from_mapping
 
 STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pipeline.dataset.relabel
 
-SELECT = "select"  # experiments.<run>.alpha: chosen by train@<group> on selection goals
+Select = Literal["select"]  # experiments.<run>.alpha: chosen by train@<group> on selection goals
+SELECT: Select = "select"
+Alpha = float | Select  # a run's alpha: a number, or SELECT until pipeline.train.groups.resolve sets the chosen one
 SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: the group's alpha choice and Table I runs
 NO_SELECTION = "no selection"  # its "source" for a group without select runs
 
@@ -36,9 +38,16 @@ MODEL_FILE = "model.d3"  # d3rlpy export, for d3rlpy users
 CONFIG_FILE = "config.json"  # resolved config and provenance of the run
 METRICS_FILE = "metrics.json"  # final losses and throughput
 LOSSES_FILE = "losses.csv"  # training curves, one row per epoch
+SELECTION_GOALS_FILE = "selection_goals.json"  # a selection candidate's selection-goal metrics (pipeline.train.selection)
+RETIRED_RUN_FILES = ("train_goals.json",)  # older names of these files, removed from kept folders (groups.remove_strays)
 
 # Run, study and experiment names end up in paths and MLflow names: plain names only.
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
+
+
+def is_select(alpha: Alpha) -> TypeGuard[Select]:
+    """Whether ``alpha`` is :data:`SELECT` (chosen by the group) rather than a number."""
+    return isinstance(alpha, str) and alpha == SELECT
 
 
 def check_name(name: str, key: str) -> str:
@@ -58,16 +67,18 @@ class RunSpec:
     run: str
     material: str
     ratio: float  # augmentation ratio of its dataset (1 = none)
-    alpha: float | None  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3); None: "select"
+    alpha: Alpha  # TD3+BC regularisation (paper: 2.5 fixed, swept 1..3), or SELECT
     seed: int
     strategy: str = "intra"  # must equal the dataset's augment.strategy
     study: str = "train"  # MLflow experiment
 
     def validate(self, prefix: str = "train") -> None:
         check_name(self.run, f"{prefix}.run")
-        check(self.material in MATERIALS, f"{prefix}.material", f"must be one of {list(MATERIALS)}, got {self.material!r}")
+        check_name(self.material, f"{prefix}.material")
         check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
-        if self.alpha is not None:
+        if isinstance(self.alpha, str):
+            check(is_select(self.alpha), f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {self.alpha!r}")
+        else:
             check_range(self.alpha, f"{prefix}.alpha")
             check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0 or {SELECT!r}, got {self.alpha!r}")
         check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
@@ -81,13 +92,19 @@ class RunSpec:
 
     @property
     def selects_alpha(self) -> bool:
-        return self.alpha is None
+        return is_select(self.alpha)
+
+    @property
+    def fixed_alpha(self) -> float:
+        """Its numeric α; ValueError for a ``select`` run not yet resolved (:func:`pipeline.train.groups.resolve`)."""
+        if is_select(self.alpha):
+            raise ValueError(f"{self.run}: alpha {SELECT!r} must be resolved (pipeline.train.groups.resolve) first")
+        return float(self.alpha)
 
     def params(self) -> dict[str, Any]:
         """The run's MLflow params (the sweep axes at top level)."""
         ratio = int(self.ratio) if float(self.ratio).is_integer() else self.ratio
-        alpha = SELECT if self.alpha is None else self.alpha
-        return {"material": self.material, "ratio": ratio, "alpha": alpha, "seed": self.seed, "strategy": self.strategy}
+        return {"material": self.material, "ratio": ratio, "alpha": self.alpha, "seed": self.seed, "strategy": self.strategy}
 
 
 def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
@@ -96,16 +113,22 @@ def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
         raise ConfigError(f"{prefix}: expected a mapping, got {type(entry).__name__}")
     check("run" not in entry, f"{prefix}.run", "unknown key (the run name is the entry's key)")
     values = dict(entry)
-    if values.get("alpha") == SELECT:
-        values["alpha"] = None
-    elif "alpha" in values:
-        check(values["alpha"] is not None, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got null")
+    if "alpha" in values:
+        alpha = values["alpha"]
+        shown = "null" if alpha is None else repr(alpha)
+        usable = alpha == SELECT or (isinstance(alpha, int | float) and not isinstance(alpha, bool))
+        check(usable, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {shown}")
     return from_mapping(RunSpec, {"run": name, **values}, prefix)
 
 
-def load_experiments(raw: Any, key: str = "experiments") -> dict[str, RunSpec]:
-    """The ``experiments`` section: run name -> RunSpec, each validated."""
+def load_experiments(raw: Any, materials: Sequence[str], key: str = "experiments") -> dict[str, RunSpec]:
+    """The ``experiments`` section: run name -> RunSpec, each validated, its material one of
+    ``materials`` (:meth:`pipeline.core.config.Params.materials`)."""
     if raw is None:
         return {}
     check(isinstance(raw, Mapping), key, "must map run names to their settings")
-    return {str(name): load_run(str(name), entry, f"{key}.{name}") for name, entry in raw.items()}
+    runs: dict[str, RunSpec] = {}
+    for name, entry in raw.items():
+        run = runs[str(name)] = load_run(str(name), entry, f"{key}.{name}")
+        check_material(run.material, materials, f"{key}.{name}.material")
+    return runs

@@ -10,27 +10,24 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.core.config import ConfigError, Params, to_dict
+from pipeline.core.digests import json_digest
 from pipeline.core.errors import DataError
 from pipeline.core.files import atomic_write_json
-from pipeline.train.groups import TrainGroupConfig, digest
-from pipeline.train.runs import (
-    NO_SELECTION,
-    RunSpec,
-)
+from pipeline.train.groups import TrainGroupConfig
+from pipeline.train.runs import NO_SELECTION, SELECTION_GOALS_FILE, RunSpec
 
 log = logging.getLogger("pipeline.train")
 
 
-TRAIN_GOALS_FILE = "train_goals.json"  # <models>/<group>/<run>/train_goals.json: a candidate's train-goal metrics
+def selection_source(goal_split: str) -> str:
+    """``selection.json``'s ``source`` for an α chosen on ``goal_split`` goals: ``"val-goal evaluations"``..."""
+    return f"{goal_split}-goal evaluations"
 
 
-BY_TRAIN_GOALS = "train-goal evaluations"
-
-
-def read_train_goals(model_dir: Path, config_digest: str, goal_split: str = "train") -> dict[str, Any] | None:
+def read_selection_goals(model_dir: Path, config_digest: str, goal_split: str) -> dict[str, Any] | None:
     """A candidate's cached selection-goal metrics if they were computed with this evaluation config on this split."""
     try:
-        data = json.loads((Path(model_dir) / TRAIN_GOALS_FILE).read_text())
+        data = json.loads((Path(model_dir) / SELECTION_GOALS_FILE).read_text())
     except (OSError, ValueError):
         return None
     usable = isinstance(data, dict) and data.get("config_digest") == config_digest and data.get("goal_split") == goal_split
@@ -41,7 +38,7 @@ def choose_alpha(fixed: Sequence[RunSpec], scores: Mapping[str, float | None]) -
     """The α with the lowest mean selection-goal score over its seeds (ties: the smaller α), and every candidate."""
     by_alpha: dict[float, list[RunSpec]] = {}
     for r in fixed:
-        by_alpha.setdefault(float(r.alpha or 0.0), []).append(r)
+        by_alpha.setdefault(r.fixed_alpha, []).append(r)
     candidates: list[dict[str, Any]] = []
     for alpha in sorted(by_alpha):
         usable = {r.run: float(s) for r in by_alpha[alpha] if (s := scores.get(r.run)) is not None and math.isfinite(s)}
@@ -49,22 +46,22 @@ def choose_alpha(fixed: Sequence[RunSpec], scores: Mapping[str, float | None]) -
             {
                 "alpha": alpha,
                 "runs": sorted(r.run for r in by_alpha[alpha]),
-                "train_rmse": usable,
-                "train_rmse_mean": sum(usable.values()) / len(usable) if usable else None,
+                "selection_rmse_m_by_run": usable,
+                "selection_rmse_m_mean": sum(usable.values()) / len(usable) if usable else None,
                 "n_seeds_scored": len(usable),
             }
         )
-    scored = [c for c in candidates if c["train_rmse_mean"] is not None]
+    scored = [c for c in candidates if c["selection_rmse_m_mean"] is not None]
     if not scored:
         raise ConfigError("train group: no candidate run has a usable selection-goal RMSE; cannot select alpha")
-    best = min(scored, key=lambda c: (c["train_rmse_mean"], c["alpha"]))
+    best = min(scored, key=lambda c: (c["selection_rmse_m_mean"], c["alpha"]))
     return float(best["alpha"]), candidates
 
 
 def table_runs(fixed: Sequence[RunSpec], select: Sequence[RunSpec], alpha: float) -> list[str]:
     """Table I's runs: the fixed runs at ``alpha`` and the select runs, one per seed (first name wins), by seed."""
     kept: dict[int, str] = {}
-    at_alpha = [r for r in fixed if r.alpha is not None and math.isclose(r.alpha, alpha)]
+    at_alpha = [r for r in fixed if not r.selects_alpha and math.isclose(r.fixed_alpha, alpha)]
     for r in sorted([*at_alpha, *select], key=lambda r: (r.seed, r.selects_alpha, r.run)):
         kept.setdefault(r.seed, r.run)
     return [kept[s] for s in sorted(kept)]
@@ -77,12 +74,11 @@ def selection_record(
     select: Sequence[RunSpec],
     protocols: Sequence[str],
     choice: tuple[float, list[dict[str, Any]]] | None,
-    train_episodes: Sequence[int] = (),
+    selection_episodes: Sequence[int] = (),
     goal_split: str = "train",
 ) -> dict[str, Any]:
     """``selection.json``: the candidates' scores on the selection goals (``goal_split``: train, or val
-    where the tracked folder has a validation split), the α chosen and Table I's runs (no wall times).
-    The ``train_*`` keys name the selection goals' scores and episodes, whichever split they are."""
+    where the tracked folder has a validation split), the α chosen and Table I's runs (no wall times)."""
     strategy = (fixed or select)[0].strategy
     base = {"group": group, "material": cfg.material, "ratio": cfg.ratio, "strategy": strategy, "goal_split": goal_split}
     if choice is None:
@@ -100,11 +96,11 @@ def selection_record(
     return {
         **base,
         "protocols": list(protocols),
-        "train_episodes": list(train_episodes),
+        "selection_episodes": list(selection_episodes),
         "criterion": f"lowest mean over seeds of selection_rmse_m (mean RMSE over the protocols) on {goal_split} goals; ties: smaller alpha",
         "candidates": candidates,
         "alpha": alpha,
-        "source": f"{goal_split}-goal evaluations",  # BY_TRAIN_GOALS on training goals
+        "source": selection_source(goal_split),
         "runs": table_runs(fixed, select, alpha),
         "selected_runs": [r.run for r in select],
         "notes": [],
@@ -122,7 +118,7 @@ def selection_configs(params: Params, tracked: Path | None) -> Any:
     return EvaluationConfigs.from_params(params)
 
 
-def train_goal_scores(
+def selection_goal_scores(
     params: Params, fixed: Sequence[RunSpec], out: Path, tracked: Path | None
 ) -> tuple[dict[str, float | None], list[int], tuple[str, ...], str]:
     """Every candidate's ``selection_rmse_m`` on the selection goals (training goals, or validation goals where the
@@ -135,14 +131,14 @@ def train_goal_scores(
     cfgs = selection_configs(params, tracked)
     assert tracked is not None  # selection_configs refuses None
     split = selection_split(Path(tracked))
-    config_digest = digest(
+    config_digest = json_digest(
         {**resolved_config(cfgs.evaluate), "sim": to_dict(cfgs.sim), "rig": to_dict(cfgs.rig), "logs": to_dict(cfgs.logs)}
     )
     scores: dict[str, float | None] = {}
     episodes: list[int] = []
     for spec in fixed:
         model_dir = out / spec.run
-        cached = read_train_goals(model_dir, config_digest, split)
+        cached = read_selection_goals(model_dir, config_digest, split)
         if cached is None:
             source = trained_source(spec.run, model_dir, spec.material, read_model_info(model_dir))
             score = score_on_selection_goals(source, Path(tracked), cfgs, split=split)
@@ -150,7 +146,7 @@ def train_goal_scores(
                 "config_digest": config_digest,
                 **{k: score[k] for k in ("goal_split", "selection_rmse_m", "protocols", "goal_episodes")},
             }
-            atomic_write_json(model_dir / TRAIN_GOALS_FILE, cached)
+            atomic_write_json(model_dir / SELECTION_GOALS_FILE, cached)
         scores[spec.run] = cached["selection_rmse_m"]
         episodes = list(cached.get("goal_episodes") or episodes)
         log.info("%s: %s-goal RMSE %s", spec.run, split, cached["selection_rmse_m"])

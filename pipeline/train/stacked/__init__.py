@@ -11,7 +11,7 @@ Adam moments. Runs never influence each other.
 
 Contract
 --------
-* :func:`train_group` (``group``): datasets + run specs + ``TrainConfig`` +
+* :func:`train_group` (``group``): datasets + run specs + ``TD3PlusBCHyperparams`` +
   :class:`StackedConfig` -> one :class:`pipeline.train.d3rlpy_backend.TrainResult` per run,
   whose ``algo`` is a d3rlpy ``TD3PlusBC``: :func:`pipeline.train.export.export_model`
   writes ``model.d3`` and ``policy.pt`` as today. Checkpoints are weights-only

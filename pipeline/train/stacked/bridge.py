@@ -28,7 +28,7 @@ from d3rlpy.algos import TD3PlusBC
 from torch import nn
 
 from pipeline.core.workspace import Workspace
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import make_algo
 from pipeline.train.runs import RunSpec
 from pipeline.train.stacked.nets import StackedD2RL
@@ -126,7 +126,7 @@ def export_run(trainer: StackedTD3PlusBC, k: int, spec: RunSpec, workspace: Work
     """Run k as a d3rlpy TD3PlusBC built by ``make_algo`` (its scalers from the run's statistics), weights and
     Adam states copied in and ``grad_step`` set: ready for :func:`pipeline.train.export.export_model`."""
     with torch.random.fork_rng():  # make_algo initialises weights that are overwritten: leave the global RNG alone
-        algo = make_algo(trainer.cfg, spec, workspace, trainer.obs_mean[k], trainer.obs_std[k])
+        algo = make_algo(trainer.cfg, spec, workspace, trainer.obs_mean[k], trainer.obs_std[k], trainer.options.device)
     _check_run(trainer, algo, k)
     m = algo.impl.modules
     for net, model, index, online in _members(trainer, algo, k):
@@ -153,7 +153,7 @@ def export_run(trainer: StackedTD3PlusBC, k: int, spec: RunSpec, workspace: Work
 
 
 def init_trainer(
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     specs: Sequence[RunSpec],
     workspace: Workspace,
     obs_mean: np.ndarray,
@@ -167,16 +167,14 @@ def init_trainer(
     torch state the build left (on CUDA: seeded with the run's seed, as
     d3rlpy's CUDA draws are). The global RNGs are restored afterwards.
     """
-    alphas = [s.alpha for s in specs]
-    if any(a is None for a in alphas):
-        raise ValueError("a run with alpha 'select' must be resolved (pipeline.train.groups.resolve) before training")
-    trainer = StackedTD3PlusBC(cfg, [float(a) for a in alphas if a is not None], obs_mean, obs_std, workspace, options)
+    alphas = [s.fixed_alpha for s in specs]  # a select run must be resolved (pipeline.train.groups.resolve) first
+    trainer = StackedTD3PlusBC(cfg, alphas, obs_mean, obs_std, workspace, options)
     np_state, py_state = np.random.get_state(), random.getstate()
     try:
         with torch.random.fork_rng():
             for k, spec in enumerate(specs):
                 d3rlpy.seed(spec.seed)
-                import_run(trainer, k, make_algo(cfg, spec, workspace, obs_mean[k], obs_std[k]))
+                import_run(trainer, k, make_algo(cfg, spec, workspace, obs_mean[k], obs_std[k], trainer.options.device))
                 if trainer.device.type == "cpu":
                     trainer.generators[k].set_state(torch.get_rng_state())
                 else:

@@ -2,7 +2,7 @@
 
 Contract: :func:`train_group` takes one :class:`~pipeline.dataset.relabel.GoalDataset`
 and one :class:`~pipeline.train.runs.RunSpec` per run, the shared
-:class:`~pipeline.train.config.TrainConfig` and the :class:`StackedConfig`, and
+:class:`~pipeline.train.config.TD3PlusBCHyperparams` and the :class:`StackedConfig`, and
 returns one :class:`pipeline.train.d3rlpy_backend.TrainResult` per run whose ``algo`` is a
 d3rlpy ``TD3PlusBC`` (:func:`pipeline.train.stacked.bridge.export_run`), so
 :func:`pipeline.train.export.export_model` writes each run's folder as today.
@@ -29,12 +29,10 @@ the group starts over.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -44,22 +42,25 @@ import numpy as np
 import torch
 from d3rlpy.algos import TD3PlusBC
 
+from pipeline.core.digests import arrays_digest, json_digest
 from pipeline.core.progress import progress_bar
 from pipeline.core.workspace import Workspace
 from pipeline.dataset.relabel import GoalDataset
-from pipeline.train.checkpoints import dataset_fingerprint, load_checkpoint, read_latest, run_fingerprint, save_checkpoint
-from pipeline.train.config import TrainConfig
+from pipeline.train.checkpoints import load_checkpoint, read_latest, run_fingerprint, save_checkpoint
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import StepHook, TrainResult, TransitionSampler, observation_stats
 from pipeline.train.runs import RunSpec
 from pipeline.train.stacked.bridge import export_run, init_trainer
 from pipeline.train.stacked.options import StackedConfig, resolve_threads
 from pipeline.train.stacked.trainer import LOSS_NAMES, StackedTD3PlusBC
 
-EpochHook = Callable[[int, int, Mapping[str, float]], None]  # (run index, step, that run's epoch means)
-
 
 def group_fingerprint(
-    cfg: TrainConfig, specs: Sequence[RunSpec], workspace: Workspace, dataset_digests: Sequence[str], trainer: StackedTD3PlusBC
+    cfg: TD3PlusBCHyperparams,
+    specs: Sequence[RunSpec],
+    workspace: Workspace,
+    dataset_digests: Sequence[str],
+    trainer: StackedTD3PlusBC,
 ) -> str:
     """What a group checkpoint must match: every run's fingerprint, in order, and the numerics."""
     what = {
@@ -68,7 +69,7 @@ def group_fingerprint(
         "device": trainer.device.type,
         "compile": trainer.options.compile,  # inductor may reorder float operations
     }
-    return hashlib.md5(json.dumps(what, sort_keys=True).encode()).hexdigest()
+    return json_digest(what)  # every value is JSON: the same bytes as plain json.dumps
 
 
 class _Checkpointable:
@@ -154,12 +155,10 @@ def _checkpoint_state(
 def _train(
     datasets: Sequence[GoalDataset],
     specs: Sequence[RunSpec],
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     workspace: Workspace,
     checkpoints: Path,
     options: StackedConfig | None,
-    checkpoint_meta: Mapping[str, Any] | None,
-    on_epoch: EpochHook | None,
     after_step: StepHook | None,
     until: int,
 ) -> _Session:
@@ -178,7 +177,7 @@ def _train(
         return init_trainer(cfg, specs, workspace, obs_mean, obs_std, options)
 
     trainer = fresh()
-    digests = [dataset_fingerprint(ds) for ds in datasets]
+    digests = [arrays_digest(ds.rows) for ds in datasets]
     fingerprint = group_fingerprint(cfg, specs, workspace, digests, trainer)
     rngs = [np.random.default_rng(spec.seed) for spec in specs]
     state = load_group_checkpoint(checkpoints, fingerprint, trainer)
@@ -192,7 +191,7 @@ def _train(
             rng.bit_generator.state = s
         history = [list(h) for h in state["history"]]
         wall_before = float(state.get("wall_s", 0.0))
-    meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
+    meta = {"fingerprint": fingerprint}
     step = start_step = trainer.grad_step
     epoch: list[torch.Tensor] = []
     last: list[dict[str, float]] = [{} for _ in specs]
@@ -211,8 +210,6 @@ def _train(
             last = _epoch_means(epoch)
             for k, means in enumerate(last):
                 history[k].append({"step": step, **means, "time_steps_per_s": rate})
-                if on_epoch is not None:
-                    on_epoch(k, step, history[k][-1])
             epoch, epoch_t0, epoch_step0 = [], now, step
         if step % cfg.checkpoint_every_steps == 0 and step < cfg.n_steps:
             state = _checkpoint_state(rngs, history, range(len(specs)), wall_before + time.perf_counter() - t0)
@@ -227,22 +224,17 @@ def _train(
 def train_group(
     datasets: Sequence[GoalDataset],
     specs: Sequence[RunSpec],
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     workspace: Workspace,
     checkpoints: Path,
     options: StackedConfig | None = None,
-    checkpoint_meta: Mapping[str, Any] | None = None,
-    on_epoch: EpochHook | None = None,
     after_step: StepHook | None = None,
 ) -> list[TrainResult]:
     """Train (or resume) every run for ``cfg.n_steps`` gradient steps in total; one result per run, in order.
 
-    ``on_epoch(k, step, means)`` is called for every run at every committed
-    epoch (the stage logs MLflow metrics there); ``checkpoint_meta`` goes
-    into ``latest.json``; ``after_step(step)`` runs after every step and
-    any checkpoint of it (tests inject failures through it).
+    ``after_step(step)`` runs after every step and any checkpoint of it (tests inject failures through it).
     """
-    run = _train(datasets, specs, cfg, workspace, checkpoints, options, checkpoint_meta, on_epoch, after_step, cfg.n_steps)
+    run = _train(datasets, specs, cfg, workspace, checkpoints, options, after_step, cfg.n_steps)
     step, trainer = run.trainer.grad_step, run.trainer
     rate = (step - run.start_step) / run.elapsed if run.elapsed > 0 and step > run.start_step else 0.0
     return [
@@ -263,13 +255,12 @@ def train_group(
 def split_group(
     datasets: Sequence[GoalDataset],
     specs: Sequence[RunSpec],
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     workspace: Workspace,
     checkpoints: Path,
     at_step: int,
     parts: Sequence[tuple[Sequence[int], Path]],
     options: StackedConfig | None = None,
-    checkpoint_meta: Mapping[str, Any] | None = None,
     after_step: StepHook | None = None,
 ) -> int:
     """Train (or resume) the group up to ``at_step``, then hand it on in ``parts``: (run indices, folder).
@@ -284,7 +275,7 @@ def split_group(
     """
     if not 0 < at_step < cfg.n_steps or at_step % cfg.n_steps_per_epoch:
         raise ValueError(f"at_step={at_step} must be a multiple of n_steps_per_epoch={cfg.n_steps_per_epoch} below n_steps")
-    run = _train(datasets, specs, cfg, workspace, checkpoints, options, checkpoint_meta, None, after_step, at_step)
+    run = _train(datasets, specs, cfg, workspace, checkpoints, options, after_step, at_step)
     options = options or StackedConfig()
     head = read_latest(Path(checkpoints))
     if head is None or head.get("step") != at_step:  # at_step off the checkpoint interval: a rerun starts here
@@ -304,6 +295,5 @@ def split_group(
         done = read_latest(Path(folder))
         if done is not None and done.get("fingerprint") == fingerprint and int(done.get("step", -1)) >= at_step:
             continue
-        meta = {**(checkpoint_meta or {}), "fingerprint": fingerprint}
-        save_group_checkpoint(Path(folder), sub, run.checkpoint_state(runs), meta)
+        save_group_checkpoint(Path(folder), sub, run.checkpoint_state(runs), {"fingerprint": fingerprint})
     return run.start_step

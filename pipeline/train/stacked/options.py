@@ -1,7 +1,7 @@
 """Execution options of the stacked trainer: device, precision, threads, ``torch.compile``.
 
 These choose *how* a group of runs is computed, not *what* is learnt
-(:class:`pipeline.train.config.TrainConfig` and :class:`pipeline.train.runs.RunSpec` hold
+(:class:`pipeline.train.config.TD3PlusBCHyperparams` and :class:`pipeline.train.runs.RunSpec` hold
 that). Precision is the exception that changes numbers: bf16 autocast runs
 the matrix products in bfloat16 (fp32 weights, optimiser, batch norm and
 losses), so the resolved precision is part of a group's checkpoint

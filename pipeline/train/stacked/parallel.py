@@ -4,7 +4,7 @@ Why processes and not threads: a bf16 stacked update costs about the same
 per run whatever the group size K (47-48 run-steps/s on one thread for
 K = 1, 3 and 9, ``benchmarks/train_speed_stacked.py``), and its small
 elementwise kernels (batch norm, dropout, casts, Adam) scale poorly over
-intra-op threads. So ``train.workers: 2`` on 2 cores trains two halves of
+intra-op threads. So ``train.execution.workers: 2`` on 2 cores trains two halves of
 the group, each on one thread, about twice as fast as one process on both.
 
 What a run learns does not depend on the split: a run trained alone or
@@ -59,7 +59,7 @@ import numpy as np
 
 from pipeline.core.errors import DataError
 from pipeline.core.workspace import Workspace
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import TrainResult
 from pipeline.train.runs import RunSpec
 from pipeline.train.stacked.options import StackedConfig, available_cores
@@ -89,7 +89,7 @@ class PartJob:
     index: int
     dataset_dir: str
     specs: tuple[RunSpec, ...]
-    cfg: TrainConfig
+    cfg: TD3PlusBCHyperparams
     workspace: Workspace
     checkpoints: str
     options: StackedConfig
@@ -173,7 +173,7 @@ def _rebuild(job: PartJob, spec: RunSpec, result: TrainResult, stats: Stats) -> 
     from pipeline.train.d3rlpy_backend import make_algo
 
     with torch.random.fork_rng():  # make_algo initialises weights that are overwritten: leave the global RNG alone
-        algo = make_algo(job.cfg, spec, job.workspace, *stats)
+        algo = make_algo(job.cfg, spec, job.workspace, *stats, job.options.device)
     algo.load_model(str(Path(job.export_dir) / f"{spec.run}.pt"))
     algo.set_grad_step(result.total_steps)
     return replace(result, algo=algo)
@@ -190,7 +190,7 @@ def hands_over(parts: Sequence[range]) -> bool:
     return len(parts) == 2 and len(parts[0]) == len(parts[1]) + 1 > 1
 
 
-def handover_step(cfg: TrainConfig) -> int | None:
+def handover_step(cfg: TD3PlusBCHyperparams) -> int | None:
     """Where an odd group's larger part hands its last run on: the multiple of the epoch and checkpoint
     intervals nearest half of ``n_steps``; ``None`` when none lies strictly inside (too few steps to split)."""
     unit = math.lcm(cfg.n_steps_per_epoch, cfg.checkpoint_every_steps)
@@ -220,7 +220,7 @@ def worker_layout(n_runs: int, workers: int, torch_threads: int) -> WorkerLayout
 def train_group_in_workers(
     dataset_dir: Path,
     specs: list[RunSpec],
-    cfg: TrainConfig,
+    cfg: TD3PlusBCHyperparams,
     workspace: Workspace,
     checkpoints: Path,
     options: StackedConfig,

@@ -54,7 +54,7 @@ from d3rlpy.dataset import TransitionMiniBatch
 
 from pipeline.core.mdp import ACTION_DIM, OBS_DIM
 from pipeline.core.workspace import Workspace
-from pipeline.train.config import TrainConfig
+from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.stacked.nets import StackedD2RL, relu_bn_dropout
 from pipeline.train.stacked.options import StackedConfig, resolve_device, resolve_precision
 
@@ -67,7 +67,7 @@ class StackedTD3PlusBC:
 
     def __init__(
         self,
-        cfg: TrainConfig,
+        cfg: TD3PlusBCHyperparams,
         alphas: Sequence[float],
         obs_mean: np.ndarray,
         obs_std: np.ndarray,
@@ -107,8 +107,12 @@ class StackedTD3PlusBC:
         # the moments, 2.8x faster, 1e-7 apart, so only where bf16 has given up bit equality anyway.
         fast = self.precision == "bf16"
         betas = (cfg.adam_betas[0], cfg.adam_betas[1])
-        self.actor_optim = torch.optim.Adam(adam_groups(self.policy, fast), lr=cfg.actor_lr, betas=betas, eps=cfg.adam_eps)
-        self.critic_optim = torch.optim.Adam(adam_groups(self.critics, fast), lr=cfg.critic_lr, betas=betas, eps=cfg.adam_eps)
+        self.actor_optim = torch.optim.Adam(
+            adam_groups(self.policy, fast), lr=cfg.actor_learning_rate, betas=betas, eps=cfg.adam_eps
+        )
+        self.critic_optim = torch.optim.Adam(
+            adam_groups(self.critics, fast), lr=cfg.critic_learning_rate, betas=betas, eps=cfg.adam_eps
+        )
         self.generators = [torch.Generator(device=dev) for _ in range(k)]
         self._half_rows = half_dropout_rows(dev)
         self.grad_step = 0
