@@ -83,7 +83,7 @@ collect:                      # pipeline/collect/collection.py CollectConfig (pa
   camera: true                # false: no camera topics, ~4x faster (for track.source: ground_truth; profiles/data_curve.yaml)
   progress: true
 
-ingest:                       # pipeline/ingest/ingestion.py IngestConfig
+ingest:                       # pipeline/ingest/config.py IngestConfig
   fps: 10.0                   # the paper down-samples 20 Hz to 10 Hz
   n_test_episodes: 40         # held-out test pool: the last episodes (paper: last 10), large enough
                               # for balanced straight/convex/concave sequences

@@ -1,8 +1,23 @@
-"""Shared fixtures: a copy of the repository's ``params.yaml`` with overrides.
+"""Shared fixtures, the test tiers and the order modules run in.
 
 Tests that run a stage CLI get their own ``params.yaml`` in ``tmp_path`` and a
 SQLite MLflow store there (``MLFLOW_TRACKING_URI``), so the repository's
 ``mlflow.db`` is never touched.
+
+Tiers (``bash scripts/test.sh fast|all``, docs/benchmarks.md for their times):
+
+* ``fast`` is ``-m "not slow"`` with :data:`FAST_TIER` set: stages are called
+  in-process (``run_stage(main, argv)``), training runs tens of steps at most,
+  and :func:`_fast_tier_guard` fails any test that starts a Python process (a
+  stage subprocess, a ``multiprocessing`` worker, DVC) or renders a camera
+  image: such a test is marked ``slow``.
+* ``all`` runs everything, the tiny end-to-end ``dvc repro`` and the Ray
+  cluster included.
+
+Order (:func:`pytest_collection_modifyitems`, with ``--no-loadscope-reorder``):
+the long modules first, while the tiny baseline builds in the background at a
+higher priority than the workers; then the modules that copy the baseline; the
+quick ones last, to fill the end, so that the two workers end together.
 """
 
 from __future__ import annotations
@@ -74,6 +89,43 @@ def shared_baseline_dir(config: pytest.Config) -> Path:
 
 _BUILDER: list[subprocess.Popen] = []
 
+FAST_TIER = os.environ.get("PIPELINE_TEST_TIER") == "fast"
+
+# The order modules are handed to the workers in (measured times: docs/benchmarks.md, "Test suite"):
+# the long modules first, longest first, while the tiny baseline builds (6 to 8 min); then the
+# modules that copy the baseline, longest first, which it is done by then (a worker that waited on
+# it would leave a core idle); a module not listed runs after these, in file order, and fills the
+# end. Measured on one machine: this order 13.7 min, the baseline modules right after the two
+# longest ones 17.2 min (both workers waited on the build).
+LONG_MODULES = (
+    "test_train_group.py",
+    "test_collect.py",
+    "test_report.py",
+    "test_ingest.py",
+    "test_train.py",
+    "test_track_stage.py",
+    "test_stacked.py",
+    "test_evaluate.py",
+    "test_cli.py",
+    "test_sim.py",
+    "test_experiment.py",
+)
+BASELINE_MODULES = ("test_cluster.py", "test_pipeline_e2e.py", "test_dvc_experiments.py")
+WORKER_NICENESS = 5  # the workers' niceness while the baseline builds at the default (0)
+
+
+def _module_rank(item: pytest.Item) -> tuple[int, int]:
+    name = item.path.name
+    for rank, modules in enumerate((LONG_MODULES, BASELINE_MODULES)):
+        if name in modules:
+            return rank, modules.index(name)
+    return 2, 0
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The order above (a stable sort: each module's tests keep their file order)."""
+    items.sort(key=_module_rank)
+
 
 def pytest_collection_finish(session: pytest.Session) -> None:
     """Start building the tiny baseline in the background as soon as one selected test needs it
@@ -95,6 +147,74 @@ def pytest_collection_finish(session: pytest.Session) -> None:
             start_new_session=True,
         )  # fmt: skip
     )
+    _lower_worker_priority()
+
+
+def _lower_worker_priority() -> None:
+    """The workers yield the CPU to the baseline build (started before this, at the default niceness):
+    it is the longest single job of the run and every baseline module waits on it. Each worker lowers
+    only itself (a process cannot raise its priority back without privileges, so this lasts the run)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.nice(WORKER_NICENESS)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Workers other than the first lower their priority too (the first does so after it starts the
+    build), when the run will build the baseline: known here only from the selected tier."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker and worker != "gw0" and not FAST_TIER and "not slow" not in (config.option.markexpr or ""):
+        os.nice(WORKER_NICENESS)
+
+
+class FastTierViolation(RuntimeError):
+    """A test of the fast tier started a Python process or rendered: mark it ``slow``."""
+
+
+def _is_python_process(args: Any) -> bool:
+    argv = [args] if isinstance(args, (str, os.PathLike)) else list(args or [])
+    first = Path(str(argv[0])).name if argv else ""
+    return first.startswith("python") or first in ("dvc", "mlflow", "ray") or str(argv[0]) == sys.executable
+
+
+_GUARDED: list[bool] = []
+_RUNNING: list[str] = ["(before the first test)"]  # then the node id of the test being set up, run or torn down
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    if FAST_TIER and not _GUARDED:  # at the first test of a process that runs tests (never xdist's controller)
+        _install_fast_tier_guard()
+        _GUARDED.append(True)
+    _RUNNING.append(item.nodeid)
+    try:
+        return (yield)
+    finally:
+        _RUNNING.pop()
+
+
+def _install_fast_tier_guard() -> None:
+    """The fast tier's rule, from the first test on (module fixtures included): a Python subprocess,
+    a ``multiprocessing`` process or a camera render raises :class:`FastTierViolation`."""
+    import multiprocessing.process
+
+    from pipeline.rig import sim
+
+    popen_init = subprocess.Popen.__init__
+
+    def popen(self: subprocess.Popen, args: Any, *a: Any, **k: Any) -> None:
+        if _is_python_process(args):
+            raise FastTierViolation(f"fast tier: {_RUNNING[-1]} starts {args!r}; mark it slow")
+        popen_init(self, args, *a, **k)
+
+    def start(self: multiprocessing.process.BaseProcess) -> None:
+        raise FastTierViolation(f"fast tier: {_RUNNING[-1]} starts a process ({self.name}); mark it slow")
+
+    def render(self: sim.RgbdRenderer, *a: Any, **k: Any) -> None:
+        raise FastTierViolation(f"fast tier: {_RUNNING[-1]} renders a camera image; mark it slow")
+
+    subprocess.Popen.__init__ = popen  # type: ignore[method-assign]
+    multiprocessing.process.BaseProcess.start = start  # type: ignore[method-assign]
+    sim.RgbdRenderer.__init__ = render  # type: ignore[method-assign]
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -238,6 +238,7 @@ def test_read_dataset_rejects_mismatched_npz(tmp_path: Path, tracked_dir: Path) 
         read_dataset(out)
 
 
+@pytest.mark.slow
 def test_stage_cli_writes_dataset_stats_config(
     tracked_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

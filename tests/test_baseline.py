@@ -129,6 +129,7 @@ def test_config_errors_name_the_key() -> None:
         from_mapping(BaselineConfig, {"gian": 1.0}, "baseline")
 
 
+@pytest.mark.slow
 def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from pipeline.edges import mlflow_runs
     from pipeline.edges.rerun_viz import rrd_entities
@@ -155,6 +156,7 @@ def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytes
     assert runs[0].data.metrics["eval_sim/rmse_mean"] == pytest.approx(m["rmse_mean"])
 
 
+@pytest.mark.slow
 def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

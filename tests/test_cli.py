@@ -81,6 +81,7 @@ def _commands(root: Path, tracked: Path, tag: str) -> list[list[str]]:
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_stages_in_a_terminal_show_progress_and_no_gym_banner(stage_inputs: tuple[Path, Path], tmp_path: Path) -> None:
     root, tracked = stage_inputs
     augment, train = _commands(root, tracked, "tty")
@@ -92,6 +93,7 @@ def test_stages_in_a_terminal_show_progress_and_no_gym_banner(stage_inputs: tupl
     assert "step/s" in drawn or "s/step" in drawn  # the train bar shows its rate
 
 
+@pytest.mark.slow
 def test_stages_in_a_pipe_show_no_bar_and_no_gym_banner(stage_inputs: tuple[Path, Path], tmp_path: Path) -> None:
     root, tracked = stage_inputs
     for cmd in _commands(root, tracked, "pipe"):
@@ -104,6 +106,7 @@ def test_stages_in_a_pipe_show_no_bar_and_no_gym_banner(stage_inputs: tuple[Path
     assert (root / "models-pipe" / "soft-2" / "soft-2x-a2p5-s0" / "policy.pt").is_file()  # <out>/<run>/
 
 
+@pytest.mark.slow
 def test_other_warnings_still_show(tmp_path: Path) -> None:
     """Only gym's notice is dropped: a warning raised after importing the pipeline still reaches stderr."""
     code = "import pipeline.train.d3rlpy_backend, warnings; warnings.warn('a different warning')"

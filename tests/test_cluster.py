@@ -109,6 +109,7 @@ def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:
     assert out.read_text().splitlines() == ["sweep: a: run on node eeeeeeee (attempt 2)", "sweep: b: queued"]
 
 
+@pytest.mark.slow
 def test_watchdog_takes_the_group_down_with_its_starter() -> None:
     """The starter (standing in for a Ray worker) dies without cleaning up; its command's group goes too."""
     code = (
@@ -137,6 +138,7 @@ def test_watchdog_takes_the_group_down_with_its_starter() -> None:
             os.killpg(pgid, signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_plan_refuses_what_the_nodes_could_not_run(tmp_path: Path) -> None:
     from pipeline.cluster.driver import SweepOptions, plan_sweep
 

@@ -50,6 +50,7 @@ from pipeline.collect.collection import (
 )
 from pipeline.core.config import load_section
 from pipeline.core.errors import DataError
+from pipeline.edges.cli import run_stage
 from pipeline.rawlog.contract import LogConfig
 from pipeline.rig.robot import RigConfig
 from pipeline.rig.sim import SimConfig
@@ -223,6 +224,7 @@ def test_sampled_targets_are_inside_the_workspace_and_feasible(cfg: Configs) -> 
 # -- a real collection ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     out, summary = collection
     manifest = json.loads((out / "collect.json").read_text())
@@ -251,6 +253,7 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     assert names == ["collect.json"] + [f"episode_{k:06d}.{ext}" for k in range(N_EPISODES) for ext in ("mcap", "state.npz")]
 
 
+@pytest.mark.slow
 def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg: Configs) -> None:
     out, summary = collection
     topics = cfg.logs.topics
@@ -352,6 +355,7 @@ def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg
         previous_end = {"t": by_topic[topics.left_pose][-1][0], "pose": by_topic[topics.left_pose][-1][1].pose}
 
 
+@pytest.mark.slow
 def test_same_seed_same_messages_other_seed_differs(
     collection: tuple[Path, dict], other_seed: Path, cfg: Configs, tmp_path: Path
 ) -> None:
@@ -367,6 +371,7 @@ def test_same_seed_same_messages_other_seed_differs(
     assert json.loads(event["data"])["mode"] != "right"  # the other seed starts with another mode
 
 
+@pytest.mark.slow
 def test_without_camera_the_same_episodes_minus_the_camera_topics(
     collection: tuple[Path, dict], cfg: Configs, tmp_path: Path
 ) -> None:
@@ -393,6 +398,7 @@ def _run_stage(params: Path, out: Path, env: dict[str, str], material: str = "so
     )
 
 
+@pytest.mark.slow
 def test_sigterm_mid_episode_then_resume_gives_identical_messages(
     collection: tuple[Path, dict], other_seed: Path, small_params: Path, cfg: Configs, stage_env: dict[str, str], tmp_path: Path
 ) -> None:
@@ -464,6 +470,7 @@ def two_sessions(tmp_path_factory: pytest.TempPathFactory, cfg: Configs) -> Path
     return out
 
 
+@pytest.mark.slow
 def test_two_workers_write_the_same_bytes_as_one(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
     seen: list[tuple[int, int]] = []
     summary = collect(
@@ -490,6 +497,7 @@ def test_two_workers_write_the_same_bytes_as_one(two_sessions: Path, cfg: Config
     assert summary["episodes"] == manifest["episodes"]
 
 
+@pytest.mark.slow
 def test_a_session_starts_straight_and_chains_inside(two_sessions: Path, collection: tuple[Path, dict], cfg: Configs) -> None:
     topics = cfg.logs.topics
     episodes = {}
@@ -519,6 +527,7 @@ def test_a_session_starts_straight_and_chains_inside(two_sessions: Path, collect
         assert decoded[name] == single[name]
 
 
+@pytest.mark.slow
 def test_each_session_resumes_after_its_own_last_finished_episode(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
     out = tmp_path / "raw"
     shutil.copytree(two_sessions, out)
@@ -556,6 +565,7 @@ def test_each_session_resumes_after_its_own_last_finished_episode(two_sessions: 
     assert gt[3][0] == gt[0][0]  # session 1 starts straight at episode 3
 
 
+@pytest.mark.slow
 def test_fewer_sessions_keep_what_is_still_valid(
     two_sessions: Path, collection: tuple[Path, dict], cfg: Configs, tmp_path: Path
 ) -> None:
@@ -568,6 +578,7 @@ def test_fewer_sessions_keep_what_is_still_valid(
     assert _files(out) == _files(collection[0])
 
 
+@pytest.mark.slow
 def test_a_failing_session_is_an_error_naming_it_and_loses_nothing(two_sessions: Path, cfg: Configs, tmp_path: Path) -> None:
     out = tmp_path / "raw"
     shutil.copytree(two_sessions, out)
@@ -624,19 +635,27 @@ def test_bad_params_fail_before_any_simulation(
     tmp_path: Path,
     write_params: Callable[..., Path],
     stage_env: dict[str, str],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
+    """In-process, as ``python -m stages.collect`` runs it (``run_stage``): the one error line, exit 2."""
+    from stages import collect as collect_stage
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", stage_env["MLFLOW_TRACKING_URI"])
     params = write_params(tmp_path, {**SMALL, **overrides})
     out = tmp_path / "raw"
-    result = _run_stage(params, out, stage_env, material)
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert lines[-1].startswith(f"error: {key}: "), result.stderr
-    assert "Traceback" not in result.stderr
+    code = run_stage(collect_stage.main, ["--params", str(params), "--material", material, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith(f"error: {key}: "), err
+    assert "Traceback" not in err
     assert not out.exists()  # nothing written
     assert not (tmp_path / "mlruns").exists()  # and no MLflow run started
 
 
 @pytest.mark.parametrize("material", ["soft", "elastic"])
+@pytest.mark.slow
 def test_inversion_sequence_inverts_the_curvature(material: str) -> None:
     """The predetermined semi-random sequence flips the sign of the bow (paper §III-C)."""
     from pipeline.collect.collection import inversion_sequence

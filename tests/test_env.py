@@ -8,6 +8,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 from pipeline.core.shape import rmse
@@ -48,6 +49,7 @@ def test_goal_from_options() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_registered_env_passes_gymnasium_check_env() -> None:
     env = gym.make(ENV_ID, material="soft")
     assert isinstance(env.unwrapped, DloShapeEnv) and env.unwrapped.material == "soft"
@@ -60,6 +62,7 @@ def test_registered_env_passes_gymnasium_check_env() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_make_by_module_path_in_a_fresh_interpreter() -> None:
     # gymnasium 1.0 has no entry-point plugins: "module:id" imports the registering module.
     code = (

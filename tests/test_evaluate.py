@@ -54,6 +54,7 @@ def trained(model: Path, name: str = "soft-aug8-s0") -> PolicySource:
 # --------------------------------------------------------------------------- sim mode end to end
 
 
+@pytest.mark.slow
 def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Path, tracked: Path, model: Path) -> None:
     cfg = tiny_cfg()
     paths = out_paths(tmp_path, tracked)
@@ -158,6 +159,7 @@ def test_sim_evaluation_scores_its_logs_and_writes_metrics_and_rrd(tmp_path: Pat
     assert "/summary" in rows
 
 
+@pytest.mark.slow
 def test_robot_mode_tracks_camera_frames_and_scores_the_tracked_shape(tmp_path: Path, tracked: Path, model: Path) -> None:
     """Fig. 2 loop plumbing with an injected tracker (the simulator's state, offset 2 mm in x)."""
     cfg = tiny_cfg(protocols=["paper"])
@@ -206,6 +208,7 @@ def _tracking_available() -> bool:
 
 
 @pytest.mark.skipif(not _tracking_available(), reason="pipeline.tracking not importable")
+@pytest.mark.slow
 def test_robot_mode_with_the_project_tracker(tmp_path: Path, tracked: Path, model: Path) -> None:
     from pipeline.evaluation.rollout import load_online_tracker
 
@@ -221,6 +224,7 @@ def test_robot_mode_with_the_project_tracker(tmp_path: Path, tracked: Path, mode
 # --------------------------------------------------------------------------- stage CLI + MLflow
 
 
+@pytest.mark.slow
 def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
     tmp_path: Path, tracked: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -275,6 +279,7 @@ def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
 # --------------------------------------------------------------------------- bad inputs
 
 
+@pytest.mark.slow
 def test_stage_with_a_missing_policy_fails_cleanly(tmp_path: Path, tracked: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from stages import evaluate_sim
 
@@ -334,6 +339,7 @@ def _log_bytes(log_dir: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(log_dir.glob("*.mcap"))}
 
 
+@pytest.mark.slow
 def test_workers_change_wall_time_only_sim(tmp_path: Path, tracked: Path, model: Path) -> None:
     """The same sequences in 1 and 2 worker processes: byte-identical logs and the same metrics file."""
     from pipeline.evaluation.policies import trained_source
@@ -360,6 +366,7 @@ def test_workers_change_wall_time_only_sim(tmp_path: Path, tracked: Path, model:
     assert metrics1 == metrics2 and "workers" not in metrics1["config"]["evaluate"]
 
 
+@pytest.mark.slow
 def test_workers_change_wall_time_only_robot(tmp_path: Path, tracked: Path, model: Path) -> None:
     """Robot mode (rendering, depth noise, the project's online tracker) in 1 and 2 workers."""
     from pipeline.evaluation.policies import trained_source
@@ -378,6 +385,7 @@ def test_workers_change_wall_time_only_robot(tmp_path: Path, tracked: Path, mode
     assert logs[1] == logs[2]
 
 
+@pytest.mark.slow
 def test_a_failing_worker_stops_the_evaluation_with_its_error(tmp_path: Path, tracked: Path) -> None:
     """A policy file that is not TorchScript: the workers' error reaches the caller; nothing is written."""
     from pipeline.evaluation.policies import trained_source

@@ -111,6 +111,7 @@ def test_pose_oracle_returns_the_end_poses_of_the_active_goals_episode(tracked: 
         reference_source("oracle", "soft")
 
 
+@pytest.mark.slow
 def test_reference_policies_on_the_protocol(tmp_path: Path, tracked: Path) -> None:
     """A real rollout of each: do_nothing holds the start, the oracle commands each goal's end poses."""
     cfgs = tiny_configs(n_random_sequences=0)

@@ -215,6 +215,7 @@ def test_malformed_goals_name_the_episode(tmp_path: Path) -> None:
         load_goal_pool(missing, 0.01)
 
 
+@pytest.mark.slow
 def test_the_light_modules_import_no_simulator_camera_or_network_code() -> None:
     """The report and viz import config, protocol and scoring: they must stay light."""
     code = (

@@ -49,6 +49,7 @@ def read_ids(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 GRID = BaselineGrid(k_per_m=(1.0, 10.0), gain=(0.5, 2.0))
 
 
+@pytest.mark.slow
 def test_tuning_evaluates_the_grid_on_selection_goals_only(tmp_path: Path, tracked: Path, read_ids: list[int]) -> None:
     """Without a split.val the selection goals are the training goals: no test episode is opened."""
     cfgs = tiny_configs(selection_protocols=["paper", "inversion"])
@@ -74,6 +75,7 @@ def test_tuning_evaluates_the_grid_on_selection_goals_only(tmp_path: Path, track
     assert (tuned.k, tuned.gain, tuned.damping) == (best["k_per_m"], best["gain"], cfg.damping)
 
 
+@pytest.mark.slow
 def test_tuning_uses_the_validation_goals_where_there_are_some(tmp_path: Path, read_ids: list[int]) -> None:
     """With a split.val (ingest.n_val_episodes > 0) the grid is scored on the validation goals: the
     training episodes are garbage on disk too, and neither they nor the test ones are opened."""
@@ -105,6 +107,7 @@ def test_the_selection_split_is_val_only_where_the_folder_lists_validation_episo
         protocol.selection_split(folder)
 
 
+@pytest.mark.slow
 def test_select_stage_then_baseline_with_the_selection(
     tmp_path: Path, tracked: Path, read_ids: list[int], monkeypatch: pytest.MonkeyPatch
 ) -> None:

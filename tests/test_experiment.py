@@ -43,6 +43,7 @@ def _dataset(tmp_path: Path) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_environment_tags_reach_every_stage_run(store: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """$PIPELINE_MLFLOW_TAGS (a cluster task's node record) tags the run from its start; junk is a named error."""
     monkeypatch.setenv(mlflow_runs.RUN_TAGS_ENV, '{"cluster.node_id": "abc", "cluster.attempt": 2}')
@@ -205,6 +206,7 @@ _WORKER = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_processes_log_to_one_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # A fresh store: both workers also race to create and migrate it.
     store = f"sqlite:///{tmp_path / 'fresh' / 'mlflow.db'}"
@@ -248,6 +250,7 @@ def test_reopen_run_continues_it_or_starts_a_new_one(store: str) -> None:
     assert fresh.run_id not in (None, first.run_id, "0" * 32)
 
 
+@pytest.mark.slow
 def test_sigkilled_stage_run_is_marked_killed_on_next_start(store: str, tmp_path: Path) -> None:
     """A SIGKILLed stage cannot close its MLflow run; the next start of that stage does,
     and leaves a RUNNING run of a live process alone."""

@@ -70,6 +70,7 @@ def test_staged_dir_swaps_in_only_on_success(tmp_path: Path) -> None:
     assert [p.name for p in target.iterdir()] == ["c.parquet"]
 
 
+@pytest.mark.slow
 def test_a_killed_runs_staging_folder_is_removed_by_the_next_run_but_a_live_one_is_kept(tmp_path: Path) -> None:
     import signal
     import subprocess

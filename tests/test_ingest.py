@@ -285,6 +285,7 @@ def test_rosbags_written_bag_ingests_to_the_same_episodes(tmp_path: Path) -> Non
         assert pq.read_table(pa_).equals(pq.read_table(pb_))
 
 
+@pytest.mark.slow
 def test_stage_cli_reports_one_line_error_and_leaves_no_partial_output(tmp_path: Path, mlflow_env: dict) -> None:
     src = tmp_path / "raw"
     src.mkdir()
@@ -342,6 +343,7 @@ def test_failed_reingest_leaves_the_old_output_intact_and_consistent(tmp_path: P
     assert_consistent(out)
 
 
+@pytest.mark.slow
 def test_sigkilled_reingest_of_another_material_leaves_the_old_output_and_a_rerun_replaces_it_whole(
     tmp_path: Path, mlflow_env: dict[str, str]
 ) -> None:
@@ -547,6 +549,7 @@ def test_empty_and_non_mcap_files_are_counted_and_summarised_in_one_line(tmp_pat
     ]
 
 
+@pytest.mark.slow
 def test_stage_cli_tells_what_was_skipped_and_renumbered(tmp_path: Path, mlflow_env: dict[str, str]) -> None:
     src, out = tmp_path / "raw", tmp_path / "out"
     write_log(src / "day1.mcap", [0, 1], start_ns=DAY_NS)
@@ -581,6 +584,7 @@ def test_rosbag2_metadata_naming_a_missing_file_is_one_line_naming_it(tmp_path: 
 
 
 @pytest.mark.parametrize("case", ["bag file missing", "output is a file", "output read-only"])
+@pytest.mark.slow
 def test_stage_cli_input_and_environment_problems_are_one_line_naming_the_path(
     tmp_path: Path, mlflow_env: dict[str, str], case: str
 ) -> None:

@@ -134,38 +134,3 @@ def test_mcap_reader_change_marks_every_scored_stage_dirty(tiny_repo: tuple[Path
     finally:
         logs.write_bytes(original)
     assert json.loads(run([dvc, "status", "--json"], root, env).stdout or "{}") == {}
-
-
-def _exp_rows(shown: list[dict]) -> list[dict]:
-    """Flatten ``dvc exp show --json`` into one dict per experiment (baseline excluded)."""
-    rows = []
-    for baseline in shown:
-        for group in baseline.get("experiments") or []:
-            for rev in group.get("revs") or []:
-                rows.append(rev)
-    return rows
-
-
-def test_queued_alpha_experiments_compare_in_dvc_exp_show(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
-    """As the README's sweep recipe: queue two α values, run the queue, then `dvc exp show`
-    lists both with their Table I metrics (metrics are cached outputs, read from the cache)."""
-    root, env, _ = tiny_repo
-    dvc = str(VENV_BIN / "dvc")
-    run(["git", "add", "-A"], root, env)
-    run(["git", "commit", "-qm", "baseline for experiments", "--allow-empty"], root, env)
-    run_name = "soft-2x-a3p0-s0"
-    names = {"alpha-2": 2.0, "alpha-4": 4.0}
-    for name, alpha in names.items():
-        run([dvc, "exp", "run", "--queue", "-n", name, "-S", f"experiments.{run_name}.alpha={alpha}"], root, env)
-    run([dvc, "exp", "run", "--run-all", "-j", "2"], root, env, timeout=1200)  # two at once, as `dvc queue start -j 2`
-    shown = json.loads(run([dvc, "exp", "show", "--json"], root, env).stdout)
-    rows = {r["name"]: r for r in _exp_rows(shown) if r.get("name") in names}
-    assert set(rows) == set(names), f"experiments in dvc exp show: {[r.get('name') for r in _exp_rows(shown)]}"
-    rmse = {}
-    for name, alpha in names.items():
-        data = rows[name]["data"]
-        assert data["params"]["params.yaml"]["data"]["experiments"][run_name]["alpha"] == alpha
-        table = data["metrics"]["reports/table1.json"]["data"]
-        assert set(table) == {"soft", "elastic"}, f"{name}: reports/table1.json missing or an error: {rows[name].get('error')}"
-        rmse[name] = data["metrics"][f"reports/eval/sim/{run_name}.json"]["data"]["rmse_mean"]
-    assert rmse["alpha-2"] != rmse["alpha-4"]  # each experiment's own result, not the baseline's

@@ -18,7 +18,6 @@ import re
 import shutil
 import struct
 import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -302,6 +301,7 @@ FIGURES = ("fig5_aug_sweep.png", "fig5_alpha_sweep.png", "fig6_final_shapes.png"
 # --------------------------------------------------------------------------- the full report
 
 
+@pytest.mark.slow
 def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, store: str, capsys: pytest.CaptureFixture) -> None:
     assert run_stage(report_stage.main, inputs.argv()) == 0
     out = inputs.out
@@ -449,6 +449,7 @@ def _unescape(text: str) -> str:
 # --------------------------------------------------------------------------- bad input
 
 
+@pytest.mark.slow
 def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytest.CaptureFixture) -> None:
     sim = inputs.eval_dir / "sim"
     (sim / "soft-2x-a2p5-s0.json").unlink()  # a sweep item never evaluated
@@ -504,18 +505,24 @@ def test_missing_and_broken_inputs_show_as_missing(inputs: Inputs, capsys: pytes
     assert "missing evaluation soft-2x-a2p5-s0" in capsys.readouterr().err
 
 
-def test_nothing_reportable_exits_2_without_outputs(tmp_path: Path, write_params: Callable[..., Path], stage_env: dict) -> None:
+def test_nothing_reportable_exits_2_without_outputs(
+    tmp_path: Path,
+    write_params: Callable[..., Path],
+    stage_env: dict,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     params = write_params(tmp_path, {"experiments": EXPERIMENTS, "report": REPORT})
     (tmp_path / "eval" / "sim").mkdir(parents=True)
     (tmp_path / "eval" / "sim" / "baseline-soft.json").write_text("")  # present but empty: still nothing usable
     out = tmp_path / "reports"
     argv = ["--params", str(params), "--eval", str(tmp_path / "eval"), "--tracking", str(tmp_path / "none")]
     argv += ["--models", str(tmp_path / "none"), "--out", str(out)]
-    proc = subprocess.run(
-        [sys.executable, "-m", "stages.report", *argv], cwd=REPO, env=stage_env, capture_output=True, text=True, timeout=120
-    )
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", stage_env["MLFLOW_TRACKING_URI"])
+    code = run_stage(report_stage.main, argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
     # evaluations (3 per material + runs), training metrics, curves, tracking, a selection.json per train group
     n_inputs = 2 * 3 + 3 * len(EXPERIMENTS) + 2 + len(GROUPS)
     assert len(lines) == 1 and lines[0].startswith(f"error: nothing to report: none of the {n_inputs} inputs is usable")
@@ -579,6 +586,7 @@ def test_read_evaluation_checks_contents(tmp_path: Path) -> None:
     assert "file not found" in read_evaluation(tmp_path / "absent.json", "p", "soft", "sim").reason
 
 
+@pytest.mark.slow
 def test_run_without_losses_csv_has_a_missing_curve_even_with_mlflow_losses(
     inputs: Inputs, store: str, capsys: pytest.CaptureFixture
 ) -> None:
@@ -632,6 +640,7 @@ def test_experiment_with_alpha_zero_is_refused_naming_the_key(
 # --------------------------------------------------------------------------- Table I's RL: the train stage's selection
 
 
+@pytest.mark.slow
 def test_table1_pools_exactly_the_runs_of_selection_json(inputs: Inputs, store: str) -> None:
     """train@soft-8 chose alpha 1 on selection goals; on the test goals alpha 3 is best (build_inputs).
     The report follows the file: it pools exactly the runs listed there and chooses nothing itself."""
@@ -664,6 +673,7 @@ def test_table1_pools_exactly_the_runs_of_selection_json(inputs: Inputs, store: 
 
 
 @pytest.mark.parametrize(("damage", "reason"), [("absent", "missing (file not found)"), ("truncated", "not valid JSON")])
+@pytest.mark.slow
 def test_missing_selection_json_renders_a_missing_rl_cell_naming_the_file(
     damage: str, reason: str, inputs: Inputs, store: str, capsys: pytest.CaptureFixture
 ) -> None:
@@ -704,6 +714,7 @@ def test_missing_selection_json_renders_a_missing_rl_cell_naming_the_file(
     assert f"missing selection soft-8: {path}" in captured.err
 
 
+@pytest.mark.slow
 def test_selection_json_listing_a_run_not_in_experiments_is_reported(inputs: Inputs) -> None:
     path = write_selection(inputs.models_dir, "soft-8", selection_doc("soft-8", 3.0, ["soft-8x-a3p0-s0", "soft-8x-a3p0-s9"]))
     assert run_stage(report_stage.main, inputs.argv()) == 0
@@ -806,6 +817,7 @@ def test_read_rl_choice_reads_what_the_train_stage_chose(tmp_path: Path, write_p
     assert "not a JSON object" in read_rl_choice(models, params, "soft-8").reason
 
 
+@pytest.mark.slow
 def test_rl_group_without_select_runs_has_a_missing_rl_cell(inputs: Inputs) -> None:
     """report.rl_groups naming a group whose train stage selected nothing (no select runs): said so, no crash."""
     params = yaml.safe_load(inputs.params.read_text())
@@ -819,6 +831,7 @@ def test_rl_group_without_select_runs_has_a_missing_rl_cell(inputs: Inputs) -> N
     assert "(train group soft-4 selected no α (no selection))" in (inputs.out / "table1.md").read_text()
 
 
+@pytest.mark.slow
 def test_report_opens_no_selection_goal_evaluation(inputs: Inputs, monkeypatch: pytest.MonkeyPatch) -> None:
     """Table I's alpha is chosen by train@<group>: the report reads no selection-goal evaluation
     (reports/eval/sim-train is not an input any more, even where such files lie) and no flag names one."""

@@ -79,6 +79,7 @@ def _run(material: str, waypoints: list[Waypoint], settle_s: float = 1.0, sim_cf
     return rig
 
 
+@pytest.mark.slow
 def test_length_is_preserved(trace: Trace) -> None:
     lengths = np.array([polyline_length(c) for c in trace.centrelines])
     assert np.abs(lengths / SIM.length_m - 1).max() < 0.02
@@ -124,6 +125,7 @@ def test_tour_actually_deforms_the_rope(trace: Trace) -> None:
     ],
     ids=["s_shape", "buckle"],
 )
+@pytest.mark.slow
 def test_materials_give_different_shapes_for_the_same_motion(waypoints: list[Waypoint]) -> None:
     soft, elastic = (_run(m, waypoints) for m in MATERIALS)
     for rig in (soft, elastic):
@@ -140,6 +142,7 @@ BEND_CONCAVE: Waypoint = ([0.5, 0.14, 0.6], [0.5, -0.14, -0.6])
 
 
 @pytest.mark.parametrize("material", MATERIALS)
+@pytest.mark.slow
 def test_same_gripper_poses_different_shapes(material: str) -> None:
     """Paper Fig. 3: buckling with the ends turned one way or the other, then
     turning them back, ends at the same gripper poses with opposite bows."""
@@ -152,6 +155,7 @@ def test_same_gripper_poses_different_shapes(material: str) -> None:
     assert signed_bow(shape_a) * signed_bow(shape_b) < 0
 
 
+@pytest.mark.slow
 def test_soft_rope_remembers_a_detour() -> None:
     """On the table with friction, a direct move and a detour through other
     poses end at the same gripper poses with different soft-rope shapes."""
@@ -199,6 +203,7 @@ def _project(points_w: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize(("material", "channel_order"), [("soft", "red"), ("elastic", "yellow")])
+@pytest.mark.slow
 def test_camera_sees_the_rope_where_the_geometry_says(material: str, channel_order: str) -> None:
     rig = _run(material, [([0.45, 0.2, 0.3], [0.55, -0.2, -0.3])], settle_s=0.5)
     rgb, depth = rig.sim.render_rgbd()

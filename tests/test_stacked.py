@@ -102,6 +102,7 @@ def _assert_same_algo(a: d3rlpy.algos.TD3PlusBC, b: d3rlpy.algos.TD3PlusBC, atol
 
 
 @pytest.mark.parametrize("n_runs", [1, 3])
+@pytest.mark.slow
 def test_updates_match_d3rlpy_td3plusbc(datasets: list[GoalDataset], n_runs: int) -> None:
     """From the same initial weights and mini-batches, 1 and 100 stacked updates are d3rlpy's ``algo.update``s.
 
@@ -155,6 +156,7 @@ def test_stacked_run_is_the_d3rlpy_run_of_train_policy(datasets: list[GoalDatase
         assert got.losses[name] == pytest.approx(ref.losses[name], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_runs_in_a_group_are_the_runs_alone(datasets: list[GoalDataset], tmp_path: Path) -> None:
     """K = 3 (own datasets, alphas, seeds) vs each run alone: bit-identical; editing one run's alpha changes only it."""
     data = [datasets[0], datasets[1], datasets[0]]
@@ -327,6 +329,7 @@ def test_bf16_group_trains_without_nan(datasets: list[GoalDataset], tmp_path: Pa
         assert np.isfinite(r.algo.predict(datasets[0].rows["observations"][:5])).all()
 
 
+@pytest.mark.slow
 def test_compiled_blocks_train_as_the_native_kernels(datasets: list[GoalDataset], tmp_path: Path) -> None:
     """``compile: true`` fuses ReLU, batch norm and dropout (torch.compile): the same runs, to rounding."""
     cfg = dataclasses.replace(TINY, n_steps=10)

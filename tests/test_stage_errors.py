@@ -31,6 +31,7 @@ def tracked(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_tracked(tmp_path_factory.mktemp("tracked") / "tracked", n_episodes=4, test_ids=(3,))
 
 
+@pytest.mark.slow
 def test_output_under_a_file_is_one_line_naming_the_path(
     tmp_path: Path,
     tracked: Path,
@@ -62,6 +63,7 @@ def test_output_under_a_file_is_one_line_naming_the_path(
     assert blocker.read_text().startswith("a file")  # nothing lost
 
 
+@pytest.mark.slow
 def test_read_only_output_folder_is_one_line_naming_the_path(
     tmp_path: Path, tracked: Path, write_params: Callable[..., Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:

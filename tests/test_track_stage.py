@@ -48,6 +48,7 @@ def ingested(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.slow
 def test_camera_tracking_matches_ground_truth(ingested: Path, tmp_path: Path, workers: int) -> None:
     out = tmp_path / "tracked"
     result = track_dataset(ingested / "episodes", out, TrackConfig(workers=workers), TrackerConfig(), "soft")
@@ -68,6 +69,7 @@ def test_camera_tracking_matches_ground_truth(ingested: Path, tmp_path: Path, wo
 SESSIONS = [{"session": 0, "episodes": [0, 1]}, {"session": 1, "episodes": [2, 3]}]
 
 
+@pytest.mark.slow
 def test_every_session_starts_from_the_straight_init(ingested: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     info = json.loads((ingested / "meta/info.json").read_text())
     assert info["sessions"] == SESSIONS and [e["session"] for e in info["episodes"]] == [0, 0, 1, 1]
@@ -104,6 +106,7 @@ def test_blocks_never_span_a_session_start() -> None:
     assert plan_blocks([0, 0, 1, 1, 0, 0], 2) == [([0, 1], True), ([2, 3], True), ([4, 5], True)]  # runs, not ids
 
 
+@pytest.mark.slow
 def test_ground_truth_source_copies_the_sim_shape(ingested: Path, tmp_path: Path) -> None:
     out = tmp_path / "gt"
     track_dataset(ingested / "episodes", out, TrackConfig(source="ground_truth"), TrackerConfig(), "soft")
@@ -124,6 +127,7 @@ def _blank_out(episodes: Path, episode: int) -> None:
     write_table(path, table.set_column(table.schema.get_field_index("color_jpeg"), "color_jpeg", col), RAW_EPISODE_SCHEMA)
 
 
+@pytest.mark.slow
 def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: Path, tmp_path: Path) -> None:
     shutil.copytree(ingested, tmp_path / "p")
     _blank_out(tmp_path / "p/episodes", 1)
@@ -154,6 +158,7 @@ def test_dlo_not_found_is_a_counted_skip_and_all_missing_is_an_error(ingested: P
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p", "t"]
 
 
+@pytest.mark.slow
 def test_track_stage_writes_tracked_episodes_metrics_and_mlflow_run(
     ingested: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, write_params: Callable[..., Path]
 ) -> None:
@@ -179,6 +184,7 @@ def test_track_stage_writes_tracked_episodes_metrics_and_mlflow_run(
     assert run.data.metrics["track/n_frames"] == n_frames and run.data.metrics["track/frames_ok"] == n_frames
 
 
+@pytest.mark.slow
 def test_track_cli_errors_name_the_problem(tmp_path: Path, ingested: Path) -> None:
     env = {"MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/mlflow.db", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
     base = [sys.executable, "-m", "stages.track", "--params", str(REPO / "params.yaml")]

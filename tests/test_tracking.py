@@ -80,6 +80,7 @@ def _track(frames: Sequence[Frame | None], seq: SimSequence, material: str) -> l
 
 
 @pytest.mark.parametrize("material", ["soft", "elastic"])
+@pytest.mark.slow
 def test_tracking_error_within_targets(sequences: dict[str, SimSequence], material: str) -> None:
     seq = sequences[material]
     shapes, quality = track_episode(OnlineTracker(CFG, material, CAMERA), seq.frames(), seq.left_poses, seq.right_poses)
@@ -94,6 +95,7 @@ def test_tracking_error_within_targets(sequences: dict[str, SimSequence], materi
     assert end_err.max() < 3e-3
 
 
+@pytest.mark.slow
 def test_tracker_carries_a_bent_shape(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["soft"]
     frames = _decoded(seq)
@@ -114,6 +116,7 @@ def test_tracker_carries_a_bent_shape(sequences: dict[str, SimSequence]) -> None
     assert fresh.update(pts, seq.left_poses[-1], seq.right_poses[-1]).status == TRACK_REINIT
 
 
+@pytest.mark.slow
 def test_lost_when_dlo_not_seen_then_clean_recovery(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["soft"]
     decoded = _decoded(seq)
@@ -138,6 +141,7 @@ def test_lost_when_dlo_not_seen_then_clean_recovery(sequences: dict[str, SimSequ
     assert tracking_errors(shapes[list(blank_at)], seq.gt_shapes[list(blank_at)])["mean_mm"] < 10.0
 
 
+@pytest.mark.slow
 def test_partial_occlusion_is_bridged_by_the_lattice(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["elastic"]
     frames = _decoded(seq)
@@ -225,6 +229,7 @@ def test_tracking_errors_in_millimetres_for_any_point_layout() -> None:
         tracking_errors(pred[:3], truth)
 
 
+@pytest.mark.slow
 def test_online_tracker_update_is_the_track_chain(sequences: dict[str, SimSequence]) -> None:
     """The evaluation loop's per-frame call gives the shapes the track stage gets."""
     seq = sequences["elastic"].head(12)
@@ -268,6 +273,7 @@ def test_point_cloud_deprojects_to_table_frame() -> None:
 # -- decoding -----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_decode_roundtrip(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["elastic"]
     rgb, depth = decode_frame(seq.color_jpeg[0], seq.depth_mm[0], seq.width, seq.height, "frame 0")
@@ -280,6 +286,7 @@ def test_decode_roundtrip(sequences: dict[str, SimSequence]) -> None:
     assert np.abs(rgb2.astype(int) - rgb.astype(int)).mean() < 3.0  # JPEG is lossy, not wrong
 
 
+@pytest.mark.slow
 def test_decode_rejects_bad_input(sequences: dict[str, SimSequence]) -> None:
     seq = sequences["soft"]
     jpeg, depth, w, h = seq.color_jpeg[0], seq.depth_mm[0], seq.width, seq.height

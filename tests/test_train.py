@@ -97,6 +97,7 @@ def test_dropout_keeps_half_and_rescales() -> None:
     assert torch.equal(drop(x), x)
 
 
+@pytest.mark.slow
 def test_paper_network_and_optimiser_in_d3rlpy(dataset: GoalDataset, tmp_path: Path) -> None:
     from pipeline.train.d3rlpy_backend import make_algo, observation_stats
 
@@ -130,6 +131,7 @@ def test_sampler_matches_d3rlpy_transition_picker(dataset: GoalDataset) -> None:
         assert got.terminals[0, 0] == ref.terminal
 
 
+@pytest.mark.slow
 def test_train_exports_a_torch_only_policy_within_bounds(dataset: GoalDataset, tmp_path: Path) -> None:
     result = train_policy(dataset, TINY, SPEC, Workspace(), tmp_path / "ckpt")
     assert result.total_steps == 20 and result.algo.grad_step == 20 and result.resumed_from_step == 0
@@ -328,6 +330,7 @@ def _argv(params: Path, dataset_dir: Path, out: Path, group: str = "soft-2") -> 
 
 
 @pytest.mark.parametrize("backend", ["d3rlpy", "stacked"])
+@pytest.mark.slow
 def test_stage_sigkill_then_resume(dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, backend: str) -> None:
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)

@@ -385,6 +385,7 @@ def stacked_group(
     return params, out, calls
 
 
+@pytest.mark.slow
 def test_stage_trains_the_group_and_its_select_run_stacked(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:
     _, out, calls = stacked_group
     check_group(out, tracked, "stacked")
@@ -392,6 +393,7 @@ def test_stage_trains_the_group_and_its_select_run_stacked(stacked_group: tuple[
     assert calls.trained == [LOW, HIGH, SEL] and calls.evaluated == [LOW, HIGH]
 
 
+@pytest.mark.slow
 def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     tmp_path: Path, dataset_dir: Path, tracked: Path, mlflow_store: None, stacked_group: tuple[Path, Path, Calls]
 ) -> None:
@@ -422,6 +424,7 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
         assert "git_commit" not in config and tracked_run.data.tags["git_commit"] == git_commit()[0]
 
 
+@pytest.mark.slow
 def test_a_validation_split_moves_the_alpha_selection_onto_its_goals(
     tmp_path: Path, dataset_dir: Path, stacked_group: tuple[Path, Path, Calls]
 ) -> None:
@@ -455,6 +458,7 @@ def model_files(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.glob("*/*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_two_workers_write_the_same_model_folders(
     tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]
 ) -> None:
@@ -474,6 +478,7 @@ def test_two_workers_write_the_same_model_folders(
     assert not [p for p in checkpoints.rglob("*") if p.is_file()]
 
 
+@pytest.mark.slow
 def test_a_failing_worker_names_its_runs(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
     """A worker that cannot train (its dataset folder vanished after the stage read it) fails the stage
     with one error naming the runs of its part; nothing is exported."""
@@ -507,6 +512,7 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+@pytest.mark.slow
 def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
     tmp_path: Path, dataset_dir: Path, mlflow_store: None
 ) -> None:
@@ -556,6 +562,7 @@ def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
 MID = "soft-2x-a2p0-s0"
 
 
+@pytest.mark.slow
 def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_dir: Path, mlflow_store: None) -> None:
     """3 runs on train.execution.workers: 2 (in bf16 where the CPU has it, the default's numerics): part 0 trains 2
     runs to half way and hands its second to part 1, which trains it on after its own run. Every model
@@ -642,6 +649,7 @@ def test_worker_layout_shares_out_the_given_cores(monkeypatch: pytest.MonkeyPatc
     assert len(fixed.parts) == 3 and fixed.threads == 2
 
 
+@pytest.mark.slow
 def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls], tracked: Path) -> None:
     """The stage succeeded although every test episode is garbage or missing, and never opened one."""
     _, out, calls = stacked_group
@@ -659,6 +667,7 @@ def test_selection_reads_no_test_episode(stacked_group: tuple[Path, Path, Calls]
         assert not set(read_json(out / run / SELECTION_GOALS_FILE)["goal_episodes"]) & set(split["test"])
 
 
+@pytest.mark.slow
 def test_stage_is_incremental(tmp_path: Path, dataset_dir: Path, tracked: Path, stacked_group: tuple[Path, Path, Calls]) -> None:
     _, first_out, _ = stacked_group
     out = tmp_path / "models" / GROUP
