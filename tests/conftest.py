@@ -34,6 +34,8 @@ from typing import Any
 import pytest
 import yaml
 
+from tests._tracked import write_tracked
+from tests.evalfixtures import write_goal_folder
 from tests.tiny_repo import TinyBaseline, shared_baseline
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +71,41 @@ def write_params(repo_params: dict[str, Any]) -> Callable[..., Path]:
         return path
 
     return write
+
+
+@pytest.fixture
+def tracked(tmp_path: Path) -> Path:
+    """A tracked goal folder for one material (tests/evalfixtures.py: training and test goals of known shapes).
+
+    A module that needs other goals (its own split, broken files) defines its own ``tracked``."""
+    return write_goal_folder(tmp_path / "soft" / "tracked")
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A ratio-2 goal dataset of 6 tracked soft episodes (episode 5 held out), built once per module."""
+    from pipeline.dataset.relabel import AugmentConfig, run_augment
+
+    root = tmp_path_factory.mktemp("train")
+    tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
+    out = root / "datasets" / "soft-2"
+    run_augment(tracked, out, "soft", 2, AugmentConfig(min_cut_frames=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One MLflow SQLite store per module (each test uses its own experiment): creating and
+    migrating a store costs seconds."""
+    return tmp_path_factory.mktemp("store")
+
+
+@pytest.fixture
+def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The module's MLflow store, as this test's ``MLFLOW_TRACKING_URI``."""
+    uri = f"sqlite:///{store_dir / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri
 
 
 @pytest.fixture
@@ -164,6 +201,20 @@ def pytest_configure(config: pytest.Config) -> None:
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker and worker != "gw0" and not FAST_TIER and "not slow" not in (config.option.markexpr or ""):
         os.nice(WORKER_NICENESS)
+    if worker:
+        _one_torch_thread()
+
+
+def _one_torch_thread() -> None:
+    """An xdist worker computes on one thread: the workers (and the baseline build) are the
+    parallelism. torch's default of one thread per core made each worker's parallel regions wait
+    on a thread that another process had preempted: ``test_updates_match_d3rlpy_td3plusbc`` took
+    41 to 61 s beside the build, against 3 to 7 s alone. A stage a test starts as a subprocess
+    keeps torch's default (nothing is inherited), and an in-process training sets its own
+    ``torch_threads`` as the stage would."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 class FastTierViolation(RuntimeError):

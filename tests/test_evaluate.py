@@ -32,14 +32,8 @@ from tests.evalfixtures import (
     save_policy,
     tiny_cfg,
     tiny_configs,
-    write_goal_folder,
     write_params,
 )
-
-
-@pytest.fixture
-def tracked(tmp_path: Path) -> Path:
-    return write_goal_folder(tmp_path / "soft" / "tracked")
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ from pipeline.evaluation.policies import (
     trained_source,
 )
 from pipeline.evaluation.protocol import load_goal_pool
-from tests.evalfixtures import GoalSeekingPolicy, arc, decode, end_poses, out_paths, save_policy, tiny_configs, write_goal_folder
+from tests.evalfixtures import GoalSeekingPolicy, arc, decode, end_poses, out_paths, save_policy, tiny_configs
 
 
 class WrongInput(torch.nn.Module):
@@ -44,11 +44,6 @@ class WrongOutput(torch.nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.lin(obs)
-
-
-@pytest.fixture
-def tracked(tmp_path: Path) -> Path:
-    return write_goal_folder(tmp_path / "soft" / "tracked")
 
 
 def test_policy_file_errors_name_the_file(tmp_path: Path) -> None:

@@ -31,11 +31,6 @@ from pipeline.rawlog.contract import LogConfig
 from tests.evalfixtures import REPO, TEST_IDS, TINY, arc, end_poses, episode_table, s_curve, write_goal_folder
 
 
-@pytest.fixture
-def tracked(tmp_path: Path) -> Path:
-    return write_goal_folder(tmp_path / "soft" / "tracked")
-
-
 @pytest.mark.parametrize(
     ("over", "key"),
     [

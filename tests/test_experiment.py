@@ -21,20 +21,6 @@ FAST = RetryPolicy(attempts=3, base_delay_s=0.01, max_delay_s=0.02)
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # One store for the module (each test uses its own experiment): creating
-    # and migrating a SQLite store costs seconds.
-    return tmp_path_factory.mktemp("store")
-
-
-@pytest.fixture
-def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
-    uri = f"sqlite:///{store_dir / 'mlflow.db'}"
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    return uri
-
-
 def _dataset(tmp_path: Path) -> Path:
     folder = tmp_path / "data"
     (folder / "meta").mkdir(parents=True)

@@ -250,18 +250,6 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
 
 
 @pytest.fixture(scope="module")
-def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("store")
-
-
-@pytest.fixture
-def store(store_dir: Path, monkeypatch: pytest.MonkeyPatch) -> str:
-    uri = f"sqlite:///{store_dir / 'mlflow.db'}"
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
-    return uri
-
-
-@pytest.fixture(scope="module")
 def pristine(tmp_path_factory: pytest.TempPathFactory, write_params: Callable[..., Path]) -> Inputs:
     return build_inputs(tmp_path_factory.mktemp("inputs"), write_params)
 

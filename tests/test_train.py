@@ -16,13 +16,12 @@ import d3rlpy
 import numpy as np
 import pytest
 import torch
-from _tracked import write_tracked
 from d3rlpy.dataset import MDPDataset
 from torch import nn
 
 from pipeline.core.config import ConfigError, from_mapping
 from pipeline.core.workspace import Workspace
-from pipeline.dataset.relabel import AugmentConfig, GoalDataset, read_dataset, run_augment
+from pipeline.dataset.relabel import GoalDataset, read_dataset
 from pipeline.edges.cli import run_stage
 from pipeline.train.checkpoints import LATEST, read_latest
 from pipeline.train.config import RunExecution, TD3PlusBCHyperparams, TrainConfig
@@ -45,15 +44,6 @@ TINY = TrainConfig(
     execution=RunExecution(backend="d3rlpy", precision="fp32", torch_threads=1, workers=1),  # train_policy: d3rlpy
 )
 SPEC = RunSpec(run="tiny", material="soft", ratio=2, alpha=2.5, seed=0, strategy="intra", study="unit")
-
-
-@pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("train")
-    tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
-    out = root / "datasets" / "soft-2"
-    run_augment(tracked, out, "soft", 2, AugmentConfig(min_cut_frames=2))
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -25,11 +25,9 @@ import pytest
 import torch
 import yaml
 from _numerics import assert_same_or_close, blas_matches_linear
-from _tracked import write_tracked
 
 from pipeline.core.config import ConfigError, Params
 from pipeline.dataset.episodes import episode_path
-from pipeline.dataset.relabel import AugmentConfig, run_augment
 from pipeline.edges.cli import run_stage
 from pipeline.evaluation import protocol
 from pipeline.evaluation.config import EvaluationError
@@ -224,15 +222,6 @@ def test_reusable_and_remove_strays(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- the stage, end to end
-
-
-@pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("group-data")
-    tracked = write_tracked(root / "tracked", n_episodes=6, test_ids=(5,))
-    out = root / "datasets" / GROUP
-    run_augment(tracked, out, "soft", 2, AugmentConfig(min_cut_frames=2))
-    return out
 
 
 @pytest.fixture(scope="module")
