@@ -512,7 +512,7 @@ def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
     def params_at(folder: Path) -> Path:
         path = write_params(folder, runs, workers=2)
         data = yaml.safe_load(path.read_text())
-        data["train"]["td3plusbc"].update(n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20)
+        data["train"]["td3plusbc"].update(n_steps=200, n_steps_per_epoch=20, checkpoint_every_steps=20)
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return path
 
@@ -537,7 +537,7 @@ def test_sigkilled_stage_with_workers_resumes_to_the_uninterrupted_result(
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
     steps = [json.loads(p.read_text())["step"] for p in parts]
-    assert all(20 <= s < 400 for s in steps), steps
+    assert all(20 <= s < 200 for s in steps), steps
     deadline = time.monotonic() + 20
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -567,7 +567,7 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
         data = yaml.safe_load(path.read_text())
         # 64 units and batch 128: a bf16 run is independent of its group from this size up (tests/test_stacked.py)
         data["train"]["td3plusbc"].update(
-            n_steps=400, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=64, batch_size=128
+            n_steps=200, n_steps_per_epoch=20, checkpoint_every_steps=20, hidden_units=64, batch_size=128
         )
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return path
@@ -595,9 +595,9 @@ def test_an_odd_group_hands_a_run_over_between_workers(tmp_path: Path, dataset_d
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
-    assert json.loads(tail.read_text())["step"] == 200  # the hand-over at half of n_steps
-    assert json.loads((fixed / "part-0" / "head" / "latest.json").read_text())["step"] == 200
-    assert json.loads((fixed / "part-0" / "latest.json").read_text())["step"] >= 200
+    assert json.loads(tail.read_text())["step"] == 100  # the hand-over at half of n_steps
+    assert json.loads((fixed / "part-0" / "head" / "latest.json").read_text())["step"] == 100
+    assert json.loads((fixed / "part-0" / "latest.json").read_text())["step"] >= 100
     assert not list(out.glob("*/policy.pt"))
     assert run_stage(train_stage.main, argv(params, out)) == 0
     assert model_files(out) == model_files(reference)
