@@ -20,37 +20,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import PARAMS_FILE
+from conftest import PARAMS_FILE, SECTIONS
 
-from pipeline.collect.collection import CollectConfig
 from pipeline.core.config import Params, read_params, to_dict
-from pipeline.dataset.relabel import AugmentConfig
-from pipeline.evaluation.config import EvaluateConfig
-from pipeline.evaluation.servo import BaselineConfig
 from pipeline.ingest.config import IngestConfig
-from pipeline.rawlog.contract import LogConfig
-from pipeline.report.config import ReportConfig
-from pipeline.rig.robot import RigConfig
-from pipeline.rig.sim import SimConfig
-from pipeline.tracking.config import TrackConfig, TrackerConfig
-from pipeline.train.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
-SECTIONS: dict[str, type] = {
-    "sim": SimConfig,
-    "rig": RigConfig,
-    "logs": LogConfig,
-    "collect": CollectConfig,
-    "ingest": IngestConfig,
-    "track": TrackConfig,
-    "tracker": TrackerConfig,
-    "augment": AugmentConfig,
-    "train": TrainConfig,
-    "evaluate": EvaluateConfig,
-    "baseline": BaselineConfig,
-    "report": ReportConfig,
-}
 # Top-level keys that are not one typed section with defaults: the material and ratio lists
 # (dvc.yaml's matrix) and the run tables, whose entries differ from each other by design.
 NOT_SECTIONS = frozenset({"materials", "ratios", "experiments", "train_groups", "robot_runs"})

@@ -7,34 +7,15 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import SECTIONS
 
-from pipeline.collect.collection import CollectConfig, check_against_sim
+from pipeline.collect.collection import check_against_sim
 from pipeline.core.config import ConfigError, Params, load_section
-from pipeline.dataset.relabel import AugmentConfig
-from pipeline.evaluation.config import EvaluateConfig
-from pipeline.ingest.config import IngestConfig
-from pipeline.rawlog.contract import LogConfig
-from pipeline.rig.robot import RigConfig
-from pipeline.rig.sim import SimConfig
 from pipeline.tools.preset import apply_profile
-from pipeline.tracking import TrackConfig, TrackerConfig
-from pipeline.train.config import TrainConfig
 from pipeline.train.groups import group_runs, load_groups
 from pipeline.train.runs import load_experiments
 
 REPO = Path(__file__).resolve().parents[1]
-SECTIONS = {
-    "sim": SimConfig,
-    "rig": RigConfig,
-    "logs": LogConfig,
-    "collect": CollectConfig,
-    "ingest": IngestConfig,
-    "track": TrackConfig,
-    "tracker": TrackerConfig,
-    "augment": AugmentConfig,
-    "train": TrainConfig,
-    "evaluate": EvaluateConfig,
-}
 
 
 @pytest.mark.parametrize("profile", [None, "tiny", "paper"])
