@@ -150,3 +150,50 @@ def test_study_names_that_would_escape_are_refused_naming_the_flag(
     assert run_stage(augment.main, [*argv, "--out", str(tmp_path / "soft-1"), "--study", study]) == 2
     assert "--study: must be a plain name" in _one_error_line(capsys.readouterr().err)
     assert not (tmp_path / "soft-1").exists()
+
+
+def test_sigterm_inside_a_ctypes_call_is_an_interrupt_not_an_error(capsys: pytest.CaptureFixture[str]) -> None:
+    """SIGTERM handled while ctypes converts an argument (MuJoCo's and OpenGL's
+    bindings) reaches the stage as ``ctypes.ArgumentError``; a stage that wraps
+    it in its own error (collect's "session 0, episode 1: ...") still exits 130."""
+    import ctypes
+    import os
+    import signal
+
+    from pipeline.core.errors import DataError
+
+    class Arg:
+        @classmethod
+        def from_param(cls, obj: object) -> ctypes.c_int:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(100):  # the handler runs at the next bytecode boundary
+                pass
+            return ctypes.c_int(1)
+
+    c_abs = ctypes.CDLL(None).abs
+    c_abs.argtypes = [Arg]
+
+    def wrapped(argv: object) -> None:
+        try:
+            c_abs(3)
+        except Exception as exc:  # the stage's own wrapping of a failed episode
+            raise DataError(f"episode 1: {type(exc).__name__}: {exc}") from exc
+
+    def raw(argv: object) -> None:
+        c_abs(3)
+
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        for main in (wrapped, raw):
+            assert run_stage(main, []) == 130
+            err = capsys.readouterr().err
+            assert "interrupted" in err and "error:" not in err, err
+
+        # The flag is per run: a later plain error is an error again.
+        def fails(argv: object) -> None:
+            raise DataError("bad input")
+
+        assert run_stage(fails, []) == 2
+        assert "error: bad input" in capsys.readouterr().err
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -52,23 +52,41 @@ def describe_os_error(exc: OSError) -> str:
     return reason
 
 
+_signalled: list[int] = []
+
+
 def _sigterm_to_interrupt(signum: int, frame: Any) -> None:
+    # Remember the signal: raised inside a ctypes call (MuJoCo, OpenGL) the
+    # KeyboardInterrupt comes back as ctypes.ArgumentError, and a stage's own
+    # error wrapping would report a failure instead of an interrupt.
+    _signalled.append(signum)
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _interrupted() -> int:
+    print("interrupted: finished outputs are kept; rerun to resume", file=sys.stderr)
+    return 130
 
 
 def run_stage(main: Callable[[Sequence[str] | None], Any], argv: Sequence[str] | None = None) -> int:
     """Run a stage ``main`` with uniform error reporting and SIGTERM handling."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     signal.signal(signal.SIGTERM, _sigterm_to_interrupt)
+    _signalled.clear()
     try:
         main(argv)
+    except KeyboardInterrupt:
+        return _interrupted()
     except (ConfigError, DataError, OSError) as exc:
+        if _signalled:
+            return _interrupted()
         if _debug(argv):
             raise
         text = describe_os_error(exc) if isinstance(exc, OSError) else str(exc)
         print(f"error: {text}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted: finished outputs are kept; rerun to resume", file=sys.stderr)
-        return 130
+    except Exception:
+        if _signalled:
+            return _interrupted()
+        raise
     return 0
