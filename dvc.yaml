@@ -2,7 +2,7 @@ stages:
   collect:
     foreach: ${materials}
     do:
-      cmd: python -m stages.collect --material ${item} --out raw/sim/${item}
+      cmd: python -m stages.collect --material '${item}' --out 'raw/sim/${item}'
       deps:
       - stages/collect.py
       - pipeline/__init__.py
@@ -14,6 +14,7 @@ stages:
       - pipeline/core/digests.py
       - pipeline/core/errors.py
       - pipeline/core/files.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -42,7 +43,7 @@ stages:
   ingest:
     foreach: ${materials}
     do:
-      cmd: python -m stages.ingest --material ${item} --source raw/sim/${item} --out processed/${item}
+      cmd: python -m stages.ingest --material '${item}' --source 'raw/sim/${item}' --out 'processed/${item}'
       deps:
       - stages/ingest.py
       - pipeline/__init__.py
@@ -52,6 +53,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
       - pipeline/core/workspace.py
@@ -84,7 +86,7 @@ stages:
   track:
     foreach: ${materials}
     do:
-      cmd: python -m stages.track --material ${item} --episodes processed/${item}/episodes --out processed/${item}/tracked --metrics processed/${item}/tracking_metrics.json
+      cmd: python -m stages.track --material '${item}' --episodes 'processed/${item}/episodes' --out 'processed/${item}/tracked' --metrics 'processed/${item}/tracking_metrics.json'
       deps:
       - stages/track.py
       - pipeline/__init__.py
@@ -94,6 +96,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -126,7 +129,7 @@ stages:
     matrix:
       material: ${materials}
       ratio: ${ratios}
-    cmd: python -m stages.augment --material ${item.material} --ratio ${item.ratio} --tracked processed/${item.material}/tracked --out processed/datasets/${item.material}-${item.ratio}
+    cmd: python -m stages.augment --material '${item.material}' --ratio '${item.ratio}' --tracked 'processed/${item.material}/tracked' --out 'processed/datasets/${item.material}-${item.ratio}'
     deps:
     - stages/augment.py
     - pipeline/__init__.py
@@ -136,6 +139,7 @@ stages:
     - pipeline/core/errors.py
     - pipeline/core/files.py
     - pipeline/core/mdp.py
+    - pipeline/core/names.py
     - pipeline/core/progress.py
     - pipeline/core/provenance.py
     - pipeline/core/shape.py
@@ -158,9 +162,9 @@ stages:
     foreach: ${train_groups}
     do:
       cmd: >-
-        python -m stages.train --group ${key}
-        --dataset processed/datasets/${key} --tracked processed/${item.material}/tracked
-        --out processed/models/${key} --checkpoints processed/checkpoints/${key}
+        python -m stages.train --group '${key}'
+        --dataset 'processed/datasets/${key}' --tracked 'processed/${item.material}/tracked'
+        --out 'processed/models/${key}' --checkpoints 'processed/checkpoints/${key}'
       deps:
       - stages/train.py
       - pipeline/__init__.py
@@ -170,6 +174,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -206,6 +211,7 @@ stages:
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
       - pipeline/train/__init__.py
+      - pipeline/train/actor.py
       - pipeline/train/checkpoints.py
       - pipeline/train/config.py
       - pipeline/train/d3rlpy_backend.py
@@ -237,7 +243,7 @@ stages:
   tune_baseline:
     foreach: ${materials}
     do:
-      cmd: python -m stages.tune_baseline --material ${item} --tracked processed/${item}/tracked --out reports/selection/${item}.json
+      cmd: python -m stages.tune_baseline --material '${item}' --tracked 'processed/${item}/tracked' --out 'reports/selection/${item}.json'
       deps:
       - stages/tune_baseline.py
       - pipeline/__init__.py
@@ -247,6 +253,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -282,6 +289,7 @@ stages:
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
       - pipeline/train/__init__.py
+      - pipeline/train/actor.py
       - pipeline/train/runs.py
       - processed/${item}/tracked
       params:
@@ -296,10 +304,10 @@ stages:
     foreach: ${materials}
     do:
       cmd: >-
-        python -m stages.baseline --material ${item} --mode sim --tracked processed/${item}/tracked
-        --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/sim/{policy}-${item}.json --rrd reports/rerun/sim/{policy}-${item}.rrd --log-dir processed/eval_logs/sim/{policy}-${item}
-        && python -m stages.baseline --material ${item} --mode robot --tracked processed/${item}/tracked --policy baseline,do_nothing,pose_oracle --selection reports/selection/${item}.json --out reports/eval/robot/{policy}-${item}.json
-        --rrd reports/rerun/robot/{policy}-${item}.rrd --log-dir processed/eval_logs/robot/{policy}-${item}
+        python -m stages.baseline --material '${item}' --mode sim --tracked 'processed/${item}/tracked'
+        --policy baseline,do_nothing,pose_oracle --selection 'reports/selection/${item}.json' --out 'reports/eval/sim/{policy}-${item}.json' --rrd 'reports/rerun/sim/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/sim/{policy}-${item}'
+        && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,pose_oracle --selection 'reports/selection/${item}.json' --out 'reports/eval/robot/{policy}-${item}.json'
+        --rrd 'reports/rerun/robot/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/robot/{policy}-${item}'
       deps:
       - stages/baseline.py
       - pipeline/__init__.py
@@ -309,6 +317,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -346,6 +355,7 @@ stages:
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
       - pipeline/train/__init__.py
+      - pipeline/train/actor.py
       - pipeline/train/runs.py
       - processed/${item}/tracked
       - reports/selection/${item}.json
@@ -380,8 +390,9 @@ stages:
     foreach: ${experiments}
     do:
       cmd: >-
-        python -m stages.evaluate_sim --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/sim/${key}.json --rrd reports/rerun/sim/${key}.rrd
-        --log-dir processed/eval_logs/sim/${key}
+        python -m stages.evaluate_sim --run '${key}' --model 'processed/models/${item.material}-${item.ratio}/${key}' --tracked 'processed/${item.material}/tracked' --out 'reports/eval/sim/${key}.json'
+        --rrd 'reports/rerun/sim/${key}.rrd'
+        --log-dir 'processed/eval_logs/sim/${key}'
       deps:
       - stages/evaluate_sim.py
       - pipeline/__init__.py
@@ -391,6 +402,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -427,6 +439,7 @@ stages:
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
       - pipeline/train/__init__.py
+      - pipeline/train/actor.py
       - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
@@ -445,8 +458,9 @@ stages:
     foreach: ${robot_runs}
     do:
       cmd: >-
-        python -m stages.evaluate_robot --run ${key} --model processed/models/${item.material}-${item.ratio}/${key} --tracked processed/${item.material}/tracked --out reports/eval/robot/${key}.json --rrd
-        reports/rerun/robot/${key}.rrd --log-dir processed/eval_logs/robot/${key}
+        python -m stages.evaluate_robot --run '${key}' --model 'processed/models/${item.material}-${item.ratio}/${key}' --tracked 'processed/${item.material}/tracked' --out 'reports/eval/robot/${key}.json'
+        --rrd
+        'reports/rerun/robot/${key}.rrd' --log-dir 'processed/eval_logs/robot/${key}'
       deps:
       - stages/evaluate_robot.py
       - pipeline/__init__.py
@@ -456,6 +470,7 @@ stages:
       - pipeline/core/errors.py
       - pipeline/core/files.py
       - pipeline/core/mdp.py
+      - pipeline/core/names.py
       - pipeline/core/progress.py
       - pipeline/core/provenance.py
       - pipeline/core/shape.py
@@ -492,6 +507,7 @@ stages:
       - pipeline/tracking/postprocess.py
       - pipeline/tracking/tracker.py
       - pipeline/train/__init__.py
+      - pipeline/train/actor.py
       - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
@@ -519,6 +535,7 @@ stages:
     - pipeline/core/digests.py
     - pipeline/core/errors.py
     - pipeline/core/files.py
+    - pipeline/core/names.py
     - pipeline/core/provenance.py
     - pipeline/core/shape.py
     - pipeline/edges/__init__.py

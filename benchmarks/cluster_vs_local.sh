@@ -31,7 +31,7 @@ trap cleanup EXIT
 
 cd "$REPO"
 git add -A && git commit -qm "default baseline" || true
-git push -q origin HEAD:main
+git push -q -- origin HEAD:main
 dvc push -q
 COMMIT=$(git rev-parse HEAD)
 
@@ -50,8 +50,8 @@ echo "cluster sweep: $(( $(date +%s) - t0 )) s"
 values=${SWEEP#*=}; key=${SWEEP%%=*}
 for v in ${values//,/ }; do
   clone="$W/local-$v"
-  git clone -q "$(git remote get-url origin)" "$clone"
-  (cd "$clone" && git checkout -q --detach "$COMMIT" && dvc pull -q \
+  git clone -q -- "$(git remote get-url -- origin)" "$clone"
+  (cd "$clone" && git checkout -q --detach "$COMMIT" -- && dvc pull -q \
     && OMP_NUM_THREADS=1 MLFLOW_TRACKING_URI="sqlite:///$W/local.db" dvc exp run -q -S "$key=$v" >/dev/null \
     && dvc metrics show --json >metrics.json)
 done

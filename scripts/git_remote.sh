@@ -14,7 +14,7 @@
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 
-usage() { sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; }
 
 CMD=${1:-}; shift || true
 TARGET=${1:-}; shift || true
@@ -31,28 +31,33 @@ while (($#)); do
   esac
 done
 [[ -n $TARGET ]] || { usage; exit 2; }
+# A value starting with `-` would be a git option (--upload-pack=<command> runs it); every git call
+# below also has `--` before its positionals.
+for value in "$TARGET" "$NAME" "$HOST"; do
+  [[ $value != -* ]] || { echo "git_remote: '$value' starts with '-', which git would read as an option" >&2; exit 2; }
+done
 
 case "$CMD" in
   init)
     if [[ ! -d $TARGET ]]; then
-      git init -q --bare "$TARGET"
+      git init -q --bare -- "$TARGET"
       echo "git_remote: created bare repository $TARGET"
     fi
     TARGET=$(cd "$TARGET" && pwd)
-    if git -C "$REPO" remote get-url "$NAME" >/dev/null 2>&1; then
-      echo "git_remote: remote $NAME is $(git -C "$REPO" remote get-url "$NAME")"
+    if git -C "$REPO" remote get-url -- "$NAME" >/dev/null 2>&1; then
+      echo "git_remote: remote $NAME is $(git -C "$REPO" remote get-url -- "$NAME")"
     else
-      git -C "$REPO" remote add "$NAME" "$TARGET"
+      git -C "$REPO" remote add -- "$NAME" "$TARGET"
       echo "git_remote: added remote $NAME -> $TARGET"
     fi
-    git -C "$REPO" push -q "$NAME" HEAD
+    git -C "$REPO" push -q -- "$NAME" HEAD
     echo "git_remote: pushed HEAD; submit with: python -m pipeline.tools.sweep submit --git-remote $NAME ..."
     ;;
   serve)
     mkdir -p "$TARGET"
     TARGET=$(cd "$TARGET" && pwd)
     echo "git_remote: serving $TARGET/*.git at git://$HOST:$PORT/ (pushes enabled, no authentication)" >&2
-    exec git daemon --reuseaddr --export-all --enable=receive-pack --base-path="$TARGET" --listen="$HOST" --port="$PORT" "$TARGET"
+    exec git daemon --reuseaddr --export-all --enable=receive-pack --base-path="$TARGET" --listen="$HOST" --port="$PORT" -- "$TARGET"
     ;;
   *) usage; exit 2 ;;
 esac

@@ -8,17 +8,22 @@
 #   bash scripts/ray_local_cluster.sh status
 #   bash scripts/ray_local_cluster.sh stop
 #
-# `start` prints `export RAY_ADDRESS=<ip>:<port>` (python -m pipeline.tools.sweep submit
-# reads RAY_ADDRESS) and writes <dir>/cluster.env with the address and each
-# node's node-manager port (the raylet's --node_manager_port).
+# `start` prints `export RAY_ADDRESS=<ip>:<port> RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH=<dir>/auth_token`
+# (python -m pipeline.tools.sweep submit reads all three) and writes <dir>/cluster.env
+# with them and each node's node-manager port (the raylet's --node_manager_port).
+#
+# Token: Ray's gRPC servers listen on every interface whatever --ip says (Ray
+# has no bind option), so `start` turns on Ray's token authentication: a new
+# random token per cluster (256 bits) in <dir>/auth_token, mode 0600 in a
+# 0700 folder, and RAY_AUTH_MODE=token with RAY_AUTH_TOKEN_PATH on every node
+# it starts. A client without that token (a `ray.init`, a driver, a `ray start
+# --address` joining as a node) is refused. `stop` deletes the token.
 #
 # Address: 127.0.0.2 by default, not 127.0.0.1. On Linux Ray rewrites the
 # literal 127.0.0.1/localhost to the machine's routable address
 # (ray/_private/services.py resolve_ip_for_localhost), so a "127.0.0.1"
 # cluster would talk over the network interface; any other 127.x address
-# stays on loopback. Ray's gRPC servers still listen on all interfaces
-# (Ray has no bind option); on a shared network, firewall the ports or use
-# Ray's token authentication (RAY_AUTH_MODE=token).
+# stays on loopback.
 #
 # Every port is pinned (head from --port up, worker slot n from --port+20n up,
 # worker processes in --port+100..149 and --port+200+25(n-1)..+24), and each node has its
@@ -29,7 +34,7 @@
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 
-usage() { sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,33p' "$0" | sed 's/^# \{0,1\}//'; }
 
 CMD=${1:-}; shift || true
 IP=127.0.0.2
@@ -51,11 +56,22 @@ while (($#)); do
   esac
 done
 [[ $PORT =~ ^[0-9]+$ ]] && ((PORT >= 1024 && PORT + 300 < 65536)) || { echo "ray_local_cluster: --port must be 1024-65235, got $PORT" >&2; exit 2; }
+[[ $DIR == /* ]] || DIR=$PWD/$DIR  # the nodes read the token from it, whatever their working directory
 
 RAY=$REPO/.venv/bin/ray
 [[ -x $RAY ]] || RAY=$(command -v ray || true)
 [[ -n $RAY ]] || { echo "ray_local_cluster: ray is not installed; run: bash scripts/setup.sh (or pip install -e '.[cluster]')" >&2; exit 2; }
 export RAY_USAGE_STATS_ENABLED=0
+# Every node and client this script starts uses the cluster's token file; a RAY_AUTH_TOKEN
+# from the calling shell would take precedence over it (Ray's order), so it goes.
+TOKEN=$DIR/auth_token
+export RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH=$TOKEN
+unset RAY_AUTH_TOKEN
+
+new_token() {  # a fresh 256-bit token, readable by this user only; never written through an existing file or link
+  rm -f "$TOKEN"
+  (umask 077; set -o noclobber; head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n' >"$TOKEN")
+}
 
 node_ports() {  # $1: first port of the node -> its pinned ports
   local p=$1
@@ -88,7 +104,7 @@ stop_all() {
     done
     [[ $sig == TERM ]] && sleep 3
   done
-  rm -f "${files[@]}"
+  rm -f "${files[@]}" "$TOKEN"
   echo "ray_local_cluster: stopped the nodes in $DIR"
 }
 
@@ -98,6 +114,9 @@ case "$CMD" in
       echo "ray_local_cluster: $DIR already has a cluster (stop it first: $0 stop --dir $DIR)" >&2; exit 2
     fi
     mkdir -p "$DIR"
+    [[ -O $DIR && ! -L $DIR ]] || { echo "ray_local_cluster: $DIR is not a folder of this user's" >&2; exit 2; }
+    chmod 700 "$DIR"  # the token and Ray's sockets
+    new_token
     # shellcheck disable=SC2046
     start_node head --head --port "$PORT" --include-dashboard false \
       --min-worker-port $((PORT + 100)) --max-worker-port $((PORT + 149)) $(node_ports "$PORT") || { stop_all; exit 1; }
@@ -106,12 +125,14 @@ case "$CMD" in
 RAY_ADDRESS=$IP:$PORT
 HEAD_NODE_MANAGER_PORT=$((PORT + 1))
 WORKER_NODE_MANAGER_PORT=$((PORT + 21))
+RAY_AUTH_MODE=token
+RAY_AUTH_TOKEN_PATH=$TOKEN
 EOF
-    echo "ray_local_cluster: head + worker on $IP ($NUM_CPUS CPU each), logs in $DIR"
-    echo "export RAY_ADDRESS=$IP:$PORT"
+    echo "ray_local_cluster: head + worker on $IP ($NUM_CPUS CPU each), token auth ($TOKEN), logs in $DIR"
+    echo "export RAY_ADDRESS=$IP:$PORT RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH=$TOKEN"
     ;;
   add-worker)
-    [[ -f $DIR/cluster.env ]] || { echo "ray_local_cluster: no cluster in $DIR (start one first)" >&2; exit 1; }
+    [[ -f $DIR/cluster.env && -s $TOKEN ]] || { echo "ray_local_cluster: no cluster in $DIR (start one first)" >&2; exit 1; }
     [[ $SLOT =~ ^[2-4]$ ]] || { echo "ray_local_cluster: --slot must be 2, 3 or 4, got $SLOT" >&2; exit 2; }
     [[ -e $DIR/worker$SLOT.pgid ]] && { echo "ray_local_cluster: slot $SLOT is taken in $DIR" >&2; exit 2; }
     start_worker "worker$SLOT" "$SLOT"

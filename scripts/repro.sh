@@ -6,6 +6,9 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 source .venv/bin/activate
 export MUJOCO_GL=${MUJOCO_GL:-osmesa}
+# DVC puts params.yaml's names into its shell commands and the output paths it deletes before
+# any stage can refuse them: check the whole file first (one error line, exit 2).
+python -m pipeline.tools.check_params --params params.yaml
 dvc repro "$@"
 # The headline table; `dvc metrics show` lists every metric of every run.
 echo

@@ -20,6 +20,7 @@ from pipeline.edges.cli import make_parser, run_stage
 from pipeline.ingest.config import IngestConfig
 from pipeline.ingest.ingestion import ingest_logs
 from pipeline.ingest.quality import summary_lines
+from pipeline.ingest.sources import find_log_sources
 from pipeline.rawlog.contract import LogConfig
 
 
@@ -34,6 +35,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg = params.section(IngestConfig, "ingest")
     check_material(args.material, params.materials(), "--material")
     source = args.source or Path("raw/sim") / args.material
+    find_log_sources(source)  # a missing folder or a link out of it is refused before anything reads it (MLflow digests it)
     run_params = {"material": args.material, "source": str(source), **flatten(cfg, "ingest")}
     with mlflow_runs.stage_run("ingest", "data", f"ingest-{args.material}", run_params, inputs=[source]) as run:
         result = ingest_logs(source, args.out, log_cfg, cfg, args.material)

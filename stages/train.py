@@ -16,7 +16,7 @@ trained after the others, at the α chosen on the selection goals of
 validation split, else its ``split.train`` ones; never a test goal.
 ``--tracked`` is read only then, and only those episodes.
 
-Outputs: ``<out>/<run>/`` per run (policy.pt, model.d3, config.json,
+Outputs: ``<out>/<run>/`` per run (policy_weights.npz, policy.pt, model.d3, config.json,
 metrics.json, losses.csv; selection_goals.json for a selection candidate) and
 ``<out>/selection.json``. A run whose folder already holds its fingerprint
 is kept (the folder is a persistent DVC output), so an edit retrains only
@@ -43,7 +43,15 @@ from pipeline.core.files import atomic_write_json
 from pipeline.dataset.episodes import SchemaError
 from pipeline.dataset.relabel import read_dataset
 from pipeline.edges.cli import make_parser, run_stage
-from pipeline.train.groups import GroupTrainer, check_dataset_matches, group_runs, load_groups, remove_strays, resolve
+from pipeline.train.groups import (
+    GroupTrainer,
+    check_dataset_matches,
+    check_train_params,
+    group_runs,
+    load_groups,
+    remove_strays,
+    resolve,
+)
 from pipeline.train.runs import SELECTION_FILE
 from pipeline.train.selection import choose_alpha, selection_configs, selection_goal_scores, selection_record
 
@@ -65,7 +73,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     params = Params.read(args.params)
     fixed, select = group_runs(params, args.group)  # refuses a group not in train_groups
     group_cfg = load_groups(params)[args.group]
+    check_train_params(params)  # every train.* value, before any data is read
     checkpoints = args.checkpoints or args.out.with_name(f"{args.out.name}.checkpoints")
+    if select:
+        selection_configs(params, args.tracked)  # fail now, not after the fixed runs have trained
     try:
         dataset = read_dataset(args.dataset)
     except SchemaError as exc:
@@ -73,8 +84,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     for spec in (*fixed, *select):
         check_dataset_matches(spec, args.dataset)
     trainer = GroupTrainer(params, dataset, args.dataset, args.out, checkpoints)
-    if select:
-        selection_configs(params, args.tracked)  # fail now, not after the fixed runs have trained
     trainer.train(fixed, "fixed")
     remove_strays(args.out, [r.run for r in (*fixed, *select)])
     choice = None

@@ -1,6 +1,7 @@
 """Fixtures of the evaluation tests: real tracked goal folders (Parquet), real
-TorchScript policies, tiny protocol budgets (1 s holds, 2 random sequences,
-2 single goals held 2 s)."""
+model folders (an actor's weights file and config.json, as training exports
+them), tiny protocol budgets (1 s holds, 2 random sequences, 2 single goals
+held 2 s)."""
 
 from __future__ import annotations
 
@@ -9,20 +10,23 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import torch
 import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.core.config import from_mapping
-from pipeline.core.files import atomic_write_json
+from pipeline.core.files import atomic_write_bytes, atomic_write_json
+from pipeline.core.mdp import OBS_DIM
 from pipeline.core.shape import N_POINTS, polyline_length, resample_polyline
+from pipeline.core.workspace import Workspace
 from pipeline.dataset.episodes import SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
 from pipeline.evaluation.config import EvaluateConfig
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths
 from pipeline.rawlog.contract import LogConfig
 from pipeline.rig.robot import RigConfig
 from pipeline.rig.sim import SimConfig
+from pipeline.train.actor import POLICY_KEY, actor_files
+from pipeline.train.runs import CONFIG_FILE, WEIGHTS_FILE
 
 # Ten test goals: 2 straight, 4 convex, 4 concave (mean signed bow, m); ids 20..29.
 BOWS = (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02)
@@ -126,28 +130,68 @@ def write_goal_folder(
     return folder
 
 
-class GoalSeekingPolicy(torch.nn.Module):
-    """A real TorchScript policy: grippers follow the goal's end points, the x of the
-    middle shifts towards the goal bow. Maps (B, 78) -> (B, 6) inside the workspace."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("lo", torch.tensor([0.3, 0.1, 0.3, -0.3, -0.785, -0.785]))
-        self.register_buffer("hi", torch.tensor([0.6, 0.3, 0.6, -0.1, 0.785, 0.785]))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        goal = obs[:, :36].reshape(-1, 18, 2)
-        bow = goal[:, :, 0].mean(dim=1) - 0.5 * (goal[:, 0, 0] + goal[:, 17, 0])
-        yaw = 4.0 * bow
-        out = torch.stack([goal[:, 0, 0], goal[:, 0, 1], goal[:, 17, 0], goal[:, 17, 1], yaw, -yaw], dim=1)
-        return torch.maximum(torch.minimum(out, self.hi), self.lo)
+def _goal_seeking_targets() -> np.ndarray:
+    """(6, 78): the poses a goal-seeking policy aims at, linear in the observation: the grippers
+    at the goal's end points, yaw 4x the goal's bow (mean x of the goal less its end points' mean x)."""
+    g = np.zeros((6, OBS_DIM))
+    g[0, 0], g[1, 1], g[2, 2 * (N_POINTS - 1)], g[3, 2 * (N_POINTS - 1) + 1] = 1.0, 1.0, 1.0, 1.0
+    bow = np.zeros(OBS_DIM)
+    bow[0 : 2 * N_POINTS : 2] = 1.0 / N_POINTS
+    bow[0] -= 0.5
+    bow[2 * (N_POINTS - 1)] -= 0.5
+    g[4], g[5] = 4.0 * bow, -4.0 * bow
+    return g
 
 
-def save_policy(folder: Path, module: torch.nn.Module, info: dict[str, Any] | None = None) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    torch.jit.script(module).save(str(folder / "policy.pt"))
-    if info is not None:
-        atomic_write_json(folder / "config.json", info)
+def goal_seeking_actor() -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """A real D2RL actor (one hidden layer of 12 ReLUs, no batch norm) whose pre-tanh output is the
+    goal-seeking target in the action scaler's [-1, 1]: ``relu(s) - relu(-s) = s``. So it maps
+    (B, 78) -> (B, 6) inside the workspace, towards the goal (:func:`goal_seeking_action`)."""
+    lo, hi = Workspace().action_bounds()
+    eps = 1e-3
+    a = 2.0 * _goal_seeking_targets() / (hi - lo)[:, None] * (1.0 + eps)  # z = x / (1 + eps): mean 0, std 1
+    c = -(hi + lo) / (hi - lo)
+    f32 = np.float32
+    arrays = {
+        "observation_mean": np.zeros(OBS_DIM, f32),
+        "observation_std": np.ones(OBS_DIM, f32),
+        "action_minimum": lo.astype(f32),
+        "action_maximum": hi.astype(f32),
+        "layer0.weight": np.concatenate([a, -a]).astype(f32),
+        "layer0.bias": np.concatenate([c, -c]).astype(f32),
+        "head.weight": np.concatenate([np.eye(6), -np.eye(6)], axis=1).astype(f32),
+        "head.bias": np.zeros(6, f32),
+    }
+    spec = {
+        "observation_dim": OBS_DIM,
+        "action_dim": 6,
+        "hidden_units": 12,
+        "n_layers": 1,
+        "activation": "relu",
+        "dense_input": True,
+        "batch_norm": False,
+        "batch_norm_eps": 1e-5,
+        "observation_scaler": "standard",
+        "observation_scaler_eps": eps,
+        "action_scaler": "min_max",
+        "output": "tanh",
+    }
+    return spec, arrays
+
+
+def goal_seeking_action(observations: np.ndarray) -> np.ndarray:
+    """What :func:`goal_seeking_actor` computes, in float64."""
+    lo, hi = Workspace().action_bounds()
+    t = 2.0 * (np.asarray(observations) @ _goal_seeking_targets().T - lo) / (hi - lo) - 1.0
+    return lo + (hi - lo) * (np.tanh(t) + 1.0) / 2.0
+
+
+def save_policy(folder: Path, info: dict[str, Any] | None = None) -> Path:
+    """A model folder as training exports it (weights file, config.json with ``info`` and the actor's
+    ``policy`` entry) holding :func:`goal_seeking_actor`; no policy.pt, which evaluation never reads."""
+    weights, entry = actor_files(*goal_seeking_actor())
+    atomic_write_bytes(folder / WEIGHTS_FILE, weights)
+    atomic_write_json(folder / CONFIG_FILE, {**(info or {}), POLICY_KEY: entry})
     return folder
 
 

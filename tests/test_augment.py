@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from _tracked import write_tracked
@@ -299,3 +301,27 @@ def test_stage_cli_writes_dataset_stats_config(
     empty.mkdir()
     assert run_stage(augment_stage.main, cli("4", empty)) == 2
     assert str(empty) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("column", "value"), [("shape", np.nan), ("pose_left", np.inf), ("cmd_right", -np.inf)])
+def test_non_finite_tracked_values_are_refused_naming_the_episode(
+    tmp_path: Path, store: str, capsys: pytest.CaptureFixture[str], column: str, value: float
+) -> None:
+    """NaN tracked shapes used to become NaN observations in dataset.npz, which train then refused."""
+    folder = write_tracked(tmp_path / "tracked", n_episodes=4, test_ids=(3,))
+    path = episode_path(folder, 2)
+    table = pq.read_table(path)
+    values = np.array(table.column(column).to_pylist())
+    values[[1, 4], 0] = value
+    index = table.schema.get_field_index(column)
+    pq.write_table(
+        table.set_column(index, table.schema.field(index), pa.array(values.tolist(), table.schema.field(index).type)), path
+    )
+    out = tmp_path / "datasets" / "soft-2"
+    expected = f"{path}: episode 2: {column} is not finite (NaN or inf) at frame(s) 1, 4"
+    with pytest.raises(SchemaError, match=f"^{re.escape(expected)}$"):
+        run_augment(folder, out, "soft", 2, AugmentConfig())
+    argv = ["--params", str(Path(__file__).resolve().parents[1] / "params.yaml"), "--material", "soft", "--ratio", "2"]
+    assert run_stage(augment_stage.main, [*argv, "--tracked", str(folder), "--out", str(out)]) == 2
+    assert [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")] == [f"error: {expected}"]
+    assert not out.exists()

@@ -15,7 +15,10 @@ benchmarks/cluster_vs_local.sh: docs/cluster.md.)
 
 Loopback is 127.0.0.2: Ray rewrites a literal 127.0.0.1 to the machine's
 routable address (see scripts/ray_local_cluster.sh), and this machine's
-tests send nothing off loopback.
+tests send nothing off loopback. Ray's servers still listen on every
+interface, so the cluster runs with Ray's token authentication (one token per
+cluster, issue 28): the `cluster` fixture (Ray alone, no baseline) gives the
+tests its token, and a test shows that a client without it runs nothing.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import re
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -107,6 +111,24 @@ def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:
         view.show(board.snapshot())
         view.show(board.snapshot())  # no change, no line
     assert out.read_text().splitlines() == ["sweep: a: run on node eeeeeeee (attempt 2)", "sweep: b: queued"]
+
+
+def test_token_problems_are_one_line_before_ray_sees_them(tmp_path: Path) -> None:
+    """Ray aborts the process on an unreadable or empty RAY_AUTH_TOKEN_PATH; the driver says what is wrong."""
+    from pipeline.cluster.driver import token_problem
+
+    token = tmp_path / "auth_token"
+    on = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token)}
+    assert token_problem({}) is None and token_problem({"RAY_AUTH_MODE": "disabled"}) is None
+    assert token_problem(on) == f"RAY_AUTH_MODE=token: cannot read RAY_AUTH_TOKEN_PATH {token} (No such file or directory)"
+    token.write_text("\n")
+    token.chmod(0o600)
+    assert token_problem(on) == f"RAY_AUTH_MODE=token: RAY_AUTH_TOKEN_PATH {token} is empty"
+    token.write_text("ab" * 32)
+    assert token_problem(on) is None
+    token.chmod(0o644)
+    assert token_problem(on) == f"RAY_AUTH_MODE=token: RAY_AUTH_TOKEN_PATH {token} is readable by others (mode 644); chmod 600 it"
+    assert token_problem({**on, "RAY_AUTH_TOKEN": "ab" * 32}) is None  # Ray uses the variable first, never the file
 
 
 @pytest.mark.slow
@@ -269,16 +291,32 @@ def wait_http(url: str, timeout_s: float, proc: subprocess.Popen) -> None:
     raise AssertionError(f"{url}: no answer in {timeout_s:.0f} s")
 
 
+@dataclass
+class Cluster:
+    """The trial cluster of scripts/ray_local_cluster.sh: a head and a worker raylet on loopback, token auth on."""
+
+    address: str
+    env: dict[str, str]  # the tests' environment, with the cluster's RAY_AUTH_MODE and RAY_AUTH_TOKEN_PATH
+    ray_dir: Path
+    base_port: int
+    token_path: Path
+    head_id: str
+    worker_id: str
+
+
+def cluster_nodes(ray_dir: Path, env: dict[str, str]) -> dict[int, str]:
+    """node-manager port -> node id of every alive node (`ray_local_cluster.sh status`)."""
+    status = run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "status", "--dir", str(ray_dir)], REPO, env).stdout
+    return {int(port): node for node, _, port, state, *_ in (line.split() for line in status.splitlines()) if state == "alive"}
+
+
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline) -> Iterator[World]:
-    tmp = tmp_path_factory.mktemp("cluster")
+def cluster() -> Iterator[Cluster]:
     base = free_base(320)
-    mlflow_port = base + 310
     env = {
-        **os.environ,
+        **{k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH_")},
         "PATH": f"{VENV_BIN}:{os.environ.get('PATH', '/usr/bin:/bin')}",
         "MUJOCO_GL": "osmesa",
-        "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}",
         "RAY_USAGE_STATS_ENABLED": "0",
         "GIT_AUTHOR_NAME": "t",
         "GIT_AUTHOR_EMAIL": "t@t",
@@ -288,6 +326,150 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
     # Short: Ray's sockets live under it, and AF_UNIX paths end at 107 bytes.
     ray_dir = Path(tempfile.mkdtemp(prefix="dlo-ray-"))
     raylets: set[int] = set()
+    try:
+        started = run(
+            [
+                "bash",
+                str(REPO / "scripts/ray_local_cluster.sh"),
+                "start",
+                "--dir",
+                str(ray_dir),
+                "--port",
+                str(base),
+                "--ip",
+                LOOPBACK,
+            ],
+            REPO,
+            env,
+            timeout=120,
+        )
+        exported = re.search(r"^export (RAY_ADDRESS=\S+ RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH=\S+)$", started.stdout, re.M)
+        assert exported, started.stdout
+        auth = dict(kv.split("=", 1) for kv in exported.group(1).split())
+        env.update(auth)  # every client of the tests (the sweep driver included) uses the cluster's token
+        raylets = set(pids_matching(f"--node_manager_port={base + 1}") + pids_matching(f"--node_manager_port={base + 21}"))
+        nodes = cluster_nodes(ray_dir, env)
+        assert set(nodes) == {base + 1, base + 21}, nodes
+        yield Cluster(
+            auth["RAY_ADDRESS"], env, ray_dir, base, Path(auth["RAY_AUTH_TOKEN_PATH"]), nodes[base + 1], nodes[base + 21]
+        )
+    finally:
+        raylets.update(p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}"))
+        workers = children_of(raylets)  # Ray worker processes: their own groups, children of a raylet
+        subprocess.run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "stop", "--dir", str(ray_dir)], env=env, timeout=60)
+        kill_pids(raylets | workers)
+        kill_pids(set(pids_matching(str(ray_dir))))  # anything else started with its folder
+        shutil.rmtree(ray_dir, ignore_errors=True)
+    assert not [p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}")]
+
+
+# A client of the cluster: connects, then runs one task on each node that writes a marker file.
+CLIENT = """
+import logging, sys
+from pathlib import Path
+import ray
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+address, out, *nodes = sys.argv[1:]
+try:
+    ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+except Exception as exc:
+    print("refused:", type(exc).__name__, exc)
+    sys.exit(3)
+@ray.remote(num_cpus=0)
+def mark(path):
+    Path(path).write_text(ray.get_runtime_context().get_node_id())
+ray.get([mark.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n, soft=False)).remote(f"{out}.{n[:8]}") for n in nodes], timeout=120)
+print("ran on", len(nodes), "nodes")
+"""
+DRIVER_CLIENT = """
+import sys
+from pipeline.cluster.driver import _connect
+from pipeline.core.config import ConfigError
+try:
+    _connect(sys.argv[1])
+except ConfigError as exc:
+    print(exc)
+    sys.exit(2)
+"""
+
+
+@pytest.mark.slow
+def test_trial_cluster_refuses_clients_without_its_token(cluster: Cluster, tmp_path: Path) -> None:
+    """Issue 28, item 2: Ray's servers listen on every interface, so the trial cluster asks every
+    client for its token. Without it (or with another one) ray.init is refused, no task runs (no
+    marker), the sweep driver says so in one line, and a `ray start --address` cannot join as a node;
+    with it, tasks run on both nodes."""
+    token = cluster.token_path
+    assert token.parent == cluster.ray_dir and re.fullmatch(r"[0-9a-f]{64}", token.read_text())
+    assert stat.S_IMODE(token.stat().st_mode) == 0o600 and stat.S_IMODE(cluster.ray_dir.stat().st_mode) == 0o700
+    home = tmp_path / "home"  # no ~/.ray/auth_token to fall back on
+    home.mkdir()
+    # A refused ray.init retries the GCS for ~20 s by default; 3 s is enough to be refused.
+    outside = {k: v for k, v in cluster.env.items() if not k.startswith("RAY_AUTH_")} | {
+        "HOME": str(home),
+        "RAY_gcs_server_port_wait_time_s": "3",
+        "PYTHONPATH": str(REPO),
+    }
+    nodes = [cluster.head_id, cluster.worker_id]
+    cases = {
+        "no token": (outside, CLIENT),
+        "wrong token": ({**outside, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "0" * 64}, CLIENT),
+        "driver, no token": (outside, DRIVER_CLIENT),
+        "token": ({**cluster.env, "HOME": str(home), "PYTHONPATH": str(REPO)}, CLIENT),
+    }
+    join_dir = Path(tempfile.mkdtemp(prefix="dlo-rj-"))
+    first = cluster.base_port + 260  # ports no node of the module uses (slot 3's)
+    join = [
+        str(VENV_BIN / "ray"), "start", "--address", cluster.address, "--node-ip-address", LOOPBACK,
+        "--temp-dir", str(join_dir / "t"), "--num-cpus", "1", "--disable-usage-stats",
+        "--node-manager-port", str(first), "--object-manager-port", str(first + 1),
+        "--min-worker-port", str(first + 2), "--max-worker-port", str(first + 12),
+    ]  # fmt: skip
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-c", code, cluster.address, str(tmp_path / name.replace(" ", "_")), *nodes],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for name, (env, code) in cases.items()
+    }
+    joiner = subprocess.Popen(
+        join, cwd=tmp_path, env=outside, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    try:
+        out = {name: proc.communicate(timeout=240)[0] for name, proc in procs.items()}
+        joined = joiner.communicate(timeout=240)[0]
+    finally:
+        for proc in (*procs.values(), joiner):
+            if proc.poll() is None:
+                proc.kill()
+        try:
+            os.killpg(joiner.pid, signal.SIGKILL)  # whatever the refused `ray start` may have left
+        except ProcessLookupError:
+            pass
+        shutil.rmtree(join_dir, ignore_errors=True)
+    codes = {name: proc.returncode for name, proc in procs.items()}
+    assert codes == {"no token": 3, "wrong token": 3, "driver, no token": 2, "token": 0}, out
+    for name in ("no token", "wrong token"):
+        assert "refused: ConnectionError" in out[name] and "Authentication token is missing or incorrect" in out[name], out[name]
+    assert (
+        f"--address {cluster.address}: the Ray cluster refused this client: no token or the wrong one" in out["driver, no token"]
+    )
+    assert joiner.returncode != 0 and "AuthenticationError" in joined, joined
+    markers = sorted(p.name for p in tmp_path.iterdir() if p.is_file())
+    assert markers == sorted(f"token.{n[:8]}" for n in nodes), markers  # only the client with the token ran anything
+    assert set(cluster_nodes(cluster.ray_dir, cluster.env)) == {cluster.base_port + 1, cluster.base_port + 21}  # nobody joined
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline, cluster: Cluster) -> Iterator[World]:
+    tmp = tmp_path_factory.mktemp("cluster")
+    base = cluster.base_port
+    mlflow_port = base + 310
+    env = {**cluster.env, "MLFLOW_TRACKING_URI": f"http://127.0.0.1:{mlflow_port}"}
     mlflow = subprocess.Popen(
         [
             "bash",
@@ -306,11 +488,7 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
     )
 
     def stop_everything() -> None:
-        raylets.update(p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}"))
-        workers = children_of(raylets)  # Ray worker processes: their own groups, children of a raylet
-        subprocess.run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "stop", "--dir", str(ray_dir)], env=env, timeout=60)
-        kill_pids(raylets | workers)
-        kill_pids(set(pids_matching(str(tmp)) + pids_matching(str(ray_dir))))  # anything else started with our folders
+        kill_pids(set(pids_matching(str(tmp))))  # anything started with our folders (the cluster's go with it)
         for sig in (signal.SIGTERM, signal.SIGKILL):
             try:
                 os.killpg(mlflow.pid, sig)
@@ -318,33 +496,8 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
                 break
             time.sleep(2)
         mlflow.wait(timeout=30)
-        shutil.rmtree(ray_dir, ignore_errors=True)
 
     try:
-        started = run(
-            [
-                "bash",
-                str(REPO / "scripts/ray_local_cluster.sh"),
-                "start",
-                "--dir",
-                str(ray_dir),
-                "--port",
-                str(base),
-                "--ip",
-                LOOPBACK,
-            ],
-            REPO,
-            env,
-            timeout=120,
-        )
-        address = re.search(r"export RAY_ADDRESS=(\S+)", started.stdout).group(1)  # type: ignore[union-attr]
-        raylets = set(pids_matching(f"--node_manager_port={base + 1}") + pids_matching(f"--node_manager_port={base + 21}"))
-        status = run(["bash", str(REPO / "scripts/ray_local_cluster.sh"), "status", "--dir", str(ray_dir)], REPO, env).stdout
-        nodes = {
-            int(port): node for node, _, port, state, *_ in (line.split() for line in status.splitlines()) if state == "alive"
-        }
-        assert set(nodes) == {base + 1, base + 21}, status
-
         # The session's reproduced tiny baseline (tests/tiny_repo.py); its stage runs went to a
         # store of their own: the server holds only the sweeps'.
         repo = copy_repo(tiny_baseline.root, tmp / "repo")
@@ -360,12 +513,11 @@ def world(tmp_path_factory: pytest.TempPathFactory, tiny_baseline: TinyBaseline)
         commit = run(["git", "rev-parse", "HEAD"], repo, env).stdout.strip()
         wait_http(f"http://127.0.0.1:{mlflow_port}/health", 120, mlflow)
         yield World(
-            repo, env, git_remote, dvc_remote, address, env["MLFLOW_TRACKING_URI"],
-            nodes[base + 1], nodes[base + 21], base + 21, tmp / "work", commit, tmp, ray_dir, base,
+            repo, env, git_remote, dvc_remote, cluster.address, env["MLFLOW_TRACKING_URI"],
+            cluster.head_id, cluster.worker_id, base + 21, tmp / "work", commit, tmp, cluster.ray_dir, base,
         )  # fmt: skip
     finally:
         stop_everything()
-    assert not [p for port in RAYLET_OFFSETS for p in pids_matching(f"--node_manager_port={base + port}")]
 
 
 def sweep_cmd(world: World, *args: str) -> list[str]:

@@ -26,7 +26,6 @@ from pipeline.rig.sim import CameraConfig, MaterialPreset, SimConfig
 from tests.evalfixtures import (
     REPO,
     TINY,
-    GoalSeekingPolicy,
     decode,
     out_paths,
     save_policy,
@@ -38,7 +37,7 @@ from tests.evalfixtures import (
 
 @pytest.fixture
 def model(tmp_path: Path) -> Path:
-    return save_policy(tmp_path / "models" / "soft-aug8-s0", GoalSeekingPolicy())
+    return save_policy(tmp_path / "models" / "soft-aug8-s0")
 
 
 def trained(model: Path, name: str = "soft-aug8-s0") -> PolicySource:
@@ -238,9 +237,7 @@ def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
         "strategy": "intra",
         "study": "aug_sweep",
     }
-    model = save_policy(
-        tmp_path / "models" / "soft-aug8-s0", GoalSeekingPolicy(), {"run": spec, "mlflow_run_id": train_run.run_id}
-    )
+    model = save_policy(tmp_path / "models" / "soft-aug8-s0", {"run": spec, "mlflow_run_id": train_run.run_id})
     params = write_params(tmp_path, {"evaluate": {**TINY, "n_random_sequences": 0, "protocols": ["paper", "single"]}})
     paths = out_paths(tmp_path, tracked)
     argv = ["--params", str(params), "--run", "soft-aug8-s0", "--model", str(model), "--tracked", str(tracked)]
@@ -284,7 +281,7 @@ def test_stage_with_a_missing_policy_fails_cleanly(tmp_path: Path, tracked: Path
     out = tmp_path / "out.json"
     argv = ["--params", str(params), "--run", "gone", "--model", str(model), "--tracked", str(tracked), "--out", str(out)]
     assert run_stage(evaluate_sim.main, argv + ["--log-dir", str(tmp_path / "logs")]) == 2
-    assert f"{model / 'policy.pt'}: policy file not found" in capsys.readouterr().err
+    assert f"{model / 'policy_weights.npz'}: policy weights not found" in capsys.readouterr().err
     assert not out.exists()
 
 
@@ -381,14 +378,13 @@ def test_workers_change_wall_time_only_robot(tmp_path: Path, tracked: Path, mode
 
 @pytest.mark.slow
 def test_a_failing_worker_stops_the_evaluation_with_its_error(tmp_path: Path, tracked: Path) -> None:
-    """A policy file that is not TorchScript: the workers' error reaches the caller; nothing is written."""
+    """A weights file that is not one: the workers' error reaches the caller; nothing is written."""
     from pipeline.evaluation.policies import trained_source
 
-    bad = tmp_path / "models" / "bad"
-    bad.mkdir(parents=True)
-    (bad / "policy.pt").write_bytes(b"not a torch archive")
+    bad = save_policy(tmp_path / "models" / "bad")
+    (bad / "policy_weights.npz").write_bytes(b"not an npz archive")
     paths = out_paths(tmp_path, tracked)
-    with pytest.raises(PolicyError, match=r"policy.pt: not a loadable TorchScript policy"):
+    with pytest.raises(PolicyError, match=r"policy_weights.npz: sha256 differs"):
         evaluate_policy(trained_source("bad", bad, "soft", {}), "sim", paths, tiny_configs(workers=2))
     assert not paths.out_json.exists() and not paths.log_dir.exists()
     assert [p.name for p in paths.log_dir.parent.iterdir()] == []  # no staging folder left

@@ -1,4 +1,4 @@
-"""pipeline.evaluation.policies: loading policy.pt, the model's run spec, and the
+"""pipeline.evaluation.policies: loading a trained actor, the model's run spec, and the
 two reference policies (unit tests, then a real rollout of each on the sim)."""
 
 from __future__ import annotations
@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from pipeline.core.mdp import make_observation
 from pipeline.core.shape import rmse
@@ -25,44 +24,39 @@ from pipeline.evaluation.policies import (
     trained_source,
 )
 from pipeline.evaluation.protocol import load_goal_pool
-from tests.evalfixtures import GoalSeekingPolicy, arc, decode, end_poses, out_paths, save_policy, tiny_configs
-
-
-class WrongInput(torch.nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.lin = torch.nn.Linear(10, 6)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.lin(obs)
-
-
-class WrongOutput(torch.nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.lin = torch.nn.Linear(78, 5)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.lin(obs)
+from pipeline.train.runs import WEIGHTS_FILE
+from tests.evalfixtures import arc, decode, end_poses, goal_seeking_action, out_paths, save_policy, tiny_configs
 
 
 def test_policy_file_errors_name_the_file(tmp_path: Path) -> None:
-    with pytest.raises(PolicyError, match=r"missing[/\\]policy.pt: policy file not found"):
+    """Missing, broken or mismatched model files: one PolicyError naming the file (the data checks
+    themselves are tests/test_policy_data.py's)."""
+    with pytest.raises(PolicyError, match=r"missing[/\\]policy_weights.npz: policy weights not found"):
         load_policy(tmp_path / "missing")
-    garbage = tmp_path / "garbage"
-    garbage.mkdir()
-    (garbage / "policy.pt").write_bytes(b"not a torchscript archive")
-    with pytest.raises(PolicyError, match=r"garbage[/\\]policy.pt: not a loadable TorchScript policy"):
+    garbage = save_policy(tmp_path / "garbage")
+    (garbage / WEIGHTS_FILE).write_bytes(b"not an npz archive")
+    with pytest.raises(PolicyError, match=r"garbage[/\\]policy_weights.npz: sha256 differs"):
         load_policy(garbage)
-    with pytest.raises(PolicyError, match=r"wrong_in[/\\]policy.pt: policy does not accept a \(batch, 78\) observation"):
-        load_policy(save_policy(tmp_path / "wrong_in", WrongInput()))
-    with pytest.raises(PolicyError, match=r"wrong_out[/\\]policy.pt: .* to \(2, 5\), expected \(2, 6\)"):
-        load_policy(save_policy(tmp_path / "wrong_out", WrongOutput()))
+    no_entry = save_policy(tmp_path / "no_entry")
+    (no_entry / "config.json").write_text(json.dumps({"run": {"run": "x"}}))
+    with pytest.raises(PolicyError, match=r"no_entry[/\\]config.json: no 'policy' entry"):
+        load_policy(no_entry)
+    wrong = save_policy(tmp_path / "wrong")
+    config = json.loads((wrong / "config.json").read_text())
+    config["policy"]["hidden_units"] = 13
+    (wrong / "config.json").write_text(json.dumps(config))
+    with pytest.raises(
+        PolicyError, match=r"wrong[/\\]policy_weights.npz: layer0.weight is float32 \(12, 78\), expected float32 \(13, 78\)"
+    ):
+        load_policy(wrong)
+    ok = save_policy(tmp_path / "ok")
+    (ok / "policy.pt").write_bytes(b"never read")
+    assert load_policy(ok / "policy.pt").model == ok  # a file names its folder
 
 
-def test_a_trained_source_loads_policy_pt_lazily_and_records_the_run_spec(tmp_path: Path) -> None:
+def test_a_trained_source_loads_its_actor_lazily_and_records_the_run_spec(tmp_path: Path) -> None:
     spec = {"run": "soft-aug8-s0", "material": "soft", "ratio": 8.0, "alpha": 2.5, "seed": 0, "strategy": "intra", "study": "s"}
-    model = save_policy(tmp_path / "m", GoalSeekingPolicy(), {"run": spec, "mlflow_run_id": "abc", "git": {"commit": "x"}})
+    model = save_policy(tmp_path / "m", {"run": spec, "mlflow_run_id": "abc", "git": {"commit": "x"}})
     info = read_model_info(model)
     assert info["run_name"] == "soft-aug8-s0" and info["mlflow_run_id"] == "abc" and "git" not in info
     assert train_info(info) == {"ratio": 8.0, "alpha": 2.5, "seed": 0, "study": "s", "strategy": "intra"}
@@ -70,7 +64,9 @@ def test_a_trained_source_loads_policy_pt_lazily_and_records_the_run_spec(tmp_pa
     assert (source.name, source.material, source.info["model"]) == ("soft-aug8-s0", "soft", str(model))
     obs = make_observation(arc(0.03), arc(0.0), np.array([0.5, 0.23, 0.0]), np.array([0.5, -0.23, 0.0]))
     out = source.make([])(obs[None])
-    np.testing.assert_allclose(out[0, :4], [arc(0.03)[0, 0], arc(0.03)[0, 1], arc(0.03)[17, 0], arc(0.03)[17, 1]], atol=1e-6)
+    np.testing.assert_allclose(out, goal_seeking_action(obs[None]), atol=1e-6)
+    # Towards the goal's end points (tanh squashes them a little inside the workspace).
+    np.testing.assert_allclose(out[0, :4], [arc(0.03)[0, 0], arc(0.03)[0, 1], arc(0.03)[17, 0], arc(0.03)[17, 1]], atol=3e-3)
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "config.json").write_text("{not json")
     with pytest.raises(EvaluationError, match=r"bad[/\\]config.json: not valid JSON"):

@@ -24,9 +24,11 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from pipeline.core.config import ConfigError, from_mapping
 from pipeline.core.digests import file_digest
 from pipeline.core.errors import DataError
+from pipeline.core.files import WriteError
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, column_array, list_episodes, read_table
+from pipeline.edges.cli import describe_os_error
 from pipeline.ingest.config import IngestConfig
-from pipeline.ingest.ingestion import ingest_logs
+from pipeline.ingest.ingestion import MAX_INDEX_GAP, MAX_QUOTED, ingest_logs
 from pipeline.ingest.output import STAGING_PREFIX
 from pipeline.ingest.quality import summary_lines
 from pipeline.rawlog.contract import LogConfig
@@ -402,9 +404,10 @@ def test_a_failure_part_way_through_the_swap_puts_the_old_outputs_back(tmp_path:
         real_replace(src, dst)
 
     monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(DataError, match=f"{out / 'episodes'}: Input/output error"):
+    with pytest.raises(WriteError) as exc:  # a write error, never reported as bad input
         ingest(tmp_path / "new", out)
     monkeypatch.undo()
+    assert describe_os_error(exc.value) == f"{out / 'episodes'}: cannot write (Input/output error)"
     assert digests(out) == before
     assert_consistent(out)
 
@@ -610,7 +613,7 @@ def test_stage_cli_input_and_environment_problems_are_one_line_naming_the_path(
         proc = run_cli(mlflow_env, src, out, params, prefix=prefix)
     strerror = {"read-only bind mount": "Read-only file system", "chattr +i": "Operation not permitted"}
     err = one_error_line(proc)
-    assert err == f"error: {out}: cannot write the output folder ({strerror.get(mechanism, 'Permission denied')})"
+    assert err == f"error: {out}: cannot write ({strerror.get(mechanism, 'Permission denied')})"
     assert digests(out) == before
 
 
@@ -654,3 +657,92 @@ def test_a_validation_split_sits_between_the_training_and_the_test_episodes(tmp_
     ingest(src, tmp_path / "val", IngestConfig(n_test_episodes=2, n_val_episodes=2, min_episode_frames=5))
     split = json.loads((tmp_path / "val" / "meta" / "info.json").read_text())["split"]
     assert split == {"train": [0, 1], "val": [2, 3], "test": [4, 5]}
+
+
+# -- issue 28: bounded episode indices, links out of the input folder, no file content in messages --
+
+
+def test_an_episode_index_far_past_the_previous_one_rejects_its_file_instead_of_listing_a_million_skips(
+    tmp_path: Path,
+) -> None:
+    """A crafted start event with index 1,000,000 after episode 10 used to list 999,989 "skipped"
+    episodes (a 155 MB quality.json, a million console lines); now its file is a counted skip."""
+    src, out = tmp_path / "raw", tmp_path / "out"
+    for k in range(11):  # the sim's layout: one file per episode
+        write_log(src / f"episode_{k:06d}.mcap", [k], frames_per_episode=20, start_ns=(1 + 2 * k) * 10**9)
+    crafted = write_log(src / "episode_000011.mcap", [1_000_000], frames_per_episode=20, start_ns=23 * 10**9)
+    result = ingest(src, out)
+    q = quality(out)
+    assert q["episodes_kept"] == list(range(11)) and q["episodes_skipped"] == []
+    (failed,) = q["files_failed"]
+    assert failed["file"] == str(crafted) and failed["reason"] == "malformed episode event"
+    assert failed["error"].endswith(
+        f"start event of episode 1000000 at log_time {23 * 10**9} follows episode 10: "
+        f"more than {MAX_INDEX_GAP} episodes cannot have been lost between them"
+    )
+    assert (out / "quality.json").stat().st_size < 5000
+    assert summary_lines(result["quality"], out)[0].startswith("skipped 1 of 12 files: 1 malformed episode event")
+
+
+def test_a_gap_up_to_the_bound_is_still_listed_episode_by_episode(tmp_path: Path) -> None:
+    src = tmp_path / "raw"
+    write_log(src / "a.mcap", [0, 1])
+    write_log(src / "b.mcap", [2 + MAX_INDEX_GAP], start_ns=10 * 10**9)  # exactly MAX_INDEX_GAP lost: 2..1001
+    write_log(src / "c.mcap", [3 + 2 * MAX_INDEX_GAP + 1], start_ns=20 * 10**9)  # one more than that after it
+    ingest(src, tmp_path / "out")
+    q = quality(tmp_path / "out")
+    assert q["episodes_kept"] == [0, 1, 2 + MAX_INDEX_GAP]
+    assert [s["episode"] for s in q["episodes_skipped"]] == list(range(2, 2 + MAX_INDEX_GAP))
+    assert [f["file"] for f in q["files_failed"]] == [str(src / "c.mcap")]
+
+
+def test_a_link_out_of_the_input_folder_is_refused_naming_the_link_and_nothing_of_its_target(
+    tmp_path: Path, store: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """raw/sim/soft/evil.mcap -> a system file used to be read: its first bytes went into quality.json
+    ("bad magic" and the bytes) and from there into MLflow's artifacts."""
+    from pipeline.edges.cli import run_stage
+    from stages import ingest as ingest_stage
+
+    src, out = tmp_path / "raw" / "sim" / "soft", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1, 2])
+    secret = tmp_path / "elsewhere" / "passwd"
+    secret.parent.mkdir()
+    secret.write_text("root:SECRET:0:0::/root:/bin/sh\n")
+    (src / "evil.mcap").symlink_to(secret)
+    with pytest.raises(DataError) as exc:
+        ingest(src, out)
+    expected = f"{src / 'evil.mcap'}: a symbolic link to outside the input folder {src} (refused: copy or move the data in)"
+    assert str(exc.value) == expected
+    assert not out.exists()
+    params = write_params(tmp_path / "params.yaml")
+    argv = ["--params", str(params), "--material", "soft", "--source", str(src), "--out", str(out)]
+    assert run_stage(ingest_stage.main, argv) == 2
+    err = capsys.readouterr().err
+    assert [line for line in err.splitlines() if line.startswith("error:")] == [f"error: {expected}"]
+    assert "SECRET" not in err and not out.exists()
+    # A linked folder (a rosbag2 folder elsewhere) is refused the same way; links inside the folder are read.
+    (src / "evil.mcap").unlink()
+    write_log(tmp_path / "unused.mcap", [0], rosbags_dir=tmp_path / "elsewhere" / "bag")
+    (src / "bag").symlink_to(tmp_path / "elsewhere" / "bag")
+    with pytest.raises(DataError, match=f"^{src / 'bag'}: a symbolic link to outside the input folder"):
+        ingest(src, out)
+    (src / "bag").unlink()
+    (src / "again.mcap").symlink_to(src / "a.mcap")
+    (tmp_path / "linked").symlink_to(src)  # the input folder itself may be a link
+    ingest(tmp_path / "linked", out)
+    assert quality(out)["files_read"] == [str(tmp_path / "linked" / "a.mcap"), str(tmp_path / "linked" / "again.mcap")]
+
+
+def test_no_message_in_quality_json_quotes_a_files_content(tmp_path: Path) -> None:
+    """Not the first bytes of a file that is not MCAP, and a recorded value only cut short."""
+    src, out = tmp_path / "raw", tmp_path / "out"
+    write_log(src / "a.mcap", [0, 1, 2])
+    (src / "notes.mcap").write_text("SECRET notes, not a recording\n")
+    write_log(src / "b.mcap", [3], sessions={3: "S" * 5000}, start_ns=DAY_NS)
+    ingest(src, out)
+    text = (out / "quality.json").read_text()
+    assert "SECRET" not in text and "S" * (MAX_QUOTED + 1) not in text
+    errors = {Path(f["file"]).name: f["error"] for f in quality(out)["files_failed"]}
+    assert errors["notes.mcap"] == f"{src / 'notes.mcap'}: not an MCAP file (it does not start with the MCAP magic bytes)"
+    assert errors["b.mcap"].endswith(f"(session must be an integer >= 0, got '{'S' * (MAX_QUOTED - 1)}... (5002 characters))")

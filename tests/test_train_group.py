@@ -34,7 +34,16 @@ from pipeline.evaluation.config import EvaluationError
 from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.export import load_policy
 from pipeline.train.groups import TrainGroupConfig, group_runs, load_groups, remove_strays, resolve, reusable
-from pipeline.train.runs import NO_SELECTION, RETIRED_RUN_FILES, SELECT, SELECTION_FILE, SELECTION_GOALS_FILE, Alpha, RunSpec
+from pipeline.train.runs import (
+    NO_SELECTION,
+    RETIRED_RUN_FILES,
+    SELECT,
+    SELECTION_FILE,
+    SELECTION_GOALS_FILE,
+    WEIGHTS_FILE,
+    Alpha,
+    RunSpec,
+)
 from pipeline.train.selection import choose_alpha, selection_record, selection_source, table_runs
 from stages import train as train_stage
 from tests.evalfixtures import BOWS, TEST_IDS, TINY, arc, write_goal_folder
@@ -207,6 +216,8 @@ def test_reusable_and_remove_strays(tmp_path: Path) -> None:
     (model / "config.json").write_text(json.dumps({"fingerprint": "abc"}))
     assert not reusable(model, "abc")  # no policy.pt: an unfinished export
     (model / "policy.pt").write_bytes(b"x")
+    assert not reusable(model, "abc")  # no weights file: exported before it existed, retrained
+    (model / WEIGHTS_FILE).write_bytes(b"x")
     assert reusable(model, "abc") and not reusable(model, "abd")
     (model / "config.json").write_text("{")
     assert not reusable(model, "abc")
@@ -217,7 +228,7 @@ def test_reusable_and_remove_strays(tmp_path: Path) -> None:
         (model / name).write_text("{}")
     assert remove_strays(tmp_path / "g", ["run"]) == ["old"]
     assert sorted(p.name for p in (tmp_path / "g").iterdir()) == [".run.staging.1.x", "run", SELECTION_FILE]
-    assert sorted(p.name for p in model.iterdir()) == ["config.json", "policy.pt", SELECTION_GOALS_FILE]
+    assert sorted(p.name for p in model.iterdir()) == ["config.json", "policy.pt", WEIGHTS_FILE, SELECTION_GOALS_FILE]
     assert remove_strays(tmp_path / "missing", []) == []
 
 

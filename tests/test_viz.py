@@ -165,9 +165,43 @@ def test_viewer_listens_only_where_asked(bind: str, expected: set[str]) -> None:
 
     assert inspect.signature(write_episode_rrd).parameters["bind"].default == LOCALHOST == "127.0.0.1"
     port = _free_port()
-    proc = start_viewer(bind, port, headless=True)
-    try:
+    with start_viewer(bind, port, headless=True):
         assert _listening(port) == expected
+
+
+def _group_members(pgid: int) -> dict[int, str]:
+    """pid -> command name of every live process in process group ``pgid`` (from /proc/<pid>/stat)."""
+    found = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            head, _, rest = stat.read_text().rpartition(")")
+        except OSError:
+            continue
+        fields = rest.split()
+        if fields[0] not in ("Z", "X") and int(fields[3]) == pgid:
+            found[int(stat.parent.name)] = head.partition("(")[2]
+    return found
+
+
+@pytest.mark.slow
+def test_viewer_stop_ends_the_whole_process_group() -> None:
+    """`rerun` is a launcher that runs the real viewer as its child: stopping the handle ends both,
+    and the port is closed (before, killing the launcher left the viewer listening)."""
+    from pipeline.edges.rerun_viz import start_viewer
+
+    port = _free_port()
+    viewer = start_viewer("127.0.0.1", port, headless=True)
+    try:
+        members = _group_members(viewer.pgid)
+        assert viewer.proc.pid in members and len(members) >= 2, members  # the launcher and the viewer it started
+        assert _listening(port) == {"127.0.0.1"}
+        viewer.stop(grace_s=5.0)
+        assert _group_members(viewer.pgid) == {}
+        assert _listening(port) == set()
+        assert viewer.proc.returncode is not None
+        viewer.stop()  # a second stop is harmless
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        try:
+            os.killpg(viewer.pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

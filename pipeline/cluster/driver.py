@@ -11,7 +11,11 @@ Contract
   throw-away store), or when an experiment of the same name on the same
   baseline already exists in the git remote or here (``force`` replaces it).
   Uncommitted changes are not part of a sweep: it runs the commit.
-* :func:`run_sweep` connects to the Ray cluster at ``address``, submits one
+* :func:`run_sweep` connects to the Ray cluster at ``address`` with Ray's
+  token authentication as the environment sets it (``RAY_AUTH_MODE=token``
+  and ``RAY_AUTH_TOKEN_PATH``, as ``scripts/ray_local_cluster.sh start``
+  prints them; :func:`token_problem` checks them first, so a missing,
+  empty or others-readable token file is one line, not Ray's abort), submits one
   Ray task per experiment (:func:`pipeline.cluster.task.run_experiment` with
   the experiment's ``num_cpus``/``num_gpus``, ``max_retries`` for a lost
   node or worker, and ``retry_exceptions=[TransientError]`` for clone, pull
@@ -59,6 +63,11 @@ from pipeline.core.config import ConfigError
 
 FORWARDED_ENV = ("MLFLOW_TRACKING_URI", "MUJOCO_GL")  # from the submitting shell to every node's stages
 POLL_S = 1.0
+# What a client the cluster refused needs: the token file scripts/ray_local_cluster.sh writes (docs/cluster.md).
+AUTH_HINT = (
+    "export RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH=<the cluster's token file> "
+    "(scripts/ray_local_cluster.sh start prints it: <dir>/auth_token)"
+)
 
 
 @dataclass(frozen=True)
@@ -113,7 +122,7 @@ def _check_names_free(repo: Path, git_url: str, commit: str, specs: Sequence[Exp
         there = remote_refs(git_url, exp_ref(commit, "*"), cwd=repo)
     except CommandError as exc:
         raise ConfigError(f"--git-remote {git_url}: cannot list its experiments ({exc})") from None
-    here = set(git(repo, "for-each-ref", "--format=%(refname)", exp_ref(commit, "")).split())
+    here = set(git(repo, "for-each-ref", "--format=%(refname)", "--", exp_ref(commit, "")).split())
     taken = sorted(name for ref, name in wanted.items() if ref in there or ref in here)
     if taken:
         raise ConfigError(
@@ -126,11 +135,11 @@ def plan_sweep(repo: Path, options: SweepOptions, environ: Mapping[str, str] | N
     """Everything checked and resolved before anything is submitted."""
     try:
         root = Path(git(repo, "rev-parse", "--show-toplevel"))
-        commit = git(root, "rev-parse", "--verify", f"{options.rev}^{{commit}}")
+        commit = git(root, "rev-parse", "--verify", "--end-of-options", f"{options.rev}^{{commit}}")
     except CommandError as exc:
         raise ConfigError(f"{repo}: not a git repository with commit {options.rev!r} ({exc})") from None
     sweep = load_sweep_file(options.sweep_file) if options.sweep_file else None
-    specs = expand_sweep(options.overrides, sweep, options.name)
+    specs = expand_sweep(options.overrides, sweep, options.name, root=root)
     specs = with_resources(specs, options.num_cpus, options.num_gpus)
     max_retries = options.max_retries if options.max_retries is not None else (sweep.max_retries if sweep else 3)
     if max_retries < 0:
@@ -184,14 +193,57 @@ def _failure(name: str, exc: BaseException, status: Status | None) -> Experiment
     return ExperimentResult(name, "failed", node, attempt, error=f"{type(cause).__name__}: {cause}")
 
 
-def _connect(address: str) -> Any:
+def token_problem(environ: Mapping[str, str]) -> str | None:
+    """What is wrong with the Ray token the environment names, or None (also when token mode is off).
+
+    Ray itself aborts the process on an unreadable or empty ``RAY_AUTH_TOKEN_PATH``;
+    a token file others can read is refused as ssh refuses such a key.
+    """
+    if environ.get("RAY_AUTH_MODE", "").lower() != "token" or environ.get("RAY_AUTH_TOKEN"):
+        return None
+    given = environ.get("RAY_AUTH_TOKEN_PATH")
+    path = Path(given).expanduser() if given else Path.home() / ".ray" / "auth_token"
+    where = f"RAY_AUTH_TOKEN_PATH {path}" if given else f"Ray's default token file {path}"
+    try:
+        info = path.stat()
+        empty = not path.read_text().strip()
+    except OSError as exc:
+        return f"RAY_AUTH_MODE=token: cannot read {where} ({exc.strerror})"
+    if empty:
+        return f"RAY_AUTH_MODE=token: {where} is empty"
+    if info.st_mode & 0o077:
+        return f"RAY_AUTH_MODE=token: {where} is readable by others (mode {info.st_mode & 0o777:o}); chmod 600 it"
+    return None
+
+
+def _refused_for_auth(exc: BaseException) -> bool:
+    seen: BaseException | None = exc
+    for _ in range(10):  # the cause chain ray.init builds: ConnectionError <- RuntimeError <- the RPC error
+        if seen is None:
+            return False
+        if "InvalidAuthToken" in str(seen) or type(seen).__name__ == "AuthenticationError":
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _connect(address: str, environ: Mapping[str, str] | None = None) -> Any:
     try:
         import ray
     except ImportError:
         raise ConfigError("ray is not installed: pip install -e '.[cluster]' (or bash scripts/setup.sh)") from None
+    env = os.environ if environ is None else environ
+    problem = token_problem(env)
+    if problem:
+        raise ConfigError(problem)
+    mode = env.get("RAY_AUTH_MODE", "disabled")
     try:
         ray.init(address=address, namespace="dlo-sweep", log_to_driver=False, logging_level=logging.WARNING)
-    except (ConnectionError, ValueError, RuntimeError) as exc:
+    except (ConnectionError, ValueError, RuntimeError, ray.exceptions.AuthenticationError) as exc:
+        if _refused_for_auth(exc):
+            raise ConfigError(
+                f"--address {address}: the Ray cluster refused this client: no token or the wrong one (RAY_AUTH_MODE={mode}); {AUTH_HINT}"
+            ) from None
         raise ConfigError(f"--address {address}: no Ray cluster reachable there ({exc})") from None
     return ray
 
@@ -254,7 +306,7 @@ def collect(plan: SweepPlan, results: Sequence[ExperimentResult]) -> str | None:
         return None
     cache = ["--remote", plan.dvc.name] if plan.dvc.name else ["--no-cache"]
     try:
-        run_captured(dvc_command("exp", "pull", "--force", *cache, plan.git_remote, *names), cwd=plan.repo, timeout_s=3600)
+        run_captured(dvc_command("exp", "pull", "--force", *cache, "--", plan.git_remote, *names), cwd=plan.repo, timeout_s=3600)
     except CommandError as exc:
         return f"collect: {exc}"
     if plan.dvc.name is None:

@@ -4,7 +4,11 @@ Contract
 --------
 * :func:`resolve_git_remote` turns ``--git-remote`` (a remote name of the
   submitting repository, default ``origin``, or a URL or path) into the URL
-  the nodes clone from; a local path becomes absolute.
+  the nodes clone from; a local path becomes absolute. A value or URL that
+  starts with ``-`` is refused (:func:`check_not_option`): git would read it
+  as an option (``--upload-pack=<command>`` runs that command). Every git
+  call here and in :mod:`pipeline.cluster.task` also puts ``--`` (or
+  ``--end-of-options``) before its positionals.
 * :func:`resolve_dvc_remote` turns ``--dvc-remote`` (a DVC remote name,
   default the repository's default remote, or a URL or path) into a
   :class:`DvcRemote`: its URL (a relative local path resolved the way DVC
@@ -49,6 +53,16 @@ def is_url(text: str) -> bool:
     return bool(_URL.match(text))
 
 
+def check_not_option(text: str, flag: str) -> str:
+    """``text``, unless it starts with ``-`` (after blanks): then a one-line ConfigError naming ``flag``."""
+    if text.lstrip().startswith("-"):
+        shown = text if len(text) <= 60 else text[:57] + "..."
+        raise ConfigError(
+            f"{flag}: {shown!r} starts with '-', which git or DVC would read as an option; give a remote name, URL or path"
+        )
+    return text
+
+
 def _local_url(text: str, base: Path) -> str:
     path = Path(text).expanduser()
     return str((path if path.is_absolute() else base / path).resolve())
@@ -56,9 +70,10 @@ def _local_url(text: str, base: Path) -> str:
 
 def resolve_git_remote(repo: Path, remote: str = "origin") -> str:
     """URL of ``remote`` (a remote name of ``repo``, or a URL or path)."""
+    check_not_option(remote, "--git-remote")
     names = git(repo, "remote").split()
     if remote in names:
-        url = git(repo, "remote", "get-url", remote)
+        url = check_not_option(git(repo, "remote", "get-url", "--", remote), f"--git-remote {remote} (its url)")
         return url if is_url(url) else _local_url(url, repo)
     if is_url(remote):
         return remote
@@ -84,6 +99,8 @@ def dvc_config(repo: Path) -> dict[str, str]:
 
 def resolve_dvc_remote(repo: Path, remote: str | None = None) -> DvcRemote:
     """``remote`` (a DVC remote name, a URL or a path; default: the repo's default remote) as a :class:`DvcRemote`."""
+    if remote is not None:
+        check_not_option(remote, "--dvc-remote")
     config = dvc_config(repo)
     names = sorted({k.split(".")[1] for k in config if k.startswith("remote.") and k.count(".") >= 2})
     name = remote if remote is not None else config.get("core.remote")
@@ -91,7 +108,7 @@ def resolve_dvc_remote(repo: Path, remote: str | None = None) -> DvcRemote:
         raise ConfigError(f"--dvc-remote: {repo} has no default DVC remote; give one (dvc remote add -d <name> <url>)")
     if name in names:
         options = {k.split(".", 2)[2]: v for k, v in config.items() if k.startswith(f"remote.{name}.") and not _SECRET.search(k)}
-        url = options.pop("url", "")
+        url = check_not_option(options.pop("url", ""), f"--dvc-remote {name} (its url)")
         if not url:
             raise ConfigError(f"--dvc-remote: remote {name!r} has no url")
         return DvcRemote(url if is_url(url) else _local_url(url, repo / ".dvc"), name, options)
@@ -114,7 +131,7 @@ def exp_ref(baseline: str, name: str) -> str:
 
 def remote_refs(url: str, *patterns: str, cwd: Path | None = None) -> dict[str, str]:
     """``{ref: sha}`` of the remote's refs (matching ``patterns``, git ls-remote globs)."""
-    text = run_captured(["git", "ls-remote", url, *patterns], cwd=cwd, timeout_s=120)
+    text = run_captured(["git", "ls-remote", "--", url, *patterns], cwd=cwd, timeout_s=120)
     out = {}
     for line in text.splitlines():
         sha, _, ref = line.partition("\t")
@@ -133,7 +150,7 @@ def check_commit_pushed(repo: Path, url: str, commit: str) -> None:
         if sha == commit:
             return
         try:
-            git(repo, "merge-base", "--is-ancestor", commit, sha)
+            git(repo, "merge-base", "--is-ancestor", "--", commit, sha)
             return
         except CommandError:
             continue  # not an ancestor, or a tip this clone has not fetched

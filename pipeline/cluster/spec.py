@@ -25,7 +25,11 @@ Sweep file (YAML, every key optional; :func:`load_sweep_file`)::
         set: {train.execution.device: cuda}
         resources: {num_cpus: 4, num_gpus: 1}
 
-Keys may name another params file as ``<file>:<key>``, as with ``-S``.
+Keys may name another params file as ``<file>:<key>``, as with ``-S``. The
+file must lie inside the repository (:func:`check_params_file`): a relative
+path without ``..`` that is not a link out of it, because ``dvc exp run``
+rewrites the file it names (``-S /abs/OUTSIDE.yaml:a=5`` rewrote a file
+outside the repo).
 
 Names: an explicit entry's ``name``, else one derived from the values that
 vary across the sweep (all values when nothing varies):
@@ -33,7 +37,7 @@ vary across the sweep (all values when nothing varies):
 (the run and field of an ``experiments.<run>.<field>`` key, the last part of
 any other key, the value with ``.`` written ``p`` as in the run names),
 prefixed by the sweep's ``name``. Names are plain
-(:func:`pipeline.train.runs.check_name`), at most :data:`MAX_NAME` characters and
+(:mod:`pipeline.core.names`), at most :data:`MAX_NAME` characters and
 unique within the sweep, else ConfigError. A name is what makes a retry
 idempotent (the experiment ref it pushes), so it is fixed here, at submit
 time, never on the node.
@@ -44,15 +48,15 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
-from pipeline.core.config import ConfigError, check, from_mapping, parse_yaml
+from pipeline.core.config import ConfigError, check, check_name, cut, from_mapping, parse_yaml, read_text_file, shown
 from pipeline.core.digests import name_digest
-from pipeline.train.runs import check_name
+from pipeline.core.names import MAX_NAME_CHARS
 
 DEFAULT_PARAMS_FILE = "params.yaml"  # DVC's default params file: -S without a file prefix
-MAX_NAME = 80  # git ref components may be longer; names also label tqdm bars and MLflow tags
+MAX_NAME = MAX_NAME_CHARS  # the name rule's length; git ref components may be longer
 
 
 @dataclass(frozen=True)
@@ -107,12 +111,14 @@ class ExperimentSpec:
     overrides: tuple[str, ...]  # -S arguments, [<file>:]<override>, in order
     resources: Resources = field(default_factory=Resources)
 
+    def overrides_of(self, path: str = DEFAULT_PARAMS_FILE) -> list[str]:
+        """Its overrides of the params file ``path``, without the ``<file>:`` prefix (DVC's ``apply_overrides``)."""
+        return [override for file, override in map(_split_file, self.overrides) if file == path]
+
 
 def load_sweep_file(path: Path) -> SweepFile:
     """A sweep file, validated; ConfigError names the file and key."""
-    if not path.is_file():
-        raise ConfigError(f"{path}: sweep file not found")
-    data = parse_yaml(path.read_text(), str(path))
+    data = parse_yaml(read_text_file(path, "sweep file"), str(path))
     return from_mapping(SweepFile, data if data is not None else {}, str(path))
 
 
@@ -142,11 +148,38 @@ def _split_file(override: str) -> tuple[str, str]:
     return path, rest
 
 
+def check_params_file(path: str, root: Path, override: str) -> str:
+    """``path`` (an ``-S <file>:`` prefix) if it names a file inside the repository at ``root``: relative,
+    without ``..``, and not a link that resolves outside ``root``; else ConfigError naming the override.
+
+    ``dvc exp run -S <file>:<key>=<value>`` rewrites that file, on every node in its clone of
+    the commit; a file outside would be written outside every workspace."""
+    key = f"-S {cut(override)}"
+    pure = PurePosixPath(path)
+    check(path.strip() != "", key, "names an empty params file")
+    check(
+        not pure.is_absolute() and not path.startswith("~"),
+        key,
+        f"{shown(path)}: a params file must be a path inside the repository, relative to its root",
+    )
+    check(".." not in pure.parts, key, f"{shown(path)}: a params file must not leave the repository ('..')")
+    full = root / pure
+    if full.is_symlink() or full.exists():
+        target = full.resolve()
+        check(target.is_relative_to(root.resolve()), key, f"{shown(path)} is a link out of the repository")
+    return path
+
+
 def _join_file(path: str, override: str) -> str:
     return override if path == DEFAULT_PARAMS_FILE else f"{path}:{override}"
 
 
-def _combinations(overrides: Sequence[str]) -> list[tuple[str, ...]]:
+def _one_line(exc: BaseException) -> str:
+    """Hydra's several-line parse error (the override, a caret, a link) as one short line."""
+    return cut(" ".join(str(exc).split()), 200)
+
+
+def _combinations(overrides: Sequence[str], root: Path) -> list[tuple[str, ...]]:
     """DVC's grid over ``overrides``: each combination as -S strings, in the given order."""
     from dvc.utils.hydra import get_hydra_sweeps
     from hydra.errors import HydraException
@@ -154,13 +187,13 @@ def _combinations(overrides: Sequence[str]) -> list[tuple[str, ...]]:
     by_file: dict[str, list[str]] = {}
     for item in overrides:
         path, override = _split_file(item)
-        by_file.setdefault(path, []).append(override)
+        by_file.setdefault(check_params_file(path, root, item), []).append(override)
     if not by_file:
         return [()]
     try:
         sweeps = get_hydra_sweeps(by_file)
     except HydraException as exc:
-        raise ConfigError(f"-S: invalid override ({exc})") from None
+        raise ConfigError(f"-S: invalid override ({_one_line(exc)})") from None
     return [tuple(_join_file(path, o) for path, items in combo.items() for o in items) for combo in sweeps]
 
 
@@ -172,7 +205,7 @@ def _key_value(override: str) -> tuple[str, Any]:
     try:
         (parsed,) = to_hydra_overrides([text])
     except (HydraException, ValueError) as exc:
-        raise ConfigError(f"-S {override}: invalid override ({exc})") from None
+        raise ConfigError(f"-S {cut(override)}: invalid override ({_one_line(exc)})") from None
     key = str(parsed.key_or_group)
     return (key if path == DEFAULT_PARAMS_FILE else f"{path}:{key}"), parsed.value()
 
@@ -213,13 +246,15 @@ def _derive_names(combos: Sequence[tuple[str, ...]], prefix: str | None) -> list
 
 
 def expand_sweep(
-    overrides: Sequence[str] = (), sweep: SweepFile | None = None, prefix: str | None = None
+    overrides: Sequence[str] = (), sweep: SweepFile | None = None, prefix: str | None = None, root: Path | None = None
 ) -> list[ExperimentSpec]:
     """The experiments of a sweep: the file's ``set`` and ``grid``, then ``overrides`` (-S), per entry.
 
     ``prefix`` (``--name``) replaces the file's ``name``. Later overrides of
     the same key win in ``dvc exp run``, so ``-S`` beats the file's ``set``.
+    ``root`` is the repository the ``-S`` files must lie in (default: the current folder).
     """
+    root = Path(".") if root is None else root
     sweep = sweep or SweepFile()
     prefix = prefix if prefix is not None else sweep.name
     if prefix is not None:
@@ -228,7 +263,7 @@ def expand_sweep(
     common += [f"{k}={','.join(hydra_value(v) for v in values)}" for k, values in sweep.grid.items()]
     common += list(overrides)
     entries = sweep.experiments or (SweepEntry(),)
-    grids = [_combinations([*common, *(f"{k}={hydra_value(v)}" for k, v in e.set.items())]) for e in entries]
+    grids = [_combinations([*common, *(f"{k}={hydra_value(v)}" for k, v in e.set.items())], root) for e in entries]
     # Unnamed entries are named over all of their combinations together, so a
     # key that tells two entries apart shows in both names.
     unnamed = [c for e, g in zip(entries, grids, strict=True) if e.name is None for c in g]

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import sys
@@ -74,6 +75,7 @@ from pipeline.cluster.spec import ExperimentSpec, hydra_value
 from pipeline.edges.mlflow_runs import RUN_TAGS_ENV
 
 RECORD_SECTION = "cluster"  # params.yaml section of the node record
+_OBJECT_NAME = re.compile(r"^[0-9a-f]{40}([0-9a-f]{24})?$")  # a SHA-1 or SHA-256 commit, as plan_sweep resolves it
 DVC_REMOTE_NAME = "sweep"
 DEFAULT_WORKDIR = Path(tempfile.gettempdir()) / "dlo-sweeps"
 
@@ -132,7 +134,7 @@ def _env(job: ExperimentJob) -> dict[str, str]:
     # The experiment commit needs an author; a node without a git identity gets one.
     for key, fallback in (("name", "dlo sweep"), ("email", f"sweep@{socket.gethostname()}")):
         try:
-            run_captured(["git", "config", "--get", f"user.{key}"], env=env, timeout_s=30)
+            run_captured(["git", "config", "--get", "--", f"user.{key}"], env=env, timeout_s=30)
         except CommandError:
             for role in ("AUTHOR", "COMMITTER"):
                 env.setdefault(f"GIT_{role}_{key.upper()}", fallback)
@@ -164,11 +166,23 @@ def _fresh_workspace(job: ExperimentJob, attempt: int) -> tuple[Path, Path]:
 
 
 def _clone(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Path) -> None:
-    _step(["git", "clone", "--quiet", "--no-checkout", job.git_url, str(workspace)], workspace.parent, env, log, "git clone")
-    _step(["git", "checkout", "--quiet", "--detach", job.commit], workspace, env, log, f"git checkout {job.commit[:12]}")
+    # `--` before every positional: a URL starting with `-` (refused when planned, and again in
+    # run_experiment) would otherwise be an option such as --upload-pack=<command>.
+    _step(
+        ["git", "clone", "--quiet", "--no-checkout", "--", job.git_url, str(workspace)], workspace.parent, env, log, "git clone"
+    )
+    # checkout's `--` ends the revision (git 2.39's checkout takes no --end-of-options): the
+    # commit is a hex object name, checked in run_experiment.
+    _step(
+        ["git", "checkout", "--quiet", "--detach", job.commit, "--"],
+        workspace,
+        env,
+        log,
+        f"git checkout {job.commit[:12]}",
+    )
     dvc = job.dvc
     _step(
-        dvc_command("remote", "add", "--local", "--force", "--default", DVC_REMOTE_NAME, dvc.url),
+        dvc_command("remote", "add", "--local", "--force", "--default", "--", DVC_REMOTE_NAME, dvc.url),
         workspace,
         env,
         log,
@@ -176,11 +190,19 @@ def _clone(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Pat
     )
     for option, value in dvc.options.items():
         _step(
-            dvc_command("remote", "modify", "--local", DVC_REMOTE_NAME, option, value), workspace, env, log, "dvc remote modify"
+            dvc_command("remote", "modify", "--local", "--", DVC_REMOTE_NAME, option, value),
+            workspace,
+            env,
+            log,
+            "dvc remote modify",
         )
     if job.cache_dir:
         Path(job.cache_dir).expanduser().mkdir(parents=True, exist_ok=True)
         _step(dvc_command("cache", "dir", "--local", str(Path(job.cache_dir).expanduser())), workspace, env, log, "dvc cache dir")
+
+
+def rev_parse(workspace: Path, ref: str, env: Mapping[str, str]) -> str:
+    return run_captured(["git", "rev-parse", "--verify", "--end-of-options", ref], cwd=workspace, env=env).strip()
 
 
 def pushed_by(workspace: Path, git_url: str, ref: str, env: Mapping[str, str]) -> str | None:
@@ -188,8 +210,9 @@ def pushed_by(workspace: Path, git_url: str, ref: str, env: Mapping[str, str]) -
     try:
         if ref not in remote_refs(git_url, ref, cwd=workspace):
             return None
-        run_captured(["git", "fetch", "--quiet", git_url, f"+{ref}:{ref}"], cwd=workspace, env=env)
-        params = yaml.safe_load(run_captured(["git", "show", f"{ref}:params.yaml"], cwd=workspace, env=env)) or {}
+        run_captured(["git", "fetch", "--quiet", "--", git_url, f"+{ref}:{ref}"], cwd=workspace, env=env)
+        shown = run_captured(["git", "show", "--end-of-options", f"{ref}:params.yaml", "--"], cwd=workspace, env=env)
+        params = yaml.safe_load(shown) or {}
     except CommandError as exc:
         raise TransientError(f"git remote {git_url}: {exc}") from exc
     record = params.get(RECORD_SECTION) if isinstance(params, dict) else None
@@ -211,7 +234,7 @@ def _push(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Path
     name = job.experiment.name
     ref = exp_ref(job.commit, name)
     try:
-        rev = run_captured(["git", "rev-parse", ref], cwd=workspace, env=env).strip()
+        rev = rev_parse(workspace, ref, env)
     except CommandError as exc:
         raise TransientError(f"dvc exp run left no experiment ref {ref}: {exc}") from exc
     _step(dvc_command("push", "--quiet", "--remote", DVC_REMOTE_NAME), workspace, env, log, "dvc push")
@@ -220,7 +243,7 @@ def _push(job: ExperimentJob, workspace: Path, env: Mapping[str, str], log: Path
         shown = ", ".join(f"{p} ({s})" for p, s in sorted(gaps.items())[:10])
         raise TransientError(f"the DVC remote still lacks {len(gaps)} output(s) after dvc push: {shown}; the ref is not pushed")
     force = ["--force"] if job.force else []
-    _step(dvc_command("exp", "push", "--no-cache", *force, job.git_url, name), workspace, env, log, "dvc exp push")
+    _step(dvc_command("exp", "push", "--no-cache", *force, "--", job.git_url, name), workspace, env, log, "dvc exp push")
     # `dvc exp push` only warns (exit 0) when the remote ref has diverged: check what it points at.
     try:
         remote = remote_refs(job.git_url, ref, cwd=workspace).get(ref)
@@ -270,6 +293,19 @@ def tag_exp_rev(log: Path, tags: Mapping[str, str], rev: str, tracking_uri: str 
     return [r.info.run_id for r in runs]
 
 
+def job_problem(job: ExperimentJob) -> str | None:
+    """Why the node must not run ``job`` (a value git or DVC would read as an option), or None.
+
+    plan_sweep already refuses these; a job built elsewhere is checked again here.
+    """
+    if not _OBJECT_NAME.match(job.commit):
+        return f"commit {job.commit[:60]!r} is not a full hex object name"
+    for what, url in (("git remote", job.git_url), ("DVC remote", job.dvc.url)):
+        if url.lstrip().startswith("-"):
+            return f"{what} URL {url[:60]!r} starts with '-', which git or DVC would read as an option"
+    return None
+
+
 def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report: Report | None = None) -> ExperimentResult:
     """Run one experiment of a sweep in a fresh workspace on this node (see the module docstring)."""
     say = report or (lambda state: None)
@@ -285,6 +321,9 @@ def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report:
         )
 
     try:
+        problem = job_problem(job)
+        if problem:
+            return result("failed", error=problem)
         say("clone")
         workspace.parent.mkdir(parents=True, exist_ok=True)
         _clone(job, workspace, env, log)
@@ -292,7 +331,7 @@ def run_experiment(job: ExperimentJob, node: NodeInfo, attempt: int = 1, report:
         ref = exp_ref(job.commit, name)
         owner = pushed_by(workspace, job.git_url, ref, env)
         if owner == job.sweep_id:
-            rev = run_captured(["git", "rev-parse", ref], cwd=workspace, env=env).strip()
+            rev = rev_parse(workspace, ref, env)
             return result("done", exp_rev=rev, reused=True)
         if owner is not None and not job.force:
             return result(

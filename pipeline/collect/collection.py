@@ -60,7 +60,7 @@ import cv2
 import numpy as np
 
 from pipeline.collect.sessions import CollectError, Session, failure_message, plan_sessions, record_in_workers
-from pipeline.core.config import check, check_range, to_dict
+from pipeline.core.config import MAX_SEED, check, check_range, to_dict
 from pipeline.core.digests import config_and_code_digest
 from pipeline.core.errors import DataError
 from pipeline.core.files import atomic_write_json
@@ -92,10 +92,11 @@ class CollectConfig:
     progress: bool = True
 
     def validate(self, prefix: str) -> None:
-        check_range(self.n_episodes, f"{prefix}.n_episodes", lo=0)
-        check_range(self.seed, f"{prefix}.seed", lo=0)
-        check_range(self.sessions, f"{prefix}.sessions", lo=1)
-        check_range(self.workers, f"{prefix}.workers", lo=1)
+        # Upper bounds: a count sizes arrays and processes (n_episodes 1e12 asked numpy for 7.28 TiB).
+        check_range(self.n_episodes, f"{prefix}.n_episodes", lo=0, hi=100_000)  # paper: 1080
+        check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
+        check_range(self.sessions, f"{prefix}.sessions", lo=1, hi=10_000)
+        check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
         for name in ("p_left", "p_right", "p_both", "p_inversion"):
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
         total = self.p_left + self.p_right + self.p_both + self.p_inversion
@@ -105,8 +106,8 @@ class CollectConfig:
             f"{prefix}.p_left/p_right/p_both/p_inversion",
             f"mode probabilities must sum to 1, got {terms} = {total:g}",
         )
-        check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0)
-        check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5)
+        check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0, hi=600.0)
+        check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5, hi=3600.0)
         check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)
         check(
             self.min_gripper_distance_m < self.max_gripper_distance_m,

@@ -4,6 +4,7 @@ Module map
 ----------
 * :mod:`~pipeline.core.config`: typed ``params.yaml`` sections (:class:`~pipeline.core.config.Params`,
   :class:`~pipeline.core.config.ConfigError` naming the dotted key);
+* :mod:`~pipeline.core.names`: the one rule for material, run, group, study and experiment names;
 * :mod:`~pipeline.core.errors`: the errors a stage reports as one line;
 * :mod:`~pipeline.core.files`: atomic writes and content digests;
 * :mod:`~pipeline.core.provenance`: the git commit and the digests of a stage's inputs;

@@ -74,7 +74,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.core.config import ConfigError, check, check_range, to_dict
+from pipeline.core.config import MAX_RATIO, MAX_SEED, ConfigError, check, check_range, to_dict
 from pipeline.core.files import atomic_write_bytes, atomic_write_json, staged_dir
 from pipeline.core.mdp import ACTION_DIM, OBS_DIM, make_observations, state_rows
 from pipeline.core.progress import progress_bar
@@ -132,25 +132,21 @@ class AugmentConfig:
             f"{prefix}.strategy",
             f"must be one of {list(STRATEGIES)}, got {self.strategy!r}",
         )
-        check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
+        check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
         check(
             self.relabel_actions in RELABEL_ACTIONS,
             f"{prefix}.relabel_actions",
             f"must be one of {list(RELABEL_ACTIONS)}, got {self.relabel_actions!r}",
         )
-        check(self.min_cut_frames >= 1, f"{prefix}.min_cut_frames", f"must be >= 1, got {self.min_cut_frames}")
-        check(
-            self.max_future_episodes >= 1,
-            f"{prefix}.max_future_episodes",
-            f"must be >= 1, got {self.max_future_episodes}",
-        )
+        check_range(self.min_cut_frames, f"{prefix}.min_cut_frames", lo=1, hi=100_000)
+        check_range(self.max_future_episodes, f"{prefix}.max_future_episodes", lo=1, hi=100_000)
 
 
 def check_ratio(ratio: float, key: str = "augment.ratio") -> float:
     """The augmentation ratio r >= 1 (1 = no augmentation)."""
     if isinstance(ratio, bool) or not isinstance(ratio, int | float):
         raise ConfigError(f"{key}: expected a number, got {ratio!r}")
-    check_range(float(ratio), key, lo=1.0)
+    check_range(float(ratio), key, lo=1.0, hi=MAX_RATIO)
     return float(ratio)
 
 
@@ -210,14 +206,13 @@ def read_tracked_episode(path: Path, expected_index: int | None = None) -> Track
     frames = np.asarray(table.column("frame_index").to_numpy())
     if np.any(np.diff(frames) <= 0):
         raise SchemaError(f"{path}: frame_index is not strictly increasing")
-    return TrackedEpisode(
-        index=int(index[0]),
-        shape=column_array(table, "shape"),
-        pose_left=column_array(table, "pose_left"),
-        pose_right=column_array(table, "pose_right"),
-        cmd_left=column_array(table, "cmd_left"),
-        cmd_right=column_array(table, "cmd_right"),
-    )
+    columns = {name: column_array(table, name) for name in ("shape", "pose_left", "pose_right", "cmd_left", "cmd_right")}
+    for name, values in columns.items():
+        # Refused here, naming the episode: written on, NaN observations would reach train, which refuses the dataset.
+        if bad := np.flatnonzero(~np.isfinite(values).all(axis=1)).tolist():
+            shown = ", ".join(str(int(frames[i])) for i in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            raise SchemaError(f"{path}: episode {int(index[0])}: {name} is not finite (NaN or inf) at frame(s) {shown}")
+    return TrackedEpisode(index=int(index[0]), **columns)
 
 
 def read_tracked(folder: Path) -> TrackedSet:

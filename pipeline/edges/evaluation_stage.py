@@ -144,7 +144,7 @@ def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | 
     """``evaluate_<mode>@<run>``: a training run's policy on the protocol, scored and recorded."""
     parser = make_parser(description or "")
     parser.add_argument("--run", required=True, help="training run name (its model: processed/models/<group>/<run>)")
-    parser.add_argument("--model", type=Path, required=True, help="model folder with policy.pt and config.json")
+    parser.add_argument("--model", type=Path, required=True, help="model folder with policy_weights.npz and config.json")
     parser.add_argument("--material", help="override config.json's material")
     parser.add_argument("--study", help="MLflow experiment (default: config.json's study)")
     add_evaluation_args(parser)

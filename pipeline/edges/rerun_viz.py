@@ -17,6 +17,9 @@ Contract
   ``goal`` (red), ``grippers`` and ``commanded``, and ``camera`` from the
   episode's ``color_jpeg`` column or, for a tracked folder, from the sibling
   ``episodes/`` folder of the same material.
+* :func:`start_viewer`: a local viewer on ``bind:port`` (127.0.0.1 unless
+  asked), as a :class:`Viewer` that owns its whole process group and whose
+  ``stop()`` leaves nothing of it running or listening.
 
 Shapes are drawn in a top-down *table view*: ``(u, v) = (-y, -x)`` so that
 the picture has the orientation of the top-down camera image (image right
@@ -27,7 +30,9 @@ using columnar ``send_columns`` so a 40 s sequence costs milliseconds.
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -312,30 +317,85 @@ def rerun_executable() -> str:
     return found
 
 
-def start_viewer(
-    bind: str = LOCALHOST, port: int = VIEWER_PORT, headless: bool = False, timeout_s: float = 30.0
-) -> subprocess.Popen[bytes]:
+class Viewer:
+    """A Rerun viewer started by :func:`start_viewer`: the process group it leads.
+
+    The ``rerun`` command is a Python launcher (``rerun_cli``) that runs the
+    real viewer as its child and does not pass signals on, so signalling the
+    launcher alone leaves the viewer listening. The launcher leads a session
+    of its own, and :meth:`stop` ends the whole group: SIGTERM, then SIGKILL
+    after ``grace_s``. Nothing stops it implicitly (no finalizer, no atexit):
+    ``view_episode`` leaves its viewer open for the user after it exits.
+    """
+
+    def __init__(self, proc: subprocess.Popen[bytes], bind: str, port: int):
+        self.proc = proc
+        self.bind = bind
+        self.port = port
+
+    @property
+    def pgid(self) -> int:
+        return self.proc.pid  # start_new_session: the launcher's pid is the group's id
+
+    def group_alive(self) -> bool:
+        self.proc.poll()  # reap the launcher: a zombie leader still counts as a member
+        try:
+            os.killpg(self.pgid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """End every process of the viewer's group (SIGTERM, SIGKILL after ``grace_s``); returns when none is left."""
+        # A local copy of pipeline.cluster.watchdog.kill_group: evaluation stages import this module, and no
+        # stage imports pipeline.cluster; this one also reaps its launcher while it waits.
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(self.pgid, sig)
+            except ProcessLookupError:
+                break
+            deadline = time.monotonic() + grace_s
+            while self.group_alive() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if not self.group_alive():
+                break
+        self.proc.wait(timeout=grace_s)
+        if self.proc.stderr is not None:
+            self.proc.stderr.close()
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def start_viewer(bind: str = LOCALHOST, port: int = VIEWER_PORT, headless: bool = False, timeout_s: float = 30.0) -> Viewer:
     """Start a Rerun viewer (or, ``headless``, only its gRPC server) listening on ``bind:port``.
 
     ``RecordingStream.spawn`` starts a viewer that listens on every interface
     (rerun's ``--bind`` defaults to 0.0.0.0); this one binds to ``bind``,
     localhost unless the caller asks otherwise, as scripts/mlflow_ui.sh does.
-    Returns once the port accepts connections.
+    Returns once the port accepts connections; :meth:`Viewer.stop` ends it.
     """
     cmd = [rerun_executable(), "--bind", bind, "--port", str(port), *(["--serve-grpc"] if headless else [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    viewer = Viewer(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True), bind, port)
+    proc = viewer.proc
     host = LOCALHOST if bind in ("0.0.0.0", "::") else bind
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             err = proc.stderr.read().decode(errors="replace").strip().splitlines() if proc.stderr else []
+            viewer.stop()  # the launcher is gone; a viewer it left is not
             raise DataError(f"rerun viewer on {bind}:{port} exited with {proc.returncode}: {err[-1] if err else 'no output'}")
         with socket.socket() as probe:
             probe.settimeout(0.5)
             if probe.connect_ex((host, port)) == 0:
-                return proc
+                return viewer
         time.sleep(0.2)
-    proc.kill()
+    viewer.stop()
     raise DataError(f"rerun viewer on {bind}:{port} did not start within {timeout_s:.0f} s")
 
 

@@ -39,8 +39,8 @@ Module map
   errors;
 * :mod:`~pipeline.evaluation.protocol`: goals (:func:`load_goal_pool`) and
   the protocols' sequences;
-* :mod:`~pipeline.evaluation.policies`: the policy protocol, policy.pt
-  loading, Berenson's baseline as a policy, the ``do_nothing`` and
+* :mod:`~pipeline.evaluation.policies`: the policy protocol, trained actors
+  loaded as data (never policy.pt), Berenson's baseline as a policy, the ``do_nothing`` and
   ``pose_oracle`` reference policies, and :class:`PolicySource`;
 * :mod:`~pipeline.evaluation.rollout`: robots, shape sources (ground truth
   or online tracking) and the recorded rollout of one sequence;

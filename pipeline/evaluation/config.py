@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from pipeline.core.config import ConfigError, check, check_range, to_dict
+from pipeline.core.config import MAX_SEED, ConfigError, check, check_range, to_dict
 from pipeline.core.errors import DataError
 
 if TYPE_CHECKING:
@@ -102,7 +102,7 @@ class EvaluateConfig:
                 f"{prefix}.{name}",
                 f"{value} is not a multiple of orders_per_set={self.orders_per_set}",
             )
-        check_range(self.seed, f"{prefix}.seed", lo=0)
+        check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
         check_range(self.straight_tol_m, f"{prefix}.straight_tol_m", lo=0.0, hi=0.2)
         check_range(self.s_shape_ratio, f"{prefix}.s_shape_ratio", lo=0.0, hi=1.0)
         check(

@@ -1,7 +1,7 @@
 """One evaluation, end to end: any policy source on the protocol, scored from its logs.
 
 :func:`evaluate_policy` is the one path every evaluation takes (a training
-run's policy.pt, the baseline, the reference policies): it builds the
+run's actor, the baseline, the reference policies): it builds the
 protocol's sequences from the goal pool (:mod:`~pipeline.evaluation.protocol`),
 rolls them out into MCAP logs (:mod:`~pipeline.evaluation.rollout`), scores
 those logs (:mod:`~pipeline.evaluation.scoring`) and writes the metrics JSON

@@ -5,8 +5,10 @@ A :class:`Policy` maps a batch of raw 78-D observations ``g || s``
 ``[xl, yl, xr, yr, yaw_l, yaw_r]``. Four kinds share the protocol, so one
 rollout loop, controller and set of limits serve them all:
 
-* a trained actor, ``processed/models/<group>/<run>/policy.pt`` (TorchScript, the
-  scalers inside; :func:`load_policy`), with its run spec read from
+* a trained actor, ``processed/models/<group>/<run>/``, rebuilt as data from
+  ``policy_weights.npz`` and ``config.json``'s ``policy`` entry
+  (:func:`load_policy`, :mod:`pipeline.train.actor`); its ``policy.pt`` is
+  TorchScript, a program, and is never loaded here. Its run spec is read from
   ``config.json`` (:func:`read_model_info`);
 * Berenson's diminishing-rigidity servo (:class:`DiminishingRigidityPolicy`,
   the math in :mod:`pipeline.evaluation.servo`), the paper's baseline (§IV-A);
@@ -26,7 +28,7 @@ the policy only when a rollout needs it (re-scoring logs loads nothing). :func:`
 :func:`baseline_source` and :func:`reference_source` make the sources of the
 evaluation stages.
 
-Importing this module is light: torch is imported when a policy file is
+Importing this module is light: torch is imported when a trained actor is
 loaded.
 """
 
@@ -47,7 +49,8 @@ from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyEr
 from pipeline.evaluation.metrics import reachability
 from pipeline.evaluation.protocol import Goal
 from pipeline.evaluation.servo import BaselineConfig, servo_step
-from pipeline.train.runs import CONFIG_FILE, POLICY_FILE
+from pipeline.train.actor import ActorFileError, load_actor
+from pipeline.train.runs import CONFIG_FILE
 
 TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
 REFERENCE_POLICIES = ("do_nothing", "pose_oracle")
@@ -69,32 +72,22 @@ def check_batch(observations: np.ndarray, who: str) -> np.ndarray:
     return obs
 
 
-class TorchScriptPolicy:
-    """A trained actor exported as TorchScript (scalers inside), loaded on CPU."""
+class TrainedPolicy:
+    """A trained actor rebuilt from its model folder's data (weights and config.json), on CPU.
 
-    def __init__(self, path: Path) -> None:
+    Never executes ``policy.pt``: TorchScript can read and write files
+    (``torch.from_file``), so a planted one would run with evaluation's rights."""
+
+    def __init__(self, model: Path) -> None:
         import torch
 
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise PolicyError(f"{self.path}: policy file not found")
+        self.model = Path(model)
         try:
-            self._module = torch.jit.load(str(self.path), map_location="cpu")
-        except Exception as exc:  # torch raises RuntimeError/ValueError on a bad archive
-            raise PolicyError(f"{self.path}: not a loadable TorchScript policy ({type(exc).__name__}: {exc})") from exc
-        self._module.eval()
+            # Shapes are checked against the spec here: the actor maps (B, 78) to (B, 6) by construction.
+            self._actor = load_actor(self.model)
+        except (ActorFileError, OSError) as exc:  # OSError: a missing or unreadable file, named in the message
+            raise PolicyError(str(exc)) from None
         self._torch = torch
-        probe = np.zeros((2, OBS_DIM))
-        try:
-            out = self._forward(probe)
-        except Exception as exc:
-            raise PolicyError(
-                f"{self.path}: policy does not accept a (batch, {OBS_DIM}) observation ({type(exc).__name__}: {exc})"
-            ) from exc
-        if out.shape != (2, ACTION_DIM):
-            raise PolicyError(
-                f"{self.path}: policy maps (2, {OBS_DIM}) observations to {tuple(out.shape)}, expected (2, {ACTION_DIM})"
-            )
 
     def _forward(self, observations: np.ndarray) -> np.ndarray:
         torch = self._torch
@@ -104,21 +97,19 @@ class TorchScriptPolicy:
         torch.set_num_threads(1)
         try:
             with torch.no_grad():
-                out = self._module(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
+                out = self._actor(torch.as_tensor(np.asarray(observations, dtype=np.float32)))
         finally:
             torch.set_num_threads(threads)
-        if not isinstance(out, torch.Tensor):
-            raise TypeError(f"returned {type(out).__name__}, not a tensor")
-        return out.detach().cpu().numpy().astype(np.float64)
+        return out.numpy().astype(np.float64)
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
-        return self._forward(observations)
+        return self._forward(check_batch(observations, str(self.model)))
 
 
-def load_policy(model: Path) -> TorchScriptPolicy:
-    """``<model>/policy.pt`` (or the file itself)."""
+def load_policy(model: Path) -> TrainedPolicy:
+    """The trained actor of the model folder ``model`` (a file inside it, such as ``policy.pt``, names its folder)."""
     model = Path(model)
-    return TorchScriptPolicy(model / POLICY_FILE if model.is_dir() or model.suffix != ".pt" else model)
+    return TrainedPolicy(model.parent if model.is_file() else model)
 
 
 def read_model_info(model: Path) -> dict[str, Any]:
@@ -272,7 +263,7 @@ def policy_source(name: str, material: str, policy: Policy, info: Mapping[str, A
 
 
 def trained_source(run: str, model: Path, material: str, model_info: Mapping[str, Any]) -> PolicySource:
-    """``processed/models/<group>/<run>``'s policy.pt; metrics record the run, model folder and run spec."""
+    """``processed/models/<group>/<run>``'s actor (weights and config.json); metrics record the run, model folder and run spec."""
     info = {"run": run, "model": str(model), "train": train_info(model_info)}
     return PolicySource(run, material, _Trained(Path(model)), info)
 

@@ -42,8 +42,20 @@ Robustness (each case is a one-line error or a counted skip in ``quality.json``)
   per-episode cases of :mod:`pipeline.ingest.align`;
 * recorded episode indices that repeat across recordings: every episode is
   kept and all are renumbered (:func:`pipeline.ingest.output.assign_indices`);
-* a rosbag2 ``metadata.yaml`` naming a missing file, an output folder that is
-  a file or not writable: one line naming the path.
+* a start event whose index jumps more than :data:`MAX_INDEX_GAP` past the
+  previous one (a crafted or corrupt index): its file is skipped as a
+  malformed event, instead of listing every index in between as lost;
+* a rosbag2 ``metadata.yaml`` naming a missing file, a symbolic link out of
+  the input folder, an output folder that is a file or not writable: one line
+  naming the path;
+* an error *writing* the output (a full disk, a quota, a read-only or failing
+  file system: :class:`pipeline.core.files.WriteError`) is never taken for a
+  damaged input: it stops the run with one line naming the output, and the
+  old outputs stay as they were. An error *reading* an input file (``EIO``
+  included) skips that file.
+
+Messages never quote a file's content: recorded values are cut to
+:data:`MAX_QUOTED` characters, and a file that is not MCAP is named, not shown.
 
 Messages are decoded by :class:`pipeline.rawlog.contract.LogReader` (the reading half of
 the topic contract); damage it reports is turned into skips here.
@@ -61,7 +73,7 @@ import numpy as np
 
 from pipeline.core.digests import file_digest
 from pipeline.core.errors import DataError
-from pipeline.core.files import atomic_write_json
+from pipeline.core.files import WriteError, atomic_write_json
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, session_runs, write_table
 from pipeline.ingest.align import FEATURES, EpisodeBuffer, build_episode
 from pipeline.ingest.config import IngestConfig
@@ -69,6 +81,28 @@ from pipeline.ingest.output import KeptEpisode, assign_indices, place_episodes, 
 from pipeline.ingest.quality import BAD_EVENT, CONTRACT, UNREADABLE, Counters, Quality
 from pipeline.ingest.sources import LogSource, file_problem, find_log_sources
 from pipeline.rawlog.contract import Decoded, LogConfig, LogReader, Topics, pose_from_msg, quat_to_rotation
+
+# The largest jump between the episode indices of consecutive start events (in reading order) that is
+# taken for lost episodes (each listed as skipped in quality.json); a larger one rejects its file as a
+# malformed event. 1000 episodes are hours of recording; without a bound one crafted index of 10^6
+# listed a million skipped episodes (1.4 GB of memory, a 130 MB quality.json, a million console lines).
+MAX_INDEX_GAP = 1000
+# The longest recorded value quoted in a message (the rest is cut): quality.json never carries a file's content.
+MAX_QUOTED = 40
+
+
+def _short(value: Any) -> str:
+    """A value of the input, for a message: its repr, cut to :data:`MAX_QUOTED` characters."""
+    text = repr(value)
+    return text if len(text) <= MAX_QUOTED else f"{text[:MAX_QUOTED]}... ({len(text)} characters)"
+
+
+def _index(value: Any) -> int:
+    """An event's episode index (``int()`` of it, as always), or ValueError quoting it cut short."""
+    try:
+        return int(value)
+    except (ValueError, TypeError, OverflowError):
+        raise ValueError(f"episode must be an integer, got {_short(value)}") from None
 
 
 def _depth_mm(msg: Any, source: str) -> bytes:
@@ -176,7 +210,9 @@ class EpisodeScan:
         except DataError as exc:  # the reader's contract checks (schema, encoding, channels)
             self._reject(before, rel, CONTRACT, str(exc))
             return
-        except OSError as exc:
+        except WriteError:
+            raise  # writing an episode (the output), never this input's fault
+        except OSError as exc:  # reading this file
             self._reject(before, rel, UNREADABLE, f"{rel}: unreadable ({exc.strerror or exc})")
             return
         self.quality.files_read.append(rel)
@@ -233,17 +269,24 @@ class EpisodeScan:
         rel = str(src.path)
         try:
             event = json.loads(m.msg.data)
-            etype, ep = event["type"], int(event["episode"])
+            etype, ep = event["type"], _index(event["episode"])
             if ep < 0:
                 raise ValueError(f"negative episode index {ep}")
             session = event.get("session", 0) if etype == "start" else 0
             if isinstance(session, bool) or not isinstance(session, int) or session < 0:
-                raise ValueError(f"session must be an integer >= 0, got {session!r}")
-        except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"session must be an integer >= 0, got {_short(session)}")
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            why = f"no {exc.args[0]!r} key" if isinstance(exc, KeyError) else str(exc)  # values in it are cut (_short)
             raise FileRejected(
-                BAD_EVENT, f"{rel}: malformed event on {self.topics.events} at log_time {m.log_time_ns} ({exc})"
+                BAD_EVENT, f"{rel}: malformed event on {self.topics.events} at log_time {m.log_time_ns} ({why})"
             ) from exc
         if etype == "start":
+            if self._last_episode is not None and ep - self._last_episode - 1 > MAX_INDEX_GAP:
+                raise FileRejected(
+                    BAD_EVENT,
+                    f"{rel}: start event of episode {ep} at log_time {m.log_time_ns} follows episode {self._last_episode}: "
+                    f"more than {MAX_INDEX_GAP} episodes cannot have been lost between them",
+                )
             if self._open is not None:
                 self._close(self._open)
             if self._last_episode is not None and ep > self._last_episode + 1:
@@ -321,8 +364,10 @@ def ingest_logs(source: Path, out_dir: Path, log_cfg: LogConfig, cfg: IngestConf
             info = _info(indexed, split, scan, quality, log_cfg, cfg, material)
             atomic_write_json(staging / "meta" / "info.json", info)
             atomic_write_json(staging / "quality.json", quality.report())
-    except OSError as exc:
-        raise DataError(f"{exc.filename or out_dir}: {exc.strerror or exc}") from exc
+    except WriteError:
+        raise  # the output: one line naming it (pipeline.edges.cli), the old outputs intact
+    except OSError as exc:  # reading an input folder or file
+        raise DataError(f"{exc.filename or source}: unreadable ({exc.strerror or exc})") from exc
     wall = time.perf_counter() - t_wall
     return {"info": info, "quality": quality, "wall_s": wall, "n_messages": scan.n_messages, "n_bytes": scan.n_bytes}
 

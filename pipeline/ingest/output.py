@@ -5,17 +5,18 @@ Output (``OUT``, dvc.yaml's ``processed/<material>``): ``episodes/``,
 ``tracked/`` and ``tracking_metrics.json`` (and DVC's ``.gitignore``), which
 ingest leaves alone.
 
-Staging (:func:`staged_output`): every output is written into a hidden
-``OUT/.ingest-staging.*`` folder (inside OUT, so the final renames never cross
-a mount) and swapped in only when the whole run succeeded. A failed run
-leaves the old outputs as they were, consistent with each other. The swap
-moves ``meta/`` out first and back in last, so ``meta/info.json`` is the
-commit record: a SIGKILL between the renames leaves OUT without an
-``info.json`` (which every reader reports), never new episodes under the old
-``info.json``. A killed run's staging folder is removed by the next run; a
-live run holds a lock on its own, so a concurrent run never removes it. The
-files.py ``staged_dir`` swaps one folder, which cannot keep the other stage's
-outputs in OUT; this module's swap is that, for three outputs.
+Staging (:func:`staged_output`, :func:`pipeline.core.files.staged_outputs`):
+every output is written into a hidden ``OUT/.ingest-staging.*`` folder
+(inside OUT, so the final renames never cross a mount) and swapped in only
+when the whole run succeeded, leaving the other stage's outputs in OUT alone.
+A failed run leaves the old outputs as they were, consistent with each
+other. The swap moves ``meta/`` out first and back in last, so
+``meta/info.json`` is the commit record: a SIGKILL between the renames leaves
+OUT without an ``info.json`` (which every reader reports), never new episodes
+under the old ``info.json``, and the next run puts the old outputs back
+before anything else (a rerun that fails then leaves them, not nothing). A
+live run holds a lock on its staging folder, so a concurrent run never
+touches it.
 
 Episode identity (:func:`assign_indices`): recorded indices are kept when they
 are unique (so a good data set ingests byte-identically to earlier versions);
@@ -28,10 +29,7 @@ the episodes just before them (:func:`split_episodes`).
 
 from __future__ import annotations
 
-import fcntl
 import os
-import shutil
-import tempfile
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -44,6 +42,7 @@ import pyarrow as pa
 
 from pipeline.core.config import ConfigError
 from pipeline.core.errors import DataError
+from pipeline.core.files import staged_outputs, writing
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, episode_path, read_table, write_table
 
 if TYPE_CHECKING:
@@ -62,64 +61,22 @@ def check_out_dir(out: Path) -> Path:
     return out
 
 
-def _remove_stale(out: Path) -> None:
-    """Staging folders of killed runs (a live run's is locked), and temporaries of earlier versions."""
-    for entry in out.glob(f"{STAGING_PREFIX}*"):
-        try:
-            fd = os.open(entry, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            continue
-        finally:
-            os.close(fd)
-        shutil.rmtree(entry, ignore_errors=True)
-    for tmp in out.glob(".quality.json.*.tmp*"):
-        tmp.unlink(missing_ok=True)
-
-
-def _swap_in(out: Path, staging: Path) -> None:
-    """Replace OUT's outputs by the staged ones; on a failure part-way, put the old ones back."""
-    replaced = staging / "replaced"
-    replaced.mkdir()
-    try:
-        for name in OUTPUTS:
-            if os.path.lexists(out / name):
-                os.replace(out / name, replaced / name)
-        for name in reversed(OUTPUTS):
-            os.replace(staging / name, out / name)
-    except BaseException:
-        for name in OUTPUTS:
-            if os.path.lexists(replaced / name):
-                if os.path.lexists(out / name):
-                    os.replace(out / name, staging / name)
-                os.replace(replaced / name, out / name)
-        raise
-
-
 @contextmanager
 def staged_output(out: Path) -> Iterator[Path]:
-    """A staging folder for ``episodes/``, ``meta/`` and ``quality.json``; swapped into ``out`` if the block succeeds."""
+    """A staging folder for ``episodes/``, ``meta/`` and ``quality.json``; swapped into ``out`` if the block succeeds
+    (:func:`pipeline.core.files.staged_outputs`: a killed run's swap is settled by the next run)."""
     out = check_out_dir(out)
     created = not out.exists()
-    try:
+    with writing(out):
         out.mkdir(parents=True, exist_ok=True)
-        _remove_stale(out)
-        staging = Path(tempfile.mkdtemp(dir=out, prefix=STAGING_PREFIX))
-    except OSError as exc:
-        raise DataError(f"{out}: cannot write the output folder ({exc.strerror})") from exc
-    lock = os.open(staging, os.O_RDONLY)
+        for tmp in out.glob(".quality.json.*.tmp*"):  # temporaries of earlier versions
+            tmp.unlink(missing_ok=True)
     swapped = False
     try:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield staging
-        _swap_in(out, staging)
+        with staged_outputs(out, OUTPUTS, STAGING_PREFIX) as staging:
+            yield staging
         swapped = True
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
-        os.close(lock)
         if created and not swapped and not any(out.iterdir()):
             out.rmdir()  # a failed first run leaves no empty output folder behind
 
@@ -173,12 +130,14 @@ def assign_indices(kept: list[KeptEpisode]) -> tuple[list[tuple[int, KeptEpisode
 
 def place_episodes(indexed: list[tuple[int, KeptEpisode]], episodes_dir: Path) -> None:
     """Move each pending episode to its final name, rewriting its ``episode_index`` column if it changed."""
-    episodes_dir.mkdir(parents=True, exist_ok=True)
+    with writing(episodes_dir):
+        episodes_dir.mkdir(parents=True, exist_ok=True)
     column = RAW_EPISODE_SCHEMA.get_field_index("episode_index")
     for index, ep in indexed:
         target = episode_path(episodes_dir, index)
         if index == ep.source_index:
-            os.replace(ep.pending, target)
+            with writing(target):
+                os.replace(ep.pending, target)
             continue
         table = read_table(ep.pending, RAW_EPISODE_SCHEMA)
         ids = pa.array(np.full(table.num_rows, index, dtype=np.int64))

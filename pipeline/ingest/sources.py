@@ -15,7 +15,10 @@ file per episode, many per session.
 A broken description of the input is one :class:`~pipeline.core.errors.DataError`
 line naming the file: a missing input folder, a ``metadata.yaml`` that is not
 rosbag2 metadata, records another storage, or names a file that is missing or
-outside its folder. A file that cannot be read as MCAP is not an error here:
+outside its folder, and a symbolic link in the input folder that leads outside
+it (``raw/sim/soft/evil.mcap -> /etc/passwd``: the link is named, nothing of
+the target is read). Links that stay inside the folder are read as the files
+they lead to; the input folder itself may be a link. A file that cannot be read as MCAP is not an error here:
 :func:`file_problem` names its reason, and ingest counts it as a skipped file.
 """
 
@@ -47,7 +50,10 @@ def find_log_sources(source: Path) -> list[LogSource]:
     if (source / "metadata.yaml").exists():
         return [LogSource(p, str(source)) for p in rosbag2_files(source)]
     found: list[LogSource] = []
+    root = source.resolve()
     for entry in sorted(source.iterdir()):
+        if entry.is_symlink() and not entry.resolve().is_relative_to(root):
+            raise DataError(f"{entry}: a symbolic link to outside the input folder {source} (refused: copy or move the data in)")
         if entry.is_dir() and (entry / "metadata.yaml").exists():
             found.extend(LogSource(p, str(entry)) for p in rosbag2_files(entry))
         elif entry.is_file() and entry.suffix == ".mcap":
@@ -80,7 +86,7 @@ def rosbag2_files(bag: Path) -> list[Path]:
     for name in rel:
         path = bag / name
         if not path.resolve().is_relative_to(bag.resolve()):
-            raise DataError(f"{meta_path}: relative_file_paths names {name!r}, which is outside the bag folder")
+            raise DataError(f"{meta_path}: relative_file_paths names {name!r}, which is (or links to) outside the bag folder")
         if not path.is_file():
             raise DataError(f"{meta_path}: relative_file_paths names {name!r}, but {path} is missing")
         files.append(path)
@@ -96,6 +102,6 @@ def file_problem(path: Path) -> tuple[str, str] | None:
         return UNREADABLE, f"{path}: unreadable ({exc.strerror})"
     if not head:
         return EMPTY_FILE, f"{path}: empty file (0 bytes)"
-    if head != MCAP_MAGIC:
-        return NOT_MCAP, f"{path}: not an MCAP file (bad magic {head!r})"
+    if head != MCAP_MAGIC:  # what it starts with instead is the file's content: never quoted
+        return NOT_MCAP, f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)"
     return None

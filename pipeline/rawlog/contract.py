@@ -74,6 +74,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from pipeline.core.config import check, check_range
 from pipeline.core.errors import DataError
+from pipeline.core.files import write_error, writing
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_ARRAY = "geometry_msgs/msg/PoseArray"
@@ -132,7 +133,7 @@ class LogConfig:
     def validate(self, prefix: str) -> None:
         check_range(self.rate_hz, f"{prefix}.rate_hz", lo=1.0, hi=1000.0)
         check_range(self.camera_rate_hz, f"{prefix}.camera_rate_hz", lo=0.1, hi=self.rate_hz)
-        check_range(self.chunk_size_bytes, f"{prefix}.chunk_size_bytes", lo=1024)
+        check_range(self.chunk_size_bytes, f"{prefix}.chunk_size_bytes", lo=1024, hi=1 << 30)
 
 
 def msgdefs() -> dict[str, str]:
@@ -176,7 +177,8 @@ class LogWriter:
 
     The file is written under a ``.partial`` name; :meth:`close` (also on an
     exception or ``KeyboardInterrupt``) writes the footer, and only a clean
-    :meth:`commit` renames it to its final name.
+    :meth:`commit` renames it to its final name. A failed write (a full disk)
+    is a :class:`~pipeline.core.files.WriteError` naming the final name.
     """
 
     def __init__(self, path: Path, cfg: LogConfig) -> None:
@@ -184,8 +186,9 @@ class LogWriter:
         self.partial_path = self.path.with_name(self.path.name + ".partial")
         self.cfg = cfg
         self.topics = cfg.topics
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.partial_path, "wb")
+        with writing(self.path):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.partial_path, "wb")
         self._writer = Ros2Writer(self._file, chunk_size=cfg.chunk_size_bytes, compression=CompressionType.ZSTD)
         defs = msgdefs()
         self._schemas = {name: self._writer.register_msgdef(name, defs[name]) for name in defs}
@@ -196,19 +199,26 @@ class LogWriter:
     def write(self, topic: str, message: dict[str, Any], t_ns: int) -> None:
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
-        self._writer.write_message(
-            topic, self._schemas[self._types[topic]], message, log_time=t_ns, publish_time=t_ns, sequence=seq
-        )
+        try:
+            self._writer.write_message(
+                topic, self._schemas[self._types[topic]], message, log_time=t_ns, publish_time=t_ns, sequence=seq
+            )
+        except OSError as exc:
+            raise write_error(self.path, exc) from exc
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self._writer.finish()
-            self._file.close()
+            with writing(self.path):
+                try:
+                    self._writer.finish()
+                finally:
+                    self._file.close()
 
     def commit(self) -> Path:
         self.close()
-        self.partial_path.replace(self.path)
+        with writing(self.path):
+            self.partial_path.replace(self.path)
         return self.path
 
     def __enter__(self) -> LogWriter:
@@ -397,7 +407,7 @@ class LogReader:
         with open(self.path, "rb") as f:
             head = f.read(len(MCAP_MAGIC))
         if head != MCAP_MAGIC:
-            raise DataError(f"{self.path}: not an MCAP file (bad magic {head[:8]!r})")
+            raise DataError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
     def _decoder(self, channel_id: int) -> Any:
         dec = self._decoders.get(channel_id)

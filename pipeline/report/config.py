@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline.core.config import Params, check, check_material, check_range
+from pipeline.core.config import MAX_RATIO, MAX_SEED, Params, check, check_material, check_range
 from pipeline.evaluation.config import MODES
 from pipeline.train.runs import RunSpec, check_name, load_experiments
 
@@ -38,7 +38,7 @@ class SweepConfig:
         check(len(self.studies) > 0, f"{prefix}.studies", "must name at least one study")
         check_name(self.material, f"{prefix}.material")  # one of params.yaml's materials: load_report_params
         if self.ratio is not None:
-            check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+            check_range(self.ratio, f"{prefix}.ratio", lo=1.0, hi=MAX_RATIO)
         if self.alpha is not None:
             check_range(self.alpha, f"{prefix}.alpha", lo=0.0)
 
@@ -72,7 +72,7 @@ class ReportConfig:
     def validate(self, prefix: str) -> None:
         check(self.mode in MODES, f"{prefix}.mode", f"must be one of {list(MODES)}, got {self.mode!r}")
         check_range(self.n_bootstrap, f"{prefix}.n_bootstrap", lo=100, hi=1_000_000)
-        check_range(self.bootstrap_seed, f"{prefix}.bootstrap_seed", lo=0)
+        check_range(self.bootstrap_seed, f"{prefix}.bootstrap_seed", lo=0, hi=MAX_SEED)
         check(len(self.rl_groups) > 0, f"{prefix}.rl_groups", "must name the RL train group of at least one material")
         for material, group in self.rl_groups.items():
             check_name(group, f"{prefix}.rl_groups.{material}")

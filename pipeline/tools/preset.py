@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-from pipeline.core.config import ConfigError, read_params
+from pipeline.core.config import ConfigError, check_name, check_sections, parse_yaml, read_params, read_text_file
 
 # Sections a profile replaces whole: its run list is the profile's own.
 REPLACED = frozenset({"experiments", "robot_runs", "train_groups"})
@@ -36,11 +36,16 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any], top: bool =
 
 
 def apply_profile(name: str, params: Path = Path("params.yaml"), profiles: Path = Path("profiles")) -> dict[str, Any]:
-    path = profiles / f"{name}.yaml"
+    path = profiles / f"{check_name(name, 'profile')}.yaml"
     if not path.exists():
         known = ", ".join(sorted(p.stem for p in profiles.glob("*.yaml")))
         raise ConfigError(f"profile: unknown profile {name!r} (known: {known})")
-    merged = deep_merge(read_params(params), yaml.safe_load(path.read_text()) or {})
+    # A profile is bounded and its sections checked like params.yaml (pipeline.core.config.read_params).
+    override = parse_yaml(read_text_file(path, "profile"), str(path)) or {}
+    if not isinstance(override, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    check_sections(override, str(path))
+    merged = deep_merge(read_params(params), override)
     params.write_text(f"# generated: params.yaml + profiles/{name}.yaml\n" + yaml.safe_dump(merged, sort_keys=False))
     return merged
 

@@ -11,6 +11,13 @@ the experiment ref (pipeline/cluster/). ``-S`` follows ``dvc exp run``:
 per-experiment resources (docs/cluster.md). At the end every finished
 experiment is ``dvc exp pull``ed here and one line per experiment is
 printed; a failed one is followed by its log tail and makes the exit status 1.
+Before anything is submitted, each experiment's ``params.yaml`` (the commit's,
+the working tree's for ``--dry-run``, with its ``-S`` overrides applied as
+``dvc exp run`` applies them) goes through the pre-DVC check
+(:func:`pipeline.tools.check_params.check_params`): a name that would reach
+DVC's shell or delete a path outside the repo stops the sweep here, with one
+line, and ``-S`` files must lie inside the repository
+(:func:`pipeline.cluster.spec.check_params_file`).
 ``--dry-run`` prints the experiments without submitting. Needs the
 ``cluster`` extra (``pip install -e '.[cluster]'``) and ``MLFLOW_TRACKING_URI``
 naming a server every node reaches (``bash scripts/mlflow_server.sh``).
@@ -20,14 +27,17 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.cluster.driver import SweepOptions, collect, plan_sweep, run_sweep, summary_lines
-from pipeline.cluster.spec import expand_sweep, load_sweep_file, with_resources
-from pipeline.core.config import ConfigError
+from pipeline.cluster.spec import DEFAULT_PARAMS_FILE, ExperimentSpec, expand_sweep, load_sweep_file, with_resources
+from pipeline.core.config import ConfigError, Params, cut, decode_text, parse_params, read_text_file
 from pipeline.edges.cli import add_debug_flag, run_stage
+from pipeline.tools.check_params import check_params
 
 
 def _env_pair(text: str) -> tuple[str, str]:
@@ -88,18 +98,69 @@ def options_from(args: argparse.Namespace) -> SweepOptions:
     )
 
 
+def _committed_params(repo: Path, commit: str) -> bytes:
+    try:
+        proc = subprocess.run(
+            ["git", "-C", str(repo), "show", f"{commit}:{DEFAULT_PARAMS_FILE}"], capture_output=True, timeout=60, check=False
+        )
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise ConfigError(f"{commit[:12]}:{DEFAULT_PARAMS_FILE}: cannot read it ({exc})") from None
+    if proc.returncode != 0:
+        reason = cut(" ".join(proc.stderr.decode(errors="replace").split()), 200)
+        raise ConfigError(f"{commit[:12]}:{DEFAULT_PARAMS_FILE}: cannot read it ({reason})")
+    return proc.stdout
+
+
+def check_sweep_params(specs: Sequence[ExperimentSpec], repo: Path, commit: str | None = None) -> None:
+    """Every experiment's params.yaml through :func:`pipeline.tools.check_params.check_params`, before DVC sees it.
+
+    The base is ``commit``'s params.yaml in ``repo`` (the working tree's when ``commit`` is None),
+    bounded and parsed by our loader before DVC's YAML parser reads it; each experiment's ``-S``
+    overrides of params.yaml are applied to a copy with DVC's own ``apply_overrides`` (what
+    ``dvc exp run -S`` does on the node). A ConfigError names the experiment and the key."""
+    from dvc.utils.hydra import apply_overrides
+
+    if commit is None:
+        source = str(repo / DEFAULT_PARAMS_FILE)
+        text = read_text_file(repo / DEFAULT_PARAMS_FILE)
+    else:
+        source = f"{commit[:12]}:{DEFAULT_PARAMS_FILE}"
+        text = decode_text(_committed_params(repo, commit), source)
+    base = parse_params(text, source)
+    with tempfile.TemporaryDirectory(prefix="sweep-params-") as tmp:
+        path = Path(tmp) / DEFAULT_PARAMS_FILE
+        for spec in specs:
+            overrides = spec.overrides_of(DEFAULT_PARAMS_FILE)
+            data = base
+            if overrides:
+                path.write_text(text)
+                try:
+                    apply_overrides(path, overrides)
+                except Exception as exc:  # noqa: BLE001 - DVC's and Hydra's errors have no common base
+                    cause = f" ({exc.__cause__})" if exc.__cause__ else ""
+                    raise ConfigError(f"experiment {spec.name}: -S {cut(' '.join(overrides))}: {exc}{cause}") from None
+                data = parse_params(read_text_file(path), f"params.yaml of experiment {spec.name}")
+            try:
+                check_params(Params(data, f"params.yaml of experiment {spec.name}"))
+            except ConfigError as exc:
+                raise ConfigError(f"experiment {spec.name}: {exc}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     args = make_parser().parse_args(argv)
     options = options_from(args)
     if args.dry_run:
         sweep = load_sweep_file(options.sweep_file) if options.sweep_file else None
-        for spec in with_resources(expand_sweep(options.overrides, sweep, options.name), options.num_cpus, options.num_gpus):
+        specs = expand_sweep(options.overrides, sweep, options.name, root=args.repo)
+        check_sweep_params(specs, args.repo)
+        for spec in with_resources(specs, options.num_cpus, options.num_gpus):
             res = spec.resources
             print(f"{spec.name}  cpus {res.num_cpus:g}  gpus {res.num_gpus:g}  " + " ".join(f"-S {o}" for o in spec.overrides))
         return
     if not options.address:
         raise ConfigError("--address: give the Ray cluster's address (<head>:<port>) or set RAY_ADDRESS")
     plan = plan_sweep(args.repo, options)
+    check_sweep_params([job.experiment for job in plan.jobs], plan.repo, plan.commit)
     print(f"sweep {plan.sweep_id}: {len(plan.jobs)} experiment(s) on {plan.commit[:12]} -> {plan.address}", flush=True)
     results = run_sweep(plan)
     warning = collect(plan, results) if plan.collect else None

@@ -8,6 +8,7 @@ continues from there, so a killed run ends with the same weights as an uninterru
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import random
@@ -25,7 +26,7 @@ from d3rlpy.algos import TD3PlusBC
 
 from pipeline.core.config import to_dict
 from pipeline.core.digests import json_digest
-from pipeline.core.files import atomic_write, atomic_write_json
+from pipeline.core.files import atomic_write_bytes, atomic_write_json
 from pipeline.core.workspace import Workspace
 from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.runs import RunSpec
@@ -78,14 +79,17 @@ def save_checkpoint(folder: Path, algo: TD3PlusBC, step: int, state: Mapping[str
     on resume, so a checkpoint folder can never make the pipeline run code.
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     name = f"step_{step:09d}.pt"
     payload = {
         "step": step,
         "modules": {k: m.state_dict() for k, m in algo.impl._checkpointer.modules.items()},
         "state": dict(state),
     }
-    atomic_write(folder / name, lambda p: torch.save(payload, p))
+    # Serialised in memory, then written as bytes: torch's own file writer reports a full disk as a
+    # RuntimeError ("unexpected pos"), a plain write as the OSError it is (pipeline.core.files.WriteError).
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(folder / name, buf.getvalue())
     atomic_write_json(folder / LATEST, {**meta, "step": step, "checkpoint": name})
     for old in folder.glob("step_*"):
         if old.name != name:

@@ -57,10 +57,20 @@ class TD3PlusBCHyperparams:
     update_actor_interval: int = 2  # TD3 delayed policy update
 
     def validate(self, prefix: str = "train.td3plusbc") -> None:
-        for name in ("n_steps", "n_steps_per_epoch", "checkpoint_every_steps", "batch_size", "hidden_units"):
+        # Upper bounds far above any useful run (paper: 1e6 steps, 4 x 256 units), below what
+        # would size tensors past a machine's memory or loop for years.
+        for name, hi in (
+            ("n_steps", 100_000_000),
+            ("n_steps_per_epoch", 100_000_000),
+            ("checkpoint_every_steps", 100_000_000),
+            ("batch_size", 65_536),
+            ("hidden_units", 16_384),
+            ("n_layers", 64),
+            ("n_critics", 64),
+            ("update_actor_interval", 10_000),
+        ):
             check(getattr(self, name) >= 1, f"{prefix}.{name}", f"must be >= 1, got {getattr(self, name)}")
-        for name in ("n_layers", "n_critics", "update_actor_interval"):
-            check(getattr(self, name) >= 1, f"{prefix}.{name}", f"must be >= 1, got {getattr(self, name)}")
+            check(getattr(self, name) <= hi, f"{prefix}.{name}", f"must be <= {hi}, got {getattr(self, name)}")
         check_range(self.gamma, f"{prefix}.gamma", 0.0, 1.0)
         check(self.gamma < 1.0, f"{prefix}.gamma", "must be < 1")
         for name in ("actor_learning_rate", "critic_learning_rate", "adam_eps", "tau"):
@@ -108,8 +118,8 @@ class RunExecution:
             f"{prefix}.device",
             f"must be cpu, cuda or cuda:N, got {self.device!r}",
         )
-        check(self.torch_threads >= 0, f"{prefix}.torch_threads", f"must be >= 0, got {self.torch_threads}")
-        check(self.workers >= 1, f"{prefix}.workers", f"must be >= 1, got {self.workers}")
+        check_range(self.torch_threads, f"{prefix}.torch_threads", lo=0, hi=1024)
+        check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
 
 
 @dataclass(frozen=True)

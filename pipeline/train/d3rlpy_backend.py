@@ -7,11 +7,13 @@ the augment stage: 78-D ``g || s`` observations, 6-D desired-pose actions,
 ``-RMSE`` rewards, terminals). Output (:func:`export_model`) in
 ``processed/models/<group>/<run>/``:
 
+* ``policy_weights.npz`` and config.json's ``policy`` entry: the greedy actor
+  as data (:mod:`pipeline.train.actor`), what evaluation loads;
 * ``policy.pt``: TorchScript greedy policy (d3rlpy ``save_policy``,
-  :func:`policy_bytes`: the same bytes for the same policy); loads
-  with ``torch.jit.load`` alone and maps a batch of raw (N, 78) observations
-  to (N, 6) desired poses ``[xl, yl, xr, yr, yaw_l, yaw_r]`` inside the
-  workspace. Both scalers are inside the graph.
+  :func:`policy_bytes`: the same bytes for the same policy), the deployment
+  export; loads with ``torch.jit.load`` alone and maps a batch of raw (N, 78)
+  observations to (N, 6) desired poses ``[xl, yl, xr, yr, yaw_l, yaw_r]``
+  inside the workspace. Both scalers are inside the graph.
 * ``model.d3``: the full d3rlpy model (``d3rlpy.load_learnable``; import
   :mod:`pipeline.train.networks` first so the D2RL encoder type is registered);
 * ``config.json``: resolved config, run spec, dataset digest, versions;

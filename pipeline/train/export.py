@@ -1,4 +1,11 @@
-"""A trained run's model folder: ``policy.pt``, ``model.d3``, ``config.json``, ``metrics.json``, ``losses.csv``."""
+"""A trained run's model folder: ``policy_weights.npz``, ``policy.pt``, ``model.d3``, ``config.json``, ``metrics.json``, ``losses.csv``.
+
+Both backends end in a d3rlpy ``TD3PlusBC`` (the stacked one through
+:func:`pipeline.train.stacked.export_run`), so one export serves them. The
+actor goes out twice: as data (``policy_weights.npz`` and config.json's
+``policy`` entry, :mod:`pipeline.train.actor`), which evaluation loads, and as
+TorchScript (``policy.pt``), the deployment export, a program trusted as one.
+"""
 
 from __future__ import annotations
 
@@ -15,11 +22,13 @@ import d3rlpy
 import numpy as np
 import torch
 from d3rlpy.algos import TD3PlusBC
+from torch import nn
 
 from pipeline.core.digests import policy_archive_digest
 from pipeline.core.files import atomic_write, atomic_write_bytes, atomic_write_json, staged_dir
+from pipeline.train.actor import POLICY_KEY, actor_files
 from pipeline.train.d3rlpy_backend import TrainResult
-from pipeline.train.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, POLICY_FILE
+from pipeline.train.runs import CONFIG_FILE, LOSSES_FILE, METRICS_FILE, MODEL_FILE, POLICY_FILE, WEIGHTS_FILE
 
 
 def versions() -> dict[str, str]:
@@ -65,13 +74,63 @@ def policy_bytes(algo: TD3PlusBC) -> bytes:
     return buf.getvalue()
 
 
+def _array(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to("cpu", torch.float32).numpy().copy()
+
+
+def actor_data(algo: TD3PlusBC) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The greedy actor of ``algo`` as :class:`pipeline.train.actor.ActorSpec` values and float32 arrays:
+    what ``save_policy`` traces (observation scaler, D2RL trunk, head, tanh, action scaler), as data."""
+    cfg = algo.config
+    factory, obs_scaler, act_scaler = cfg.actor_encoder_factory, cfg.observation_scaler, cfg.action_scaler
+    policy = algo.impl.modules.policy
+    # The scalers' float32 copies are what the traced graph computes with (d3rlpy's _set_torch_value).
+    arrays = {
+        "observation_mean": np.asarray(obs_scaler.mean, dtype=np.float32),
+        "observation_std": np.asarray(obs_scaler.std, dtype=np.float32),
+        "action_minimum": np.asarray(act_scaler.minimum, dtype=np.float32),
+        "action_maximum": np.asarray(act_scaler.maximum, dtype=np.float32),
+    }
+    bn_eps = 1e-5
+    for i, block in enumerate(policy._encoder.trunk.blocks):
+        linear = next(m for m in block if isinstance(m, nn.Linear))
+        arrays[f"layer{i}.weight"], arrays[f"layer{i}.bias"] = _array(linear.weight), _array(linear.bias)
+        bn: Any = next((m for m in block if isinstance(m, nn.BatchNorm1d)), None)
+        if bn is not None:
+            bn_eps = float(bn.eps)
+            arrays[f"layer{i}.bn_weight"], arrays[f"layer{i}.bn_bias"] = _array(bn.weight), _array(bn.bias)
+            arrays[f"layer{i}.bn_running_mean"], arrays[f"layer{i}.bn_running_var"] = (
+                _array(bn.running_mean),
+                _array(bn.running_var),
+            )
+    arrays["head.weight"], arrays["head.bias"] = _array(policy._fc.weight), _array(policy._fc.bias)
+    spec = {
+        "observation_dim": int(algo.impl.observation_shape[0]),
+        "action_dim": int(algo.impl.action_size),
+        "hidden_units": int(factory.hidden_units),
+        "n_layers": int(factory.n_layers),
+        "activation": "relu",  # pipeline.train.networks._D2RLTrunk
+        "dense_input": True,
+        "batch_norm": bool(factory.use_batch_norm),
+        "batch_norm_eps": bn_eps,
+        "observation_scaler": obs_scaler.get_type(),
+        "observation_scaler_eps": float(obs_scaler.eps),
+        "action_scaler": act_scaler.get_type(),
+        "output": "tanh",  # d3rlpy's DeterministicPolicy: squashed_mu
+    }
+    return spec, arrays
+
+
 def export_model(out: Path, result: TrainResult, config: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
-    """Write policy.pt, model.d3, config.json and metrics.json into ``out`` (each atomically)."""
+    """Write policy_weights.npz, policy.pt, model.d3, config.json (``config`` and the actor's ``policy``
+    entry) and metrics.json into ``out`` (each atomically)."""
+    weights, actor_entry = actor_files(*actor_data(result.algo))
     # Built aside and swapped in whole: a failed export leaves the previous model folder.
     with staged_dir(Path(out)) as tmp:
+        atomic_write_bytes(tmp / WEIGHTS_FILE, weights)
         atomic_write_bytes(tmp / POLICY_FILE, policy_bytes(result.algo))
         atomic_write(tmp / MODEL_FILE, lambda p: result.algo.save(str(p)))
-        atomic_write_json(tmp / CONFIG_FILE, dict(config))
+        atomic_write_json(tmp / CONFIG_FILE, {**config, POLICY_KEY: actor_entry})
         atomic_write_json(tmp / METRICS_FILE, dict(metrics))
         atomic_write_bytes(tmp / LOSSES_FILE, losses_csv(result.history).encode())
 
@@ -106,5 +165,9 @@ def perf_metrics(result: TrainResult) -> dict[str, float]:
 
 
 def load_policy(path: Path) -> torch.jit.ScriptModule:
-    """The exported TorchScript policy: (N, 78) float32 observations -> (N, 6) desired poses."""
+    """The exported TorchScript policy: (N, 78) float32 observations -> (N, 6) desired poses.
+
+    Runs the file's graph, which can touch the disk: for deployment and for
+    checking an export of this process, never for a model folder from elsewhere
+    (evaluation loads :func:`pipeline.train.actor.load_actor`)."""
     return torch.jit.load(str(path), map_location="cpu")

@@ -41,7 +41,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pipeline.core.config import ConfigError, Params, check, check_material, check_range, from_mapping, to_dict
+from pipeline.core.config import MAX_RATIO, ConfigError, Params, check, check_material, check_range, from_mapping, to_dict
 from pipeline.core.digests import arrays_digest, input_digest, json_digest
 from pipeline.core.errors import DataError
 from pipeline.core.mdp import ACTION_LAYOUT, OBSERVATION_LAYOUT
@@ -50,7 +50,7 @@ from pipeline.dataset.relabel import CONFIG_FILE as DATASET_CONFIG_FILE
 from pipeline.dataset.relabel import STATS_FILE, GoalDataset
 from pipeline.edges import mlflow_runs
 from pipeline.train.checkpoints import clear_checkpoints, run_fingerprint
-from pipeline.train.config import TrainConfig, learning_config
+from pipeline.train.config import RunExecution, TrainConfig, learning_config
 from pipeline.train.d3rlpy_backend import TrainResult, train_policy
 from pipeline.train.export import export_model, final_metrics, perf_metrics, versions
 from pipeline.train.runs import (
@@ -59,6 +59,7 @@ from pipeline.train.runs import (
     POLICY_FILE,
     RETIRED_RUN_FILES,
     SELECT,
+    WEIGHTS_FILE,
     RunSpec,
     check_name,
     load_experiments,
@@ -76,7 +77,7 @@ class TrainGroupConfig:
 
     def validate(self, prefix: str) -> None:
         check_name(self.material, f"{prefix}.material")
-        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+        check_range(self.ratio, f"{prefix}.ratio", lo=1.0, hi=MAX_RATIO)
 
     @property
     def name(self) -> str:
@@ -140,7 +141,9 @@ def reusable(model_dir: Path, fingerprint: str) -> bool:
         config = json.loads((Path(model_dir) / CONFIG_FILE).read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(config, Mapping) and config.get("fingerprint") == fingerprint and (Path(model_dir) / POLICY_FILE).is_file()
+    # The weights file too: a folder exported before it existed is retrained, not kept (evaluation loads it).
+    exported = all((Path(model_dir) / name).is_file() for name in (POLICY_FILE, WEIGHTS_FILE))
+    return isinstance(config, Mapping) and config.get("fingerprint") == fingerprint and exported
 
 
 def resolve(spec: RunSpec, alpha: float) -> RunSpec:
@@ -196,6 +199,26 @@ def check_dataset_matches(spec: RunSpec, dataset_dir: Path) -> None:
     )
 
 
+def _options(execution: RunExecution, cls: Any) -> Any:
+    return cls(precision=execution.precision, device=execution.device, torch_threads=execution.torch_threads)
+
+
+def _precision(execution: RunExecution) -> str:
+    """The precision the runs train at (``auto`` resolved on this machine); ConfigError naming the key."""
+    if execution.backend != "stacked":
+        return "fp32"
+    from pipeline.train.stacked import StackedConfig, resolve_precision
+
+    return resolve_precision(_options(execution, StackedConfig), "train.execution.precision")
+
+
+def check_train_params(params: Params) -> None:
+    """What :class:`GroupTrainer` reads of params (``train``, ``rig.workspace``, the precision on this
+    machine), checked before the stage reads any data: a bad value is reported before a missing dataset."""
+    _precision(params.section(TrainConfig, "train").execution)
+    params.section(Workspace, "rig.workspace", optional=True)
+
+
 class GroupTrainer:
     """Trains and exports runs of one group, skipping those whose folder is up to date."""
 
@@ -205,18 +228,10 @@ class GroupTrainer:
         self.workspace = params.section(Workspace, "rig.workspace", optional=True)
         self.dataset, self.dataset_dir, self.out, self.checkpoints = dataset, dataset_dir, out, checkpoints
         self.dataset_digest = arrays_digest(dataset.rows)
-        self.precision = self._precision()
-
-    def _precision(self) -> str:
-        if self.execution.backend != "stacked":
-            return "fp32"
-        from pipeline.train.stacked import StackedConfig, resolve_precision
-
-        return resolve_precision(self.options(StackedConfig), "train.execution.precision")
+        self.precision = _precision(self.execution)
 
     def options(self, cls: Any) -> Any:
-        run = self.execution
-        return cls(precision=run.precision, device=run.device, torch_threads=run.torch_threads)
+        return _options(self.execution, cls)
 
     def fingerprint(self, spec: RunSpec) -> str:
         run = run_fingerprint(self.cfg.td3plusbc, spec, self.workspace, self.dataset_digest)
@@ -313,7 +328,7 @@ class GroupTrainer:
                 {**{f"final/{k}": v for k, v in final["losses"].items()}, **perf_metrics(result)},
                 step=result.total_steps,
             )
-            for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE):
+            for name in (CONFIG_FILE, METRICS_FILE, POLICY_FILE, WEIGHTS_FILE):
                 run.log_artifact(model_dir / name)
         print(
             f"{model_dir}: {result.total_steps} steps at alpha {spec.fixed_alpha:g}, {result.steps_per_s:.1f} steps/s, {result.wall_s:.0f} s"

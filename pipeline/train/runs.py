@@ -17,12 +17,21 @@ Light on purpose (no torch): the report imports it.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeGuard
 
-from pipeline.core.config import ConfigError, check, check_material, check_range, from_mapping
+from pipeline.core.config import (
+    MAX_RATIO,
+    MAX_SEED,
+    ConfigError,
+    check,
+    check_material,
+    check_name,
+    check_range,
+    from_mapping,
+    shown,
+)
 
 STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pipeline.dataset.relabel
 
@@ -33,7 +42,8 @@ SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: th
 NO_SELECTION = "no selection"  # its "source" for a group without select runs
 
 # processed/models/<group>/<run>/
-POLICY_FILE = "policy.pt"  # TorchScript actor with the scalers inside: what evaluation loads
+POLICY_FILE = "policy.pt"  # TorchScript actor with the scalers inside: the deployment export, a program (never loaded here)
+WEIGHTS_FILE = "policy_weights.npz"  # the actor's arrays (pipeline.train.actor): what evaluation loads, with config.json
 MODEL_FILE = "model.d3"  # d3rlpy export, for d3rlpy users
 CONFIG_FILE = "config.json"  # resolved config and provenance of the run
 METRICS_FILE = "metrics.json"  # final losses and throughput
@@ -41,23 +51,13 @@ LOSSES_FILE = "losses.csv"  # training curves, one row per epoch
 SELECTION_GOALS_FILE = "selection_goals.json"  # a selection candidate's selection-goal metrics (pipeline.train.selection)
 RETIRED_RUN_FILES = ("train_goals.json",)  # older names of these files, removed from kept folders (groups.remove_strays)
 
-# Run, study and experiment names end up in paths and MLflow names: plain names only.
-_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
+# Run, study and experiment names end up in paths, dvc.yaml's commands and MLflow names: plain
+# names only (pipeline.core.names). check_name stays importable from here, where most callers look.
 
 
 def is_select(alpha: Alpha) -> TypeGuard[Select]:
     """Whether ``alpha`` is :data:`SELECT` (chosen by the group) rather than a number."""
     return isinstance(alpha, str) and alpha == SELECT
-
-
-def check_name(name: str, key: str) -> str:
-    """A plain name (letters, digits, ``_`` and ``-``; not ``.`` or ``..``), or ConfigError naming ``key``."""
-    check(
-        isinstance(name, str) and bool(_NAME.match(name)),
-        key,
-        f"must be a plain name ([A-Za-z0-9_-], no dots or slashes), got {name!r}",
-    )
-    return name
 
 
 @dataclass(frozen=True)
@@ -75,13 +75,13 @@ class RunSpec:
     def validate(self, prefix: str = "train") -> None:
         check_name(self.run, f"{prefix}.run")
         check_name(self.material, f"{prefix}.material")
-        check_range(self.ratio, f"{prefix}.ratio", lo=1.0)
+        check_range(self.ratio, f"{prefix}.ratio", lo=1.0, hi=MAX_RATIO)
         if isinstance(self.alpha, str):
-            check(is_select(self.alpha), f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {self.alpha!r}")
+            check(is_select(self.alpha), f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {shown(self.alpha)}")
         else:
             check_range(self.alpha, f"{prefix}.alpha")
             check(self.alpha > 0, f"{prefix}.alpha", f"must be > 0 or {SELECT!r}, got {self.alpha!r}")
-        check(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
+        check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
         check(self.strategy in STRATEGIES, f"{prefix}.strategy", f"must be one of {list(STRATEGIES)}, got {self.strategy!r}")
         check_name(self.study, f"{prefix}.study")
 
@@ -115,9 +115,9 @@ def load_run(name: str, entry: Any, prefix: str) -> RunSpec:
     values = dict(entry)
     if "alpha" in values:
         alpha = values["alpha"]
-        shown = "null" if alpha is None else repr(alpha)
+        quoted = "null" if alpha is None else shown(alpha)
         usable = alpha == SELECT or (isinstance(alpha, int | float) and not isinstance(alpha, bool))
-        check(usable, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {shown}")
+        check(usable, f"{prefix}.alpha", f"must be a number > 0 or {SELECT!r}, got {quoted}")
     return from_mapping(RunSpec, {"run": name, **values}, prefix)
 
 

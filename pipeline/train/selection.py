@@ -111,11 +111,12 @@ def selection_configs(params: Params, tracked: Path | None) -> Any:
     """The evaluation sections the selection runs with, checked before any training starts."""
     from pipeline.evaluation.evaluate import EvaluationConfigs
 
+    cfgs = EvaluationConfigs.from_params(params)  # params first: a bad value is reported before missing data
     if tracked is None:
         raise DataError("--tracked: the group has alpha: select runs; their selection needs the tracked folder's selection goals")
     if not (Path(tracked) / "meta" / "info.json").is_file():
         raise DataError(f"--tracked {tracked}: no meta/info.json (run the track stage)")
-    return EvaluationConfigs.from_params(params)
+    return cfgs
 
 
 def selection_goal_scores(

@@ -14,7 +14,7 @@ Contract
 * :func:`train_group` (``group``): datasets + run specs + ``TD3PlusBCHyperparams`` +
   :class:`StackedConfig` -> one :class:`pipeline.train.d3rlpy_backend.TrainResult` per run,
   whose ``algo`` is a d3rlpy ``TD3PlusBC``: :func:`pipeline.train.export.export_model`
-  writes ``model.d3`` and ``policy.pt`` as today. Checkpoints are weights-only
+  writes ``model.d3``, ``policy_weights.npz`` and ``policy.pt`` as today. Checkpoints are weights-only
   and resume bit-identically.
 * :func:`init_trainer` / :func:`import_run` / :func:`export_run` (``bridge``):
   d3rlpy <-> stacked run k (weights, targets, batch-norm statistics, Adam).

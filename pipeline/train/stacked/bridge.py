@@ -4,7 +4,7 @@ d3rlpy stays the reference and the format (issue 11): every run of a group
 starts from the networks :func:`pipeline.train.d3rlpy_backend.make_algo` builds for its
 seed (:func:`init_trainer`), and leaves as a d3rlpy ``TD3PlusBC`` again
 (:func:`export_run`), which :func:`pipeline.train.export.export_model` writes as
-today (``model.d3``, TorchScript ``policy.pt`` with both scalers inside).
+today (``model.d3``, the actor's ``policy_weights.npz``, TorchScript ``policy.pt``).
 
 Module correspondence (d3rlpy 2.8, :mod:`pipeline.train.networks`): ``policy`` /
 ``targ_policy`` are member 0 of run k of the stacked actor; ``q_funcs[j]`` /

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.core.errors import DataError
+from pipeline.core.files import WriteError
 from pipeline.core.workspace import Workspace
 from pipeline.train.config import TD3PlusBCHyperparams
 from pipeline.train.d3rlpy_backend import TrainResult
@@ -298,6 +299,8 @@ def _result(job: PartJob, future: Future[Any]) -> Any:
     """A finished job's output, or :class:`TrainWorkerError` naming its runs."""
     try:
         return future.result()
+    except WriteError:
+        raise  # a checkpoint or output the worker could not write: one line naming it, not the runs' failure
     except BrokenProcessPool as exc:
         raise TrainWorkerError(
             f"train: the worker of runs {job.names()} died (killed or out of memory); "
