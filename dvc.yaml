@@ -122,7 +122,6 @@ stages:
       - tracker
       outs:
       - processed/${item}/tracked
-      metrics:
       - processed/${item}/tracking_metrics.json
 
   augment:
@@ -157,6 +156,40 @@ stages:
     - augment
     outs:
     - processed/datasets/${item.material}-${item.ratio}
+
+  export_minari:
+    foreach: ${report.rl_groups}   # material -> Table I's train group (its dataset)
+    do:
+      cmd: python -m stages.export_minari --material '${key}' --dataset 'processed/datasets/${item}' --tracked 'processed/${key}/tracked' --out 'processed/minari/${key}'
+      deps:
+      - stages/export_minari.py
+      - pipeline/__init__.py
+      - pipeline/core/__init__.py
+      - pipeline/core/config.py
+      - pipeline/core/digests.py
+      - pipeline/core/errors.py
+      - pipeline/core/files.py
+      - pipeline/core/mdp.py
+      - pipeline/core/names.py
+      - pipeline/core/progress.py
+      - pipeline/core/provenance.py
+      - pipeline/core/shape.py
+      - pipeline/core/workspace.py
+      - pipeline/dataset/__init__.py
+      - pipeline/dataset/episodes.py
+      - pipeline/dataset/relabel.py
+      - pipeline/edges/__init__.py
+      - pipeline/edges/cli.py
+      - pipeline/edges/mlflow_runs.py
+      - pipeline/interop/__init__.py
+      - pipeline/interop/minari.py
+      - pipeline/interop/registration.py
+      - pipeline/train/__init__.py
+      - pipeline/train/runs.py
+      - processed/datasets/${item}
+      - processed/${key}/tracked
+      outs:
+      - processed/minari/${key}
 
   train:
     foreach: ${train_groups}
@@ -298,7 +331,7 @@ stages:
       - logs
       - evaluate
       - baseline
-      metrics:
+      outs:
       - reports/selection/${item}.json
   baseline:
     foreach: ${materials}
@@ -379,7 +412,6 @@ stages:
       - reports/rerun/robot/baseline-${item}.rrd
       - reports/rerun/robot/do_nothing-${item}.rrd
       - reports/rerun/robot/pose_oracle-${item}.rrd
-      metrics:
       - reports/eval/sim/baseline-${item}.json
       - reports/eval/sim/do_nothing-${item}.json
       - reports/eval/sim/pose_oracle-${item}.json
@@ -451,7 +483,6 @@ stages:
       outs:
       - processed/eval_logs/sim/${key}
       - reports/rerun/sim/${key}.rrd
-      metrics:
       - reports/eval/sim/${key}.json
 
   evaluate_robot:
@@ -520,7 +551,6 @@ stages:
       outs:
       - processed/eval_logs/robot/${key}
       - reports/rerun/robot/${key}.rrd
-      metrics:
       - reports/eval/robot/${key}.json
 
   report:
@@ -546,6 +576,7 @@ stages:
     - pipeline/report/__init__.py
     - pipeline/report/config.py
     - pipeline/report/figures.py
+    - pipeline/report/headline.py
     - pipeline/report/html.py
     - pipeline/report/inputs.py
     - pipeline/report/outputs.py
@@ -572,11 +603,15 @@ stages:
     - reports/fig6_final_shapes.png
     - reports/tracking_error.png
     - reports/training_curves.png
+    - reports/rmse_vs_steps.png
+    - reports/per_goal.png
+    - reports/performance_profile.png
     - reports/report_manifest.json
     - reports/plots
-    metrics:
     - reports/table1.json
     - reports/tracking.json
+    metrics:
+    - reports/headline.json   # the one metric: what dvc exp show / dvc metrics show list (pipeline/report/headline.py)
 
 plots:
 - Fig. 5 augmentation sweep (mean RMSE):
@@ -600,3 +635,33 @@ plots:
     template: linear
     x: step
     y: critic_loss
+- Per-goal RMSE soft, RL (seed mean) vs baseline:
+    template: bar_horizontal
+    x: {reports/plots/per_goal/soft/rl.csv: rmse, reports/plots/per_goal/soft/baseline.csv: rmse}
+    y: {reports/plots/per_goal/soft/rl.csv: goal, reports/plots/per_goal/soft/baseline.csv: goal}
+    x_label: RMSE (m)
+- Per-goal RMSE elastic, RL (seed mean) vs baseline:
+    template: bar_horizontal
+    x: {reports/plots/per_goal/elastic/rl.csv: rmse, reports/plots/per_goal/elastic/baseline.csv: rmse}
+    y: {reports/plots/per_goal/elastic/rl.csv: goal, reports/plots/per_goal/elastic/baseline.csv: goal}
+    x_label: RMSE (m)
+- Performance profile soft (share of goals with RMSE <= tau):
+    template: linear
+    x: tau
+    y: {reports/plots/profile/soft.csv: [rl, baseline, do_nothing, pose_oracle]}
+    y_label: share of goals
+- Performance profile elastic (share of goals with RMSE <= tau):
+    template: linear
+    x: tau
+    y: {reports/plots/profile/elastic.csv: [rl, baseline, do_nothing, pose_oracle]}
+    y_label: share of goals
+- RMSE at the last gradient step soft, against the baseline:
+    template: scatter
+    x: step
+    y: {reports/plots/rmse_vs_steps/soft.csv: [rmse_mean, baseline_rmse_mean]}
+    y_label: RMSE (m)
+- RMSE at the last gradient step elastic, against the baseline:
+    template: scatter
+    x: step
+    y: {reports/plots/rmse_vs_steps/elastic.csv: [rmse_mean, baseline_rmse_mean]}
+    y_label: RMSE (m)

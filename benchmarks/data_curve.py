@@ -1,6 +1,6 @@
 """How Table I's RL moves with the number of training episodes (issue 11, item 6; prints figures, not a test).
 
-    python -m pipeline.tools.preset data_curve && dvc repro track@soft      # in a copy of the repo
+    python -m pipeline.tools.preset data_curve --repro -- track@soft      # in .presets/data_curve/ (use --root there)
     python benchmarks/data_curve.py --counts 90 250 1000 --selection <default run>/reports/selection/soft.json
 
 Reads the tracked folder of the ``data_curve`` profile (1040 soft episodes,

@@ -2,7 +2,7 @@
 (prints figures; not a test).
 
     # in a copy of the repo: the data_curve profile with 170 episodes (130 train + 40 test), no camera
-    python -m pipeline.tools.preset data_curve      # then set collect.n_episodes: 170
+    python -m pipeline.tools.preset data_curve --in-place      # then set collect.n_episodes: 170
     dvc repro track@soft
     python benchmarks/selection_goals.py --root <copy> --n-train 90 --alphas 0.1 0.3 1 2.5 --seeds 0
 

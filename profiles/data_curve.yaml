@@ -3,8 +3,8 @@
 # held-out test episodes at the end), collected without rendering and
 # tracked from the sim's ground truth, so that 1000 episodes fit the CPU:
 #
-#   python -m pipeline.tools.preset data_curve && dvc repro track@soft
-#   python benchmarks/data_curve.py --counts 90 250 1000
+#   python -m pipeline.tools.preset data_curve --repro -- track@soft     # in .presets/data_curve/
+#   python benchmarks/data_curve.py --root .presets/data_curve --counts 90 250 1000
 #
 # The curve trains on the first N training episodes of this one collection,
 # so every point has the same test goals, protocol, seeds and step budget.

@@ -1,6 +1,6 @@
 # Paper-scale preset (Laezza et al., §IV-A): 1000 training episodes per material,
 # 1e6 TD3+BC gradient steps per run, the full alpha sweep. Apply with
-#   python -m pipeline.tools.preset paper && dvc repro
+#   python -m pipeline.tools.preset paper --repro      # in .presets/paper/
 # and train on a GPU machine (set train.execution.device: cuda, train.execution.torch_threads: 0).
 # The held-out pool is 40 episodes rather than the paper's 10, so that balanced
 # straight/convex/concave sequences can be drawn from it (random sequences).

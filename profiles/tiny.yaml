@@ -1,5 +1,6 @@
-# Tiny end-to-end profile: every stage on a few minutes of CPU. Used by
-# tests/test_pipeline_e2e.py on a copy of the repo (python -m pipeline.tools.preset tiny).
+# Tiny end-to-end profile: every stage on a few minutes of CPU. Run it with
+# `python -m pipeline.tools.preset tiny --repro` (in .presets/tiny/); the end-to-end tests
+# apply it with --in-place to a copy of the repo (tests/tiny_repo.py).
 ratios: [1, 2]
 collect:
   n_episodes: 12

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Quick start 2/2: set up (incl. Chromium), then run the tests.
+# Quick start 2/2: set up (+ the dev and cluster locks, Chromium), then run the tests.
 #   bash scripts/test.sh            # all: the full suite, as CI runs it (tiny dvc repro, Ray cluster, browser)
 #   bash scripts/test.sh fast       # the fast tier: no subprocess, no rendering, tens of training steps
 # Extra arguments go to pytest (e.g. -k ingest, -x). Two xdist workers by default (PYTEST_WORKERS=1
@@ -13,7 +13,7 @@ case "${1:-}" in
   fast | all) tier=$1; shift ;;
 esac
 if [[ $tier == fast ]]; then
-  bash scripts/setup.sh
+  bash scripts/setup.sh --dev
   export PIPELINE_TEST_TIER=fast
   set -- -m "not slow" "$@"
 else

@@ -1,5 +1,6 @@
-"""DVC stage ``report``: Table I, Fig. 5, Fig. 6, tracking error, training curves and
-an HTML page, regenerated from the stages' metric files (pipeline/report/).
+"""DVC stage ``report``: Table I, Fig. 5, Fig. 6, tracking error, training curves, an
+HTML page and ``headline.json`` (the pipeline's one DVC metric), regenerated from the
+stages' metric files (pipeline/report/).
 
 ``python -m stages.report --params params.yaml --eval reports/eval --tracking processed
 --models processed/models --out reports``

@@ -172,6 +172,10 @@ LONG_MODULES = (
     "test_cli.py",
     "test_sim.py",
     "test_experiment.py",
+    "test_minari.py",
+    "test_presets.py",
+    "test_offline_plots.py",
+    "test_swap.py",
 )
 BASELINE_MODULES = ("test_cluster.py", "test_pipeline_e2e.py", "test_dvc_experiments.py")
 WORKER_NICENESS = 5  # the workers' niceness while the baseline builds at the default (0)

@@ -565,7 +565,7 @@ def mlflow_train_runs(world: World) -> dict[str, Any]:
     exp = client.get_experiment_by_name("alpha_sweep")
     assert exp is not None
     # Finished ones: a killed attempt's run carries the experiment's name too (with its own attempt).
-    where = f"tags.stage = 'train' and attributes.run_name = '{RUN}' and attributes.status = 'FINISHED'"
+    where = f"tags.stage = 'train' and tags.run_key = '{RUN}' and attributes.status = 'FINISHED'"
     runs = client.search_runs([exp.experiment_id], filter_string=where)
     return {r.data.tags["dvc.exp_name"]: r for r in runs if "dvc.exp_name" in r.data.tags}
 
@@ -657,14 +657,16 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, swee
     nodes = {name: record(shown[name])["node_id"] for name in names}
     # The survivor ran where it started (the head); the lost one finished on the node that replaced its own.
     assert nodes == {sweep.survivor: world.head_id, sweep.victim: sweep.replacement_id}, nodes
-    # The swept run itself was retrained and re-evaluated at each alpha.
-    own = {name: metrics(shown[name])[f"reports/eval/sim/{RUN}.json"]["protocols"]["paper"]["mean"] for name in names}
+    # The swept run itself was retrained and re-evaluated at each alpha (its evaluation, copied onto its MLflow
+    # training run; dvc exp show lists the headline only).
+    runs = mlflow_train_runs(world)
+    own = {name: runs[name].data.metrics["eval_sim/paper_rmse_mean"] for name in names}
     assert own[names[0]] != own[names[1]], own
-    table = {name: metrics(shown[name])["reports/table1.json"] for name in names}
-    rl = {name: table[name]["soft"]["rl"]["paper"]["mean"] for name in names}
+    headline = {name: metrics(shown[name])["reports/headline.json"] for name in names}
+    rl = {name: headline[name]["soft"]["paper"]["rl"] for name in names}
     assert all(0.0 < v < 0.5 for v in rl.values()), rl
     # Table I's RL follows the group's choice on selection goals: it moves with RUN's alpha only where that alpha won.
-    chosen = {name: table[name]["soft"]["rl_selection"]["alpha"] for name in names}
+    chosen = {name: headline[name]["soft"]["rl_alpha"] for name in names}
     for name, alpha in zip(names, (3.5, 4.0), strict=True):
         assert chosen[name] in (OTHER_ALPHA, alpha), chosen
     if all(a == OTHER_ALPHA for a in chosen.values()):
@@ -673,9 +675,9 @@ def test_sweep_runs_one_experiment_per_node_and_collects_them(world: World, swee
         assert rl[names[0]] != rl[names[1]], rl
     for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
         assert shown[name]["params"]["params.yaml"]["data"]["experiments"][RUN]["alpha"] == float(alpha)
-    runs = mlflow_train_runs(world)
     for name, alpha in zip(names, ("3.5", "4.0"), strict=True):
         assert runs[name].data.params["alpha"] == alpha
+        assert runs[name].info.run_name == f"soft-2x-a{alpha.replace('.', 'p')}-s0", runs[name].info.run_name
         assert runs[name].data.tags["cluster.node_id"] == nodes[name]
         assert runs[name].data.tags["dvc.exp_rev"] == shown[name]["rev"]  # added once pushed
         assert runs[name].info.status == "FINISHED"

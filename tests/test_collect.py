@@ -676,3 +676,27 @@ def test_inversion_sequence_inverts_the_curvature(material: str) -> None:
         after = signed_bow(rig.sim.shape())
         flips += int(np.sign(after) != np.sign(before) and abs(after) > 0.01)
     assert flips == 3
+
+
+@pytest.mark.slow
+def test_fresh_stage_runs_with_one_and_two_workers_are_identical(
+    write_params: Callable[..., Path], stage_env: dict[str, str], tmp_path: Path
+) -> None:
+    """Issue 27's done-when: the tiny preset's collect@soft, run twice by ``python -m stages.collect``
+    into two fresh folders, once with 1 worker and once with 2, gives identical md5s for every file.
+    Two sessions of one episode each: the fewest that give the second worker a session."""
+    import hashlib
+
+    import yaml
+
+    tiny = yaml.safe_load((REPO_ROOT / "profiles" / "tiny.yaml").read_text())
+    base = {f"collect.{k}": v for k, v in tiny["collect"].items()} | {"collect.n_episodes": 2, "collect.sessions": 2}
+    md5s = []
+    for workers in (1, 2):
+        params = write_params(tmp_path / f"w{workers}", {**base, "collect.workers": workers})
+        out = tmp_path / f"w{workers}" / "raw"
+        proc = _run_stage(params, out, stage_env)
+        assert proc.returncode == 0, proc.stderr
+        md5s.append({p.name: hashlib.md5(p.read_bytes()).hexdigest() for p in sorted(out.iterdir())})
+    assert sorted(md5s[0]) == ["collect.json"] + [f"episode_{k:06d}.{ext}" for k in range(2) for ext in ("mcap", "state.npz")]
+    assert md5s[0] == md5s[1]

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 from pipeline.core.shape import rmse
 from pipeline.interop.env import DloShapeEnv
-from pipeline.interop.registration import ENV_ID
+from pipeline.interop.registration import ENV_ID, MAX_EPISODE_STEPS
 
 
 def test_goal_env_contract_and_reward() -> None:
@@ -53,12 +53,27 @@ def test_goal_from_options() -> None:
 def test_registered_env_passes_gymnasium_check_env() -> None:
     env = gym.make(ENV_ID, material="soft")
     assert isinstance(env.unwrapped, DloShapeEnv) and env.unwrapped.material == "soft"
+    # The spec says when episodes truncate, and it is when the env itself does.
+    assert env.spec is not None and env.spec.max_episode_steps == MAX_EPISODE_STEPS == env.unwrapped.max_steps == 20
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)  # reset determinism, spaces, step API, rgb_array render
     # The one recommendation left: actions are gripper poses in metres and radians, not [-1, 1].
     others = [str(w.message) for w in caught if "symmetric and normalized" not in str(w.message)]
     assert not others, others
+    env.close()
+
+
+def test_rescale_action_wrapper_maps_unit_box_onto_the_workspace() -> None:
+    """The documented way to a [-1, 1] action space (pipeline/interop/env.py): RescaleAction, affine onto the bounds."""
+    env = DloShapeEnv("soft", max_steps=1)
+    wrapped = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    lo, hi = env.action_space.low, env.action_space.high
+    assert np.all(wrapped.action_space.low == -1.0) and np.all(wrapped.action_space.high == 1.0)
+    assert np.allclose(wrapped.action(np.full(6, -1.0, np.float32)), lo) and np.allclose(
+        wrapped.action(np.ones(6, np.float32)), hi
+    )
+    assert np.allclose(wrapped.action(np.zeros(6, np.float32)), (lo + hi) / 2)
     env.close()
 
 

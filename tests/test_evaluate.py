@@ -254,7 +254,9 @@ def test_stage_evaluate_sim_writes_outputs_and_logs_to_mlflow(
     client = mlflow_runs.make_client()
     exp = client.get_experiment_by_name("aug_sweep")
     runs = {r.info.run_name: r for r in client.search_runs([exp.experiment_id])}
-    own = runs["evaluate_sim-soft-aug8-s0"]
+    # Named after the model's values (an -S edit of alpha renames it), its experiments key a tag.
+    own = runs["evaluate_sim-soft-8x-a2p5-s0"]
+    assert own.data.tags["run_key"] == "soft-aug8-s0"
     assert own.data.metrics["eval_sim/rmse_mean"] == pytest.approx(m["rmse_mean"])
     assert own.data.tags["stage"] == "evaluate_sim" and own.data.params["evaluate.hold_s"] == "1.0"
     train = client.get_run(train_run.run_id)

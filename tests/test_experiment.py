@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -16,6 +17,7 @@ import yaml
 from pipeline.core.digests import input_digest, tree_digest
 from pipeline.edges import mlflow_runs
 from pipeline.edges.mlflow_runs import ExperimentWarning, RetryPolicy, find_run_id, log_metrics_to_run, make_client, stage_run
+from pipeline.train.runs import RunSpec
 
 FAST = RetryPolicy(attempts=3, base_delay_s=0.01, max_delay_s=0.02)
 REPO = Path(__file__).resolve().parents[1]
@@ -95,6 +97,38 @@ def test_later_metrics_onto_existing_run(store: str) -> None:
     got = make_client().get_run(run.run_id)
     assert got.data.metrics["eval/rmse_mean"] == pytest.approx(0.02)
     assert got.info.status == "FINISHED"
+
+
+def test_train_run_name_comes_from_the_values_not_the_key() -> None:
+    """An `-S experiments.soft-2x-a2p5-s0.alpha=2.0` edit trains a run named after α 2.0 (a plain name: no dot)."""
+    spec = RunSpec(run="soft-2x-a2p5-s0", material="soft", ratio=2, alpha=2.0, seed=0, study="aug_sweep")
+    assert mlflow_runs.train_run_name(spec) == "soft-2x-a2p0-s0"
+    odd = RunSpec(run="k", material="elastic", ratio=1.5, alpha=0.25, seed=3, strategy="mixed")
+    assert mlflow_runs.train_run_name(odd) == "elastic-1p5x-a0p25-s3-mixed"
+    assert mlflow_runs.train_run_name(replace(odd, alpha=1e-5, strategy="intra")) == "elastic-1p5x-a1e-05-s3"
+    with pytest.raises(ValueError, match="must be resolved"):
+        mlflow_runs.train_run_name(replace(spec, alpha="select"))
+
+
+def test_dvc_stage_and_experiment_tags_a_dated_start_and_the_key_lookup(store: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under `dvc exp run` (DVC's variables) a run is tagged with the stage@item, the experiment and its
+    baseline commit; a training run starts when its training began; find_run_id finds it by its key."""
+    monkeypatch.setenv("DVC_STAGE", "train@soft-2")
+    monkeypatch.setenv("DVC_EXP_NAME", "alpha-2")
+    monkeypatch.setenv("DVC_EXP_BASELINE_REV", "f" * 40)
+    started_ms = mlflow_runs.now_ms() - 5000  # training took 5 s before the run was opened
+    tags = {mlflow_runs.RUN_KEY_TAG: "soft-2x-a2p5-s0"}
+    with stage_run("train", "dvc_tags", "soft-2x-a2p0-s0", params={}, tags=tags, start_time_ms=started_ms) as run:
+        pass
+    got = make_client().get_run(run.run_id)
+    assert got.data.tags["dvc.stage"] == "train@soft-2" and got.data.tags["stage"] == "train"
+    assert got.data.tags["dvc.exp_name"] == "alpha-2" and got.data.tags["dvc.exp_baseline_rev"] == "f" * 40
+    assert got.info.start_time == started_ms and got.info.end_time - got.info.start_time >= 5000
+    assert find_run_id("dvc_tags", "soft-2x-a2p5-s0", stage="train") == run.run_id  # by the key tag
+    assert find_run_id("dvc_tags", "soft-2x-a2p0-s0", stage="train") == run.run_id  # by the name
+    for var in mlflow_runs.DVC_ENV_TAGS:
+        monkeypatch.delenv(var)
+    assert mlflow_runs.dvc_tags() == {}  # outside DVC: no such tags
 
 
 def test_body_error_marks_run_failed_and_propagates(store: str) -> None:

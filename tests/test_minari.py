@@ -240,3 +240,77 @@ def test_d3rlpy_trains_the_same_from_the_minari_copy(exported: tuple[Path, Path,
     assert losses(own.history) == losses(copy.history) and len(own.history) == 2
     for a, b in zip(own.algo.impl.modules.policy.parameters(), copy.algo.impl.modules.policy.parameters(), strict=True):
         assert a.equal(b)
+
+
+@pytest.mark.slow  # an MLflow store and two exports: a few seconds
+def test_stage_exports_the_same_bytes_twice_without_commit(
+    tracked_dir: Path, tmp_path: Path, store: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """stages/export_minari.py (dvc.yaml's export_minari@<material>): both datasets, no git commit in the
+    metadata, and a second run into another folder writes identical files (a DVC output is a function of its deps)."""
+    from stages import export_minari as export_stage
+
+    folder = tmp_path / "datasets" / "soft-2"
+    run_augment(tracked_dir, folder, "soft", 2, AugmentConfig(min_cut_frames=2))
+
+    def files(out: Path) -> dict[str, bytes]:
+        argv = ["--material", "soft", "--dataset", str(folder), "--tracked", str(tracked_dir), "--out", str(out)]
+        assert run_stage(export_stage.main, argv) == 0, capsys.readouterr().err
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    first, second = files(tmp_path / "a"), files(tmp_path / "b")
+    assert "dlo/soft-2x-intra-v0/data/main_data.hdf5" in first and "dlo/soft-test-v0/data/main_data.hdf5" in first
+    assert first == second
+    meta = open_dataset(tmp_path / "a", "dlo/soft-2x-intra-v0").storage.metadata
+    assert "git_commit" not in meta and meta["source_digest"] == tree_digest(folder, "md5")
+    assert meta["source_digest_from"] == "content"
+    capsys.readouterr()
+    bad = ["--material", "soft", "--dataset", str(tmp_path / "nope"), "--tracked", str(tracked_dir), "--out", str(tmp_path / "c")]
+    assert run_stage(export_stage.main, bad) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "nope" in lines[0]
+
+
+@pytest.mark.slow  # a fresh interpreter: the only way to see what `import pipeline` alone registers
+def test_model_d3_loads_with_plain_load_learnable_after_import_pipeline(tracked_dir: Path, tmp_path: Path) -> None:
+    """A model.d3 trained (tiny budget) on the Minari copy reloads in a new process with
+    ``import pipeline`` and ``d3rlpy.load_learnable`` only, and predicts as the trained one;
+    ``import pipeline`` loads neither torch nor d3rlpy."""
+    import subprocess
+    import sys
+    import textwrap
+
+    from pipeline.core.workspace import Workspace
+    from pipeline.train.config import RunExecution, TD3PlusBCHyperparams, TrainConfig
+    from pipeline.train.d3rlpy_backend import train_policy
+    from pipeline.train.export import export_model, final_metrics
+    from pipeline.train.runs import RunSpec
+
+    folder = tmp_path / "datasets" / "soft-2"
+    run_augment(tracked_dir, folder, "soft", 2, AugmentConfig(min_cut_frames=2))
+    root = tmp_path / "minari"
+    dataset = read_goal_dataset(open_dataset(root, export_augmented(folder, tracked_dir, root).dataset_id))
+    hp = TD3PlusBCHyperparams(
+        n_steps=4, n_steps_per_epoch=2, checkpoint_every_steps=99, batch_size=16, hidden_units=16, n_layers=2
+    )
+    cfg = TrainConfig(hp, RunExecution(backend="d3rlpy", precision="fp32", torch_threads=1, workers=1))
+    spec = RunSpec(run="tiny", material="soft", ratio=2, alpha=2.5, seed=0, strategy="intra", study="unit")
+    result = train_policy(dataset, cfg, spec, Workspace(), tmp_path / "ckpt")
+    out = tmp_path / "model"
+    export_model(out, result, {"run": "tiny"}, final_metrics(result))
+    obs = dataset.rows["observations"][:5]
+    np.save(tmp_path / "obs.npy", obs)
+    script = textwrap.dedent(
+        f"""
+        import sys
+        import numpy as np
+        import pipeline
+        assert "torch" not in sys.modules and "d3rlpy" not in sys.modules, "import pipeline must stay light"
+        import d3rlpy
+        algo = d3rlpy.load_learnable({str(out / "model.d3")!r})
+        np.save({str(tmp_path / "act.npy")!r}, algo.predict(np.load({str(tmp_path / "obs.npy")!r})))
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    np.testing.assert_allclose(np.load(tmp_path / "act.npy"), result.algo.predict(obs), atol=1e-6)

@@ -70,6 +70,37 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
     assert set(table) == set(params["materials"])
 
 
+def _leaves(obj: object) -> list[object]:
+    return [x for v in obj.values() for x in _leaves(v)] if isinstance(obj, dict) else [obj]
+
+
+def test_dvc_metrics_show_lists_the_headline_only(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    """`dvc metrics show` (and so `dvc exp show`) lists reports/headline.json alone, a few dozen numbers:
+    per material RL, baseline and do-nothing on each protocol, RL - baseline with its CI, tracking error."""
+    root, env, _ = tiny_repo
+    shown = json.loads(run([str(VENV_BIN / "dvc"), "metrics", "show", "--json"], root, env).stdout)
+    (workspace,) = shown.values()  # DVC 3 keys the workspace as ""
+    files = workspace["data"]
+    assert set(files) == {"reports/headline.json"}, sorted(files)
+    values = _leaves(files["reports/headline.json"]["data"])
+    assert len(values) <= 80 and all(isinstance(v, float) for v in values), values
+    headline = json.loads((root / "reports/headline.json").read_text())
+    table = json.loads((root / "reports/table1.json").read_text())
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    assert set(headline) == set(params["materials"])
+    for material, h in headline.items():
+        tracking = json.loads((root / "processed" / material / "tracking_metrics.json").read_text())
+        assert (h["tracking_mean_mm"], h["tracking_p95_mm"]) == (tracking["mean_mm"], tracking["p95_mm"])
+        assert h["rl_alpha"] == table[material]["rl_selection"]["alpha"] > 0
+        for protocol in params["evaluate"]["protocols"]:
+            cell = h[protocol]
+            for method in ("rl", "baseline", "do_nothing"):
+                assert cell[method] == table[material][method][protocol]["mean"] > 0, (material, protocol, method)
+            diff = table[material]["rl_minus_baseline"][protocol]
+            assert cell["rl_minus_baseline"] == diff["mean"]
+            assert cell["rl_minus_baseline_ci_lo"] <= cell["rl_minus_baseline"] <= cell["rl_minus_baseline_ci_hi"]
+
+
 def test_alpha_edit_reruns_only_dependent_stages(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
     root, env, _ = tiny_repo
     dvc = str(VENV_BIN / "dvc")

@@ -283,7 +283,10 @@ def stats(values: list[float]) -> dict[str, float]:
     return {"mean": a.mean(), "std": a.std(), "min": a.min(), "max": a.max()}
 
 
-FIGURES = ("fig5_aug_sweep.png", "fig5_alpha_sweep.png", "fig6_final_shapes.png", "tracking_error.png", "training_curves.png")
+FIGURES = (
+    "fig5_aug_sweep.png", "fig5_alpha_sweep.png", "fig6_final_shapes.png", "tracking_error.png", "training_curves.png",
+    "rmse_vs_steps.png", "per_goal.png", "performance_profile.png",
+)  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the full report
@@ -391,6 +394,27 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
         "critic_loss",
     }
 
+    # Per-goal bars: Table I's RL runs averaged per goal next to the baseline, goals in paper order with their class.
+    goals = read_csv(out / "plots" / "per_goal" / "soft.csv")
+    rl_runs = SELECTIONS["soft-8"][1]
+    assert [(g["episode"], g["class"]) for g in goals] == [(str(100 + j), PATTERN[j]) for j in range(8)]
+    assert float(goals[3]["rl_rmse_mean"]) == pytest.approx(np.mean([inputs.paper[r][3] for r in rl_runs]))
+    assert float(goals[3]["rl_rmse_max"]) == pytest.approx(max(inputs.paper[r][3] for r in rl_runs))
+    assert float(goals[3]["baseline_rmse"]) == pytest.approx(inputs.paper["baseline-soft"][3])
+    assert read_csv(out / "plots" / "per_goal" / "soft" / "rl.csv")[3]["rmse"] == goals[3]["rl_rmse_mean"]
+    # Performance profile: the share of (seed, goal) RMSEs <= tau, from 0 to 1 over the grid.
+    profile = read_csv(out / "plots" / "profile" / "soft.csv")
+    assert len(profile) == 101 and set(profile[0]) == {"tau", "rl", "baseline", "do_nothing", "pose_oracle"}
+    assert float(profile[0]["rl"]) == 0.0 and all(float(profile[-1][m]) == 1.0 for m in ("rl", "baseline", "do_nothing"))
+    tau = float(profile[50]["tau"])
+    pooled = [v for r in rl_runs for v in inputs.paper[r]]
+    assert float(profile[50]["rl"]) == pytest.approx(np.mean([v <= tau for v in pooled]))
+    # RMSE at the last gradient step, per run of the material, with the baseline's level.
+    steps = read_csv(out / "plots" / "rmse_vs_steps" / "elastic.csv")
+    assert [(r["run"], r["step"]) for r in steps] == [("elastic-8x-a3p0-s0", "60"), ("elastic-8x-sel-s1", "60")]
+    assert float(steps[0]["rmse_mean"]) == pytest.approx(np.mean(inputs.paper["elastic-8x-a3p0-s0"]))
+    assert float(steps[0]["baseline_rmse_mean"]) == pytest.approx(np.mean(inputs.paper["baseline-elastic"]))
+
     # HTML: self-contained, with Table I, every figure, the per-run table, the params and the commit.
     page = (out / "index.html").read_text()
     # The commit recorded at run time (others may commit or edit meanwhile, so not re-read here).
@@ -405,6 +429,8 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert all(run in page for run in EXPERIMENTS)
     # the per-run table: a select run shows the alpha its group chose, marked as chosen
     assert "<td>soft-8x-sel-s2</td><td>alpha_sweep</td><td>soft</td><td>8x</td><td>3 (selected)</td>" in page
+    # the per-run table scrolls in its own box (tests/test_offline_plots.py measures it in Chromium)
+    assert re.search(r'<div class="scroll">\s*<table class="runs">', page) and ".scroll{overflow-x:auto" in page
     params_text = page.split('<pre id="params">', 1)[1].split("</pre>", 1)[0]
     assert yaml.safe_load(_unescape(params_text)) == yaml.safe_load(inputs.params.read_text())
     body = re.sub(r"data:image/png;base64,[^\"]+", "", page.split("<body>", 1)[1].split("<h2>Parameters</h2>")[0])

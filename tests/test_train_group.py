@@ -416,7 +416,12 @@ def test_stage_trains_the_group_and_its_select_run_d3rlpy(
     for run in (LOW, HIGH, SEL):
         config = read_json(out / run / "config.json")
         tracked_run = make_client().get_run(find_run_id(config["run"]["study"], run, stage="train"))
-        assert tracked_run.info.run_name == run and tracked_run.info.status == "FINISHED"
+        # Named after its values (the alpha it trained at, the select run's chosen one), keyed by its key.
+        alpha = f"{float(config['run']['alpha']):g}"
+        alpha = alpha if "." in alpha else f"{alpha}.0"
+        values = f"soft-{config['run']['ratio']:g}x-a{alpha.replace('.', 'p')}-s{config['run']['seed']}"
+        assert tracked_run.data.tags["run_key"] == run and tracked_run.info.run_name == values
+        assert tracked_run.info.status == "FINISHED"
         assert tracked_run.data.tags["train_group"] == GROUP and tracked_run.data.tags["model_dir"] == str(out / run)
         assert float(tracked_run.data.params["alpha"]) == config["run"]["alpha"]
         # The commit is provenance of the MLflow run, not part of the DVC output: a model folder is a pure

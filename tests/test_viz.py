@@ -14,7 +14,7 @@ import pytest
 
 from pipeline.dataset.episodes import RAW_EPISODE_SCHEMA, SHAPE, TRACKED_EPISODE_SCHEMA, episode_path, fixed_list, write_table
 from pipeline.edges.cli import run_stage
-from pipeline.edges.rerun_viz import rrd_entities, table_view, write_episode_rrd, write_evaluation_rrd
+from pipeline.edges.rerun_viz import rrd_entities, rrd_views, table_view, write_episode_rrd, write_evaluation_rrd
 from pipeline.evaluation.scoring import GoalWindow, SequenceLog, score_sequence
 from tests.evalfixtures import arc, episode_table, write_goal_folder
 
@@ -130,6 +130,11 @@ def test_evaluation_rrd_from_a_sequence_log(tmp_path: Path) -> None:
     assert rows["/paper/camera"] == 21 and rows["/paper/grippers"] == 41 and rows["/paper/rmse_window_end"] == 2
     assert rows["/paper/rmse"] == 21
     assert [p.name for p in (tmp_path / "rr").iterdir()] == ["eval.rrd"]  # no temporary file left
+    # The blueprint travels in the file: goal, reached shape and grippers in one top view, RMSE over time beside it.
+    views = {v["class"]: v for v in rrd_views(path) if v.get("origin") == "paper"}
+    assert views["2D"]["name"] == "paper: goal (red), reached (green), grippers"
+    assert views["2D"]["contents"] == ["+ paper/**", "- paper/camera"]  # goal, current, ground_truth, grippers
+    assert views["TimeSeries"]["contents"] == ["+ paper/rmse", "+ paper/rmse_window_end"]
 
 
 def _listening(port: int) -> set[str]:

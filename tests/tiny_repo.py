@@ -64,7 +64,7 @@ def build_tiny_baseline(root: Path) -> TinyBaseline:
     env = base_env(MLFLOW_TRACKING_URI=f"sqlite:///{root.parent}/baseline-mlflow.db")
     copy_worktree(root)
     run(["git", "init", "-q", "-b", "main"], root, env)
-    run([sys.executable, "-m", "pipeline.tools.preset", "tiny"], root, env)
+    run([sys.executable, "-m", "pipeline.tools.preset", "tiny", "--in-place"], root, env)  # a throwaway copy
     run(["git", "add", "-A"], root, env)
     run(["git", "commit", "-qm", "tiny"], root, env)
     proc = run([str(VENV_BIN / "dvc"), "repro"], root, env, timeout=1200)

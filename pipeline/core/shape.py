@@ -69,7 +69,10 @@ def chord_deviations(shape: np.ndarray) -> np.ndarray:
     # points to +x when the chord is along -y.
     normal = np.array([-chord[1], chord[0]]) / length
     normal = -normal if normal[0] < 0 else normal
-    return (shape - a) @ normal
+    # Written out, not `@`: a BLAS matrix-vector product picks its kernel by CPU
+    # (OpenBLAS's coretype), and the kernels differ in the last digit.
+    d = shape - a
+    return d[:, 0] * normal[0] + d[:, 1] * normal[1]
 
 
 S_SHAPE_RATIO = 0.25  # the smaller excursion of an S is at least this share of the larger

@@ -102,6 +102,16 @@ def evaluate_source(source: PolicySource, mode: str, request: EvaluationRequest)
     )
 
 
+def evaluated_name(run: str, material: str, info: Mapping[str, Any]) -> str:
+    """An evaluated model's name from its trained values (as its training run's MLflow name), so an
+    ``-S`` edit of α names the evaluation truthfully; the ``experiments`` key where the model's
+    config.json lacks a value."""
+    ratio, alpha, seed = (info.get(k) for k in ("ratio", "alpha", "seed"))
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (ratio, alpha, seed)):
+        return run
+    return mlflow_runs.run_values_name(material, float(ratio), float(alpha), int(seed), str(info.get("strategy") or "intra"))  # type: ignore[arg-type]
+
+
 def record_evaluation(
     metrics: Mapping[str, Any],
     stage: str,
@@ -111,13 +121,16 @@ def record_evaluation(
     inputs: Sequence[Path | None],
     out_json: Path,
     train_run: str | None = None,
+    run_key: str | None = None,
 ) -> None:
     """MLflow: an own run in the study's experiment, nested under the training run (one row
     per policy in the runs table), and the key metrics copied onto the training run (so the
     compare view lines up ratio or α against ``eval_sim/rmse_mean``)."""
     prefix = f"eval_{metrics['mode']}"
     scalars = mlflow_metrics(metrics, prefix)
-    tags = {"mlflow.parentRunId": train_run} if train_run else None
+    tags = {"mlflow.parentRunId": train_run} if train_run else {}
+    if run_key:
+        tags[mlflow_runs.RUN_KEY_TAG] = run_key
     with mlflow_runs.stage_run(stage, study, run_name, params, tags=tags, inputs=[p for p in inputs if p is not None]) as run:
         run.log_metrics(scalars)
         for i, v in enumerate(metrics.get("rmse_per_shape", [])):
@@ -174,7 +187,9 @@ def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | 
         **flatten(request.cfgs.evaluate, "evaluate"),
     }
     train_run = (train_run_id(info) or mlflow_runs.find_run_id(study, args.run, stage="train")) if request.reported else None
-    name = request.run_name(f"{stage}-{args.run}")
-    record_evaluation(metrics, stage, study, name, mlflow_params, [args.model, request.paths.tracked], args.out, train_run)
+    name = request.run_name(f"{stage}-{evaluated_name(args.run, material, info)}")
+    record_evaluation(
+        metrics, stage, study, name, mlflow_params, [args.model, request.paths.tracked], args.out, train_run, run_key=args.run
+    )
     print(summary_line(metrics))
     return metrics

@@ -11,6 +11,10 @@ study, created on first use) and yields a :class:`StageRun` with
 * ``params`` flattened to dotted keys (``train.td3plusbc.batch_size``);
 * tags ``stage``, ``study``, the git commit (``mlflow.source.git.commit``,
   ``git_commit``) and whether the working tree was dirty (``git_dirty``);
+* under DVC, the tags of :func:`dvc_tags`: ``dvc.stage``, the stage with its
+  ``@item`` (``train@soft-8``), and under ``dvc exp run`` the experiment's name
+  (``dvc.exp_name``) and the commit it branched from (``dvc.exp_baseline_rev``),
+  from the variables DVC sets for a stage's command;
 * every path in ``inputs`` as an MLflow dataset input whose digest is the
   DVC md5 of that path from ``dvc.lock`` (when the lock lists it and its size
   still matches), else a content md5 computed here; the digest and where it
@@ -24,7 +28,11 @@ is gone as KILLED (tag ``error``: why).
 
 Experiment (study) and run names end up in artifact paths: both must be
 plain names (:func:`pipeline.train.runs.check_name`), or the stage stops with a
-ConfigError naming the value before it opens anything.
+ConfigError naming the value before it opens anything. A training run is named
+after its values (:func:`train_run_name`: ``soft-8x-a2p5-s0``), not after its
+``experiments`` key, so that a ``dvc exp run -S experiments.<key>.alpha=2.0``
+gives a run whose name says α 2.0; the key is its tag ``run_key``. Its start is
+when its training started (``start_time_ms``), so its duration is the real one.
 
 Logging must never make a stage fail (STYLE §5: side effects stay at the
 edges). Every MLflow call is retried with exponential backoff, because two
@@ -39,7 +47,7 @@ A missing database is created, with its folder.
 
 Later additions to a run (evaluation adds RMSE metrics onto the train run)
 go through :func:`open_run` or :func:`log_metrics_to_run`;
-:func:`find_run_id` looks a run up by experiment and run name.
+:func:`find_run_id` looks a run up by experiment and ``run_key`` tag (or run name).
 """
 
 from __future__ import annotations
@@ -63,7 +71,7 @@ from pipeline.core.config import flatten
 from pipeline.core.digests import input_digest
 from pipeline.core.files import pid_alive
 from pipeline.core.provenance import REPO_ROOT, git_commit, relative_path
-from pipeline.train.runs import check_name
+from pipeline.train.runs import RunSpec, check_name
 
 if TYPE_CHECKING:
     from mlflow import MlflowClient
@@ -366,7 +374,14 @@ class StageRun:
         return self._call("set_terminated", lambda c, r: c.set_terminated(r, status))
 
 
-def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: RetryPolicy, run_id: str | None) -> StageRun:
+def _start(
+    experiment: str,
+    run_name: str,
+    tags: Mapping[str, Any],
+    policy: RetryPolicy,
+    run_id: str | None,
+    start_time_ms: int | None = None,
+) -> StageRun:
     try:
         client = make_client()
         if run_id is not None:
@@ -382,7 +397,7 @@ def _start(experiment: str, run_name: str, tags: Mapping[str, Any], policy: Retr
         exp_id = get_or_create_experiment(client, experiment, policy)
         close_stale_runs(client, exp_id, str(tags.get("stage", "")), policy)
         str_tags = {k: _param_value(v) for k, v in tags.items() if v is not None}
-        run = with_retry(lambda: client.create_run(exp_id, run_name=run_name, tags=str_tags), policy)
+        run = with_retry(lambda: client.create_run(exp_id, start_time=start_time_ms, run_name=run_name, tags=str_tags), policy)
         return StageRun(client, run.info.run_id, policy)
     except Exception as exc:  # noqa: BLE001 - never fail the stage
         warnings.warn(
@@ -416,6 +431,49 @@ def close_stale_runs(client: MlflowClient, experiment_id: str, stage: str, polic
     return closed
 
 
+# What DVC sets in a stage command's environment (dvc/env.py; dvc/stage/run.py for DVC_STAGE,
+# dvc/repo/experiments/queue/base.py for the experiment's, workspace and queued runs alike), as tags.
+DVC_ENV_TAGS = {
+    "DVC_STAGE": "dvc.stage",  # the stage with its @item: train@soft-8
+    "DVC_EXP_NAME": "dvc.exp_name",  # dvc exp run only
+    "DVC_EXP_BASELINE_REV": "dvc.exp_baseline_rev",  # the commit the experiment branched from
+}
+
+
+RUN_KEY_TAG = "run_key"  # a training run's experiments key (its name comes from its values)
+
+
+def dvc_tags() -> dict[str, str]:
+    """The DVC stage and experiment of this process, from DVC's environment variables (none outside DVC)."""
+    return {tag: os.environ[var] for var, tag in DVC_ENV_TAGS.items() if os.environ.get(var)}
+
+
+def _value_text(value: float) -> str:
+    # Plain names have no dots (pipeline.core.names): 2.5 -> 2p5, 3.0 -> 3p0, as params.yaml's keys.
+    text = f"{float(value):g}"
+    if "." not in text and "e" not in text:
+        text += ".0"
+    return text.replace(".", "p").replace("+", "")
+
+
+def run_values_name(material: str, ratio: float, alpha: float, seed: int, strategy: str = "intra") -> str:
+    """A run's MLflow name from its values, ``<material>-<ratio>x-a<alpha>-s<seed>``
+    (``-<strategy>`` unless intra): ``soft-8x-a2p5-s0``."""
+    ratio_text = f"{float(ratio):g}".replace(".", "p")
+    suffix = "" if strategy == "intra" else f"-{strategy}"
+    return f"{material}-{ratio_text}x-a{_value_text(alpha)}-s{seed}{suffix}"
+
+
+def train_run_name(spec: RunSpec) -> str:
+    """A training run's MLflow name from its values (:func:`run_values_name`); ``spec``'s α must be resolved."""
+    return run_values_name(spec.material, spec.ratio, spec.fixed_alpha, spec.seed, spec.strategy)
+
+
+def now_ms() -> int:
+    """Wall-clock time as MLflow stores it (ms since the epoch)."""
+    return int(time.time() * 1000)
+
+
 RUN_TAGS_ENV = "PIPELINE_MLFLOW_TAGS"  # a JSON object of tags every stage run gets (a cluster task's node record)
 
 
@@ -443,6 +501,7 @@ def stage_run(
     inputs: Sequence[Path] | None = None,
     run_id: str | None = None,
     policy: RetryPolicy = DEFAULT_RETRY,
+    start_time_ms: int | None = None,
 ) -> Iterator[StageRun]:
     """Open (or, with ``run_id``, re-open) the MLflow run of one stage invocation.
 
@@ -450,8 +509,10 @@ def stage_run(
     (``material``, ``ratio``, ``alpha``, ``seed``, ``strategy``) at the top
     level so runs can be filtered on them. Re-opening a run (a resumed
     training) re-logs only params that did not change; a changed one warns.
-    Tags: the stage's own, plus those of ``$PIPELINE_MLFLOW_TAGS``
-    (:func:`env_tags`: a cluster task sets its node and experiment there).
+    Tags: the stage's own, plus DVC's stage and experiment (:func:`dvc_tags`) and those of
+    ``$PIPELINE_MLFLOW_TAGS`` (:func:`env_tags`: a cluster task sets its node and experiment there).
+    ``start_time_ms`` (:func:`now_ms`) dates a new run's start back to when its work began (a
+    training run opened after training); default: now.
     """
     check_name(experiment, "MLflow experiment (study)")
     check_name(run_name, "MLflow run name")
@@ -467,10 +528,11 @@ def stage_run(
         "mlflow.source.git.commit": sha,
         "git_commit": sha,
         "git_dirty": None if dirty is None else str(dirty).lower(),
+        **dvc_tags(),
         **env_tags(),
         **(tags or {}),
     }
-    run = _start(experiment, run_name, all_tags, policy, run_id)
+    run = _start(experiment, run_name, all_tags, policy, run_id, start_time_ms)
     if run_id is not None and run.run_id == run_id:
         run.set_tags(all_tags)
     run.log_params(params)
@@ -508,22 +570,25 @@ def log_metrics_to_run(
 
 
 def find_run_id(experiment: str, run_name: str, stage: str | None = None, policy: RetryPolicy = DEFAULT_RETRY) -> str | None:
-    """Latest run called ``run_name`` (optionally of ``stage``) in ``experiment``, or ``None``."""
+    """Latest run of ``experiment`` whose ``run_key`` tag (a training run's experiments key), else
+    whose name, is ``run_name`` (optionally of ``stage``), or ``None``."""
     try:
         client = make_client()
         exp = with_retry(lambda: client.get_experiment_by_name(experiment), policy)
         if exp is None:
             return None
-        filt = f"attributes.run_name = '{run_name}'"
-        if stage:
-            filt += f" and tags.stage = '{stage}'"
-        runs = with_retry(
-            lambda: client.search_runs(
-                [exp.experiment_id], filter_string=filt, order_by=["attributes.start_time DESC"], max_results=1
-            ),
-            policy,
-        )
+        of_stage = f" and tags.stage = '{stage}'" if stage else ""
+
+        def latest(filt: str) -> Callable[[], list[Any]]:
+            order = ["attributes.start_time DESC"]
+            return lambda: list(
+                client.search_runs([exp.experiment_id], filter_string=filt + of_stage, order_by=order, max_results=1)
+            )
+
+        for filt in (f"tags.{RUN_KEY_TAG} = '{run_name}'", f"attributes.run_name = '{run_name}'"):
+            runs = with_retry(latest(filt), policy)
+            if runs:
+                return str(runs[0].info.run_id)
     except Exception as exc:  # noqa: BLE001 - a failed lookup is a miss
         warnings.warn(f"MLflow run lookup failed: {exc}", ExperimentWarning, stacklevel=2)
-        return None
-    return runs[0].info.run_id if runs else None
+    return None

@@ -84,13 +84,17 @@ def make_recording(application_id: str, path: Path | None) -> rr.RecordingStream
 
 
 def send_layout(rec: rr.RecordingStream, prefixes: Sequence[str]) -> None:
-    """Default viewer layout: per prefix, the shapes in a top view (metres), the
-    camera image and the RMSE plot side by side; one tab per prefix."""
+    """The blueprint sent with every recording: per prefix, one view of the goal
+    (red), the reached shape (green), the ground truth (blue, when tracked) and
+    the grippers in a top view (metres), beside the camera image and the RMSE
+    over time; one tab per prefix. :func:`rrd_views` reads it back."""
     import rerun.blueprint as rrb
 
     views = [
         rrb.Horizontal(
-            rrb.Spatial2DView(name=f"{p} shapes (top view)", origin=p, contents=[f"+ {p}/**", f"- {p}/camera"]),
+            rrb.Spatial2DView(
+                name=f"{p}: goal (red), reached (green), grippers", origin=p, contents=[f"+ {p}/**", f"- {p}/camera"]
+            ),
             rrb.Vertical(
                 rrb.Spatial2DView(name=f"{p} camera", origin=f"{p}/camera"),
                 rrb.TimeSeriesView(name=f"{p} RMSE", origin=p, contents=[f"+ {p}/rmse", f"+ {p}/rmse_window_end"]),
@@ -439,3 +443,28 @@ def rrd_entities(path: Path) -> dict[str, int]:
     for chunk in store.stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + (0 if chunk.is_static else chunk.num_rows)
     return rows
+
+
+def rrd_views(path: Path) -> list[dict[str, Any]]:
+    """The views of a saved ``.rrd``'s blueprint: ``class`` (``2D``, ``TimeSeries``), ``name``, ``origin``, ``contents``."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    fields: dict[str, dict[str, Any]] = {}
+    for blueprint in reader.blueprints():
+        for chunk in reader.stream(store=blueprint).collect().stream():
+            parts = chunk.entity_path.strip("/").split("/")
+            if parts[0] != "view" or len(parts) < 2:
+                continue
+            batch = chunk.to_record_batch()
+            view = fields.setdefault(parts[1], {})
+            for column, key in (
+                ("ViewBlueprint:class_identifier", "class"),
+                ("ViewBlueprint:display_name", "name"),
+                ("ViewBlueprint:space_origin", "origin"),
+                ("ViewContents:query", "contents"),
+            ):
+                if column in batch.schema.names:
+                    value = batch.column(column).to_pylist()[-1]
+                    view[key] = value if key == "contents" else value[0]
+    return sorted(fields.values(), key=lambda v: (v.get("origin", ""), v.get("name", "")))

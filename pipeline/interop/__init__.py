@@ -6,5 +6,6 @@ Module map
 * :mod:`~pipeline.interop.registration`: its env id ``dlo_offline_gcrl/DloShape-v0``, registered once;
 * :mod:`~pipeline.interop.minari`: the goal-relabelled datasets and the test episodes as Minari datasets.
 
-No DVC stage imports it; :mod:`pipeline.tools.export_minari` is its command.
+``stages/export_minari.py`` (the ``export_minari@<material>`` stage) exports Table I's datasets;
+:mod:`pipeline.tools.export_minari` exports any other by hand.
 """

@@ -12,7 +12,16 @@
   controller, one action per ``1 / policy_rate_hz`` seconds (2 Hz, §IV-A);
 * reward: ``compute_reward`` = -RMSE over the 18 points (eq. 2);
 * episodes never terminate (no rollout reaches RMSE 0 exactly) and are
-  truncated after ``max_steps`` policy steps.
+  truncated after ``max_steps`` policy steps (default
+  :data:`~pipeline.interop.registration.MAX_EPISODE_STEPS`, also the
+  registered spec's ``max_episode_steps``).
+
+The action space is the workspace's bounds in metres and radians, not
+[-1, 1]: actions are the pose targets the paper's policy outputs and the
+datasets store, so ``check_env`` recommends a normalised, symmetric Box and
+that is its one warning. A learner that wants [-1, 1] wraps the env in
+``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``, which maps its actions
+affinely onto these bounds.
 
 Registered as ``dlo_offline_gcrl/DloShape-v0`` (:mod:`pipeline.interop.registration`);
 it passes ``gymnasium.utils.env_checker.check_env`` (tests/test_env.py).
@@ -34,6 +43,7 @@ from pipeline.collect.collection import CollectConfig, sample_targets
 from pipeline.core.mdp import OBS_DIM, SHAPE_DIM, state_rows
 from pipeline.core.shape import rmse
 from pipeline.core.workspace import action_to_poses
+from pipeline.interop.registration import MAX_EPISODE_STEPS
 from pipeline.rig.robot import RigConfig, SimRig
 from pipeline.rig.sim import SimConfig
 
@@ -51,7 +61,7 @@ class DloShapeEnv(gym.Env):
         rig_cfg: RigConfig | None = None,
         goals: npt.ArrayLike | None = None,  # (N, 36); nested lists too, as a JSON env spec holds them
         policy_rate_hz: float = 2.0,
-        max_steps: int = 20,
+        max_steps: int = MAX_EPISODE_STEPS,
         render_mode: str | None = None,
     ) -> None:
         self.sim_cfg = sim_cfg or SimConfig()

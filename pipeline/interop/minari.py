@@ -106,8 +106,8 @@ import numpy as np
 from minari.data_collector import EpisodeBuffer
 from minari.namespace import NAMESPACE_METADATA_FILENAME
 
-from pipeline.core.config import check
-from pipeline.core.digests import input_digest
+from pipeline.core.config import ConfigError, check
+from pipeline.core.digests import input_digest, tree_digest
 from pipeline.core.files import atomic_write_json, staged_dir
 from pipeline.core.mdp import ACTION_LAYOUT, GOAL_SLICE, OBSERVATION_LAYOUT, SHAPE_DIM, make_observations
 from pipeline.core.provenance import git_commit
@@ -285,8 +285,23 @@ def episode_metadata(dataset: GoalDataset) -> list[dict[str, Any]]:
     ]
 
 
-def provenance(source: Path, tracked: Path) -> dict[str, Any]:
-    """Digests of the exported source and of its tracked folder, and the git commit of the code."""
+def provenance(source: Path, tracked: Path, pure: bool = False) -> dict[str, Any]:
+    """Digests of the exported source and of its tracked folder, and the git commit of the code.
+
+    ``pure`` (the ``export_minari`` DVC stage): content digests only and no
+    git commit, so the export is a function of its inputs and a rerun of
+    another commit writes the same bytes (docs/dataflow.md, "What a DVC
+    output may contain"); the stage's MLflow run carries the commit.
+    """
+    if pure:
+        return {
+            "source": str(source),
+            "source_digest": tree_digest(source, "md5"),
+            "source_digest_from": "content",
+            "tracked": str(tracked),
+            "tracked_digest": tree_digest(tracked, "md5"),
+            "tracked_digest_from": "content",
+        }
     source_digest, source_from = input_digest(source)
     tracked_digest, tracked_from = input_digest(tracked)
     sha, dirty = git_commit()
@@ -390,6 +405,13 @@ def write_minari(
     return ExportResult(dataset_id=dataset_id, path=target, n_episodes=n_episodes, n_steps=n_steps)
 
 
+def check_dataset_material(folder: Path, material: str) -> None:
+    """A ConfigError unless the augmented dataset in ``folder`` is of ``material`` (a CLI's ``--material``)."""
+    found, _, _ = _read_config(folder)
+    if found != material:
+        raise ConfigError(f"--dataset {folder}: its material is {found!r}, not --material {material!r}")
+
+
 def _read_config(folder: Path) -> tuple[str, float, dict[str, Any]]:
     """``(material, ratio, augment section)`` of an augmented dataset's config.json."""
     path = Path(folder) / CONFIG_FILE
@@ -428,20 +450,23 @@ def export_goal_dataset(
     card: DatasetCard,
     source: Path,
     eval_goals: np.ndarray | None,
+    pure: bool = False,
 ) -> ExportResult:
     """Write ``dataset``, whose rows come from ``tracked``'s episodes, as Minari dataset ``dataset_id``.
 
     ``source`` is the file or folder the dataset was read from (its digest
-    goes into the metadata).
+    goes into the metadata); ``pure``: see :func:`provenance`.
     """
-    metadata = {**card.metadata(), **layouts(tracked.fps), **provenance(Path(source), tracked.folder)}
+    metadata = {**card.metadata(), **layouts(tracked.fps), **provenance(Path(source), tracked.folder, pure)}
     buffers = episode_buffers(dataset, tracked, str(source))
     return write_minari(
         root, dataset_id, buffers, episode_metadata(dataset), metadata, eval_goals, card.algorithm_name, card.description
     )
 
 
-def export_augmented(dataset_folder: Path, tracked_folder: Path, root: Path, version: int = 0) -> ExportResult:
+def export_augmented(
+    dataset_folder: Path, tracked_folder: Path, root: Path, version: int = 0, pure: bool = False
+) -> ExportResult:
     """Write ``dataset_folder`` (``processed/datasets/<material>-<ratio>``) as :func:`augmented_id`.
 
     ``tracked_folder`` is the one the dataset was built from: it gives each
@@ -462,11 +487,11 @@ def export_augmented(dataset_folder: Path, tracked_folder: Path, root: Path, ver
         description=f"{material} DLO, training split: recorded episodes and goal-relabelled ones ({strategy}, ratio {ratio})",
     )
     return export_goal_dataset(
-        root, dataset_id, dataset, tracked, card, Path(dataset_folder), held_out_goals(read_held_out(tracked))
+        root, dataset_id, dataset, tracked, card, Path(dataset_folder), held_out_goals(read_held_out(tracked)), pure
     )
 
 
-def export_held_out(tracked_folder: Path, material: str, root: Path, version: int = 0) -> ExportResult:
+def export_held_out(tracked_folder: Path, material: str, root: Path, version: int = 0, pure: bool = False) -> ExportResult:
     """Write the ``split.test`` episodes of ``tracked_folder`` as :func:`held_out_id`."""
     dataset_id = held_out_id(material, version)
     tracked = read_tracked(tracked_folder)
@@ -482,7 +507,9 @@ def export_held_out(tracked_folder: Path, material: str, root: Path, version: in
         algorithm_name="recorded episodes, goal = own final shape",
         description=f"{material} DLO, held-out test episodes as recorded, each with its final shape as the goal (paper §IV-A)",
     )
-    return export_goal_dataset(root, dataset_id, held_out_dataset(test), test, card, Path(tracked_folder), held_out_goals(test))
+    return export_goal_dataset(
+        root, dataset_id, held_out_dataset(test), test, card, Path(tracked_folder), held_out_goals(test), pure
+    )
 
 
 def open_dataset(root: Path, dataset_id: str) -> Any:

@@ -34,14 +34,22 @@ ENV_ID = f"{NAMESPACE}/DloShape-v0"
 ENTRY_POINT = "pipeline.interop.env:DloShapeEnv"
 
 
+# Policy steps per episode (20 at 2 Hz = 10 s): the env's ``max_steps`` default and the spec's
+# ``max_episode_steps``, so that ``env.spec.max_episode_steps`` tells a caller (and Minari's
+# recovered env) when episodes truncate.
+MAX_EPISODE_STEPS = 20
+
+
 def register_envs() -> None:
     """Register :data:`ENV_ID` unless it already is (a second call changes nothing).
 
-    No ``max_episode_steps``: the env truncates itself after its
-    ``max_steps`` policy steps, so no TimeLimit wrapper is stacked on top.
+    ``max_episode_steps`` = :data:`MAX_EPISODE_STEPS`: ``gymnasium.make`` stacks a
+    TimeLimit at that step, the same one at which the env truncates itself
+    (it does so unwrapped too). For longer episodes pass both:
+    ``gym.make(ENV_ID, max_steps=50, max_episode_steps=50)``.
     """
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point=ENTRY_POINT)
+        gym.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=MAX_EPISODE_STEPS)
 
 
 register_envs()

@@ -27,7 +27,9 @@ is tuned or re-run):
   test metric to choose.
 
 Outputs (:func:`write_report`, every file written atomically) under ``<out>``:
-``table1.md`` / ``table1.json`` (Table I, :mod:`~pipeline.report.table1`:
+``headline.json`` (:mod:`~pipeline.report.headline`: per material RL, baseline
+and do-nothing on each protocol, RL - baseline with its CI, the tracking
+error; ``dvc.yaml``'s only metric, what ``dvc exp show`` lists), ``table1.md`` / ``table1.json`` (Table I, :mod:`~pipeline.report.table1`:
 per material the methods ``rl`` (the selected runs' seeds pooled),
 ``baseline``, ``do_nothing`` and ``pose_oracle`` on the protocols
 ``paper``, ``inversion``, ``random`` and ``single``: mean, std, 95%
@@ -59,6 +61,7 @@ Modules, in import order (each imports only those above it):
 * :mod:`~pipeline.report.inputs`: reading the metric files, Missing markers, ReportData;
 * :mod:`~pipeline.report.stats`: seeds x goals matrices, bootstrap intervals, paired differences;
 * :mod:`~pipeline.report.table1`: Table I as JSON and Markdown;
+* :mod:`~pipeline.report.headline`: the few numbers of Table I and tracking that ``dvc exp show`` lists;
 * :mod:`~pipeline.report.tables`: the Fig. 5 sweep points, tracking summary, per-run rows;
 * :mod:`~pipeline.report.figures`: the matplotlib figures as PNG bytes;
 * :mod:`~pipeline.report.html`: the self-contained HTML page;

@@ -11,7 +11,23 @@
   (the first seed of Table I's RL runs) and baseline final shapes of every
   paper-protocol goal, both materials;
 * ``tracking_error.png`` (:func:`plot_tracking`) and ``training_curves.png``
-  (:func:`plot_training_curves`).
+  (:func:`plot_training_curves`);
+* ``rmse_vs_steps.png`` (:func:`plot_rmse_vs_steps`): each run's test RMSE
+  (paper protocol) at the gradient step it finished training, against the
+  baseline's and do-nothing's levels, over the run's BC loss per epoch. The
+  train stage evaluates no intermediate checkpoint (and deletes them), so a
+  run has one RMSE point, at its last step; the loss curve shows how training
+  got there;
+* ``per_goal.png`` (:func:`plot_per_goal`): per test goal of the paper
+  protocol (its shape class under it), RL (mean over Table I's seeds, range
+  as whiskers) vs the baseline;
+* ``performance_profile.png`` (:func:`plot_profile`): the share of
+  (seed, goal) pairs of the paper protocol with RMSE ≤ τ, over a τ grid, per
+  method: a plain performance profile (Agarwal et al. 2021, without
+  rliable's bootstrap bands).
+
+:func:`per_goal_rows`, :func:`profile_rows` and :func:`rmse_step_rows` are
+the numbers these three draw, which ``plots/`` also writes for ``dvc plots``.
 
 A missing input is drawn as a "missing" label or placeholder panel, never
 an error. PNGs carry no software or date metadata, so equal inputs give
@@ -22,14 +38,17 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pipeline.evaluation.config import PAPER
 from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
+from pipeline.report.stats import GoalMatrix
+from pipeline.report.table1 import METHOD_LABELS, METHODS, method_matrices, method_runs
 from pipeline.report.tables import SweepPoint, axis_label, sweep_points
 
 REFERENCE_LABELS = {"baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
@@ -234,6 +253,178 @@ def plot_training_curves(data: ReportData) -> bytes:
     return _png(fig)
 
 
+GOAL_PROTOCOL = PAPER  # the per-goal bars and the profile: Table I's headline protocol, goals in sequence order
+PROFILE_POINTS = 101  # τ grid: 0 to just above the largest RMSE of any method
+
+
+def _method_matrix(data: ReportData, material: str, method: str) -> GoalMatrix | None:
+    """Seeds x goals RMSEs of one Table I method on :data:`GOAL_PROTOCOL` (None when none is usable)."""
+    names = method_runs(data, material, data.rl_choice(material))[method]
+    return method_matrices(data, names)[0][GOAL_PROTOCOL]
+
+
+def _goal_order(data: ReportData, material: str) -> list[tuple[int, str]]:
+    """(episode, shape class) of each goal, in the protocol's sequence order (the first usable evaluation's)."""
+    for method in METHODS:
+        for name in method_runs(data, material, data.rl_choice(material))[method]:
+            ev = data.evaluation(name)
+            if isinstance(ev, Evaluation) and GOAL_PROTOCOL in ev.protocols:
+                goals = sorted(ev.protocols[GOAL_PROTOCOL], key=lambda g: g.position)
+                order: dict[int, str] = {}
+                for g in goals:
+                    order.setdefault(g.episode, g.cls)
+                return list(order.items())
+    return []
+
+
+def per_goal_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
+    """One row per goal: RL's mean, min and max over its seeds and the baseline's RMSE (None where not scored)."""
+    rl, base = _method_matrix(data, material, "rl"), _method_matrix(data, material, "baseline")
+    rows = []
+    for j, (episode, cls) in enumerate(_goal_order(data, material)):
+        col = rl.column(episode) if rl is not None and episode in rl.goals else None
+        rows.append(
+            {
+                "material": material,
+                "goal": f"{j + 1} {cls} (ep {episode})",
+                "episode": episode,
+                "class": cls,
+                "rl_rmse_mean": None if col is None else float(col.mean()),
+                "rl_rmse_min": None if col is None else float(col.min()),
+                "rl_rmse_max": None if col is None else float(col.max()),
+                "rl_n_seeds": 0 if col is None else len(col),
+                "baseline_rmse": float(base.column(episode)[0]) if base is not None and episode in base.goals else None,
+            }
+        )
+    return rows
+
+
+def profile_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
+    """The performance profile of each method: ``{tau, <method>: share of (seed, goal) RMSEs <= tau}`` per τ."""
+    values = {m: x.values.ravel() for m in METHODS if (x := _method_matrix(data, material, m)) is not None}
+    if not values:
+        return []
+    top = max(float(v.max()) for v in values.values())
+    taus = np.linspace(0.0, top * 1.02, PROFILE_POINTS)
+    return [{"tau": round(float(t), 6), **{m: float((v <= t).mean()) for m, v in values.items()}} for t in taus]
+
+
+def rmse_step_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
+    """Each trained run of ``material``: its last gradient step and its test RMSE there (paper protocol)."""
+    base, nothing = (data.evaluation(n) for n in (baseline_name(material), reference_name("do_nothing", material)))
+    levels = {
+        "baseline_rmse_mean": base.stats()["mean"] if isinstance(base, Evaluation) else None,
+        "do_nothing_rmse_mean": nothing.stats()["mean"] if isinstance(nothing, Evaluation) else None,
+    }
+    rows = []
+    for spec in data.params.experiments.values():
+        metrics, ev = data.train.get(spec.run), data.evaluation(spec.run)
+        if spec.material != material or isinstance(ev, Missing):
+            continue
+        step = metrics.get("total_steps") if isinstance(metrics, dict) else None
+        curve = data.curves.get(spec.run)
+        if not isinstance(step, int) and isinstance(curve, dict) and curve:
+            step = int(next(iter(curve.values()))[0][-1])
+        if isinstance(step, int):
+            st = ev.stats()
+            rows.append(
+                {"run": spec.run, "step": step, "rmse_mean": st["mean"], "rmse_min": st["min"], "rmse_max": st["max"], **levels}
+            )
+    return rows
+
+
+def _levels(ax: Any, rows: Sequence[Mapping[str, Any]]) -> None:
+    for key, label, style in (("baseline_rmse_mean", "baseline", "--"), ("do_nothing_rmse_mean", "do nothing", ":")):
+        level = rows[0][key] if rows else None
+        if level is not None:
+            ax.axhline(level, color="0.3", ls=style, lw=1.2, label=f"{label} {level:.3f} m")
+
+
+def plot_rmse_vs_steps(data: ReportData) -> bytes:
+    """Per material: each run's test RMSE at its last gradient step vs the baseline's level; below, its BC loss."""
+    materials = list(data.cfg.rl_groups)
+    fig = _figure(5.2 * len(materials) + 0.5, 6.4)
+    axes = fig.subplots(2, len(materials), squeeze=False, sharex="col", height_ratios=(3, 2))
+    for c, material in enumerate(materials):
+        top, bottom = axes[0, c], axes[1, c]
+        rows = rmse_step_rows(data, material)
+        if not rows:
+            _placeholder(top, f"{material}: no evaluated run with a known step count")
+        for i, r in enumerate(rows):
+            err = [[r["rmse_mean"] - r["rmse_min"]], [r["rmse_max"] - r["rmse_mean"]]]
+            top.errorbar([r["step"]], [r["rmse_mean"]], yerr=err, fmt="o", color=f"C{i % 10}", capsize=3, label=r["run"])
+            curve = data.curves.get(r["run"])
+            if isinstance(curve, dict) and curve:
+                name = "bc_loss" if "bc_loss" in curve else sorted(curve)[0]
+                steps, values = curve[name]
+                bottom.plot(steps, values, color=f"C{i % 10}", lw=1.2)
+                bottom.set_ylabel(f"{name} (per epoch)")
+        _levels(top, rows)
+        top.set_ylim(bottom=0)
+        top.set_ylabel("test RMSE, paper protocol (m)")
+        top.set_title(f"{material}: RMSE at the end of training (mean, range over goals)", fontsize=9)
+        top.grid(alpha=0.3)
+        if rows:
+            top.legend(fontsize=6, frameon=False, loc="best")
+        bottom.set_xlabel("gradient step")
+        bottom.grid(alpha=0.3)
+    fig.suptitle("RMSE against gradient steps (checkpoints are not evaluated: one RMSE per run, at its last step)", fontsize=9)
+    return _png(fig)
+
+
+def plot_per_goal(data: ReportData) -> bytes:
+    """Per material: bars per goal of the paper protocol, RL (seed mean, seed range) vs the baseline."""
+    materials = list(data.cfg.rl_groups)
+    per = {m: per_goal_rows(data, m) for m in materials}
+    n_max = max([len(r) for r in per.values()] or [1])
+    fig = _figure(max(6.0, 0.75 * n_max + 1.5), 3.4 * len(materials))
+    axes = fig.subplots(len(materials), 1, squeeze=False)[:, 0]
+    width = 0.38
+    for ax, material in zip(axes, materials, strict=True):
+        rows = per[material]
+        if not rows:
+            _placeholder(ax, f"{material}: no usable {GOAL_PROTOCOL}-protocol evaluation")
+            continue
+        x = np.arange(len(rows))
+        rl = np.array([np.nan if r["rl_rmse_mean"] is None else r["rl_rmse_mean"] for r in rows])
+        lo = np.array([0.0 if r["rl_rmse_min"] is None else r["rl_rmse_mean"] - r["rl_rmse_min"] for r in rows])
+        hi = np.array([0.0 if r["rl_rmse_max"] is None else r["rl_rmse_max"] - r["rl_rmse_mean"] for r in rows])
+        base = np.array([np.nan if r["baseline_rmse"] is None else r["baseline_rmse"] for r in rows])
+        n_seeds = max(r["rl_n_seeds"] for r in rows)
+        ax.bar(x - width / 2, rl, width, yerr=[lo, hi], capsize=2, color="tab:blue", label=f"RL ({n_seeds} seeds: mean, range)")
+        ax.bar(x + width / 2, base, width, color="tab:orange", label="baseline")
+        for j in np.flatnonzero(np.isnan(rl) | np.isnan(base)):
+            ax.text(j, 0.5, "missing", rotation=90, ha="center", va="center", transform=ax.get_xaxis_transform(), color="tab:red")
+        ax.set_xticks(x, [f"{j + 1}\n{r['class']}\nep {r['episode']}" for j, r in enumerate(rows)], fontsize=7)
+        ax.set_ylabel("RMSE (m)")
+        ax.set_title(f"{material}: per test goal, {GOAL_PROTOCOL} protocol (goal, shape class, test episode)", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=7, frameon=False, loc="upper right")
+    return _png(fig)
+
+
+def plot_profile(data: ReportData) -> bytes:
+    """Per material: the share of (seed, goal) RMSEs ≤ τ for each method (higher and further left is better)."""
+    materials = list(data.cfg.rl_groups)
+    fig = _figure(4.6 * len(materials) + 0.5, 3.8)
+    axes = fig.subplots(1, len(materials), squeeze=False)[0]
+    for ax, material in zip(axes, materials, strict=True):
+        rows = profile_rows(data, material)
+        if not rows:
+            _placeholder(ax, f"{material}: no usable {GOAL_PROTOCOL}-protocol evaluation")
+            continue
+        taus = [r["tau"] for r in rows]
+        for i, method in enumerate(m for m in METHODS if m in rows[0]):
+            ax.step(taus, [r[method] for r in rows], where="post", color=f"C{i}", label=METHOD_LABELS[method])
+        ax.set_xlabel("τ: RMSE threshold (m)")
+        ax.set_ylabel("share of goals with RMSE ≤ τ")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{material}: performance profile ({GOAL_PROTOCOL} protocol, seeds × goals)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, frameon=False, loc="lower right")
+    return _png(fig)
+
+
 @dataclass(frozen=True)
 class Figures:
     """The report's PNGs, by output file name."""
@@ -247,6 +438,9 @@ FIGURE_FILES = {
     "fig6_final_shapes.png": "Fig. 6: final shapes",
     "tracking_error.png": "Tracking error",
     "training_curves.png": "Training curves",
+    "rmse_vs_steps.png": "RMSE against gradient steps",
+    "per_goal.png": "Per-goal RMSE, RL vs baseline",
+    "performance_profile.png": "Performance profile",
 }
 
 
@@ -273,5 +467,8 @@ def make_figures(data: ReportData) -> Figures:
             "fig6_final_shapes.png": plot_final_shapes(data),
             "tracking_error.png": plot_tracking(data),
             "training_curves.png": plot_training_curves(data),
+            "rmse_vs_steps.png": plot_rmse_vs_steps(data),
+            "per_goal.png": plot_per_goal(data),
+            "performance_profile.png": plot_profile(data),
         }
     )

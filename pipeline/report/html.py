@@ -2,8 +2,10 @@
 
 :func:`render_html` lays out, in order: the provenance line (git commit,
 time, evaluation mode, MLflow run), the list of missing inputs, Table I,
-Fig. 5, Fig. 6, the tracking error and its table, the training curves, the
-per-run metrics table and the resolved params. Images are inline (base64),
+Fig. 5, Fig. 6, the tracking error and its table, the training curves, RMSE
+against gradient steps, the per-goal bars, the performance profile, the
+per-run metrics table (scrolling sideways in its own box, not the page) and
+the resolved params. Images are inline (base64),
 so the page opens without its folder. Cells whose text starts with
 "missing" are marked (``td.missing``).
 """
@@ -105,6 +107,7 @@ body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2em a
 h1{font-size:1.6em}h2{border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:2em}
 table{border-collapse:collapse;margin:1em 0;font-size:.9em}th,td{border:1px solid #ccc;padding:.3em .6em;text-align:left}
 th{background:#f3f3f3}td.missing{color:#b00020;font-style:italic}
+.scroll{overflow-x:auto;max-width:100%}.scroll table{margin:0}
 table.runs td{white-space:nowrap}table.runs td:nth-child(7),table.runs td:nth-child(12){white-space:normal;max-width:22em}
 img{max-width:100%;border:1px solid #eee;margin:.5em 0}
 pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:.8em;max-height:40em}
@@ -174,8 +177,23 @@ def render_html(data: ReportData, table: Mapping[str, Any], figures: Figures, pr
         ),
         "<h2>Training curves</h2>",
         _img(figures.png["training_curves.png"], FIGURE_FILES["training_curves.png"]),
+        "<h2>RMSE against gradient steps</h2>",
+        "<p>Each run's test RMSE (paper protocol: mean, range over goals) at the gradient step its training ended, "
+        "against the baseline's and do-nothing's levels; below, its BC loss per epoch. The train stage evaluates "
+        "no intermediate checkpoint, so each run has one RMSE point.</p>",
+        _img(figures.png["rmse_vs_steps.png"], FIGURE_FILES["rmse_vs_steps.png"]),
+        "<h2>Per-goal RMSE</h2>",
+        "<p>Every test goal of the paper protocol, with its shape class: Table I's RL runs (mean over seeds, "
+        "whiskers their range) against the baseline.</p>",
+        _img(figures.png["per_goal.png"], FIGURE_FILES["per_goal.png"]),
+        "<h2>Performance profile</h2>",
+        "<p>Share of (seed, goal) RMSEs of the paper protocol at or below τ, per method: a curve further up and "
+        "left is better at every threshold.</p>",
+        _img(figures.png["performance_profile.png"], FIGURE_FILES["performance_profile.png"]),
         "<h2>Per-run metrics</h2>",
+        '<div class="scroll">',
         _table(RUN_TABLE_HEADER, _run_table_rows(run_rows(data)), "runs"),
+        "</div>",
         "<h2>Parameters</h2>",
         "<p>Resolved <code>report</code> config:</p>",
         f"<pre>{esc(yaml.safe_dump(to_dict(cfg), sort_keys=False))}</pre>",

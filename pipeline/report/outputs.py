@@ -1,9 +1,13 @@
 """Writing the report: every output file, atomically, and Table I as MLflow metrics.
 
 Contract: :func:`write_report` writes under ``<out>`` (paths from
-``dvc.yaml``): ``table1.md`` / ``table1.json`` (Table I), ``tracking.json``,
+``dvc.yaml``): ``headline.json`` (:mod:`~pipeline.report.headline`, the one
+file ``dvc.yaml`` declares as a metric), ``table1.md`` / ``table1.json``
+(Table I), ``tracking.json``,
 the PNGs of :data:`~pipeline.report.figures.FIGURE_FILES`, ``plots/`` (CSV
-files for ``dvc plots``, :func:`plot_files`, swapped in as one folder),
+files for ``dvc plots``, :func:`plot_files`, swapped in as one folder: the Fig. 5 sweeps,
+the training curves, and per material the per-goal bars, the performance profile and
+RMSE at the last gradient step, as the PNGs draw them),
 ``report_manifest.json`` (:func:`manifest`: resolved config, provenance, the
 status of every input, each train group's ``selection.json`` among them, and
 Table I's RL selection) and ``index.html``. Each file goes through
@@ -23,7 +27,8 @@ from typing import Any
 from pipeline.core.config import to_dict
 from pipeline.core.files import atomic_write_bytes, atomic_write_json, atomic_write_text, replace_dir
 from pipeline.report.config import Provenance, SweepConfig
-from pipeline.report.figures import make_figures
+from pipeline.report.figures import make_figures, per_goal_rows, profile_rows, rmse_step_rows
+from pipeline.report.headline import HEADLINE_FILE, headline
 from pipeline.report.html import render_html
 from pipeline.report.inputs import LossHistory, Missing, ReportData, baseline_name, missing_text
 from pipeline.report.stats import CI_LEVEL
@@ -72,6 +77,17 @@ def plot_files(data: ReportData) -> dict[str, bytes]:
         all_names.update(header[1:])
         combined.extend({"run": run, **r} for r in rows)
     files["training_curves.csv"] = _csv_bytes(combined, ["run", "step", *sorted(all_names)])
+    for material in cfg.rl_groups:
+        goals = per_goal_rows(data, material)
+        files[f"per_goal/{material}.csv"] = _csv_bytes(goals, list(goals[0]) if goals else ["goal"])
+        # One file per method as well: DVC's bar template draws one panel per file, side by side.
+        for method, key in (("rl", "rl_rmse_mean"), ("baseline", "baseline_rmse")):
+            rows = [{"goal": g["goal"], "rmse": g[key]} for g in goals if g[key] is not None]
+            files[f"per_goal/{material}/{method}.csv"] = _csv_bytes(rows, ["goal", "rmse"])
+        profile = profile_rows(data, material)
+        files[f"profile/{material}.csv"] = _csv_bytes(profile, list(profile[0]) if profile else ["tau"])
+        steps = rmse_step_rows(data, material)
+        files[f"rmse_vs_steps/{material}.csv"] = _csv_bytes(steps, list(steps[0]) if steps else ["run", "step"])
     return files
 
 
@@ -130,6 +146,7 @@ def write_report(data: ReportData, out_dir: Path, prov: Provenance) -> list[Path
     put("table1.md", atomic_write_text, render_table1_md(table, data.cfg.mode))
     put("table1.json", atomic_write_json, table)
     put("tracking.json", atomic_write_json, tracking_summary(data))
+    put(HEADLINE_FILE, atomic_write_json, headline(table, tracking_summary(data)))
     for name, png in figures.png.items():
         put(name, atomic_write_bytes, png)
     put("plots", replace_dir, plot_files(data))

@@ -2,7 +2,7 @@
 
 Module map
 ----------
-* :mod:`~pipeline.tools.preset`: parameter profiles, ``profiles/<name>.yaml`` merged over ``params.yaml``;
+* :mod:`~pipeline.tools.preset`: parameter profiles, ``profiles/<name>.yaml`` merged over ``params.yaml``, run in ``.presets/<name>/``;
 * :mod:`~pipeline.tools.check_params`: the whole ``params.yaml`` checked before ``dvc repro`` (scripts/repro.sh, the sweep);
 * :mod:`~pipeline.tools.sweep`: a sweep of DVC experiments on a Ray cluster (:mod:`pipeline.cluster`);
 * :mod:`~pipeline.tools.export_minari`: datasets exported as Minari datasets;

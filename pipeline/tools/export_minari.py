@@ -1,4 +1,8 @@
-"""Export datasets as Minari datasets (a command, not a DVC stage).
+"""Export any datasets as Minari datasets, by hand.
+
+The DVC stage ``export_minari@<material>`` (stages/export_minari.py) exports
+Table I's dataset and the test episodes of each material into
+``processed/minari/<material>``; this command exports any others.
 
 ``python -m pipeline.tools.export_minari --material soft --tracked processed/soft/tracked
 --dataset processed/datasets/soft-8 --test --root processed/minari``
@@ -19,7 +23,6 @@ Every dataset must be of ``--material``; errors are one ``error: ...`` line
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,19 +30,8 @@ from pathlib import Path
 from pipeline.core.config import ConfigError, Params, check_material
 from pipeline.core.errors import DataError
 from pipeline.dataset.episodes import SchemaError
-from pipeline.dataset.relabel import CONFIG_FILE
 from pipeline.edges.cli import add_debug_flag, run_stage
-from pipeline.interop.minari import ExportResult, export_augmented, export_held_out
-
-
-def _check_dataset_material(folder: Path, material: str) -> None:
-    path = folder / CONFIG_FILE
-    try:
-        found = json.loads(path.read_text()).get("material")
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: not readable ({exc})") from exc
-    if found != material:
-        raise ConfigError(f"--dataset {folder}: its material is {found!r}, not --material {material!r}")
+from pipeline.interop.minari import ExportResult, check_dataset_material, export_augmented, export_held_out
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -58,10 +50,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     check_material(args.material, Params.read(args.params).materials(), "--material")
     if not args.dataset and not args.test:
         raise ConfigError("nothing to export: give --dataset and/or --test")
-    for folder in args.dataset:
-        _check_dataset_material(folder, args.material)
     results: list[ExportResult] = []
     try:
+        for folder in args.dataset:
+            check_dataset_material(folder, args.material)
         results.extend(export_augmented(folder, args.tracked, args.root, args.version) for folder in args.dataset)
         if args.test:
             results.append(export_held_out(args.tracked, args.material, args.root, args.version))

@@ -5,7 +5,7 @@ Per frame, RGB-D in, the paper's state out:
 1. HSV thresholding of the DLO colour (OpenCV); a hue range whose low end
    exceeds its high end wraps through 0 (red).
 2. The segmented pixels' aligned depth deprojected with K and moved to the
-   table frame with the camera pose, voxel-downsampled with Open3D.
+   table frame with the camera pose, voxel-downsampled (numpy, the same points as Open3D).
 3. A 3x3xM lattice around a reference semi-cylinder, fitted by
    nearest-neighbour correspondences and as-rigid-as-possible local/global
    steps, its end cross-sections pulled to the measured gripper poses.

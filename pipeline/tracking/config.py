@@ -70,7 +70,7 @@ class TrackerConfig:
     lattice_half_width_m: float = 0.006  # lattice node offset from the axis
     ref_spacing_m: float = 0.005  # reference points' spacing along the DLO
     ref_arc_samples: int = 5  # reference points around the top half-circle
-    voxel_m: float = 0.003  # Open3D voxel size of the observed cloud
+    voxel_m: float = 0.003  # voxel size of the observed cloud (perception.voxel_down_sample)
     depth_range_m: tuple[float, float] = (0.1, 3.0)  # valid camera depths
     z_range_m: tuple[float, float] = (-0.01, 0.03)  # table-frame heights kept
     iterations: int = 6  # max ARAP local/global iterations per frame

@@ -7,8 +7,8 @@
 * :func:`segment_dlo` - HSV thresholding of the DLO colour (OpenCV); a hue
   range whose low end exceeds its high end wraps through 0 (red).
 * :func:`point_cloud` - the segmented pixels' aligned depth deprojected with
-  K and moved to the table frame with the camera pose, voxel-downsampled with
-  Open3D.
+  K and moved to the table frame with the camera pose, voxel-downsampled
+  (:func:`voxel_down_sample`, Open3D's ``VoxelDownSample`` in numpy).
 * :func:`observe_dlo` - the two chained, what every tracker runs per frame.
 
 Functions take arrays and a config and return new arrays.
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from pipeline.core.errors import DataError
 from pipeline.tracking.config import CameraModel, HsvRange, TrackerConfig
@@ -75,9 +74,28 @@ def point_cloud(mask: np.ndarray, depth_m: np.ndarray, camera: CameraModel, cfg:
     pts = opt @ np.asarray(camera.rotation).T + np.asarray(camera.translation)
     pts = pts[(pts[:, 2] > cfg.z_range_m[0]) & (pts[:, 2] < cfg.z_range_m[1])]
     if cfg.voxel_m > 0 and len(pts) > 0:
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        pts = np.asarray(cloud.voxel_down_sample(cfg.voxel_m).points)
+        pts = voxel_down_sample(pts, cfg.voxel_m)
     return pts
+
+
+def voxel_down_sample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(V, 3) means of ``points`` (P, 3) per occupied cube of side ``voxel_m``.
+
+    Open3D 0.20's ``PointCloud.voxel_down_sample`` in numpy, to the bit: cubes are
+    counted from the cloud's minimum bound less half a voxel, ``floor((p - (min - voxel/2)) / voxel)``,
+    and each mean is its points' sum in input order divided by their count. Open3D returns the
+    cubes in its hash map's order; here they come in lexicographic (x, y, z) cube order, the same
+    on every run (docs/rig.md, "Point cloud").
+    """
+    lo = points.min(axis=0) - voxel_m * 0.5
+    cube = np.floor((points - lo) / voxel_m).astype(np.int64)
+    span = cube.max(axis=0) + 1
+    key = (cube[:, 0] * span[1] + cube[:, 1]) * span[2] + cube[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3))
+    for d in range(3):
+        out[:, d] = np.bincount(inverse, weights=points[:, d], minlength=len(counts))
+    return out / counts[:, None]
 
 
 def observe_dlo(rgb: np.ndarray, depth_m: np.ndarray, hsv_range: HsvRange, camera: CameraModel, cfg: TrackerConfig) -> np.ndarray:

@@ -250,6 +250,8 @@ class GroupTrainer:
         if not todo:
             return
         checkpoints = self.checkpoints / phase
+        started_ms = mlflow_runs.now_ms()  # each run's MLflow start: when its training began
+        starts_ms = [started_ms] * len(todo)  # stacked: the group's runs train together
         workers = 1
         if self.execution.device == "cpu" and self.execution.backend == "stacked":
             from pipeline.train.stacked.parallel import worker_layout
@@ -275,9 +277,12 @@ class GroupTrainer:
                 [self.dataset] * len(todo), todo, self.cfg.td3plusbc, self.workspace, checkpoints, self.options(StackedConfig)
             )
         else:
-            results = [train_policy(self.dataset, self.cfg, s, self.workspace, checkpoints / s.run) for s in todo]
-        for spec, result in zip(todo, results, strict=True):
-            self.export(spec, result)
+            results = []
+            for i, s in enumerate(todo):  # d3rlpy: one after another
+                starts_ms[i] = mlflow_runs.now_ms()
+                results.append(train_policy(self.dataset, self.cfg, s, self.workspace, checkpoints / s.run))
+        for spec, result, start_ms in zip(todo, results, starts_ms, strict=True):
+            self.export(spec, result, start_ms)
         if not self.execution.keep_checkpoints:
             clear_checkpoints(checkpoints)
             for sub in todo:
@@ -288,7 +293,9 @@ class GroupTrainer:
                 for folder in part_folders(checkpoints, workers):
                     clear_checkpoints(folder)
 
-    def export(self, spec: RunSpec, result: TrainResult) -> None:
+    def export(self, spec: RunSpec, result: TrainResult, started_ms: int | None = None) -> None:
+        """Write the run's model folder and record its MLflow run, dated from ``started_ms`` (its training's
+        start, :func:`pipeline.edges.mlflow_runs.now_ms`) to the end of its export."""
         model_dir = self.out / spec.run
         run_digest, digest_source = input_digest(self.dataset_dir)
         run_params = {
@@ -297,8 +304,11 @@ class GroupTrainer:
             "workspace": to_dict(self.workspace),
             "precision_resolved": self.precision,
         }
-        tags = {"model_dir": str(model_dir), "train_group": spec.group}
-        with mlflow_runs.stage_run("train", spec.study, spec.run, run_params, tags=tags, inputs=[self.dataset_dir]) as run:
+        tags = {"model_dir": str(model_dir), "train_group": spec.group, mlflow_runs.RUN_KEY_TAG: spec.run}
+        name = mlflow_runs.train_run_name(spec)
+        with mlflow_runs.stage_run(
+            "train", spec.study, name, run_params, tags=tags, inputs=[self.dataset_dir], start_time_ms=started_ms
+        ) as run:
             for row in result.history:
                 metrics = {f"{'perf' if k.startswith('time_') else 'losses'}/{k}": v for k, v in row.items() if k != "step"}
                 run.log_metrics(metrics, step=int(row["step"]))
