@@ -4,6 +4,7 @@ stages:
     do:
       cmd: python -m stages.collect --material '${item}' --out 'raw/sim/${item}'
       deps:
+      - stages/__init__.py
       - stages/collect.py
       - pipeline/__init__.py
       - pipeline/collect/__init__.py
@@ -45,6 +46,7 @@ stages:
     do:
       cmd: python -m stages.ingest --material '${item}' --source 'raw/sim/${item}' --out 'processed/${item}'
       deps:
+      - stages/__init__.py
       - stages/ingest.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -88,6 +90,7 @@ stages:
     do:
       cmd: python -m stages.track --material '${item}' --episodes 'processed/${item}/episodes' --out 'processed/${item}/tracked' --metrics 'processed/${item}/tracking_metrics.json'
       deps:
+      - stages/__init__.py
       - stages/track.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -130,6 +133,7 @@ stages:
       ratio: ${ratios}
     cmd: python -m stages.augment --material '${item.material}' --ratio '${item.ratio}' --tracked 'processed/${item.material}/tracked' --out 'processed/datasets/${item.material}-${item.ratio}'
     deps:
+    - stages/__init__.py
     - stages/augment.py
     - pipeline/__init__.py
     - pipeline/core/__init__.py
@@ -162,6 +166,7 @@ stages:
     do:
       cmd: python -m stages.export_minari --material '${key}' --dataset 'processed/datasets/${item}' --tracked 'processed/${key}/tracked' --out 'processed/minari/${key}'
       deps:
+      - stages/__init__.py
       - stages/export_minari.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -199,6 +204,7 @@ stages:
         --dataset 'processed/datasets/${key}' --tracked 'processed/${item.material}/tracked'
         --out 'processed/models/${key}' --checkpoints 'processed/checkpoints/${key}'
       deps:
+      - stages/__init__.py
       - stages/train.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -278,6 +284,7 @@ stages:
     do:
       cmd: python -m stages.tune_baseline --material '${item}' --tracked 'processed/${item}/tracked' --out 'reports/selection/${item}.json'
       deps:
+      - stages/__init__.py
       - stages/tune_baseline.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -342,6 +349,7 @@ stages:
         && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,pose_oracle --selection 'reports/selection/${item}.json' --out 'reports/eval/robot/{policy}-${item}.json'
         --rrd 'reports/rerun/robot/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/robot/{policy}-${item}'
       deps:
+      - stages/__init__.py
       - stages/baseline.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -426,6 +434,7 @@ stages:
         --rrd 'reports/rerun/sim/${key}.rrd'
         --log-dir 'processed/eval_logs/sim/${key}'
       deps:
+      - stages/__init__.py
       - stages/evaluate_sim.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -493,6 +502,7 @@ stages:
         --rrd
         'reports/rerun/robot/${key}.rrd' --log-dir 'processed/eval_logs/robot/${key}'
       deps:
+      - stages/__init__.py
       - stages/evaluate_robot.py
       - pipeline/__init__.py
       - pipeline/core/__init__.py
@@ -558,6 +568,7 @@ stages:
       python -m stages.report --params params.yaml --eval reports/eval --tracking processed
       --models processed/models --out reports
     deps:
+    - stages/__init__.py
     - stages/report.py
     - pipeline/__init__.py
     - pipeline/core/__init__.py
