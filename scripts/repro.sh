@@ -10,7 +10,7 @@ export MUJOCO_GL=${MUJOCO_GL:-osmesa}
 # any stage can refuse them: check the whole file first (one error line, exit 2).
 python -m pipeline.tools.check_params --params params.yaml
 dvc repro "$@"
-# The headline table; `dvc metrics show` lists every metric of every run.
+# Table I (the full table); `dvc metrics show` lists the headline, reports/headline.json.
 echo
 cat reports/table1.md 2>/dev/null || true
 echo "Report: reports/index.html"

@@ -131,6 +131,33 @@ def test_dvc_stage_and_experiment_tags_a_dated_start_and_the_key_lookup(store: s
     assert mlflow_runs.dvc_tags() == {}  # outside DVC: no such tags
 
 
+def test_an_evaluation_finds_the_training_run_of_its_values_and_its_experiment(
+    store: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two DVC experiments of one key at two alphas, trained at once on two nodes: the later-started
+    run is not the evaluation's unless it has the evaluated model's values and its experiment."""
+    key = "soft-2x-a3p0-s0"
+    ids = {}
+    for exp, alpha_name, offset_ms in (("exp-a", "soft-2x-a3p5-s0", 0), ("exp-b", "soft-2x-a4p0-s0", 1000)):
+        monkeypatch.setenv("DVC_EXP_NAME", exp)
+        start = mlflow_runs.now_ms() - 10_000 + offset_ms
+        with stage_run("train", "two_nodes", alpha_name, {}, tags={mlflow_runs.RUN_KEY_TAG: key}, start_time_ms=start) as r:
+            ids[exp] = r.run_id
+    # A rerun of exp-a at exp-b's alpha (a retried attempt): same values, another experiment, started last.
+    monkeypatch.setenv("DVC_EXP_NAME", "exp-c")
+    with stage_run("train", "two_nodes", "soft-2x-a4p0-s0", {}, tags={mlflow_runs.RUN_KEY_TAG: key}) as r:
+        ids["exp-c"] = r.run_id
+    monkeypatch.setenv("DVC_EXP_NAME", "exp-a")
+    assert find_run_id("two_nodes", key, stage="train", values_name="soft-2x-a3p5-s0") == ids["exp-a"]
+    monkeypatch.setenv("DVC_EXP_NAME", "exp-b")
+    assert find_run_id("two_nodes", key, stage="train", values_name="soft-2x-a4p0-s0") == ids["exp-b"]
+    monkeypatch.delenv("DVC_EXP_NAME")
+    # Outside an experiment: the latest run of those values; without values: the latest of the key.
+    assert find_run_id("two_nodes", key, stage="train", values_name="soft-2x-a4p0-s0") == ids["exp-c"]
+    assert find_run_id("two_nodes", key, stage="train", values_name="soft-2x-a3p5-s0") == ids["exp-a"]
+    assert find_run_id("two_nodes", key, stage="train") == ids["exp-c"]
+
+
 def test_body_error_marks_run_failed_and_propagates(store: str) -> None:
     with pytest.raises(RuntimeError, match="boom"), stage_run("train", "study_c", "r", params={}) as run:
         raise RuntimeError("boom")

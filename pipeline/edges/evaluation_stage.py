@@ -186,8 +186,13 @@ def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | 
         **train_info(info),
         **flatten(request.cfgs.evaluate, "evaluate"),
     }
-    train_run = (train_run_id(info) or mlflow_runs.find_run_id(study, args.run, stage="train")) if request.reported else None
-    name = request.run_name(f"{stage}-{evaluated_name(args.run, material, info)}")
+    values_name = evaluated_name(args.run, material, info)
+    train_run = (
+        (train_run_id(info) or mlflow_runs.find_run_id(study, args.run, stage="train", values_name=values_name))
+        if request.reported
+        else None
+    )
+    name = request.run_name(f"{stage}-{values_name}")
     record_evaluation(
         metrics, stage, study, name, mlflow_params, [args.model, request.paths.tracked], args.out, train_run, run_key=args.run
     )

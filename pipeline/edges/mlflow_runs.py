@@ -569,9 +569,20 @@ def log_metrics_to_run(
         return run.log_metrics(metrics, step=step)
 
 
-def find_run_id(experiment: str, run_name: str, stage: str | None = None, policy: RetryPolicy = DEFAULT_RETRY) -> str | None:
+def find_run_id(
+    experiment: str,
+    run_name: str,
+    stage: str | None = None,
+    policy: RetryPolicy = DEFAULT_RETRY,
+    values_name: str | None = None,
+) -> str | None:
     """Latest run of ``experiment`` whose ``run_key`` tag (a training run's experiments key), else
-    whose name, is ``run_name`` (optionally of ``stage``), or ``None``."""
+    whose name, is ``run_name`` (optionally of ``stage``), or ``None``.
+
+    With ``values_name`` (the name a training run gets from its values, :func:`run_values_name`)
+    the runs of that key trained at those values come first, and among them the one of this
+    process's DVC experiment (``dvc.exp_name``): two experiments of one key at two α, trained at
+    once on two nodes, each find their own."""
     try:
         client = make_client()
         exp = with_retry(lambda: client.get_experiment_by_name(experiment), policy)
@@ -585,7 +596,15 @@ def find_run_id(experiment: str, run_name: str, stage: str | None = None, policy
                 client.search_runs([exp.experiment_id], filter_string=filt + of_stage, order_by=order, max_results=1)
             )
 
-        for filt in (f"tags.{RUN_KEY_TAG} = '{run_name}'", f"attributes.run_name = '{run_name}'"):
+        keyed = f"tags.{RUN_KEY_TAG} = '{run_name}'"
+        filters = [keyed, f"attributes.run_name = '{run_name}'"]
+        if values_name:
+            exact = f"{keyed} and attributes.run_name = '{values_name}'"
+            filters[:0] = [exact]
+            exp_name = os.environ.get("DVC_EXP_NAME")
+            if exp_name:
+                filters[:0] = [f"{exact} and tags.`dvc.exp_name` = '{exp_name}'"]
+        for filt in filters:
             runs = with_retry(latest(filt), policy)
             if runs:
                 return str(runs[0].info.run_id)
