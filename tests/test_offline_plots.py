@@ -11,6 +11,7 @@ console error came up.
 
 from __future__ import annotations
 
+import configparser
 import os
 import shutil
 import subprocess
@@ -109,7 +110,25 @@ def test_dvc_plots_page_draws_offline(report_data: Any, tmp_path: Path, browser:
     assert {p.name for p in (repo / "out" / "vendor").iterdir()} >= {"vega.min.js", "vega-lite.min.js", "vega-embed.min.js"}
     n_plots = text.count("vegaEmbed('#")  # one per plot; a folder definition (training/) gives one per file
     assert n_plots > len(definitions)
+    assert_drawn_offline(browser, index, n_plots)
 
+    # Plain `dvc plots show` in a checkout: the repo's .dvc/config points DVC at the template that
+    # loads the vendored copies from pipeline/report/vendor/ (here a copy of that folder).
+    shutil.copytree(REPO / "pipeline" / "report" / "vendor", repo / "pipeline" / "report" / "vendor")
+    template = configparser.ConfigParser()
+    template.read(REPO / ".dvc" / "config")
+    setting = template["plots"]["html_template"]
+    subprocess.run([str(DVC), "config", "plots.html_template", setting], cwd=repo, check=True, env=env)
+    done = subprocess.run([str(DVC), "plots", "show"], cwd=repo, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    index = repo / "dvc_plots" / "index.html"
+    text = index.read_text()
+    assert "cdn.jsdelivr.net" not in text and 'src="../pipeline/report/vendor/vega.min.js"' in text
+    assert_drawn_offline(browser, index, text.count("vegaEmbed('#"))
+
+
+def assert_drawn_offline(browser: Any, index: Path, n_plots: int) -> None:
+    """Every one of the page's ``n_plots`` plots has ink, and no request left the machine."""
     page, left, errors = offline_page(browser)
     page.goto(index.as_uri())
     drawn = page.locator(".vega-embed canvas, .vega-embed svg.marks")
