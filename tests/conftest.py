@@ -34,38 +34,15 @@ from typing import Any
 import pytest
 import yaml
 
-from pipeline.collect.collection import CollectConfig
-from pipeline.dataset.relabel import AugmentConfig
-from pipeline.evaluation.config import EvaluateConfig
-from pipeline.evaluation.servo import BaselineConfig
-from pipeline.ingest.config import IngestConfig
-from pipeline.rawlog.contract import LogConfig
-from pipeline.report.config import ReportConfig
-from pipeline.rig.robot import RigConfig
-from pipeline.rig.sim import SimConfig
-from pipeline.tracking.config import TrackConfig, TrackerConfig
-from pipeline.train.config import TrainConfig
+# Each typed section of params.yaml and its dataclass: check_params's one list (tests/test_defaults.py
+# checks it is complete), re-exported for the tests.
+from pipeline.tools.check_params import SECTIONS as SECTIONS
 from tests._tracked import write_tracked
 from tests.evalfixtures import write_goal_folder
 from tests.tiny_repo import TinyBaseline, shared_baseline
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PARAMS_FILE = REPO_ROOT / "params.yaml"
-# Each typed section of params.yaml and its dataclass (tests/test_defaults.py checks the list is complete).
-SECTIONS: dict[str, type] = {
-    "sim": SimConfig,
-    "rig": RigConfig,
-    "logs": LogConfig,
-    "collect": CollectConfig,
-    "ingest": IngestConfig,
-    "track": TrackConfig,
-    "tracker": TrackerConfig,
-    "augment": AugmentConfig,
-    "train": TrainConfig,
-    "evaluate": EvaluateConfig,
-    "baseline": BaselineConfig,
-    "report": ReportConfig,
-}
 
 
 def override_params(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:

@@ -49,7 +49,7 @@ from pipeline.cluster.spec import SweepEntry, SweepFile, expand_sweep, load_swee
 from pipeline.cluster.task import ExperimentJob, NodeInfo, run_experiment
 from pipeline.cluster.watchdog import alive, group_alive, process_start_ticks
 from pipeline.core.config import ConfigError
-from tests.tiny_repo import TinyBaseline, copy_repo
+from tests.tiny_repo import TinyBaseline, base_env, copy_repo, sweep_repo
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -164,23 +164,9 @@ def test_watchdog_takes_the_group_down_with_its_starter() -> None:
 def test_plan_refuses_what_the_nodes_could_not_run(tmp_path: Path) -> None:
     from pipeline.cluster.driver import SweepOptions, plan_sweep
 
-    env = {
-        **os.environ,
-        "GIT_AUTHOR_NAME": "t",
-        "GIT_AUTHOR_EMAIL": "t@t",
-        "GIT_COMMITTER_NAME": "t",
-        "GIT_COMMITTER_EMAIL": "t@t",
-    }
-    repo, bare, store = tmp_path / "repo", tmp_path / "remote.git", tmp_path / "store"
-    for cmd, cwd in (
-        (["git", "init", "-q", "-b", "main", str(repo)], tmp_path),
-        (["git", "init", "-q", "--bare", str(bare)], tmp_path),
-        ([str(VENV_BIN / "dvc"), "init", "-q"], repo),
-        ([str(VENV_BIN / "dvc"), "remote", "add", "-d", "store", "../store"], repo),
-        (["git", "remote", "add", "origin", str(bare)], repo),
-        (["git", "commit", "-qm", "init"], repo),
-    ):
-        subprocess.run(cmd, cwd=cwd, env=env, check=True, capture_output=True)
+    env = base_env()
+    store = tmp_path / "store"
+    repo, bare = sweep_repo(tmp_path, env, push=False)
     options = SweepOptions(address="127.0.0.2:1", overrides=(f"{ALPHA}=2.5,3.5",))
     uri = {"MLFLOW_TRACKING_URI": "http://127.0.0.1:1"}
     with pytest.raises(ConfigError, match="not in the git remote"):

@@ -28,6 +28,7 @@ from pipeline.core.names import MAX_NAME_CHARS, is_plain_name
 from pipeline.edges.cli import run_stage
 from pipeline.tools import check_params
 from pipeline.tools.sweep import check_sweep_params
+from tests.tiny_repo import base_env
 
 REPO = Path(__file__).resolve().parents[1]
 PAYLOAD = "x;touch PWN;#"
@@ -218,13 +219,7 @@ def test_a_plain_sweep_passes_the_check() -> None:
 
 def test_the_sweep_checks_the_commit_s_params(tmp_path: Path) -> None:
     """On submit the base is the commit's params.yaml (what every node clones), not the working tree's."""
-    env = {
-        **os.environ,
-        "GIT_AUTHOR_NAME": "t",
-        "GIT_AUTHOR_EMAIL": "t@t",
-        "GIT_COMMITTER_NAME": "t",
-        "GIT_COMMITTER_EMAIL": "t@t",
-    }
+    env = base_env()
     repo = tmp_path / "repo"
     repo.mkdir()
     data = yaml.safe_load(PARAMS_FILE.read_text())

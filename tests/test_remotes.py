@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,12 +16,11 @@ from pipeline.cluster.remotes import DvcRemote, check_not_option, remote_refs, r
 from pipeline.cluster.spec import expand_sweep
 from pipeline.cluster.task import ExperimentJob, NodeInfo, TransientError, _clone, job_problem, run_experiment
 from pipeline.core.config import ConfigError
+from tests.tiny_repo import base_env, sweep_repo
 
 REPO = Path(__file__).resolve().parents[1]
-VENV_BIN = Path(sys.executable).parent
 PAYLOAD = "--upload-pack=touch PWN_git;x@h:y"  # the issue's: git ls-remote ran `touch PWN_git`
 SHA = "ab" * 20
-GIT_ENV = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
 
 
 def pwned(*roots: Path) -> list[Path]:
@@ -57,18 +55,8 @@ def test_a_job_with_an_option_for_a_value_never_reaches_git() -> None:
 @pytest.fixture
 def pushed(tmp_path: Path) -> tuple[Path, dict[str, str]]:
     """A committed repository with a bare origin (pushed) and a DVC remote, as a sweep needs."""
-    env = {**os.environ, **GIT_ENV}
-    repo, bare = tmp_path / "repo", tmp_path / "remote.git"
-    for cmd, cwd in (
-        (["git", "init", "-q", "-b", "main", str(repo)], tmp_path),
-        (["git", "init", "-q", "--bare", str(bare)], tmp_path),
-        ([str(VENV_BIN / "dvc"), "init", "-q"], repo),
-        ([str(VENV_BIN / "dvc"), "remote", "add", "-d", "store", "../store"], repo),
-        (["git", "remote", "add", "origin", str(bare)], repo),
-        (["git", "commit", "-qm", "init"], repo),
-        (["git", "push", "-q", "origin", "main"], repo),
-    ):
-        subprocess.run(cmd, cwd=cwd, env=env, check=True, capture_output=True)
+    env = base_env()
+    repo, _ = sweep_repo(tmp_path, env)
     return repo, env
 
 

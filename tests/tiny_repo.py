@@ -47,6 +47,26 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: int = 900) -> s
     return proc
 
 
+def sweep_repo(tmp_path: Path, env: dict[str, str], push: bool = True) -> tuple[Path, Path]:
+    """A committed git + DVC repository ``tmp_path/repo`` with a bare origin ``tmp_path/remote.git``
+    (pushed unless ``push`` is false) and a default DVC remote ``../store``: what a sweep needs."""
+    repo, bare = tmp_path / "repo", tmp_path / "remote.git"
+    dvc = str(VENV_BIN / "dvc")
+    steps = [
+        (["git", "init", "-q", "-b", "main", str(repo)], tmp_path),
+        (["git", "init", "-q", "--bare", str(bare)], tmp_path),
+        ([dvc, "init", "-q"], repo),
+        ([dvc, "remote", "add", "-d", "store", "../store"], repo),
+        (["git", "remote", "add", "origin", str(bare)], repo),
+        (["git", "commit", "-qm", "init"], repo),
+    ]
+    if push:
+        steps.append((["git", "push", "-q", "origin", "main"], repo))
+    for cmd, cwd in steps:
+        subprocess.run(cmd, cwd=cwd, env=env, check=True, capture_output=True)
+    return repo, bare
+
+
 def copy_worktree(root: Path) -> None:
     """The files git would see here (tracked and untracked, not ignored), into ``root``."""
     files = subprocess.run(

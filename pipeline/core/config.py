@@ -46,7 +46,7 @@ MAX_SEED = 2**32 - 1  # numpy's legacy seed range; every seed of the pipeline fi
 MAX_RATIO = 100.0  # augmentation ratio: the dataset holds ratio x N episodes (paper: at most 8)
 
 # Every top-level key a params file may have. The typed sections, one dataclass
-# each (tests/conftest.py SECTIONS, pipeline.tools.check_params.SECTIONS); the
+# each (pipeline.tools.check_params.SECTIONS, which tests/conftest.py re-exports); the
 # lists and run tables dvc.yaml's foreach/matrix read; ``cluster``, the node
 # record a sweep writes with ``-S ++cluster.node_id=…`` (pipeline.cluster.task).
 TYPED_SECTIONS = frozenset(

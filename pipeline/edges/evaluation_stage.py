@@ -106,10 +106,12 @@ def evaluated_name(run: str, material: str, info: Mapping[str, Any]) -> str:
     """An evaluated model's name from its trained values (as its training run's MLflow name), so an
     ``-S`` edit of α names the evaluation truthfully; the ``experiments`` key where the model's
     config.json lacks a value."""
-    ratio, alpha, seed = (info.get(k) for k in ("ratio", "alpha", "seed"))
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (ratio, alpha, seed)):
+    axes = [info.get(k) for k in ("ratio", "alpha", "seed")]
+    numbers = [v for v in axes if isinstance(v, int | float) and not isinstance(v, bool)]
+    if len(numbers) < len(axes):
         return run
-    return mlflow_runs.run_values_name(material, float(ratio), float(alpha), int(seed), str(info.get("strategy") or "intra"))  # type: ignore[arg-type]
+    ratio, alpha, seed = numbers
+    return mlflow_runs.run_values_name(material, ratio, alpha, int(seed), str(info.get("strategy") or "intra"))
 
 
 def record_evaluation(
