@@ -345,8 +345,8 @@ stages:
     do:
       cmd: >-
         python -m stages.baseline --material '${item}' --mode sim --tracked 'processed/${item}/tracked'
-        --policy baseline,do_nothing,pose_oracle --selection 'reports/selection/${item}.json' --out 'reports/eval/sim/{policy}-${item}.json' --rrd 'reports/rerun/sim/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/sim/{policy}-${item}'
-        && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,pose_oracle --selection 'reports/selection/${item}.json' --out 'reports/eval/robot/{policy}-${item}.json'
+        --policy baseline,do_nothing,end_pose_replay --selection 'reports/selection/${item}.json' --out 'reports/eval/sim/{policy}-${item}.json' --rrd 'reports/rerun/sim/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/sim/{policy}-${item}'
+        && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,end_pose_replay --selection 'reports/selection/${item}.json' --out 'reports/eval/robot/{policy}-${item}.json'
         --rrd 'reports/rerun/robot/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/robot/{policy}-${item}'
       deps:
       - stages/__init__.py
@@ -410,22 +410,22 @@ stages:
       outs:
       - processed/eval_logs/sim/baseline-${item}
       - processed/eval_logs/sim/do_nothing-${item}
-      - processed/eval_logs/sim/pose_oracle-${item}
+      - processed/eval_logs/sim/end_pose_replay-${item}
       - processed/eval_logs/robot/baseline-${item}
       - processed/eval_logs/robot/do_nothing-${item}
-      - processed/eval_logs/robot/pose_oracle-${item}
+      - processed/eval_logs/robot/end_pose_replay-${item}
       - reports/rerun/sim/baseline-${item}.rrd
       - reports/rerun/sim/do_nothing-${item}.rrd
-      - reports/rerun/sim/pose_oracle-${item}.rrd
+      - reports/rerun/sim/end_pose_replay-${item}.rrd
       - reports/rerun/robot/baseline-${item}.rrd
       - reports/rerun/robot/do_nothing-${item}.rrd
-      - reports/rerun/robot/pose_oracle-${item}.rrd
+      - reports/rerun/robot/end_pose_replay-${item}.rrd
       - reports/eval/sim/baseline-${item}.json
       - reports/eval/sim/do_nothing-${item}.json
-      - reports/eval/sim/pose_oracle-${item}.json
+      - reports/eval/sim/end_pose_replay-${item}.json
       - reports/eval/robot/baseline-${item}.json
       - reports/eval/robot/do_nothing-${item}.json
-      - reports/eval/robot/pose_oracle-${item}.json
+      - reports/eval/robot/end_pose_replay-${item}.json
   evaluate_sim:
     foreach: ${experiments}
     do:
@@ -659,12 +659,12 @@ plots:
 - Performance profile soft (share of goals with RMSE <= tau):
     template: linear
     x: tau
-    y: {reports/plots/profile/soft.csv: [rl, baseline, do_nothing, pose_oracle]}
+    y: {reports/plots/profile/soft.csv: [rl, baseline, do_nothing, end_pose_replay]}
     y_label: share of goals
 - Performance profile elastic (share of goals with RMSE <= tau):
     template: linear
     x: tau
-    y: {reports/plots/profile/elastic.csv: [rl, baseline, do_nothing, pose_oracle]}
+    y: {reports/plots/profile/elastic.csv: [rl, baseline, do_nothing, end_pose_replay]}
     y_label: share of goals
 - RMSE at the last gradient step soft, against the baseline:
     template: scatter

@@ -223,7 +223,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   single_hold_s: 15.0         # single protocol: each goal alone from the straight start, long enough for the timing law
   n_single_goals: 12          # single protocol in sim mode: the first N test goals in collection order (0: all 40)
   n_single_goals_robot: 2
-  reachable_tol_m: 0.03       # a goal the pose oracle ends farther from than this is flagged unreachable
+  reachable_tol_m: 0.03       # a goal the end-pose replay ends farther from than this is flagged unreachable
   start_x_m: 0.5              # the DLO starts straight along x = 0.5 m
   sim_log_camera: false
   workers: 2                  # processes the sequences are spread over; wall time only (logs are byte-identical)

@@ -10,7 +10,7 @@ trains the seeds together with the stacked trainer (the ``train`` section:
 same steps, batch and network at every N), and evaluates every seed on the
 same 40 test goals with the ``paper`` and ``single`` protocols. The tuned
 baseline (``--selection``: a k/gain selection made on selection goals, by
-default the default run's), ``do_nothing`` and ``pose_oracle`` are
+default the default run's), ``do_nothing`` and ``end_pose_replay`` are
 evaluated once on the same goals. Prints per N RL's mean RMSE with its
 two-way bootstrap CI over seeds x goals and the paired RL - baseline
 difference with its CI (pipeline/report/stats.py), and the wall time of the
@@ -133,7 +133,7 @@ def main() -> int:
             baseline_source(base_cfg, cfgs.rig.workspace, rate, args.material), tracked_dir, work, cfgs, args.material
         ),
         "do_nothing": evaluate(reference_source("do_nothing", args.material), tracked_dir, work, cfgs, args.material),
-        "pose_oracle": evaluate(reference_source("pose_oracle", args.material), tracked_dir, work, cfgs, args.material),
+        "end_pose_replay": evaluate(reference_source("end_pose_replay", args.material), tracked_dir, work, cfgs, args.material),
     }
     rows = []
     for n in args.counts:

@@ -9,7 +9,7 @@ ground-truth state) or through the camera + tracker loop (``--mode robot``).
   ``--selection reports/selection/<material>.json`` is given, else the
   ``baseline`` section's;
 * ``do_nothing``: holds the start poses (the error a controller must remove);
-* ``pose_oracle``: commands the gripper poses that ended each goal's source
+* ``end_pose_replay``: commands the gripper poses that ended each goal's source
   episode; its per-goal RMSE is the goal's reachability (metrics
   ``reachability``, threshold ``evaluate.reachable_tol_m``).
 

@@ -6,7 +6,7 @@ stages' metric files (pipeline/report/).
 --models processed/models --out reports``
 
 Reads ``<eval>/<mode>/<run>.json`` (every ``experiments`` run,
-``baseline-<material>``, ``do_nothing-<material>``, ``pose_oracle-<material>``),
+``baseline-<material>``, ``do_nothing-<material>``, ``end_pose_replay-<material>``),
 ``<tracking>/<material>/tracking_metrics.json``,
 ``<models>/<group>/<run>/metrics.json`` and ``losses.csv``, and each train
 group's ``<models>/<group>/selection.json``: the runs and α ``train@<group>``

@@ -83,7 +83,7 @@ def s_curve(amplitude_m: float, chord_m: float = 0.46, x_m: float = 0.5) -> np.n
 
 
 def end_poses(k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct gripper poses that end episode k (what the pose oracle must command)."""
+    """Distinct gripper poses that end episode k (what the end-pose replay must command)."""
     return np.array([0.45 + 0.001 * k, 0.2, 0.01 * k]), np.array([0.46 + 0.001 * k, -0.2, -0.01 * k])
 
 

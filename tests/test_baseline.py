@@ -160,7 +160,7 @@ def test_stage_baseline_sim_runs_the_protocol(tmp_path: Path, monkeypatch: pytes
 def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """``--policy baseline,do_nothing,pose_oracle``: one invocation per mode, ``{policy}`` in the paths."""
+    """``--policy baseline,do_nothing,end_pose_replay``: one invocation per mode, ``{policy}`` in the paths."""
     from pipeline.edges import mlflow_runs
     from stages import baseline
 
@@ -173,16 +173,16 @@ def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     out = tmp_path / "reports" / "eval" / "sim" / "{policy}-soft.json"
     argv = ["--params", str(params), "--material", "soft", "--mode", "sim", "--tracked", str(tracked)]
     argv += ["--out", str(out), "--log-dir", str(tmp_path / "logs" / "{policy}-soft")]
-    assert run_stage(baseline.main, [*argv, "--policy", "baseline,do_nothing,pose_oracle"]) == 0
+    assert run_stage(baseline.main, [*argv, "--policy", "baseline,do_nothing,end_pose_replay"]) == 0
     folder = out.parent
-    assert sorted(p.name for p in folder.iterdir()) == ["baseline-soft.json", "do_nothing-soft.json", "pose_oracle-soft.json"]
-    m = {name: json.loads((folder / f"{name}-soft.json").read_text()) for name in ("baseline", "do_nothing", "pose_oracle")}
+    assert sorted(p.name for p in folder.iterdir()) == ["baseline-soft.json", "do_nothing-soft.json", "end_pose_replay-soft.json"]
+    m = {name: json.loads((folder / f"{name}-soft.json").read_text()) for name in ("baseline", "do_nothing", "end_pose_replay")}
     for name, metrics in m.items():
         assert (metrics["policy"], metrics["mode"], list(metrics["protocols"])) == (f"{name}-soft", "sim", ["paper", "single"])
         assert [g["episode"] for g in metrics["protocols"]["paper"]["goals"]] == [20, 21]
         assert (tmp_path / "logs" / f"{name}-soft" / "paper.mcap").exists()
     assert m["do_nothing"]["reference"] == "do_nothing" and "baseline" not in m["do_nothing"]
-    reach = m["pose_oracle"]["reachability"]
+    reach = m["end_pose_replay"]["reachability"]
     assert reach["protocol"] == "single" and [g["episode"] for g in reach["goals"]] == [20, 21, 22, 23]
     assert all(g["reachable"] == (g["rmse_m"] <= reach["tol_m"]) for g in reach["goals"])
     # do-nothing holds the start, so its error is each goal's distance from there; the servo removes part of it
@@ -190,7 +190,7 @@ def test_stage_baseline_runs_the_reference_policies_through_the_same_evaluation(
     assert (single["baseline"] < single["do_nothing"]).all()
     client = mlflow_runs.make_client()
     runs = client.search_runs([client.get_experiment_by_name("baselines").experiment_id])
-    assert {r.info.run_name for r in runs} == {"baseline-soft-sim", "do_nothing-soft-sim", "pose_oracle-soft-sim"}
+    assert {r.info.run_name for r in runs} == {"baseline-soft-sim", "do_nothing-soft-sim", "end_pose_replay-soft-sim"}
 
     # several policies need {policy} in every output path; unknown names are refused
     flat = [a.replace("{policy}-soft", "all") for a in argv]

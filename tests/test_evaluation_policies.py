@@ -15,7 +15,7 @@ from pipeline.core.workspace import poses_to_action
 from pipeline.evaluation.config import EvaluationError, PolicyError
 from pipeline.evaluation.evaluate import evaluate_policy
 from pipeline.evaluation.policies import (
-    PoseOracle,
+    EndPoseReplay,
     do_nothing,
     load_policy,
     read_model_info,
@@ -84,20 +84,20 @@ def test_do_nothing_returns_the_observed_poses() -> None:
         do_nothing(obs[:, :70])
 
 
-def test_pose_oracle_returns_the_end_poses_of_the_active_goals_episode(tracked: Path) -> None:
+def test_end_pose_replay_returns_the_end_poses_of_the_active_goals_episode(tracked: Path) -> None:
     pool = load_goal_pool(tracked, 0.01)
-    oracle = PoseOracle(pool)
+    oracle = EndPoseReplay(pool)
     here = np.array([0.5, 0.23, 0.0]), np.array([0.5, -0.23, 0.0])
     obs = np.stack([make_observation(g.shape, arc(0.0), *here) for g in (pool[3], pool[7], pool[3])])
     out = oracle(obs)
     for row, goal in zip(out, (pool[3], pool[7], pool[3]), strict=True):
         np.testing.assert_array_equal(row, poses_to_action(*end_poses(goal.episode)))
     assert not np.array_equal(out[0], out[1])
-    with pytest.raises(PolicyError, match=r"pose oracle: the goal of observation 0 is none of the pool's goals"):
+    with pytest.raises(PolicyError, match=r"end-pose replay: the goal of observation 0 is none of the pool's goals"):
         oracle(make_observation(arc(0.033), arc(0.0), *here)[None])
     stripped = [type(g)(g.episode, g.shape, g.curvature, g.bow_m) for g in pool[:2]]
     with pytest.raises(PolicyError, match=r"no end poses for the goals of episodes \[20, 21\]"):
-        PoseOracle(stripped)
+        EndPoseReplay(stripped)
     with pytest.raises(PolicyError, match="unknown reference policy 'oracle'"):
         reference_source("oracle", "soft")
 
@@ -114,8 +114,8 @@ def test_reference_policies_on_the_protocol(tmp_path: Path, tracked: Path) -> No
         assert value == pytest.approx(float(rmse(np.array(f["goal"]), reached[0])), abs=1e-3)
 
     paths = out_paths(tmp_path, tracked, run="oracle")
-    oracle = evaluate_policy(reference_source("pose_oracle", "soft"), "sim", paths, cfgs)
-    assert oracle["policy"] == "pose_oracle-soft"
+    oracle = evaluate_policy(reference_source("end_pose_replay", "soft"), "sim", paths, cfgs)
+    assert oracle["policy"] == "end_pose_replay-soft"
     events = [json.loads(m.data) for _, m in decode(paths.log_dir / "paper.mcap")[cfgs.logs.topics.events]]
     active = None
     n_targets = 0

@@ -17,7 +17,7 @@ def _cell(mean: float | None) -> dict[str, Any]:
 def _material(rl: float | None, base: float, nothing: float) -> dict[str, Any]:
     """One material of Table I as pipeline.report.table1.table1 returns it (protocol i adds i/100)."""
     entry: dict[str, Any] = {"runs": {}, "rl_selection": {"alpha": 2.5, "ratio": 8}, "missing": {}}
-    for method, value in (("rl", rl), ("baseline", base), ("do_nothing", nothing), ("pose_oracle", 0.001)):
+    for method, value in (("rl", rl), ("baseline", base), ("do_nothing", nothing), ("end_pose_replay", 0.001)):
         entry[method] = {p: _cell(None if value is None else value + i / 100) for i, p in enumerate(PROTOCOLS)}
     entry["rl_minus_baseline"] = {
         p: (

@@ -61,7 +61,7 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         chosen = json.loads((root / "reports/selection" / f"{material}.json").read_text())["selected"]
         baseline = json.loads((root / "reports/eval/sim" / f"baseline-{material}.json").read_text())
         assert baseline["selection"]["k_per_m"] == chosen["k_per_m"]
-        for policy in ("do_nothing", "pose_oracle"):
+        for policy in ("do_nothing", "end_pose_replay"):
             assert json.loads((root / "reports/eval/sim" / f"{policy}-{material}.json").read_text())["rmse_mean"] > 0
     for run_name in params["robot_runs"]:
         assert json.loads((root / "reports/eval/robot" / f"{run_name}.json").read_text())["mode"] == "robot"

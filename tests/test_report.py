@@ -33,7 +33,7 @@ from pipeline.edges import mlflow_runs
 from pipeline.edges.cli import run_stage
 from pipeline.evaluation.config import EvaluateConfig
 from pipeline.evaluation.metrics import EvaluationResult, summarise, write_outputs
-from pipeline.evaluation.policies import oracle_reachability
+from pipeline.evaluation.policies import end_pose_reachability
 from pipeline.evaluation.scoring import GoalScore, SequenceScore
 from pipeline.report.config import load_report_params
 from pipeline.report.inputs import InputPaths, Missing, collect_inputs, read_evaluation, read_rl_choice
@@ -184,8 +184,8 @@ def write_evaluation(
         (g,) = goal_scores([err], j)
         scores.append(SequenceScore("single", j + 1, None, None, "ground_truth", Path(f"single_{j:03d}.mcap"), (g,)))
     metrics = {"material": material, "policy": policy, "mode": "sim", "shape_source": "ground_truth", **summarise(scores, TOL_M)}
-    if policy.startswith("pose_oracle"):
-        metrics |= oracle_reachability(metrics, EvaluateConfig())
+    if policy.startswith("end_pose_replay"):
+        metrics |= end_pose_reachability(metrics, EvaluateConfig())
     return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0, **(extra or {})})
 
 
@@ -213,8 +213,8 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
     params = write_params(root, {"experiments": EXPERIMENTS, "report": REPORT})
     eval_dir, tracking_dir, models_dir = root / "reports" / "eval", root / "processed", root / "processed" / "models"
     paper, random, finals = {}, {}, {}
-    names = [f"{p}-{m}" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "pose_oracle")] + list(EXPERIMENTS)
-    scales = {"baseline": 0.044, "do_nothing": 0.09, "pose_oracle": 0.025}
+    names = [f"{p}-{m}" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "end_pose_replay")] + list(EXPERIMENTS)
+    scales = {"baseline": 0.044, "do_nothing": 0.09, "end_pose_replay": 0.025}
     for i, name in enumerate(names):
         material = "elastic" if "elastic" in name else "soft"
         scale = scales.get(name.rpartition("-")[0], 0.04 - 0.002 * i)
@@ -304,7 +304,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     for material, group in REPORT["rl_groups"].items():
         e = table[material]
         assert set(e) == {
-            "runs", "rl_selection", "rl", "baseline", "do_nothing", "pose_oracle",
+            "runs", "rl_selection", "rl", "baseline", "do_nothing", "end_pose_replay",
             "rl_minus_baseline", "reachability", "stand_ins", "missing",
         }  # fmt: skip
         rl_runs = SELECTIONS[group][1]
@@ -312,13 +312,13 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
             "rl": rl_runs,
             "baseline": f"baseline-{material}",
             "do_nothing": f"do_nothing-{material}",
-            "pose_oracle": f"pose_oracle-{material}",
+            "end_pose_replay": f"end_pose_replay-{material}",
         }
         sel = e["rl_selection"]
         assert (sel["group"], sel["source"], sel["alpha"], sel["runs"]) == (group, "train-goal evaluations", 3.0, rl_runs)
         assert sel["candidates"] == selection_doc(group, *SELECTIONS[group])["candidates"] and sel["notes"] == []
         assert e["missing"] == {}
-        for method in ("rl", "baseline", "do_nothing", "pose_oracle"):
+        for method in ("rl", "baseline", "do_nothing", "end_pose_replay"):
             assert set(e[method]) == {"paper", "inversion", "random", "single"}
             for protocol, cell in e[method].items():
                 assert set(cell) == {"mean", "std", "min", "max", "ci95", "n_seeds", "n_goals", "share_of_do_nothing_removed"}
@@ -342,7 +342,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
             assert diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1]
             assert diff["n_goals"] == N_GOALS[protocol] and diff["n_seeds"] == [len(rl_runs), 1]
         reach = e["reachability"]
-        oracle_single = [0.9 * v for v in inputs.paper[f"pose_oracle-{material}"]]
+        oracle_single = [0.9 * v for v in inputs.paper[f"end_pose_replay-{material}"]]
         assert reach["protocol"] == "single" and reach["tol_m"] == 0.03 and reach["n_goals"] == 8
         assert reach["unreachable"] == [100 + j for j, v in enumerate(oracle_single) if v > 0.03]
         assert reach["n_reachable"] == 8 - len(reach["unreachable"]) and (material == "elastic" or reach["unreachable"])
@@ -404,7 +404,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert read_csv(out / "plots" / "per_goal" / "soft" / "rl.csv")[3]["rmse"] == goals[3]["rl_rmse_mean"]
     # Performance profile: the share of (seed, goal) RMSEs <= tau, from 0 to 1 over the grid.
     profile = read_csv(out / "plots" / "profile" / "soft.csv")
-    assert len(profile) == 101 and set(profile[0]) == {"tau", "rl", "baseline", "do_nothing", "pose_oracle"}
+    assert len(profile) == 101 and set(profile[0]) == {"tau", "rl", "baseline", "do_nothing", "end_pose_replay"}
     assert float(profile[0]["rl"]) == 0.0 and all(float(profile[-1][m]) == 1.0 for m in ("rl", "baseline", "do_nothing"))
     tau = float(profile[50]["tau"])
     pooled = [v for r in rl_runs for v in inputs.paper[r]]
@@ -883,7 +883,7 @@ def test_report_opens_no_selection_goal_evaluation(inputs: Inputs, monkeypatch: 
     read = {p for p in opened if p.is_relative_to(root) and not output(p)}
     models, sim = inputs.models_dir.resolve(), evals / "sim"
     expected = {inputs.params.resolve()}
-    expected |= {sim / f"{p}-{m}.json" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "pose_oracle")}
+    expected |= {sim / f"{p}-{m}.json" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "end_pose_replay")}
     expected |= {sim / f"{r}.json" for r in EXPERIMENTS}
     expected |= {models / run_group(r) / r / f for r in EXPERIMENTS for f in (METRICS_FILE, LOSSES_FILE)}
     expected |= {models / g / SELECTION_FILE for g in GROUPS}

@@ -10,7 +10,7 @@ o_r^d]`` in the table frame (metres, radians); see
 
 Every producer (augmentation, the env, the evaluation loop) builds
 observations with :func:`make_observation`, and every consumer that reads
-parts of one (the baseline, the pose oracle, Minari export) uses
+parts of one (the baseline, the end-pose replay, Minari export) uses
 :func:`split_observation`. Light on purpose: numpy only.
 """
 

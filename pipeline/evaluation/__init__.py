@@ -24,7 +24,7 @@ sequence is recorded as one 20 Hz MCAP log in the topic contract of
 :mod:`pipeline.rawlog.contract`, and the RMSE (eq. 2) of each goal is computed **from
 that log** at the end of the goal's window, so logs recorded elsewhere are
 scored the same way. Every policy (a training run's, the baseline, the
-``do_nothing`` and ``pose_oracle`` references) goes through the same path.
+``do_nothing`` and ``end_pose_replay`` references) goes through the same path.
 
 Inputs: a tracked folder (goals), a policy source, the ``sim``, ``rig``,
 ``logs`` and ``evaluate`` sections of params.yaml (``tracker`` in robot
@@ -41,14 +41,14 @@ Module map
   the protocols' sequences;
 * :mod:`~pipeline.evaluation.policies`: the policy protocol, trained actors
   loaded as data (never policy.pt), Berenson's baseline as a policy, the ``do_nothing`` and
-  ``pose_oracle`` reference policies, and :class:`PolicySource`;
+  ``end_pose_replay`` reference policies, and :class:`PolicySource`;
 * :mod:`~pipeline.evaluation.rollout`: robots, shape sources (ground truth
   or online tracking) and the recorded rollout of one sequence;
 * :mod:`~pipeline.evaluation.parallel`: the sequences spread over
   ``evaluate.workers`` processes (byte-identical logs for any count);
 * :mod:`~pipeline.evaluation.scoring`: reading logs and scoring each goal;
 * :mod:`~pipeline.evaluation.metrics`: the metrics (headline, ``random``,
-  ``protocols``, ``selection_rmse_m``, the oracle's ``reachability``) and
+  ``protocols``, ``selection_rmse_m``, the end-pose replay's ``reachability``) and
   the metrics file;
 * :mod:`~pipeline.evaluation.evaluate`: :func:`evaluate_policy`, the one
   path of every evaluation (any policy source), and :func:`rescore_logs`;

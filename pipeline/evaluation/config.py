@@ -70,7 +70,7 @@ class EvaluateConfig:
     single_hold_s: float = 15.0  # hold of the single protocol: long enough for the timing law to arrive
     n_single_goals: int = 12  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
-    reachable_tol_m: float = 0.03  # a goal the pose oracle ends farther from than this is flagged unreachable
+    reachable_tol_m: float = 0.03  # a goal the end-pose replay ends farther from than this is flagged unreachable
     workers: int = 2  # processes the sequences are spread over (pipeline.evaluation.parallel); changes wall time only
 
     def validate(self, prefix: str) -> None:

@@ -29,7 +29,7 @@ atomically, after :func:`check_finite`), in metres:
   scored on the simulator's state, and the tracking error at the scored
   instants.
 
-The pose oracle's metrics also carry ``reachability`` (:func:`reachability`):
+The end-pose replay's metrics also carry ``reachability`` (:func:`reachability`):
 its RMSE per goal and whether it is within ``evaluate.reachable_tol_m``.
 :func:`mlflow_metrics` flattens the scalars for MLflow under ``eval_<mode>/``.
 
@@ -206,7 +206,7 @@ REACHABILITY_PROTOCOLS = (SINGLE, PAPER, INVERSION, RANDOM)
 
 
 def reachability(protocols: Mapping[str, Mapping[str, Any]], tol_m: float) -> dict[str, Any]:
-    """The pose oracle's RMSE per goal (its reachability) and the goals it cannot reach within ``tol_m``.
+    """The end-pose replay's RMSE per goal (its reachability) and the goals it cannot reach within ``tol_m``.
 
     Read from the first of :data:`REACHABILITY_PROTOCOLS` that was run (a
     goal scored more than once gets its mean)."""

@@ -15,7 +15,7 @@ rollout loop, controller and set of limits serve them all:
 * two reference policies that bound the numbers from below and above:
   :func:`do_nothing` holds the start poses (it returns the measured poses of
   its observation), so its RMSE is the distance of each goal from where the
-  DLO already is; :class:`PoseOracle` commands, for the active goal, the
+  DLO already is; :class:`EndPoseReplay` commands, for the active goal, the
   gripper poses measured at the end of the goal's source episode, i.e. the
   poses that produced that shape in collection (it reads the goal part of
   the observation and looks the goal up in the pool it was built from).
@@ -23,7 +23,7 @@ rollout loop, controller and set of limits serve them all:
 A :class:`PolicySource` is a policy to evaluate together with its name (the
 ``policy`` of the logs and metrics), material and what the metrics file
 records about it (``info``, and ``results_info`` computed from its own
-scores: the pose oracle's per-goal ``reachability``); ``make(pool)`` builds
+scores: the end-pose replay's per-goal ``reachability``); ``make(pool)`` builds
 the policy only when a rollout needs it (re-scoring logs loads nothing). :func:`trained_source`,
 :func:`baseline_source` and :func:`reference_source` make the sources of the
 evaluation stages.
@@ -53,7 +53,7 @@ from pipeline.train.actor import ActorFileError, load_actor
 from pipeline.train.runs import CONFIG_FILE
 
 TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
-REFERENCE_POLICIES = ("do_nothing", "pose_oracle")
+REFERENCE_POLICIES = ("do_nothing", "end_pose_replay")
 BASELINE = "baseline"
 NON_LEARNED = (BASELINE, *REFERENCE_POLICIES)  # what the baseline stage evaluates: <name>-<material>
 
@@ -172,7 +172,7 @@ def do_nothing(observations: np.ndarray) -> np.ndarray:
     return poses_to_action(obs.left, obs.right)
 
 
-class PoseOracle:
+class EndPoseReplay:
     """Reference policy: the gripper poses that ended the active goal's source episode.
 
     The active goal is found by its shape in the observation, which must be
@@ -181,7 +181,7 @@ class PoseOracle:
     def __init__(self, goals: Sequence[Goal], tol_m: float = 1e-9) -> None:
         missing = [g.episode for g in goals if g.end_left is None or g.end_right is None]
         if not goals or missing:
-            raise PolicyError(f"pose oracle: no end poses for the goals of episodes {missing or '(empty pool)'}")
+            raise PolicyError(f"end-pose replay: no end poses for the goals of episodes {missing or '(empty pool)'}")
         self.episodes = [g.episode for g in goals]
         self._shapes = np.stack([np.ravel(g.shape) for g in goals])  # (G, 36)
         self._actions = np.stack([poses_to_action(g.end_left, g.end_right) for g in goals])  # type: ignore[arg-type]
@@ -194,13 +194,13 @@ class PoseOracle:
         off = dist[np.arange(len(goals)), best] > self.tol_m
         if off.any():
             raise PolicyError(
-                f"pose oracle: the goal of observation {int(np.argmax(off))} is none of the pool's goals "
+                f"end-pose replay: the goal of observation {int(np.argmax(off))} is none of the pool's goals "
                 f"(closest off by {float(dist[np.argmax(off)].min()):.3g} m)"
             )
         return best
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
-        goals = split_observation(check_batch(observations, "pose_oracle")).goal
+        goals = split_observation(check_batch(observations, "end_pose_replay")).goal
         return self._actions[self.goal_index(goals.reshape(len(goals), SHAPE_DIM))].copy()
 
 
@@ -220,8 +220,8 @@ class PolicySource:
     results_info: ResultsInfo | None = None
 
 
-def oracle_reachability(metrics: Mapping[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
-    """The pose oracle's RMSE per goal is that goal's reachability (threshold ``evaluate.reachable_tol_m``)."""
+def end_pose_reachability(metrics: Mapping[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
+    """The end-pose replay's RMSE per goal is that goal's reachability (threshold ``evaluate.reachable_tol_m``)."""
     return {"reachability": reachability(metrics.get("protocols") or {}, cfg.reachable_tol_m)}
 
 
@@ -279,12 +279,12 @@ def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: f
 
 
 def reference_source(name: str, material: str) -> PolicySource:
-    """``do_nothing`` or ``pose_oracle`` as ``<name>-<material>``."""
+    """``do_nothing`` or ``end_pose_replay`` as ``<name>-<material>``."""
     makers: dict[str, Callable[[Sequence[Goal]], Policy]] = {
         "do_nothing": _do_nothing,
-        "pose_oracle": PoseOracle,
+        "end_pose_replay": EndPoseReplay,
     }
     if name not in makers:
         raise PolicyError(f"unknown reference policy {name!r} (known: {', '.join(REFERENCE_POLICIES)})")
-    results = oracle_reachability if name == "pose_oracle" else None
+    results = end_pose_reachability if name == "end_pose_replay" else None
     return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name}, results)

@@ -13,7 +13,7 @@ leaves the chord by the tolerance on both sides, else *convex* (+x) or
 *concave*. S-shapes are in the pool (the single protocol runs them) but in no
 balanced sequence. A goal also carries the gripper poses measured at the last
 frame of its source episode (``end_left`` / ``end_right``), which the
-pose-oracle reference policy commands. Episode ids are the collection order
+end-pose-replay reference policy commands. Episode ids are the collection order
 (ingest numbers episodes as they were recorded).
 
 A balanced class with fewer goals than the pattern needs is an error, or,

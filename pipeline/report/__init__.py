@@ -7,11 +7,11 @@ is tuned or re-run):
 
 * ``<eval>/<mode>/<run>.json`` for every training run in params.yaml
   ``experiments`` and ``<eval>/<mode>/<policy>-<material>.json`` for
-  ``baseline``, ``do_nothing`` and ``pose_oracle``: the metric files of the
+  ``baseline``, ``do_nothing`` and ``end_pose_replay``: the metric files of the
   evaluation stages (``rmse_per_shape`` over the paper protocol, its
   ``rmse_mean/std/min/max``, ``random`` statistics, ``inversion_success``,
   ``final_shapes`` with goal and reached 18x2 shapes, ``protocols`` with
-  every protocol's per-goal RMSE, the pose oracle's ``reachability``);
+  every protocol's per-goal RMSE, the end-pose replay's ``reachability``);
 * ``<tracking>/<material>/tracking_metrics.json`` (``mean_mm``, ``p95_mm``,
   ``max_mm``) of the track stage (its speed is in MLflow);
 * ``<models>/<group>/<run>/metrics.json`` (final losses, steps, wall time)
@@ -31,7 +31,7 @@ Outputs (:func:`write_report`, every file written atomically) under ``<out>``:
 and do-nothing on each protocol, RL - baseline with its CI, the tracking
 error; ``dvc.yaml``'s only metric, what ``dvc exp show`` lists), ``table1.md`` / ``table1.json`` (Table I, :mod:`~pipeline.report.table1`:
 per material the methods ``rl`` (the selected runs' seeds pooled),
-``baseline``, ``do_nothing`` and ``pose_oracle`` on the protocols
+``baseline``, ``do_nothing`` and ``end_pose_replay`` on the protocols
 ``paper``, ``inversion``, ``random`` and ``single``: mean, std, 95%
 bootstrap CI over seeds x goals, the share of the do-nothing error removed,
 and ``rl_minus_baseline`` paired per goal, in metres),

@@ -6,7 +6,7 @@
 * ``fig5_aug_sweep.png`` / ``fig5_alpha_sweep.png`` (:func:`plot_sweep`,
   Fig. 5): boxes over the per-shape RMSEs of the paper protocol, seeds of a
   setting pooled, means as black dots; first the baseline and the two
-  reference policies (do nothing, pose oracle), which bound the numbers;
+  reference policies (do nothing, end-pose replay), which bound the numbers;
 * ``fig6_final_shapes.png`` (:func:`plot_final_shapes`, Fig. 6): goal, RL
   (the first seed of Table I's RL runs) and baseline final shapes of every
   paper-protocol goal, both materials;
@@ -51,7 +51,7 @@ from pipeline.report.stats import GoalMatrix
 from pipeline.report.table1 import METHOD_LABELS, METHODS, method_matrices, method_runs
 from pipeline.report.tables import SweepPoint, axis_label, sweep_points
 
-REFERENCE_LABELS = {"baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
+REFERENCE_LABELS = {"baseline": "Baseline", "do_nothing": "Do nothing", "end_pose_replay": "End-pose replay"}
 
 
 def _figure(width_in: float, height_in: float) -> Any:

@@ -6,9 +6,9 @@ Contract
 
 * ``<eval>/<mode>/<run>.json`` for every run in ``experiments`` and
   ``<eval>/<mode>/<policy>-<material>.json`` for the baseline and the
-  reference policies ``do_nothing`` and ``pose_oracle``
+  reference policies ``do_nothing`` and ``end_pose_replay``
   (:func:`read_evaluation`: the evaluation stages' metric files, their
-  per-protocol, per-goal RMSEs and the pose oracle's reachability);
+  per-protocol, per-goal RMSEs and the end-pose replay's reachability);
 * ``<tracking>/<material>/tracking_metrics.json`` (:func:`read_tracking`);
 * ``<models>/<group>/<run>/metrics.json`` (:func:`read_train_metrics`) and
   ``<models>/<group>/<run>/losses.csv`` (:func:`read_loss_csv`) of every
@@ -102,7 +102,7 @@ class Evaluation:
     final_shapes: tuple[FinalShape, ...]
     notes: tuple[str, ...] = ()  # what was unusable without making the file unusable
     protocols: dict[str, tuple[GoalResult, ...]] = field(default_factory=dict)  # protocol -> its scored goals
-    reachability: dict[str, Any] | None = None  # the pose oracle's (pipeline.evaluation.metrics.reachability)
+    reachability: dict[str, Any] | None = None  # the end-pose replay's (pipeline.evaluation.metrics.reachability)
     stand_ins: tuple[dict[str, Any], ...] = ()  # S-shapes that stood in for a class the pool lacks
 
     def stats(self) -> dict[str, float]:
@@ -369,7 +369,7 @@ class ReportData:
         return sum(not isinstance(v, Missing) for g in groups for v in g.values())
 
 
-REFERENCES = ("do_nothing", "pose_oracle")  # pipeline.evaluation.policies.REFERENCE_POLICIES
+REFERENCES = ("do_nothing", "end_pose_replay")  # pipeline.evaluation.policies.REFERENCE_POLICIES
 
 
 def baseline_name(material: str) -> str:

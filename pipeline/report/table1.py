@@ -3,9 +3,9 @@
 :func:`table1` returns, per material (``report.rl_groups``)::
 
     {
-      "runs": {"rl": [run, ...], "baseline": "baseline-soft", "do_nothing": ..., "pose_oracle": ...},
+      "runs": {"rl": [run, ...], "baseline": "baseline-soft", "do_nothing": ..., "end_pose_replay": ...},
       "rl_selection": {"group", "alpha", "ratio", "strategy", "runs", "source", "candidates", "notes"},
-      "rl" | "baseline" | "do_nothing" | "pose_oracle": {
+      "rl" | "baseline" | "do_nothing" | "end_pose_replay": {
           <protocol>: {"mean", "std", "min", "max", "ci95": [lo, hi], "n_seeds", "n_goals",
                        "share_of_do_nothing_removed"}},
       "rl_minus_baseline": {<protocol>: {"mean", "ci95", "n_goals", "n_seeds", "share_of_goals_better"}},
@@ -44,8 +44,8 @@ from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, 
 from pipeline.report.selection import RlChoice, group_runs
 from pipeline.report.stats import GoalMatrix, cell_stats, goal_matrix, paired_difference
 
-METHODS = ("rl", "baseline", "do_nothing", "pose_oracle")
-METHOD_LABELS = {"rl": "RL", "baseline": "Baseline", "do_nothing": "Do nothing", "pose_oracle": "Pose oracle"}
+METHODS = ("rl", "baseline", "do_nothing", "end_pose_replay")
+METHOD_LABELS = {"rl": "RL", "baseline": "Baseline", "do_nothing": "Do nothing", "end_pose_replay": "End-pose replay"}
 
 
 def method_runs(data: ReportData, material: str, choice: RlChoice | Missing) -> dict[str, list[str]]:
@@ -111,14 +111,14 @@ def _share_removed(x: GoalMatrix | None, nothing: GoalMatrix | None) -> float | 
     return 1.0 - float(x.restrict(goals).values.mean()) / base if base > 0 else None
 
 
-def _reachability(oracle: list[Evaluation], matrices: Mapping[str, Mapping[str, GoalMatrix | None]]) -> dict[str, Any] | None:
-    reach = oracle[0].reachability if oracle else None
+def _reachability(replays: list[Evaluation], matrices: Mapping[str, Mapping[str, GoalMatrix | None]]) -> dict[str, Any] | None:
+    reach = replays[0].reachability if replays else None
     if not reach:
         return None
     unreachable = set(reach.get("unreachable") or [])
     per_protocol = {}
     for p in PROTOCOLS:
-        x = matrices["pose_oracle"].get(p)
+        x = matrices["end_pose_replay"].get(p)
         if x is not None:
             per_protocol[p] = {"n_goals": x.n_goals, "n_unreachable": sum(g in unreachable for g in x.goals)}
     keys = ("tol_m", "protocol", "n_goals", "n_reachable", "unreachable", "goals")
@@ -157,7 +157,7 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
             entry["rl_minus_baseline"][p] = {"mean": None, "ci95": None, "n_goals": 0, "n_seeds": None}
         else:
             entry["rl_minus_baseline"][p] = paired_difference(rl, base, cfg.n_bootstrap, cfg.bootstrap_seed)
-    entry["reachability"] = _reachability(usable["pose_oracle"], matrices)
+    entry["reachability"] = _reachability(usable["end_pose_replay"], matrices)
     stand_ins = {(s.get("episode"), s.get("stands_for")) for evs in usable.values() for ev in evs for s in ev.stand_ins}
     entry["stand_ins"] = [{"episode": k, "stands_for": c} for k, c in sorted(stand_ins, key=str)]
     order = ("runs", "rl_selection", *METHODS, "rl_minus_baseline", "reachability", "stand_ins", "missing")
@@ -212,10 +212,10 @@ def table1_rows(e: Mapping[str, Any]) -> list[list[str]]:
 def reachability_text(e: Mapping[str, Any]) -> str:
     reach = e.get("reachability")
     if not reach:
-        return "reachability: missing (no pose-oracle evaluation)"
+        return "reachability: missing (no end-pose-replay evaluation)"
     per = ", ".join(f"{p} {v['n_unreachable']}/{v['n_goals']}" for p, v in reach["per_protocol"].items())
     return (
-        f"reachability ({reach['protocol']} protocol, pose oracle within {reach['tol_m']} m): "
+        f"reachability ({reach['protocol']} protocol, end-pose replay within {reach['tol_m']} m): "
         f"{reach['n_reachable']}/{reach['n_goals']} goals reachable; unreachable per protocol: {per or 'n/a'}"
     )
 
