@@ -27,6 +27,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -239,6 +240,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -318,6 +320,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -344,9 +347,11 @@ stages:
     foreach: ${materials}
     do:
       cmd: >-
-        python -m stages.baseline --material '${item}' --mode sim --tracked 'processed/${item}/tracked'
-        --policy baseline,do_nothing,end_pose_replay --selection 'reports/selection/${item}.json' --out 'reports/eval/sim/{policy}-${item}.json' --rrd 'reports/rerun/sim/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/sim/{policy}-${item}'
-        && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,end_pose_replay --selection 'reports/selection/${item}.json' --out 'reports/eval/robot/{policy}-${item}.json'
+        python -m stages.baseline --material '${item}' --mode sim --tracked 'processed/${item}/tracked' --raw 'raw/sim/${item}'
+        --policy baseline,do_nothing,end_pose_replay,replay,sim_planner --selection 'reports/selection/${item}.json' --out 'reports/eval/sim/{policy}-${item}.json' --rrd 'reports/rerun/sim/{policy}-${item}.rrd'
+        --log-dir 'processed/eval_logs/sim/{policy}-${item}'
+        && python -m stages.baseline --material '${item}' --mode robot --tracked 'processed/${item}/tracked' --policy baseline,do_nothing,end_pose_replay --selection 'reports/selection/${item}.json' --out
+        'reports/eval/robot/{policy}-${item}.json'
         --rrd 'reports/rerun/robot/{policy}-${item}.rrd' --log-dir 'processed/eval_logs/robot/{policy}-${item}'
       deps:
       - stages/__init__.py
@@ -375,6 +380,7 @@ stages:
       - pipeline/evaluation/evaluate.py
       - pipeline/evaluation/metrics.py
       - pipeline/evaluation/parallel.py
+      - pipeline/evaluation/planner.py
       - pipeline/evaluation/policies.py
       - pipeline/evaluation/protocol.py
       - pipeline/evaluation/rollout.py
@@ -385,6 +391,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -406,23 +413,30 @@ stages:
       - logs
       - evaluate
       - baseline
+      - planner
       - tracker
       outs:
       - processed/eval_logs/sim/baseline-${item}
       - processed/eval_logs/sim/do_nothing-${item}
       - processed/eval_logs/sim/end_pose_replay-${item}
+      - processed/eval_logs/sim/replay-${item}
+      - processed/eval_logs/sim/sim_planner-${item}
       - processed/eval_logs/robot/baseline-${item}
       - processed/eval_logs/robot/do_nothing-${item}
       - processed/eval_logs/robot/end_pose_replay-${item}
       - reports/rerun/sim/baseline-${item}.rrd
       - reports/rerun/sim/do_nothing-${item}.rrd
       - reports/rerun/sim/end_pose_replay-${item}.rrd
+      - reports/rerun/sim/replay-${item}.rrd
+      - reports/rerun/sim/sim_planner-${item}.rrd
       - reports/rerun/robot/baseline-${item}.rrd
       - reports/rerun/robot/do_nothing-${item}.rrd
       - reports/rerun/robot/end_pose_replay-${item}.rrd
       - reports/eval/sim/baseline-${item}.json
       - reports/eval/sim/do_nothing-${item}.json
       - reports/eval/sim/end_pose_replay-${item}.json
+      - reports/eval/sim/replay-${item}.json
+      - reports/eval/sim/sim_planner-${item}.json
       - reports/eval/robot/baseline-${item}.json
       - reports/eval/robot/do_nothing-${item}.json
       - reports/eval/robot/end_pose_replay-${item}.json
@@ -430,7 +444,8 @@ stages:
     foreach: ${experiments}
     do:
       cmd: >-
-        python -m stages.evaluate_sim --run '${key}' --model 'processed/models/${item.material}-${item.ratio}/${key}' --tracked 'processed/${item.material}/tracked' --out 'reports/eval/sim/${key}.json'
+        python -m stages.evaluate_sim --run '${key}' --model 'processed/models/${item.material}-${item.ratio}/${key}' --tracked 'processed/${item.material}/tracked' --raw 'raw/sim/${item.material}' --out
+        'reports/eval/sim/${key}.json'
         --rrd 'reports/rerun/sim/${key}.rrd'
         --log-dir 'processed/eval_logs/sim/${key}'
       deps:
@@ -469,6 +484,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -484,6 +500,8 @@ stages:
       - pipeline/train/runs.py
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
+      - raw/sim/${item.material}
+      - processed/models/${item.material}-${item.ratio}/selection.json
       params:
       - sim
       - rig
@@ -537,6 +555,7 @@ stages:
       - pipeline/rawlog/contract.py
       - pipeline/rawlog/ros2_msgdefs.json
       - pipeline/rig/__init__.py
+      - pipeline/rig/command.py
       - pipeline/rig/control.py
       - pipeline/rig/robot.py
       - pipeline/rig/sim.py
@@ -591,6 +610,7 @@ stages:
     - pipeline/report/html.py
     - pipeline/report/inputs.py
     - pipeline/report/outputs.py
+    - pipeline/report/rliable_view.py
     - pipeline/report/selection.py
     - pipeline/report/stats.py
     - pipeline/report/table1.py

@@ -35,19 +35,21 @@ sim:                          # pipeline/rig/sim.py SimConfig
     jpeg_quality: 90
 
 rig:                          # pipeline/rig/robot.py RigConfig
+  max_gripper_distance_m: 0.545  # the command layer's stretch limit (pipeline/rig/command.py), < the 0.55 m DLO: for every policy and collection
+  start_x_m: 0.5              # the start of every session and sequence: the DLO straight along x = 0.5 m,
+  start_settle_s: 1.0         # the grippers moved to the stretch limit and held this long (a state collection visits)
   workspace:                  # paper §IV-A safe workspace W_k
     x: [0.3, 0.6]
     y_left: [0.1, 0.3]
     y_right: [-0.3, -0.1]
     yaw: [-0.7853981634, 0.7853981634]
-  control:                    # trajectory generator + 50 Hz PD velocity controller
+  control:                    # motion law (rate-limited reference, keeps its speed when retargeted) + 50 Hz PD velocity controller
     rate_hz: 50.0
     kp: 4.0
     kd: 0.2
     max_speed_mps: 0.15
     max_yaw_rate_rps: 0.8
-    min_duration_s: 1.0
-    nominal_speed_mps: 0.02
+    nominal_speed_mps: 0.02   # the reference's speed: a target arrives at distance / this, sent once or in steps
     nominal_yaw_rate_rps: 0.12
 
 logs:                         # pipeline/rawlog/contract.py LogConfig: the MCAP topic contract
@@ -71,14 +73,14 @@ collect:                      # pipeline/collect/collection.py CollectConfig (pa
   seed: 0
   sessions: 2                 # independent chains, each from a fresh (straight) rig: episodes in contiguous blocks
   workers: 2                  # processes recording sessions in parallel; the output does not depend on it
-  p_left: 0.3
-  p_right: 0.3
-  p_both: 0.3
-  p_inversion: 0.1
+  p_left: 0.25
+  p_right: 0.25
+  p_both: 0.15
+  p_inversion: 0.2            # more inversions than the paper's 0.1: test pools with both bow signs (docs/rig.md)
+  p_stretch: 0.15             # both grippers to the stretch limit, small yaws: the straight goals of the balanced classes
   settle_s: 1.0
   max_motion_s: 30.0
-  min_gripper_distance_m: 0.25
-  max_gripper_distance_m: 0.545    # < 0.55 m DLO length: never overstretched
+  min_gripper_distance_m: 0.25     # the maximum is rig.max_gripper_distance_m (the command layer's)
   fov_margin_m: 0.03
   camera: true                # false: no camera topics, ~4x faster (for track.source: ground_truth; profiles/data_curve.yaml)
   progress: true
@@ -211,20 +213,28 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   n_shapes: 8                 # 2 straight, 3 convex, 3 concave
   sequence_pattern: [convex, concave, straight, convex, concave, straight, convex, concave]
   policy_rate_hz: 2.0         # policy queried at 2 Hz; the controller runs at 50 Hz
-  n_random_sequences: 6       # sim mode, beyond the paper: random balanced sequences and orders
+  n_random_sequences: 2       # sim mode, beyond the paper: random balanced sequences and orders (6 before rollout seeds)
   n_random_sequences_robot: 0 # robot mode renders and tracks online: paper, inversion and single only
   orders_per_set: 2           # each random goal set is run in this many random orders
   seed: 0
-  straight_tol_m: 0.01        # every point within this of the chord: "straight" (pipeline/core/shape.py shape_class)
+  straight_tol_m: 0.01        # "straight": every point within straight_sag_m + this of the chord (pipeline/core/shape.py shape_class)
+  straight_sag_m: 0.03        # the sag the stretch limit leaves a 0.55 m rope at 0.545 m (docs/evaluation.md): straight is relative to it
   s_shape_ratio: 0.25         # both excursions >= straight_tol_m, the smaller >= this share of the larger: "s_shape"
-  class_shortfall: s_shape_stand_in   # a balanced class short of goals (no straight goal in the default pool): nearest S-shapes stand in
-  protocols: [paper, inversion, random, single]   # test-goal evaluations (Table I has every one)
+  class_shortfall: error      # a balanced class short of goals: error (s_shape_stand_in: nearest S-shapes stand in)
+  protocols: [paper, inversion, random, single, from_source]   # test-goal evaluations of Table I's policies
   selection_protocols: [paper, inversion]         # selection-goal evaluations that tune k/gain and choose alpha
-  single_hold_s: 15.0         # single protocol: each goal alone from the straight start, long enough for the timing law
-  n_single_goals: 12          # single protocol in sim mode: the first N test goals in collection order (0: all 40)
+  sweep_protocols: [paper, inversion]             # trained runs outside Table I (the Fig. 5 sweeps)
+  single_hold_s: 15.0         # single protocol: each goal alone from the rig's start, long enough to arrive at 0.02 m/s
+  n_single_goals: 6           # single protocol in sim mode: the first N test goals in collection order (0: all 40)
   n_single_goals_robot: 2
+  n_from_source_goals: 8      # from_source (sim only): the first N test goals, each from its source episode's recorded start
+  from_source_margin_s: 1.0   # a from_source goal is held its source episode's duration + this
+  rollout_seeds: 3            # every sequence of every policy, K times: seed 0 as is, r > 0 with the start perturbed
+  rollout_seeds_robot: 1
+  selection_rollout_seeds: 1  # on selection goals (every candidate alike)
+  sweep_rollout_seeds: 1
+  perturb_qvel: 0.05          # rollout seed r > 0: N(0, 0.05) on every DLO velocity DOF at the start (m/s, rad/s)
   reachable_tol_m: 0.03       # a goal the end-pose replay ends farther from than this is flagged unreachable
-  start_x_m: 0.5              # the DLO starts straight along x = 0.5 m
   sim_log_camera: false
   workers: 2                  # processes the sequences are spread over; wall time only (logs are byte-identical)
 
@@ -237,7 +247,17 @@ baseline:                     # pipeline/evaluation/servo.py BaselineConfig (Ber
   damping: 0.05
   max_speed_mps: 0.05
   max_yaw_rate_rps: 0.3
-  max_gripper_distance_m: 0.53
+
+planner:                      # pipeline/evaluation/planner.py PlannerConfig: sim_planner, the upper reference (baseline@<material>)
+  n_random: 2                 # best of 8 candidates per goal: the source's recorded commands, its end poses, poses read off the
+  n_via: 2                    # goal shape, hold, 2 perturbations, 2 via-then-final (stretch, yawed to the goal's side)
+  pos_noise_m: 0.01
+  yaw_noise_rad: 0.1
+  via_share: 0.5
+  via_yaw_rad: 0.6
+  hold: true
+  seed: 0
+  protocols: [from_source]    # each candidate simulates a whole window: the planner runs from_source only (docs/evaluation.md)
 
 # evaluate_robot@<run>: the full Fig. 2 loop (camera -> tracker -> policy) for these runs.
 robot_runs:

@@ -129,9 +129,7 @@ def main() -> int:
         base_cfg = apply_selection(base_cfg, read_selection(args.selection, args.material))
     rate = cfgs.evaluate.policy_rate_hz
     references = {
-        "baseline": evaluate(
-            baseline_source(base_cfg, cfgs.rig.workspace, rate, args.material), tracked_dir, work, cfgs, args.material
-        ),
+        "baseline": evaluate(baseline_source(base_cfg, rate, args.material), tracked_dir, work, cfgs, args.material),
         "do_nothing": evaluate(reference_source("do_nothing", args.material), tracked_dir, work, cfgs, args.material),
         "end_pose_replay": evaluate(reference_source("end_pose_replay", args.material), tracked_dir, work, cfgs, args.material),
     }

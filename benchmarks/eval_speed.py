@@ -44,7 +44,7 @@ def main() -> None:
         source = trained_source(Path(args.model).name, root / args.model, args.material, {})
     elif args.policy == "baseline":
         cfg = params.section(BaselineConfig, "baseline")
-        source = baseline_source(cfg, base.rig.workspace, base.evaluate.policy_rate_hz, args.material)
+        source = baseline_source(cfg, base.evaluate.policy_rate_hz, args.material)
     else:
         source = reference_source("do_nothing", args.material)
     tracked = root / "processed" / args.material / "tracked"

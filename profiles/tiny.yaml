@@ -45,8 +45,15 @@ evaluate:
   n_single_goals: 2
   n_single_goals_robot: 1
   single_hold_s: 2.0
+  straight_sag_m: 0.0   # the tiny sequence is one class (concave); straightness relative to the sag: the default's
+  n_from_source_goals: 2
+  from_source_margin_s: 0.5
+  rollout_seeds: 2      # the mechanism at the least cost (the default runs 3)
 baseline:
   tuning: {k_per_m: [1.0, 10.0], gain: [1.0]}
+planner:
+  n_random: 1
+  n_via: 1
 robot_runs:
   soft-2x-sel-s1: {material: soft, ratio: 2}
 report:

@@ -10,8 +10,16 @@ ground-truth state) or through the camera + tracker loop (``--mode robot``).
   ``baseline`` section's;
 * ``do_nothing``: holds the start poses (the error a controller must remove);
 * ``end_pose_replay``: commands the gripper poses that ended each goal's source
-  episode; its per-goal RMSE is the goal's reachability (metrics
-  ``reachability``, threshold ``evaluate.reachable_tol_m``).
+  episode, open loop (metrics ``reachability``: its per-goal RMSE against
+  ``evaluate.reachable_tol_m``);
+* ``replay``: the source episode's recorded commands from its recorded start
+  (``from_source`` only; needs ``--raw``): reproduces the goal (the rig is
+  deterministic);
+* ``sim_planner``: plans every goal on copies of the live simulator
+  (pipeline/evaluation/planner.py, the ``planner`` section): the upper
+  reference for this command interface (sim mode only).
+
+Every policy's actions pass the same command layer (pipeline/rig/command.py).
 
 Outputs per policy, as evaluate_sim/evaluate_robot: MCAP logs (``--log-dir``),
 metrics JSON scored from them (``--out``, reports/eval/<mode>/<policy>-<material>.json)
@@ -40,7 +48,7 @@ from pipeline.edges.evaluation_stage import (
     summary_line,
 )
 from pipeline.evaluation.config import MODES
-from pipeline.evaluation.policies import BASELINE, NON_LEARNED, PolicySource, baseline_source, reference_source
+from pipeline.evaluation.policies import BASELINE, NON_LEARNED, PLANNER, PolicySource, baseline_source, reference_source
 from pipeline.evaluation.servo import BaselineConfig
 from pipeline.evaluation.tuning import apply_selection, read_selection
 from pipeline.train.runs import check_name
@@ -66,9 +74,13 @@ def make_source(
     name: str, cfg: BaselineConfig, request: EvaluationRequest, material: str, selection: Mapping[str, Any] | None
 ) -> PolicySource:
     """The baseline (its metrics record the selection it runs with) or a reference policy."""
+    if name == PLANNER:
+        from pipeline.evaluation.planner import planner_source
+
+        return planner_source(request.params, request.cfgs, material)
     if name != BASELINE:
-        return reference_source(name, material)
-    source = baseline_source(cfg, request.cfgs.rig.workspace, request.cfgs.evaluate.policy_rate_hz, material)
+        return reference_source(name, material, request.cfgs.evaluate.policy_rate_hz)
+    source = baseline_source(cfg, request.cfgs.evaluate.policy_rate_hz, material)
     if selection is None:
         return source
     chosen = {k: selection["selected"][k] for k in ("k_per_m", "gain", "selection_rmse_m")}

@@ -39,6 +39,11 @@ TINY = {
     "single_hold_s": 2.0,
     "n_single_goals": 2,
     "n_single_goals_robot": 1,
+    # the synthetic tracked folders have no raw collection (from_source: tests/test_from_source.py) and
+    # no straight goal; one rollout seed unless a test asks for more
+    "protocols": ["paper", "inversion", "random", "single"],
+    "rollout_seeds": 1,
+    "class_shortfall": "s_shape_stand_in",
 }
 REPO = Path(__file__).resolve().parents[1]
 START_LEFT = np.array([0.5, 0.23, 0.0])

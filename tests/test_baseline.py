@@ -12,14 +12,12 @@ import pytest
 
 from pipeline.core.config import ConfigError, from_mapping
 from pipeline.core.mdp import make_observation
-from pipeline.core.workspace import Workspace
 from pipeline.edges.cli import run_stage
 from pipeline.evaluation.policies import DiminishingRigidityPolicy
 from pipeline.evaluation.servo import (
     BaselineConfig,
     diminishing_rigidity_jacobian,
     geodesic_distances,
-    limit_stretch,
     servo_step,
     servo_twists,
 )
@@ -83,22 +81,19 @@ def test_uniform_shift_moves_both_grippers_and_respects_the_speed_limits() -> No
         assert abs(u[g + 2]) <= cfg.max_yaw_rate_rps + 1e-12
 
 
-def test_policy_has_the_rl_signature_and_stays_in_the_workspace() -> None:
-    ws = Workspace()
-    policy = DiminishingRigidityPolicy(BaselineConfig(), ws, 0.5)
+def test_policy_has_the_rl_signature_and_leaves_the_limits_to_the_command_layer() -> None:
+    policy = DiminishingRigidityPolicy(BaselineConfig(), 0.5)
     shape = arc(0.0)
     obs = np.stack(
         [
             make_observation(shape, shape, LEFT, RIGHT),  # at the goal: stay
             make_observation(arc(0.05), shape, LEFT, RIGHT),
-            make_observation(shape + np.array([0.5, 0.0]), shape, LEFT, RIGHT),  # far off: clipped
+            make_observation(shape + np.array([0.5, 0.0]), shape, LEFT, RIGHT),  # far off: a speed-limited step
         ]
     )
     act = policy(obs)
     assert act.shape == (3, 6)
     np.testing.assert_allclose(act[0], [0.5, 0.23, 0.5, -0.23, 0.0, 0.0], atol=1e-12)
-    lo, hi = ws.action_bounds()
-    assert (act >= lo - 1e-12).all() and (act <= hi + 1e-12).all()
     assert act[2, 0] == pytest.approx(0.5 + BaselineConfig().max_speed_mps * 0.5)  # speed-limited step in +x
     with pytest.raises(ValueError, match=r"expected \(batch, 78\)"):
         policy(obs[:, :70])
@@ -111,15 +106,6 @@ def test_servo_step_integrates_the_twists_over_one_period() -> None:
     left, right = servo_step(goal, shape, LEFT, RIGHT, cfg, 0.5)
     np.testing.assert_allclose(left, LEFT + 0.5 * u[:3])
     np.testing.assert_allclose(right, RIGHT + 0.5 * u[3:])
-    wide_left, wide_right = servo_step(shape, shape, LEFT + [0.0, 0.2, 0.0], RIGHT, cfg, 0.5)  # 0.66 m apart
-    assert np.linalg.norm(wide_left[:2] - wide_right[:2]) == pytest.approx(cfg.max_gripper_distance_m)
-
-
-def test_stretch_limit_keeps_the_midpoint() -> None:
-    left, right = limit_stretch(np.array([0.5, 0.3, 0.1]), np.array([0.3, -0.3, -0.1]), 0.53)
-    assert np.linalg.norm(left[:2] - right[:2]) == pytest.approx(0.53)
-    np.testing.assert_allclose(0.5 * (left[:2] + right[:2]), [0.4, 0.0])
-    assert (left[2], right[2]) == (0.1, -0.1)
 
 
 def test_config_errors_name_the_key() -> None:

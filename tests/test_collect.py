@@ -39,6 +39,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from pipeline.collect.collection import (
     MODES,
+    STRETCH_SLACK_M,
     CollectConfig,
     CollectError,
     collect,
@@ -166,10 +167,10 @@ def test_mode_frequencies_follow_the_probabilities(cfg: Configs) -> None:
     n = 4000
     # The stream each episode uses (run_episode): one generator per (seed, episode).
     counts = Counter(sample_mode(np.random.default_rng([cfg.collect.seed, k]), cfg.collect) for k in range(n))
-    probs = dict(zip(MODES, (cfg.collect.p_left, cfg.collect.p_right, cfg.collect.p_both, cfg.collect.p_inversion), strict=True))
+    probs = {m: getattr(cfg.collect, f"p_{m}") for m in MODES}
     assert set(counts) == set(MODES)
     chi2 = sum((counts[m] - n * p) ** 2 / (n * p) for m, p in probs.items())
-    assert chi2 < 16.27  # chi-square, 3 dof, p = 0.001
+    assert chi2 < 18.47  # chi-square, 4 dof, p = 0.001
     for mode, p in probs.items():
         assert abs(counts[mode] / n - p) < 4 * math.sqrt(p * (1 - p) / n), mode
 
@@ -191,9 +192,9 @@ def test_sampled_targets_are_inside_the_workspace_and_feasible(cfg: Configs) -> 
             for side, pose in (("left", tl), ("right", tr)):
                 lo, hi = ws.pose_bounds(side)
                 assert (pose >= lo - 1e-12).all() and (pose <= hi + 1e-12).all(), (k, mode, side, pose)
-            assert feasible(tl, tr, cc, sim), (k, mode, tl, tr)
+            assert feasible(tl, tr, cc, sim, cfg.rig), (k, mode, tl, tr)
             d = float(np.linalg.norm(tl[:2] - tr[:2]))
-            assert cc.min_gripper_distance_m <= d <= cc.max_gripper_distance_m < sim.length_m
+            assert cc.min_gripper_distance_m <= d <= cfg.rig.max_gripper_distance_m < sim.length_m
             # Independently of feasible(): the grippers and the largest bow the
             # DLO can make between them stay inside the camera's view.
             h = max_bow_m(d, sim.length_m)
@@ -212,10 +213,13 @@ def test_sampled_targets_are_inside_the_workspace_and_feasible(cfg: Configs) -> 
             # Stretched with both grippers yawed towards the new side ...
             assert sl[2] == -sr[2] and 0.55 <= abs(sl[2]) <= 0.78
             assert (cl[2], cr[2]) == (sl[2], sr[2])
-            assert np.linalg.norm(sl[:2] - sr[:2]) > cc.max_gripper_distance_m - 0.021
+            assert np.linalg.norm(sl[:2] - sr[:2]) > cfg.rig.max_gripper_distance_m - 0.021
             assert np.linalg.norm(cl[:2] - cr[:2]) < np.linalg.norm(sl[:2] - sr[:2])  # ... then compressed
             if abs(bow) > 0.01:
                 assert np.sign(cl[2]) == -np.sign(bow) and np.sign(cr[2]) == np.sign(bow)
+        if mode == "stretch":  # at the stretch limit, small yaws: the straight goals
+            assert cfg.rig.max_gripper_distance_m - STRETCH_SLACK_M <= d <= cfg.rig.max_gripper_distance_m
+            assert abs(tl[2]) <= 0.15 and abs(tr[2]) <= 0.15
         seen[mode] += 1
         left, right = tl, tr
     assert seen["fallback"] < 0.05 * (seen["left"] + seen["right"])
@@ -612,7 +616,8 @@ def test_a_failing_session_is_an_error_naming_it_and_loses_nothing(two_sessions:
         ({"collect.n_episode": 5}, "soft", "collect.n_episode"),
         ({"collect.seed": "zero"}, "soft", "collect.seed"),
         ({"sim.materials.elastic.bend_pa": "stiff"}, "elastic", "sim.materials.elastic.bend_pa"),
-        ({"collect.max_gripper_distance_m": 0.6}, "soft", "collect.max_gripper_distance_m"),
+        ({"rig.max_gripper_distance_m": 0.6}, "soft", "rig.max_gripper_distance_m"),
+        ({"collect.min_gripper_distance_m": 0.544}, "soft", "collect.min_gripper_distance_m"),
         ({"logs.camera_rate_hz": 7.0}, "soft", "logs.camera_rate_hz"),
         ({"rig.control.rate_hz": 30.0}, "soft", "rig.control.rate_hz"),
     ],
@@ -624,6 +629,7 @@ def test_a_failing_session_is_an_error_naming_it_and_loses_nothing(two_sessions:
         "wrong_type",
         "nested_type",
         "overstretch",
+        "no_distance_range",
         "camera_rate",
         "control_rate",
     ],

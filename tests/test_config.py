@@ -52,8 +52,8 @@ def test_repo_params_values_are_typed(repo_params: dict[str, Any]) -> None:
     for bounds in (rig.workspace.x, rig.workspace.y_left, rig.workspace.y_right, rig.workspace.yaw):
         assert isinstance(bounds, tuple) and [type(v) for v in bounds] == [float, float] and bounds[0] < bounds[1]
     collect = _load(repo_params, "collect", {})
-    probs = (collect.p_left, collect.p_right, collect.p_both, collect.p_inversion)
-    assert [type(p) for p in probs] == [float] * 4 and math.isclose(sum(probs), 1.0)
+    probs = (collect.p_left, collect.p_right, collect.p_both, collect.p_inversion, collect.p_stretch)
+    assert [type(p) for p in probs] == [float] * 5 and math.isclose(sum(probs), 1.0)
 
 
 @pytest.mark.parametrize(
@@ -100,8 +100,9 @@ def test_wrong_type_is_named(repo_params: dict[str, Any], section: str, override
         ("collect", {"collect.p_left": 1.5}, "collect.p_left"),
         ("collect", {"collect.sessions": 0}, "collect.sessions"),
         ("collect", {"collect.workers": 0}, "collect.workers"),
-        ("collect", {"collect.p_left": 0.5}, "collect.p_left/p_right/p_both/p_inversion"),  # no longer sum to 1
-        ("collect", {"collect.min_gripper_distance_m": 0.6}, "collect.min_gripper_distance_m"),
+        ("collect", {"collect.p_left": 0.5}, "collect.p_left/p_right/p_both/p_inversion/p_stretch"),  # no longer sum to 1
+        ("collect", {"collect.min_gripper_distance_m": -0.1}, "collect.min_gripper_distance_m"),
+        ("rig", {"rig.max_gripper_distance_m": 0.0}, "rig.max_gripper_distance_m"),
         ("sim", {"sim.timestep_s": 0.5}, "sim.timestep_s"),
         ("sim", {"sim.length_m": float("nan")}, "sim.length_m"),
         ("sim", {"sim.weld_solref_s": 0.005}, "sim.weld_solref_s"),  # below 2 physics steps

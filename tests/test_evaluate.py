@@ -296,9 +296,7 @@ def test_unstable_sim_stops_with_the_step_and_writes_no_metrics(
     paths = out_paths(tmp_path, tracked)
     paths.log_dir.mkdir(parents=True)
     (paths.log_dir / "paper.mcap").write_bytes(b"the previous evaluation's log")
-    with pytest.raises(
-        EvaluationError, match=r"paper sequence, policy step 0 \(goal 0, test episode 20, t=0.00 s\): simulation became unstable"
-    ):
+    with pytest.raises(EvaluationError, match=r"paper sequence, at its start: simulation became unstable"):
         evaluate_policy(trained(model, "p"), "sim", paths, tiny_configs(sim_cfg), write_rrd=write_evaluation_rrd)
     assert not paths.out_json.exists() and not paths.rrd.exists()
     # The failed rollout was recorded aside: the previous logs are intact, and no staging folder is left.

@@ -55,6 +55,9 @@ def test_config_errors_name_the_key(over: dict[str, Any], key: str) -> None:
         from_mapping(EvaluateConfig, {**TINY, **over}, "evaluate")
 
 
+FOUR = ("paper", "inversion", "random", "single")  # the protocols a synthetic pool (no raw folder) can run
+
+
 def test_clocks_must_share_ticks() -> None:
     check_against_logs(EvaluateConfig(), LogConfig(), 0.002)
     with pytest.raises(ConfigError, match=r"evaluate.policy_rate_hz: must divide logs.rate_hz=20.0"):
@@ -99,7 +102,9 @@ def test_s_shapes_are_left_out_of_the_balanced_sequences_but_run_alone(tmp_path:
     # ids 0..10: an S first, then the default classes; the S has a mean bow of 0 (old "straight")
     shapes = [s_curve(0.05), *(arc(b) for b in (0.0, 0.03, -0.03, 0.004, 0.04, -0.04, 0.05, -0.05, 0.02, -0.02))]
     folder = write_goal_folder(tmp_path / "t", shapes=shapes, ids=tuple(range(11)))
-    cfg = EvaluateConfig(n_random_sequences=4, orders_per_set=2, single_hold_s=3.0, n_single_goals=0)
+    cfg = EvaluateConfig(
+        n_random_sequences=4, orders_per_set=2, single_hold_s=3.0, n_single_goals=0, protocols=FOUR, rollout_seeds=1
+    )
     pool = load_goal_pool(folder, cfg.straight_tol_m)
     assert pool[0].curvature == "s_shape" and goal_classes(pool)["s_shape"] == 1
     assert [g.episode for g in make_paper_sequence(pool, cfg).goals] == [1, 2, 3, 4, 5, 6, 7, 8]
@@ -118,29 +123,55 @@ def test_nearest_s_shapes_stand_in_for_a_class_the_pool_lacks(tmp_path: Path) ->
     folder = write_goal_folder(tmp_path / "t", shapes=shapes, ids=tuple(range(9)))
     pool = load_goal_pool(folder, 0.01)
     assert goal_classes(pool) == {"straight": 0, "convex": 3, "concave": 3, "s_shape": 3}
-    paper = make_paper_sequence(pool, EvaluateConfig())
+    stand_in = EvaluateConfig(class_shortfall="s_shape_stand_in")
+    paper = make_paper_sequence(pool, stand_in)
     # the two flattest S-shapes (episodes 7 and 8, not 0) stand in for the two straight goals, in collection order
     assert [g.episode for g in paper.goals] == [1, 2, 3, 4, 5, 6, 7, 8]
     assert {g.episode: g.stands_for for g in paper.goals if g.stands_for} == {7: "straight", 8: "straight"}
     assert all(g.curvature == "s_shape" for g in paper.goals if g.stands_for)
-    inversion = make_inversion_sequence(pool, EvaluateConfig())
+    inversion = make_inversion_sequence(pool, stand_in)
     assert [g.episode for g in inversion.goals if g.stands_for == "straight"] == [7, 8]
     with pytest.raises(EvaluationError, match=r"too few straight.*straight: 0/2.*class_shortfall=error"):
-        make_paper_sequence(pool, EvaluateConfig(class_shortfall="error"))
+        make_paper_sequence(pool, EvaluateConfig())  # the default: no stand-ins
 
 
 def test_protocols_and_their_mode_budgets(tracked: Path) -> None:
     pool = load_goal_pool(tracked, 0.01)
-    cfg = EvaluateConfig(n_random_sequences=2, n_random_sequences_robot=0, n_single_goals=3, n_single_goals_robot=1)
+    cfg = EvaluateConfig(
+        n_random_sequences=2,
+        n_random_sequences_robot=0,
+        n_single_goals=3,
+        n_single_goals_robot=1,
+        protocols=FOUR,
+        rollout_seeds=1,
+    )
     kinds = [s.kind for s in make_sequences(pool, cfg, "sim")]
     assert kinds == ["paper", "inversion", "random", "random", "single", "single", "single"]
     robot = make_sequences(pool, cfg, "robot")
     assert [s.kind for s in robot] == ["paper", "inversion", "single"] and robot[-1].goals[0].episode == 20
     assert [s.kind for s in make_sequences(pool, cfg, "sim", cfg.protocols_for("train"))] == ["paper", "inversion"]
-    assert cfg.protocols_for("test") == ("paper", "inversion", "random", "single")
-    every = make_sequences(pool, EvaluateConfig(n_random_sequences=0, n_single_goals=0), "sim", ["single", "paper"])
+    assert cfg.protocols_for("test") == FOUR and EvaluateConfig().protocols_for("test") == (*FOUR, "from_source")
+    every = make_sequences(
+        pool, EvaluateConfig(n_random_sequences=0, n_single_goals=0, rollout_seeds=1), "sim", ["single", "paper"]
+    )
     assert [s.kind for s in every] == ["paper"] + ["single"] * 10  # n_single_goals 0: every goal; protocols in fixed order
     assert sequence_name("inversion", 0) == "inversion" and sequence_name("single", 3) == "single_002"
+
+
+def test_every_sequence_runs_under_each_rollout_seed(tracked: Path) -> None:
+    pool = load_goal_pool(tracked, 0.01)
+    cfg = EvaluateConfig(n_random_sequences=2, n_single_goals=2, protocols=FOUR, rollout_seeds=3, rollout_seeds_robot=1)
+    specs = make_sequences(pool, cfg, "sim")
+    once = make_sequences(pool, cfg, "sim", rollout_seeds=1)
+    assert len(specs) == 3 * len(once)
+    assert [s.name for s in specs[: len(once)]] == [s.name for s in once]  # seed 0: the names and goals as before
+    assert {s.rollout_seed for s in specs} == {0, 1, 2}
+    assert "paper_r2" in {s.name for s in specs} and "single_001_r1" in {s.name for s in specs}
+    for r in (1, 2):
+        again = [s for s in specs if s.rollout_seed == r]
+        assert [[g.episode for g in s.goals] for s in again] == [[g.episode for g in s.goals] for s in once]
+    assert len(make_sequences(pool, cfg, "robot")) == len(make_sequences(pool, cfg, "robot", rollout_seeds=1))
+    assert cfg.n_rollout_seeds("sim", "val") == cfg.selection_rollout_seeds == 1
 
 
 def test_goals_carry_the_poses_that_ended_their_episode(tracked: Path) -> None:

@@ -77,7 +77,7 @@ def test_billion_laughs_is_refused_before_it_is_expanded(tmp_path: Path, capsys:
     """The issue's file: the anchors, then params.yaml with ``collect.n_episodes: *<last>``."""
     anchors, last = billion_laughs(levels)
     path = write_params(tmp_path, anchors + BASE.replace("  n_episodes: 170", f"  n_episodes: *{last}"))
-    assert path.stat().st_size < 14_000
+    assert path.stat().st_size < 16_000  # the repo's params.yaml and the anchors: a small file
     with pytest.raises(ConfigError) as info:
         Params.read(path).section(CollectConfig, "collect")
     message = str(info.value)

@@ -7,10 +7,13 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
+from pipeline.rawlog.contract import LogConfig, LogReader, pose_from_msg
 from tests.tiny_repo import VENV_BIN, TinyBaseline, base_env, copy_repo, run
 
 pytestmark = pytest.mark.slow
@@ -47,7 +50,15 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         result = json.loads((root / "reports/eval/sim" / f"{run_name}.json").read_text())
         assert len(result["rmse_per_shape"]) == params["evaluate"]["n_shapes"]
         assert 0.0 < result["rmse_mean"] < 0.5
-        assert set(result["protocols"]) == set(params["evaluate"]["protocols"])
+        in_table = run_name in json.loads((root / "processed/models" / group / "selection.json").read_text())["runs"]
+        # Table I's runs run every protocol under every rollout seed; the sweep points the lighter set
+        protocols = (
+            params["evaluate"]["protocols"] if in_table else params["evaluate"].get("sweep_protocols", ["paper", "inversion"])
+        )
+        assert set(result["protocols"]) == set(protocols)
+        seeds = params["evaluate"]["rollout_seeds"] if in_table else 1
+        assert result["rollout_seeds"] == seeds
+        assert {g["rollout_seed"] for g in result["protocols"]["paper"]["goals"]} == set(range(seeds))
     for group in params["train_groups"]:
         selection = json.loads((root / "processed/models" / group / "selection.json").read_text())
         select_runs = [
@@ -68,6 +79,63 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
     assert (root / "reports/index.html").stat().st_size > 0
     table = json.loads((root / "reports/table1.json").read_text())
     assert set(table) == set(params["materials"])
+
+
+def _poses(log: Path, topics: Any) -> dict[str, list[np.ndarray]]:
+    out: dict[str, list[np.ndarray]] = {t: [] for t in (topics.left_pose, topics.right_pose, topics.left_cmd, topics.right_cmd)}
+    for m in LogReader(log, topics):
+        if m.topic in out:
+            out[m.topic].append(pose_from_msg(m.msg))
+    return out
+
+
+def test_every_evaluation_log_keeps_the_stretch_limit(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    """No log of any policy (trained, servo, references, planner; sim and robot) has grippers farther
+    apart than rig.max_gripper_distance_m: commanded or measured."""
+    root, _, _ = tiny_repo
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    limit = params["rig"]["max_gripper_distance_m"]
+    topics = LogConfig().topics
+    logs = sorted((root / "processed/eval_logs").glob("*/*/*.mcap"))
+    policies = {log.parent.name.split("-")[0] for log in logs}
+    assert {"baseline", "do_nothing", "end_pose_replay", "replay", "sim_planner"} <= policies and len(logs) > 20
+    widest = 0.0
+    for log in logs:
+        poses = _poses(log, topics)
+        for a, b in ((topics.left_pose, topics.right_pose), (topics.left_cmd, topics.right_cmd)):
+            d = np.linalg.norm(np.array(poses[a])[:, :2] - np.array(poses[b])[:, :2], axis=1)
+            widest = max(widest, float(d.max()))
+            assert d.max() <= limit + 1e-9, (log, a, float(d.max()))
+    assert widest > limit - 0.01  # the start is at the limit: the check is not vacuous
+
+
+def test_replay_reaches_its_goals_and_the_planner_bounds_every_policy(tiny_repo: tuple[Path, dict[str, str], str]) -> None:
+    """from_source: replaying a goal's recorded commands from its recorded start reaches it within 2 mm
+    (rollout seed 0; the rig is deterministic), and the simulator planner is, on average, at least as good
+    as every other policy there."""
+    root, _, _ = tiny_repo
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    for material in params["materials"]:
+
+        def goals(name: str) -> list[dict[str, Any]]:
+            return json.loads((root / "reports/eval/sim" / f"{name}.json").read_text())["protocols"]["from_source"]["goals"]
+
+        replay = goals(f"replay-{material}")
+        assert len(replay) == params["evaluate"]["n_from_source_goals"] * params["evaluate"]["rollout_seeds"]
+        for g in replay:
+            if g["rollout_seed"] == 0:
+                assert g["rmse_m"] <= 0.002, (material, g)
+        planner = np.mean([g["rmse_m"] for g in goals(f"sim_planner-{material}")])
+        others = [f"{p}-{material}" for p in ("baseline", "do_nothing", "end_pose_replay", "replay")]
+        others += [
+            r
+            for r, s in params["experiments"].items()
+            if s["material"] == material and (root / "reports/eval/sim" / f"{r}.json").exists()
+        ]
+        for name in others:
+            result = json.loads((root / "reports/eval/sim" / f"{name}.json").read_text())
+            if "from_source" in result["protocols"]:
+                assert planner <= np.mean([g["rmse_m"] for g in result["protocols"]["from_source"]["goals"]]) + 1e-12, name
 
 
 def _leaves(obj: object) -> list[object]:

@@ -189,6 +189,18 @@ def write_evaluation(
     return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0, **(extra or {})})
 
 
+def write_from_source_evaluation(path: Path, material: str, policy: str, errors: list[float]) -> dict:
+    """A from_source-only evaluation (replay, sim_planner): one goal per sequence, two rollout seeds."""
+    scores = []
+    for r in (0, 1):
+        for j, err in enumerate(errors):
+            (g,) = goal_scores([err + 0.0001 * r], j)
+            name = f"from_source_{j:03d}" + (f"_r{r}" if r else "")
+            scores.append(SequenceScore("from_source", j + 1, None, None, "ground_truth", Path(f"{name}.mcap"), (g,), r))
+    metrics = {"material": material, "policy": policy, "mode": "sim", "shape_source": "ground_truth", **summarise(scores, TOL_M)}
+    return write_outputs(EvaluationResult(metrics, [], scores), path, None, None, {"run": policy, "wall_s": 1.0})
+
+
 @dataclass
 class Inputs:
     root: Path
@@ -221,6 +233,11 @@ def build_inputs(root: Path, write_params: Callable[..., Path]) -> Inputs:
         paper[name] = [float(v) for v in rng.uniform(0.3, 1.7, 8) * scale]
         random[name] = [[float(v) for v in rng.uniform(0.3, 1.7, 8) * scale] for _ in range(4)]
         write_evaluation(eval_dir / "sim" / f"{name}.json", material, name, paper[name], random[name])
+    for material in ("soft", "elastic"):  # the from_source-only references: no paper headline
+        for policy, scale in (("replay", 0.002), ("sim_planner", 0.0015)):
+            name = f"{policy}-{material}"
+            errors = [float(v) for v in rng.uniform(0.3, 1.7, 4) * scale]
+            write_from_source_evaluation(eval_dir / "sim" / f"{name}.json", material, name, errors)
     for material, m in TRACKING.items():
         path = tracking_dir / material / "tracking_metrics.json"
         path.parent.mkdir(parents=True)
@@ -304,8 +321,8 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     for material, group in REPORT["rl_groups"].items():
         e = table[material]
         assert set(e) == {
-            "runs", "rl_selection", "rl", "baseline", "do_nothing", "end_pose_replay",
-            "rl_minus_baseline", "reachability", "stand_ins", "missing",
+            "runs", "rl_selection", "rl", "baseline", "do_nothing", "end_pose_replay", "replay", "sim_planner",
+            "rl_minus_baseline", "rliable", "reachability", "stand_ins", "missing",
         }  # fmt: skip
         rl_runs = SELECTIONS[group][1]
         assert e["runs"] == {
@@ -313,6 +330,8 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
             "baseline": f"baseline-{material}",
             "do_nothing": f"do_nothing-{material}",
             "end_pose_replay": f"end_pose_replay-{material}",
+            "replay": f"replay-{material}",
+            "sim_planner": f"sim_planner-{material}",
         }
         sel = e["rl_selection"]
         assert (sel["group"], sel["source"], sel["alpha"], sel["runs"]) == (group, "train-goal evaluations", 3.0, rl_runs)
@@ -356,6 +375,9 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert "RL − baseline (paired)" in md and "reachability (single protocol" in md
     assert "RL runs: soft-8x-a3p0-s0, soft-8x-a3p0-s1, soft-8x-sel-s2 (train group soft-8, α = 3 chosen by train@soft-8" in md
     assert "missing" not in md
+    iqm = table["soft"]["rliable"]["paper"]["iqm"]["rl"]
+    assert f"| RL IQM | {iqm['value']:.3f} [{iqm['ci95'][0]:.3f}, {iqm['ci95'][1]:.3f}] (3 runs × 8 goals) |" in md
+    assert "| P(RL better than baseline) |" in md
     # deterministic: Table I of the same inputs again is the same, intervals included
     data = collect_inputs(
         load_report_params(Params.read(inputs.params)), InputPaths(inputs.eval_dir, inputs.tracking_dir, inputs.models_dir)
@@ -409,6 +431,8 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     tau = float(profile[50]["tau"])
     pooled = [v for r in rl_runs for v in inputs.paper[r]]
     assert float(profile[50]["rl"]) == pytest.approx(np.mean([v <= tau for v in pooled]))
+    # ... rliable's, as Table I's second view has it (pipeline.report.rliable_view)
+    assert [float(r["rl"]) for r in profile] == pytest.approx(table["soft"]["rliable"]["paper"]["profile"]["rl"])
     # RMSE at the last gradient step, per run of the material, with the baseline's level.
     steps = read_csv(out / "plots" / "rmse_vs_steps" / "elastic.csv")
     assert [(r["run"], r["step"]) for r in steps] == [("elastic-8x-a3p0-s0", "60"), ("elastic-8x-sel-s1", "60")]
@@ -537,8 +561,8 @@ def test_nothing_reportable_exits_2_without_outputs(
     err = capsys.readouterr().err
     assert code == 2, err
     lines = err.strip().splitlines()
-    # evaluations (3 per material + runs), training metrics, curves, tracking, a selection.json per train group
-    n_inputs = 2 * 3 + 3 * len(EXPERIMENTS) + 2 + len(GROUPS)
+    # evaluations (5 per material + runs), training metrics, curves, tracking, a selection.json per train group
+    n_inputs = 2 * 5 + 3 * len(EXPERIMENTS) + 2 + len(GROUPS)
     assert len(lines) == 1 and lines[0].startswith(f"error: nothing to report: none of the {n_inputs} inputs is usable")
     assert "baseline-soft.json: not valid JSON" in lines[0]
     assert not out.exists()
@@ -883,7 +907,8 @@ def test_report_opens_no_selection_goal_evaluation(inputs: Inputs, monkeypatch: 
     read = {p for p in opened if p.is_relative_to(root) and not output(p)}
     models, sim = inputs.models_dir.resolve(), evals / "sim"
     expected = {inputs.params.resolve()}
-    expected |= {sim / f"{p}-{m}.json" for m in ("soft", "elastic") for p in ("baseline", "do_nothing", "end_pose_replay")}
+    policies = ("baseline", "do_nothing", "end_pose_replay", "replay", "sim_planner")
+    expected |= {sim / f"{p}-{m}.json" for m in ("soft", "elastic") for p in policies}
     expected |= {sim / f"{r}.json" for r in EXPERIMENTS}
     expected |= {models / run_group(r) / r / f for r in EXPERIMENTS for f in (METRICS_FILE, LOSSES_FILE)}
     expected |= {models / g / SELECTION_FILE for g in GROUPS}

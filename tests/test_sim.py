@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pipeline.core.shape import N_POINTS, polyline_length, rmse, signed_bow
-from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.robot import RigConfig, SimRig, load_snapshot, save_snapshot
 from pipeline.rig.sim import SimConfig
 
 SIM = SimConfig()
@@ -108,7 +109,9 @@ def test_ends_follow_the_grippers_within_2mm(trace: Trace) -> None:
 def test_rope_stays_on_the_table(trace: Trace) -> None:
     z = trace.centrelines[:, :, 2]
     assert z.min() > 0.0
-    assert np.abs(z - RADIUS_M).max() < 3e-3
+    # 3 mm under the old cubic timing law; the rate-limited law starts each move at full speed and the
+    # elastic cord, compressed to 0.28 m on the tour, lifts 4.9 mm where it buckles (soft: < 3 mm)
+    assert np.abs(z - RADIUS_M).max() < 6e-3
 
 
 def test_tour_actually_deforms_the_rope(trace: Trace) -> None:
@@ -166,31 +169,32 @@ def test_soft_rope_remembers_a_detour() -> None:
     assert rmse(direct.sim.shape(), detour.sim.shape()) > 0.02
 
 
-def test_state_round_trip_continues_identically() -> None:
+def test_state_round_trip_continues_identically(tmp_path: Path) -> None:
     rig = _run("soft", [([0.45, 0.15, 0.3], [0.5, -0.15, -0.2])], settle_s=0.2)
-    state = rig.sim.get_state()
-    arms = {s: (a.pose.copy(), a.velocity.copy(), a.desired.copy(), a._last_error.copy()) for s, a in rig.arms.items()}
-    step_count = rig.step_count
+    rig.send_desired(np.array([0.4, 0.2, 0.0]), np.array([0.55, -0.2, 0.0]))
+    rig.wait(0.3)  # mid-motion: the arms' references and velocities matter
+    snap = rig.snapshot()
+    save_snapshot(tmp_path / "s.npz", snap)
 
     def continue_(r: SimRig) -> np.ndarray:
-        r.send_desired(np.array([0.4, 0.2, 0.0]), np.array([0.55, -0.2, 0.0]))
+        r.send_desired(np.array([0.42, 0.18, 0.1]), np.array([0.52, -0.22, 0.0]))
         r.wait(2.0)
         return r.sim.centreline()
 
     before = rig.sim.centreline().copy()
     reference = continue_(rig)
     restored = SimRig(SIM, RIG, "soft")
-    restored.sim.set_state(state)
+    restored.restore(load_snapshot(tmp_path / "s.npz"), zero_clock=False)
     # What the sim reports right after stepping is what a restored state reports.
     np.testing.assert_array_equal(restored.sim.centreline(), before)
-    restored.step_count = step_count
-    restored.sync_arms_from_sim()
-    for side, (pose, vel, desired, err) in arms.items():
-        arm = restored.arms[side]
-        arm.pose, arm.velocity, arm.desired, arm._last_error = pose, vel, desired, err
-    np.testing.assert_array_equal(continue_(restored), reference)  # bitwise: resume relies on it
+    assert restored.time_s == rig.time_s - 2.0
+    np.testing.assert_array_equal(continue_(restored), reference)  # bitwise: resume and from_source rely on it
+    again = SimRig(SIM, RIG, "soft")
+    again.restore(snap, zero_clock=True)  # a clock at 0, the same physics and control phase
+    assert again.time_s == 0.0
+    np.testing.assert_array_equal(continue_(again), reference)
     with pytest.raises(ValueError, match="state has"):
-        restored.sim.set_state(state[:-1])
+        restored.sim.set_state(snap.sim_state[:-1])
 
 
 def _project(points_w: np.ndarray) -> np.ndarray:

@@ -1,19 +1,25 @@
 """Scripted data collection (paper §III-C, "Data Collection") into raw MCAP logs.
 
-Per episode, with probability ``p_left``/``p_right``/``p_both`` (0.3 each) a
-new pose is sampled for the left, right or both grippers inside the safe
-workspace; with ``p_inversion`` (0.1) a predetermined semi-random sequence
-inverts the DLO's curvature. Motions are point to point with the controller's
-distance-dependent timing law. Targets are rejected unless the grippers stay
-between ``min_gripper_distance_m`` and ``max_gripper_distance_m`` apart (no
-overstretching: the maximum is below the DLO length) and the DLO's largest
-possible bow stays inside the camera's field of view. The episode ends when
-the motion completes and the rope has settled; its final shape is the goal.
+Per episode, with probability ``p_left``/``p_right``/``p_both`` (0.25, 0.25,
+0.15) a new pose is sampled for the left, right or both grippers inside the
+safe workspace; with ``p_inversion`` (0.2; the paper's 0.1 left test pools of one bow sign) a predetermined semi-random
+sequence inverts the DLO's curvature; with ``p_stretch`` (0.15) both grippers
+go to the stretch limit (``rig.max_gripper_distance_m``, at most 3 mm less)
+with small yaws, which ends as straight as the rig can make the rope (the
+balanced test classes need straight goals; a 0.55 m rope at 0.545 m still
+sags >= 3 cm). Every target passes the command layer
+(:mod:`pipeline.rig.command`), as every evaluated action does, and the rig's
+rate-limited motion law (:mod:`pipeline.rig.control`). Targets are rejected
+unless the grippers stay between ``min_gripper_distance_m`` and the stretch
+limit apart and the DLO's largest possible bow stays inside the camera's field
+of view. The episode ends when the motion completes and the rope has settled;
+its final shape is the goal.
 
 Sessions. The episodes 0..n-1 are split into ``sessions`` contiguous blocks
 (``np.array_split`` sizes), like days at a real rig. Each session starts
-from a fresh rig (the straight DLO it has after construction, its clock at
-0); inside a session there is no reset between episodes: episode k+1 starts
+from the rig's start (:meth:`pipeline.rig.robot.SimRig.reset_start`: the
+DLO straight, the grippers at the stretch limit, settled; clock at 0), the
+same start the test protocols use; inside a session there is no reset between episodes: episode k+1 starts
 where k ended. Episode k's RNG is ``default_rng([seed, k])`` whatever the
 session split or the number of processes, and the sessions are recorded in
 up to ``workers`` processes (:mod:`pipeline.collect.sessions`; ``spawn``: a
@@ -32,8 +38,9 @@ events) and no camera topic: for ``track.source: ground_truth`` with
 depend on it.
 
 Output: ``<out>/episode_XXXXXX.mcap`` (one episode per file, the topic
-contract of :mod:`pipeline.rawlog.contract`), ``episode_XXXXXX.state.npz`` (the sim
-state at the episode's end, for resuming) and ``collect.json`` (summary,
+contract of :mod:`pipeline.rawlog.contract`), ``episode_XXXXXX.state.npz`` (the rig's snapshot at the
+episode's end, :func:`pipeline.rig.robot.save_snapshot`: for resuming, and the recorded start
+of episode k + 1 that the ``from_source`` protocol holds its goal from) and ``collect.json`` (summary,
 with ``sessions``: each session's first and last episode, and each episode's
 ``session``). Only the calling process writes ``collect.json``; workers
 report every finished episode through a queue, as it finishes. A rerun with
@@ -67,10 +74,11 @@ from pipeline.core.files import atomic_write_json
 from pipeline.core.progress import progress_bar
 from pipeline.core.shape import signed_bow
 from pipeline.rawlog.contract import LogConfig, LogWriter
-from pipeline.rig.robot import SIDES, RigConfig, SimRig
+from pipeline.rig.robot import RigConfig, SimRig, load_snapshot, save_snapshot
 from pipeline.rig.sim import SimConfig
 
-MODES = ("left", "right", "both", "inversion")
+MODES = ("left", "right", "both", "inversion", "stretch")
+STRETCH_SLACK_M = 0.003  # a stretch episode ends this much below the stretch limit at most
 
 
 @dataclass(frozen=True)
@@ -79,14 +87,14 @@ class CollectConfig:
     seed: int = 0
     sessions: int = 2  # independent chains, each from a fresh (straight) rig, episodes split in contiguous blocks
     workers: int = 2  # processes recording sessions in parallel; the output does not depend on it
-    p_left: float = 0.3
-    p_right: float = 0.3
-    p_both: float = 0.3
-    p_inversion: float = 0.1
+    p_left: float = 0.25
+    p_right: float = 0.25
+    p_both: float = 0.15
+    p_inversion: float = 0.2
+    p_stretch: float = 0.15
     settle_s: float = 1.0
     max_motion_s: float = 30.0
     min_gripper_distance_m: float = 0.25
-    max_gripper_distance_m: float = 0.545
     fov_margin_m: float = 0.03
     camera: bool = True  # render and log the camera topics; false: ground truth only (track.source: ground_truth)
     progress: bool = True
@@ -97,32 +105,33 @@ class CollectConfig:
         check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
         check_range(self.sessions, f"{prefix}.sessions", lo=1, hi=10_000)
         check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
-        for name in ("p_left", "p_right", "p_both", "p_inversion"):
+        names = [f"p_{m}" for m in MODES]
+        for name in names:
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0.0, hi=1.0)
-        total = self.p_left + self.p_right + self.p_both + self.p_inversion
-        terms = " + ".join(f"{getattr(self, n):g}" for n in ("p_left", "p_right", "p_both", "p_inversion"))
+        total = sum(getattr(self, n) for n in names)
+        terms = " + ".join(f"{getattr(self, n):g}" for n in names)
         check(
             abs(total - 1.0) < 1e-6,
-            f"{prefix}.p_left/p_right/p_both/p_inversion",
+            f"{prefix}.{'/'.join(names)}",
             f"mode probabilities must sum to 1, got {terms} = {total:g}",
         )
         check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0, hi=600.0)
         check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5, hi=3600.0)
         check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)
-        check(
-            self.min_gripper_distance_m < self.max_gripper_distance_m,
-            f"{prefix}.min_gripper_distance_m",
-            f"inverted bounds: {self.min_gripper_distance_m} >= max_gripper_distance_m {self.max_gripper_distance_m}",
-        )
         check_range(self.fov_margin_m, f"{prefix}.fov_margin_m", lo=0.0)
 
 
 def check_against_sim(cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig, log_cfg: LogConfig) -> None:
     """Cross-section checks that need more than one params section."""
     check(
-        cfg.max_gripper_distance_m <= sim_cfg.length_m,
-        "collect.max_gripper_distance_m",
-        f"{cfg.max_gripper_distance_m} m would overstretch the {sim_cfg.length_m} m DLO",
+        rig_cfg.max_gripper_distance_m <= sim_cfg.length_m,
+        "rig.max_gripper_distance_m",
+        f"{rig_cfg.max_gripper_distance_m} m would overstretch the {sim_cfg.length_m} m DLO",
+    )
+    check(
+        cfg.min_gripper_distance_m < rig_cfg.max_gripper_distance_m - STRETCH_SLACK_M,
+        "collect.min_gripper_distance_m",
+        f"{cfg.min_gripper_distance_m} m leaves no room below rig.max_gripper_distance_m {rig_cfg.max_gripper_distance_m} m",
     )
     # SimRig checks this too, but only once the output folder has been prepared.
     steps = 1.0 / (rig_cfg.control.rate_hz * sim_cfg.timestep_s)
@@ -147,9 +156,9 @@ def max_bow_m(chord_m: float, length_m: float) -> float:
     return math.sqrt(max(0.0, 3.0 * chord_m * (length_m - chord_m) / 8.0))
 
 
-def feasible(left: np.ndarray, right: np.ndarray, cfg: CollectConfig, sim_cfg: SimConfig) -> bool:
+def feasible(left: np.ndarray, right: np.ndarray, cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig) -> bool:
     d = float(np.linalg.norm(left[:2] - right[:2]))
-    if not cfg.min_gripper_distance_m <= d <= cfg.max_gripper_distance_m:
+    if not cfg.min_gripper_distance_m <= d <= rig_cfg.max_gripper_distance_m:
         return False
     (x0, x1), (y0, y1) = fov_bounds(sim_cfg)
     m = cfg.fov_margin_m
@@ -161,8 +170,8 @@ def feasible(left: np.ndarray, right: np.ndarray, cfg: CollectConfig, sim_cfg: S
 
 
 def sample_mode(rng: np.random.Generator, cfg: CollectConfig) -> str:
-    p = np.array([cfg.p_left, cfg.p_right, cfg.p_both, cfg.p_inversion])
-    return str(MODES[int(rng.choice(4, p=p / p.sum()))])
+    p = np.array([getattr(cfg, f"p_{m}") for m in MODES])
+    return str(MODES[int(rng.choice(len(MODES), p=p / p.sum()))])
 
 
 def sample_targets(
@@ -179,13 +188,33 @@ def sample_targets(
     ws = rig_cfg.workspace
     if mode == "inversion":
         return inversion_sequence(rng, bow_m, cfg, sim_cfg, rig_cfg)
+    if mode == "stretch":
+        return stretch_targets(rng, cfg, sim_cfg, rig_cfg)
     for _ in range(1000):
         new_l = rng.uniform(*ws.pose_bounds("left")) if mode in ("left", "both") else left
         new_r = rng.uniform(*ws.pose_bounds("right")) if mode in ("right", "both") else right
-        if feasible(new_l, new_r, cfg, sim_cfg):
+        if feasible(new_l, new_r, cfg, sim_cfg, rig_cfg):
             return [(np.asarray(new_l), np.asarray(new_r))]
     # The fixed gripper can leave no feasible pose for the other: move both.
     return sample_targets(rng, "both", left, right, bow_m, cfg, sim_cfg, rig_cfg)
+
+
+def stretch_targets(
+    rng: np.random.Generator, cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Both grippers to the stretch limit (within ``STRETCH_SLACK_M``), small yaws, a random place."""
+    ws, limit = rig_cfg.workspace, rig_cfg.max_gripper_distance_m
+    for _ in range(1000):
+        d = limit - rng.uniform(0.0, STRETCH_SLACK_M)
+        mid = np.array([rng.uniform(0.38, 0.55), rng.uniform(-0.02, 0.02)])
+        angle = rng.uniform(-0.1, 0.1)  # of the chord from the y axis
+        half = 0.5 * d * np.array([-np.sin(angle), np.cos(angle)])
+        new_l = np.array([*(mid + half), rng.uniform(-0.15, 0.15)])
+        new_r = np.array([*(mid - half), rng.uniform(-0.15, 0.15)])
+        if np.array_equal(ws.clip_pose(new_l, "left"), new_l) and np.array_equal(ws.clip_pose(new_r, "right"), new_r):
+            if feasible(new_l, new_r, cfg, sim_cfg, rig_cfg):
+                return [(new_l, new_r)]
+    raise CollectError("stretch episode: no feasible pose at the stretch limit (workspace, field of view)")
 
 
 def inversion_sequence(
@@ -205,7 +234,7 @@ def inversion_sequence(
     ws = rig_cfg.workspace
     side = -np.sign(bow_m) if abs(bow_m) > 0.01 else rng.choice([-1.0, 1.0])
     xm = rng.uniform(0.42, 0.5)
-    half = 0.5 * min(cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.0, 0.002)
+    half = 0.5 * min(rig_cfg.max_gripper_distance_m, sim_cfg.length_m) - rng.uniform(0.0, 0.002)
     yaw = rng.uniform(0.55, 0.78)
     stretch_l = ws.clip_pose(np.array([xm, half, side * yaw]), "left")
     stretch_r = ws.clip_pose(np.array([xm, -half, -side * yaw]), "right")
@@ -215,7 +244,7 @@ def inversion_sequence(
         x = xm + rng.uniform(-0.02, 0.02)
         comp_l = ws.clip_pose(np.array([x, y, side * yaw]), "left")
         comp_r = ws.clip_pose(np.array([x, -y, -side * yaw]), "right")
-        if feasible(comp_l, comp_r, cfg, sim_cfg):
+        if feasible(comp_l, comp_r, cfg, sim_cfg, rig_cfg):
             break
     return [(stretch_l, stretch_r), (comp_l, comp_r)]
 
@@ -226,6 +255,7 @@ _RECORDING_MODULES = (
     "rig/sim.py",
     "rig/control.py",
     "rig/robot.py",
+    "rig/command.py",
     "collect/collection.py",
     "collect/sessions.py",
     "rawlog/contract.py",
@@ -321,19 +351,11 @@ class _SessionJob:
 
 
 def _restore(rig: SimRig, path: Path) -> None:
-    """Put ``rig`` in the state saved at the end of an episode."""
+    """Put ``rig`` in the state saved at the end of an episode (its clock continues)."""
     try:
-        saved = np.load(path)
-        sim_state, step_count = saved["sim_state"], int(saved["step_count"])
-        arms = {side: saved[f"arm_{side}"] for side in SIDES}
+        rig.restore(load_snapshot(path), zero_clock=False)
     except (OSError, ValueError, KeyError) as exc:
         raise DataError(f"cannot resume from {path} ({exc}); delete it to record that episode again") from exc
-    rig.sim.set_state(sim_state)
-    rig.step_count = step_count
-    rig.sync_arms_from_sim()
-    for side in SIDES:
-        arm = rig.arms[side]
-        arm.pose, arm.velocity, arm.desired, arm._last_error = (arms[side][i].copy() for i in range(4))
 
 
 def _record_session(job: _SessionJob, report: Callable[[EpisodeRecord], None], stop: Callable[[], bool]) -> None:
@@ -347,6 +369,8 @@ def _record_session(job: _SessionJob, report: Callable[[EpisodeRecord], None], s
         try:
             if job.start > s.first:
                 _restore(rig, _state_file(job.out_dir, job.start - 1))
+            else:
+                rig.reset_start()
             for k in range(job.start, s.last + 1):
                 if stop():
                     return
@@ -483,11 +507,6 @@ def collect(
     return summary
 
 
-def _arm_state(rig: SimRig, side: str) -> np.ndarray:
-    arm = rig.arms[side]
-    return np.stack([arm.pose, arm.velocity, arm.desired, arm._last_error])
-
-
 def run_episode(
     rig: SimRig,
     sim_cfg: SimConfig,
@@ -524,13 +543,5 @@ def run_episode(
         recorder.run_for(writer, cfg.settle_s, until_done=False)
         writer.write_event(rig.time_ns(), {"type": "end", "episode": k})
         writer.commit()
-    state_path = _state_file(out_dir, k)
-    tmp = state_path.with_name(state_path.name + ".tmp.npz")
-    np.savez(
-        tmp,
-        sim_state=rig.sim.get_state(),
-        step_count=rig.step_count,
-        **{f"arm_{side}": _arm_state(rig, side) for side in SIDES},  # type: ignore[arg-type]
-    )
-    tmp.replace(state_path)
+    save_snapshot(_state_file(out_dir, k), rig.snapshot())
     return EpisodeRecord(k, session, mode, rig.time_s - t0, len(targets), bow_start, signed_bow(rig.sim.shape()))

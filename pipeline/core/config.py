@@ -50,7 +50,21 @@ MAX_RATIO = 100.0  # augmentation ratio: the dataset holds ratio x N episodes (p
 # lists and run tables dvc.yaml's foreach/matrix read; ``cluster``, the node
 # record a sweep writes with ``-S ++cluster.node_id=…`` (pipeline.cluster.task).
 TYPED_SECTIONS = frozenset(
-    {"sim", "rig", "logs", "collect", "ingest", "track", "tracker", "augment", "train", "evaluate", "baseline", "report"}
+    {
+        "sim",
+        "rig",
+        "logs",
+        "collect",
+        "ingest",
+        "track",
+        "tracker",
+        "augment",
+        "train",
+        "evaluate",
+        "baseline",
+        "planner",
+        "report",
+    }
 )
 TABLES = frozenset({"materials", "ratios", "experiments", "train_groups", "robot_runs"})
 RECORD_SECTIONS = frozenset({"cluster"})

@@ -84,19 +84,21 @@ def chord_excursions(shape: np.ndarray) -> tuple[float, float]:
     return float(max(dev.max(), 0.0)), float(max(-dev.min(), 0.0))
 
 
-def shape_class(shape: np.ndarray, straight_tol_m: float, s_ratio: float = S_SHAPE_RATIO) -> str:
+def shape_class(shape: np.ndarray, straight_tol_m: float, s_ratio: float = S_SHAPE_RATIO, sag_m: float = 0.0) -> str:
     """``straight`` | ``convex`` | ``concave`` | ``s_shape`` from the excursions from the chord.
 
-    *Straight* means near the chord everywhere: every point within
-    ``straight_tol_m`` of it (a mean signed bow near zero is not enough: an S
-    has one). An *S-shape* leaves the chord to both sides, the smaller
+    *Straight* means as near the chord as the rig can make it: every point
+    within ``sag_m + straight_tol_m`` of it, where ``sag_m`` is the sag the
+    stretch limit leaves (a 0.55 m rope between grippers at most 0.545 m
+    apart is never within 1 cm of its chord; ``evaluate.straight_sag_m``). A
+    mean signed bow near zero is not enough: an S has one. An *S-shape* leaves the chord to both sides, the smaller
     excursion at least ``straight_tol_m`` and at least ``s_ratio`` of the
     larger: neither convex nor concave. Otherwise the larger excursion names
     it, +x convex and -x concave (as :func:`signed_bow`); a bow with a small
     reverse hook at a gripper (a yawed end) keeps its bow's class.
     """
     above, below = chord_excursions(shape)
-    if max(above, below) < straight_tol_m:
+    if max(above, below) < sag_m + straight_tol_m:
         return "straight"
     if min(above, below) >= max(straight_tol_m, s_ratio * max(above, below)):
         return "s_shape"

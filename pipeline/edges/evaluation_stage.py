@@ -18,6 +18,7 @@ everything else is here, once:
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,11 +34,12 @@ from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, eva
 from pipeline.evaluation.metrics import mlflow_metrics
 from pipeline.evaluation.policies import PolicySource, read_model_info, train_info, train_run_id, trained_source
 from pipeline.evaluation.rollout import load_online_tracker
-from pipeline.train.runs import CONFIG_FILE, check_name
+from pipeline.train.runs import CONFIG_FILE, SELECTION_FILE, check_name
 
 
 def add_evaluation_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tracked", type=Path, help="tracked folder whose split.test goals are the test shapes")
+    parser.add_argument("--raw", type=Path, help="raw collection folder of those goals (recorded starts: from_source)")
     parser.add_argument("--out", type=Path, required=True, help="metrics JSON (reports/eval/<mode>/<run>.json)")
     parser.add_argument("--rrd", type=Path, help="Rerun recording (reports/rerun/<mode>/<run>.rrd)")
     parser.add_argument("--log-dir", type=Path, help="where the 20 Hz MCAP evaluation logs are written")
@@ -75,7 +77,7 @@ class EvaluationRequest:
             return None if path is None else Path(str(path).replace(POLICY_FIELD, policy))
 
         p = self.paths
-        paths = EvaluationPaths(p.tracked, fill(p.out_json), fill(p.rrd), fill(p.log_dir))  # type: ignore[arg-type]
+        paths = EvaluationPaths(p.tracked, fill(p.out_json), fill(p.rrd), fill(p.log_dir), p.raw)  # type: ignore[arg-type]
         return replace(self, paths=paths)
 
 
@@ -87,7 +89,7 @@ def parse_request(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     if log_dir is None:
         parser.error("one of --log-dir or --score-logs is required")
     params = Params.read(args.params)
-    paths = EvaluationPaths(args.tracked, args.out, args.rrd, log_dir)
+    paths = EvaluationPaths(args.tracked, args.out, args.rrd, log_dir, args.raw)
     return EvaluationRequest(params, EvaluationConfigs.from_params(params), paths, args.score_logs is not None, args.goal_split)
 
 
@@ -143,7 +145,13 @@ def record_evaluation(
 
 
 def summary_line(metrics: Mapping[str, Any]) -> str:
-    m, rand = metrics, metrics["random"]
+    m = metrics
+    protocols = ", ".join(
+        f"{name} {p['mean']:.4f}" for name, p in (m.get("protocols") or {}).items() if p.get("mean") is not None
+    )
+    if "rmse_mean" not in m:  # a from_source-only reference
+        return f"{m['policy']} ({m['material']}, {m['mode']}): protocols (m): {protocols}; wall {m['wall_s']:.1f} s"
+    rand = metrics["random"]
     random_mean = rand["rmse_mean"] if rand["rmse_mean"] is None else round(rand["rmse_mean"], 4)
     protocols = ", ".join(
         f"{name} {p['mean']:.4f}" for name, p in (m.get("protocols") or {}).items() if p.get("mean") is not None
@@ -153,6 +161,20 @@ def summary_line(metrics: Mapping[str, Any]) -> str:
         f"[{m['rmse_min']:.4f}, {m['rmse_max']:.4f}], inversion {m['inversion_success']}; "
         f"{rand['n_sequences']} random: {random_mean} m; protocols (m): {protocols}; wall {m['wall_s']:.1f} s"
     )
+
+
+def table_runs(group_dir: Path) -> list[str] | None:
+    """The Table I runs of a train group (``<group>/selection.json`` ``runs``); ``None`` without the file."""
+    path = Path(group_dir) / SELECTION_FILE
+    if not path.is_file():
+        return None
+    try:
+        runs = json.loads(path.read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: no usable runs list ({exc})") from exc
+    if not isinstance(runs, list) or not all(isinstance(r, str) for r in runs):
+        raise DataError(f"{path}: runs must be a list of run names")
+    return runs
 
 
 def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -178,6 +200,9 @@ def run_trained_stage(mode: str, description: str | None, argv: Sequence[str] | 
         else check_name(str(info.get("study") or "evaluation"), "config.json: run.study")
     )
     check_name(args.run, "--run")
+    table = table_runs(args.model.parent)
+    if table is not None and args.run not in table:  # a sweep point: the lighter evaluation (evaluate.sweep_*)
+        request = replace(request, cfgs=replace(request.cfgs, evaluate=request.cfgs.evaluate.for_sweep()))
     metrics = evaluate_source(trained_source(args.run, args.model, material, info), mode, request)
     stage = f"evaluate_{mode}"
     mlflow_params = {

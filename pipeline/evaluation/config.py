@@ -15,7 +15,7 @@ Light on purpose (no MuJoCo, OpenCV, torch or MCAP): the report imports
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 from pipeline.core.config import MAX_SEED, ConfigError, check, check_range, to_dict
@@ -30,8 +30,10 @@ GOAL_CLASSES = (*CLASSES, S_SHAPE)
 PAPER = "paper"  # the first held-out goals in collection order (its log is paper.mcap): Table I
 INVERSION = "inversion"  # the same class counts in sequence_pattern's alternating order (inversion.mcap)
 RANDOM = "random"  # the seeded random balanced sequences (random_000.mcap, ...)
-SINGLE = "single"  # every goal alone from the straight start, held single_hold_s (single_000.mcap, ...)
-PROTOCOLS = (PAPER, INVERSION, RANDOM, SINGLE)
+SINGLE = "single"  # every goal alone from the rig's start, held single_hold_s (single_000.mcap, ...)
+FROM_SOURCE = "from_source"  # each goal alone from its source episode's recorded start state (sim only; from_source_000.mcap)
+PROTOCOLS = (PAPER, INVERSION, RANDOM, SINGLE, FROM_SOURCE)
+CHAINED = (PAPER, INVERSION, RANDOM)  # protocols whose goals follow one another without a reset
 SHORTFALLS = ("error", "s_shape_stand_in")  # what a balanced class short of goals does (EvaluateConfig.class_shortfall)
 MODES = ("sim", "robot")  # sim: ground-truth state; robot: camera + online tracker (Fig. 2)
 GOAL_SPLITS = ("test", "train", "val")  # train and val goals exist for tuning only
@@ -56,20 +58,28 @@ class EvaluateConfig:
     n_shapes: int = 8  # goals per sequence; must equal len(sequence_pattern)
     sequence_pattern: tuple[str, ...] = DEFAULT_PATTERN  # class of each inversion position; its counts make every sequence
     policy_rate_hz: float = 2.0  # policy queries per second (paper: 2 Hz)
-    n_random_sequences: int = 6  # random balanced sequences in sim mode (beyond the paper)
+    n_random_sequences: int = 2  # random balanced sequences in sim mode (beyond the paper)
     n_random_sequences_robot: int = 0  # the same in robot mode (renders + tracks online: ~4x slower)
     orders_per_set: int = 2  # random sequences share a goal set in groups of this many orders
     seed: int = 0  # seed of the random sequences (same for every policy)
-    straight_tol_m: float = 0.01  # every point within this of the chord is "straight" (pipeline.core.shape.shape_class)
+    straight_tol_m: float = 0.01  # "straight": every point within straight_sag_m + this of the chord (shape_class)
+    straight_sag_m: float = 0.03  # the sag the stretch limit leaves (0.545 m grippers, 0.55 m rope): straight is relative to it
     s_shape_ratio: float = 0.25  # both excursions >= straight_tol_m and the smaller >= this share of the larger: "s_shape"
-    class_shortfall: str = "s_shape_stand_in"  # a class short of goals: "error", or the S-shapes nearest to it stand in
-    start_x_m: float = 0.5  # the DLO starts straight along this x line (paper: 0.5 m)
+    class_shortfall: str = "error"  # a class short of goals: "error", or the S-shapes nearest to it stand in
     sim_log_camera: bool = False  # also render and log camera frames in sim mode (slow)
     protocols: tuple[str, ...] = PROTOCOLS  # what a test-goal evaluation runs (paper always)
     selection_protocols: tuple[str, ...] = (PAPER, INVERSION)  # what a selection-goal (tuning) evaluation runs and averages
     single_hold_s: float = 15.0  # hold of the single protocol: long enough for the timing law to arrive
-    n_single_goals: int = 12  # single protocol in sim mode: the first N goals in collection order (0: every goal)
+    n_single_goals: int = 6  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
+    n_from_source_goals: int = 8  # from_source protocol (sim only): the first N goals in collection order (0: every goal)
+    from_source_margin_s: float = 1.0  # a from_source goal is held its source episode's duration + this (rounded up to a query)
+    rollout_seeds: int = 3  # every sequence of every policy runs this many times: seed 0 as is, seed r > 0 perturbed
+    rollout_seeds_robot: int = 1  # the same in robot mode (renders and tracks online)
+    selection_rollout_seeds: int = 1  # the same on selection goals (tuning k/gain, choosing alpha): every candidate alike
+    sweep_protocols: tuple[str, ...] = (PAPER, INVERSION)  # a trained run outside Table I (the Fig. 5 sweeps) runs these ...
+    sweep_rollout_seeds: int = 1  # ... under this many rollout seeds (its figures use rollout seed 0 of paper)
+    perturb_qvel: float = 0.05  # rollout seed r > 0: N(0, this) added to every rope velocity DOF at the start (m/s, rad/s)
     reachable_tol_m: float = 0.03  # a goal the end-pose replay ends farther from than this is flagged unreachable
     workers: int = 2  # processes the sequences are spread over (pipeline.evaluation.parallel); changes wall time only
 
@@ -104,17 +114,21 @@ class EvaluateConfig:
             )
         check_range(self.seed, f"{prefix}.seed", lo=0, hi=MAX_SEED)
         check_range(self.straight_tol_m, f"{prefix}.straight_tol_m", lo=0.0, hi=0.2)
+        check_range(self.straight_sag_m, f"{prefix}.straight_sag_m", lo=0.0, hi=0.5)
         check_range(self.s_shape_ratio, f"{prefix}.s_shape_ratio", lo=0.0, hi=1.0)
         check(
             self.class_shortfall in SHORTFALLS,
             f"{prefix}.class_shortfall",
             f"must be one of {list(SHORTFALLS)}, got {self.class_shortfall!r}",
         )
-        check_range(self.start_x_m, f"{prefix}.start_x_m", lo=0.0, hi=2.0)
-        for name in ("protocols", "selection_protocols"):
+        for name in ("protocols", "selection_protocols", "sweep_protocols"):
             _check_protocols(getattr(self, name), f"{prefix}.{name}")
-        for name in ("n_single_goals", "n_single_goals_robot"):
+        for name in ("n_single_goals", "n_single_goals_robot", "n_from_source_goals"):
             check_range(getattr(self, name), f"{prefix}.{name}", lo=0, hi=100_000)
+        check_range(self.from_source_margin_s, f"{prefix}.from_source_margin_s", lo=0.0, hi=600.0)
+        for name in ("rollout_seeds", "rollout_seeds_robot", "selection_rollout_seeds", "sweep_rollout_seeds"):
+            check_range(getattr(self, name), f"{prefix}.{name}", lo=1, hi=1000)
+        check_range(self.perturb_qvel, f"{prefix}.perturb_qvel", lo=0.0, hi=10.0)
         check_range(self.reachable_tol_m, f"{prefix}.reachable_tol_m", lo=1e-4, hi=1.0)
         check_range(self.workers, f"{prefix}.workers", lo=1, hi=256)
 
@@ -132,6 +146,21 @@ class EvaluateConfig:
         """Goals the single protocol runs in ``mode`` out of a pool of ``n_pool``."""
         n = self.n_single_goals_robot if mode == "robot" else (self.n_single_goals or n_pool)
         return min(n, n_pool)
+
+    def n_from_source(self, mode: str, n_pool: int) -> int:
+        """Goals the from_source protocol runs: none in robot mode (a real rig cannot restore a state)."""
+        return 0 if mode == "robot" else min(self.n_from_source_goals or n_pool, n_pool)
+
+    def n_rollout_seeds(self, mode: str, goal_split: str) -> int:
+        """Rollout seeds of an evaluation: on selection goals ``selection_rollout_seeds``, in robot mode
+        ``rollout_seeds_robot``, else ``rollout_seeds``."""
+        if goal_split != "test":
+            return self.selection_rollout_seeds
+        return self.rollout_seeds_robot if mode == "robot" else self.rollout_seeds
+
+    def for_sweep(self) -> EvaluateConfig:
+        """The evaluation of a trained run outside Table I: ``sweep_protocols`` under ``sweep_rollout_seeds``."""
+        return replace(self, protocols=self.sweep_protocols, rollout_seeds=self.sweep_rollout_seeds)
 
     def protocols_for(self, goal_split: str) -> tuple[str, ...]:
         """A test-goal evaluation runs ``protocols``; a selection-goal (tuning) one ``selection_protocols``."""

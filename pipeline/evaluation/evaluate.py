@@ -58,6 +58,7 @@ class EvaluationPaths:
     out_json: Path  # reports/eval/<mode>/<run>.json
     rrd: Path | None  # reports/rerun/<mode>/<run>.rrd
     log_dir: Path  # processed/eval_logs/<mode>/<run>/ (written), or the logs to score
+    raw: Path | None = None  # the goals' raw collection folder (recorded start states: the from_source protocol)
 
 
 @dataclass(frozen=True)
@@ -109,8 +110,14 @@ def evaluate_policy(
     check_against_logs(cfg, cfgs.logs, sim_cfg.timestep_s)
     if paths.tracked is None:
         raise EvaluationError("evaluation needs a tracked folder (--tracked) for its test goals")
-    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split, cfg.s_shape_ratio)
-    sequences = make_sequences(pool, cfg, mode, cfg.protocols_for(goal_split))
+    pool = load_goal_pool(paths.tracked, cfg.straight_tol_m, goal_split, cfg.s_shape_ratio, cfg.straight_sag_m)
+    protocols = [p for p in cfg.protocols_for(goal_split) if source.protocols is None or p in source.protocols]
+    if not protocols:
+        raise EvaluationError(
+            f"{source.name}: runs only {list(source.protocols or ())}, none of which this evaluation has "
+            f"({list(cfg.protocols_for(goal_split))})"
+        )
+    sequences = make_sequences(pool, cfg, mode, protocols, paths.raw, cfg.n_rollout_seeds(mode, goal_split))
     job = RolloutJob(source, mode, sim_cfg, cfgs.rig, cfgs.logs, cfg, tuple(pool), tracker)
     t0 = time.perf_counter()
     if rig is None and robot is None:
@@ -122,6 +129,7 @@ def evaluate_policy(
     timings = {"wall_s": time.perf_counter() - t0, "rollout_wall_s": rollout_s}
     info = {
         "sim_time_s": sum(len(s.goals) * s.hold_s for s in sequences),
+        "rollout_seeds": cfg.n_rollout_seeds(mode, goal_split),
         "goal_split": goal_split,
         "goal_episodes": [g.episode for g in pool],
         "n_goals": len(pool),

@@ -108,7 +108,8 @@ def _protocol_entry(seqs: Sequence[SequenceScore], straight_tol_m: float) -> dic
         {
             "episode": g.episode,
             "class": g.curvature,
-            "sequence": sequence_name(s.kind, s.index),
+            "sequence": sequence_name(s.kind, s.index, s.rollout_seed),
+            "rollout_seed": s.rollout_seed,
             "position": g.index,
             "rmse_m": g.rmse_m,
             "reached_class": g.reached_curvature,
@@ -136,7 +137,7 @@ def protocol_metrics(scores: Sequence[SequenceScore], straight_tol_m: float) -> 
     """The ``protocols`` section: every protocol that has logs, in :data:`PROTOCOLS` order."""
     out = {}
     for name in PROTOCOLS:
-        seqs = sorted((s for s in scores if s.kind == name), key=lambda s: s.index)
+        seqs = sorted((s for s in scores if s.kind == name), key=lambda s: (s.rollout_seed, s.index))
         if seqs:
             out[name] = _protocol_entry(seqs, straight_tol_m)
     unknown = sorted({s.kind for s in scores} - set(PROTOCOLS))
@@ -152,12 +153,19 @@ def selection_rmse(protocols: Mapping[str, Mapping[str, Any]]) -> float | None:
 
 
 def summarise(scores: Sequence[SequenceScore], straight_tol_m: float) -> dict[str, Any]:
-    """Paper-protocol, random-sequence and per-protocol statistics of one shape source."""
-    paper = [s for s in scores if s.kind == PAPER]
-    if len(paper) != 1:
-        raise EvaluationError(f"expected exactly one paper-sequence log, got {len(paper)}")
+    """Paper-protocol, random-sequence and per-protocol statistics of one shape source.
+
+    The paper and random headline sections are rollout seed 0's (as Table I before rollout seeds);
+    ``protocols`` has every rollout seed. An evaluation without a paper log (a reference that runs
+    only ``from_source``) has no paper headline."""
+    paper = [s for s in scores if s.kind == PAPER and s.rollout_seed == 0]
+    if len(paper) > 1:
+        raise EvaluationError(f"expected one paper-sequence log of rollout seed 0, got {len(paper)}")
+    rand = sorted((s for s in scores if s.kind == RANDOM and s.rollout_seed == 0), key=lambda s: s.index)
+    if not paper:
+        protocols = protocol_metrics(scores, straight_tol_m)
+        return {"protocols": protocols, "selection_rmse_m": selection_rmse(protocols)}
     p = paper[0]
-    rand = sorted((s for s in scores if s.kind == RANDOM), key=lambda s: s.index)
     out: dict[str, Any] = {
         "rmse_per_shape": p.rmse.tolist(),
         **rmse_stats(p.rmse),
@@ -234,7 +242,7 @@ def build_metrics(
     logs: Sequence[SequenceLog], cfg: EvaluateConfig, mode: str, policy: str, material: str
 ) -> tuple[dict[str, Any], list[SequenceScore]]:
     """Metrics JSON content of one evaluation, computed from its logs."""
-    scores = [score_sequence(log, cfg.straight_tol_m, s_shape_ratio=cfg.s_shape_ratio) for log in logs]
+    scores = [score_sequence(log, cfg.straight_tol_m, s_shape_ratio=cfg.s_shape_ratio, sag_m=cfg.straight_sag_m) for log in logs]
     sources = {s.source for s in scores}
     if len(sources) != 1:
         raise EvaluationError(f"evaluation logs mix shape sources {sorted(sources)}")
@@ -246,11 +254,13 @@ def build_metrics(
         **summarise(scores, cfg.straight_tol_m),
     }
     if scores[0].source == "tracked" and all(log.gt_shapes is not None for log in logs):
-        gt_scores = [score_sequence(log, cfg.straight_tol_m, "ground_truth", cfg.s_shape_ratio) for log in logs]
+        gt_scores = [
+            score_sequence(log, cfg.straight_tol_m, "ground_truth", cfg.s_shape_ratio, cfg.straight_sag_m) for log in logs
+        ]
         gt = summarise(gt_scores, cfg.straight_tol_m)
-        gt.pop("final_shapes")
-        paper_tr = next(s for s in scores if s.kind == PAPER)
-        paper_gt = next(s for s in gt_scores if s.kind == PAPER)
+        gt.pop("final_shapes", None)
+        paper_tr = next(s for s in scores if s.kind == PAPER and s.rollout_seed == 0)
+        paper_gt = next(s for s in gt_scores if s.kind == PAPER and s.rollout_seed == 0)
         gt["tracking_rmse_at_window_end_m"] = [
             float(rmse(a.reached, b.reached)) for a, b in zip(paper_tr.goals, paper_gt.goals, strict=True)
         ]
@@ -294,7 +304,14 @@ def score_logs(
 
 
 def check_finite(metrics: Mapping[str, Any]) -> None:
-    """The headline statistics must be numbers before a metric file is written."""
+    """The headline statistics must be numbers before a metric file is written (every protocol's
+    mean for an evaluation without a paper headline: a from_source-only reference)."""
+    if "rmse_mean" not in metrics and metrics.get("protocols"):
+        for name, entry in metrics["protocols"].items():
+            v = entry.get("mean")
+            if v is None or not math.isfinite(v):
+                raise EvaluationError(f"metric protocols.{name}.mean is {v!r}; not writing the metric file")
+        return
     for key in ("rmse_mean", "rmse_std", "rmse_min", "rmse_max"):
         v = metrics.get(key)
         if v is None or not math.isfinite(v):

@@ -1,7 +1,7 @@
 """Evaluation sequences over worker processes (``evaluate.workers``).
 
-A protocol's sequences are independent: each starts from the straight reset
-(:meth:`pipeline.rig.robot.SimRig.reset_straight` resets the physics, the solver's
+A protocol's sequences are independent: each starts from the rig's start or a
+recorded snapshot (:meth:`pipeline.rig.robot.SimRig.reset` restores the physics, the solver's
 warm start, the arm controllers and the rig clock), a policy is a function of
 its observation, the online tracker is reset at every start, and the depth
 noise of a simulated camera is seeded per sequence (``[evaluate.seed,
@@ -106,7 +106,7 @@ class Rollout:
             ctx = RolloutContext(
                 cfg=cfg,
                 log_cfg=job.logs,
-                workspace=job.rig.workspace,
+                layer=job.rig.command_layer(),
                 policy_name=job.source.name,
                 material=job.source.material,
                 mode=job.mode,
@@ -123,7 +123,7 @@ class Rollout:
 
     def run(self, spec: SequenceSpec, log_path: Path) -> Path:
         if isinstance(self.robot, NoisyDepthRobot):
-            self.robot.reseed([self.ctx.cfg.seed, spec.index])
+            self.robot.reseed([self.ctx.cfg.seed, spec.index] + ([spec.rollout_seed] if spec.rollout_seed else []))
         return run_sequence(self.robot, self.policy, spec, self.shapes, self.ctx, log_path)
 
     def close(self) -> None:

@@ -12,13 +12,19 @@ rollout loop, controller and set of limits serve them all:
   ``config.json`` (:func:`read_model_info`);
 * Berenson's diminishing-rigidity servo (:class:`DiminishingRigidityPolicy`,
   the math in :mod:`pipeline.evaluation.servo`), the paper's baseline (§IV-A);
-* two reference policies that bound the numbers from below and above:
-  :func:`do_nothing` holds the start poses (it returns the measured poses of
-  its observation), so its RMSE is the distance of each goal from where the
-  DLO already is; :class:`EndPoseReplay` commands, for the active goal, the
-  gripper poses measured at the end of the goal's source episode, i.e. the
-  poses that produced that shape in collection (it reads the goal part of
-  the observation and looks the goal up in the pool it was built from).
+* reference policies: :func:`do_nothing` holds the start poses (it returns
+  the measured poses of its observation), so its RMSE is the distance of
+  each goal from where the DLO already is (the floor every controller must
+  beat); :class:`EndPoseReplay` commands, for the active goal, the gripper
+  poses measured at the end of the goal's source episode, open loop from
+  wherever the sequence is (it reads the goal part of the observation and
+  looks the goal up in the pool it was built from): a pose-only controller
+  that ignores the path, not an upper bound; :class:`ReplayPolicy` sends the
+  source episode's recorded commands, at their recorded times, and is meant
+  for the ``from_source`` protocol, where it starts from the source's
+  recorded state and must reproduce the goal (the rig is deterministic);
+  the simulator planner (:mod:`pipeline.evaluation.planner`) is the upper
+  reference: it plans on copies of the live simulator.
 
 A :class:`PolicySource` is a policy to evaluate together with its name (the
 ``policy`` of the logs and metrics), material and what the metrics file
@@ -44,7 +50,7 @@ import numpy as np
 
 from pipeline.core.config import to_dict
 from pipeline.core.mdp import ACTION_DIM, OBS_DIM, SHAPE_DIM, split_observation
-from pipeline.core.workspace import Workspace, poses_to_action
+from pipeline.core.workspace import poses_to_action
 from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.metrics import reachability
 from pipeline.evaluation.protocol import Goal
@@ -53,9 +59,11 @@ from pipeline.train.actor import ActorFileError, load_actor
 from pipeline.train.runs import CONFIG_FILE
 
 TRAIN_INFO_KEYS = ("ratio", "alpha", "seed", "study", "strategy")  # the run spec's sweep axes, as metrics record them
-REFERENCE_POLICIES = ("do_nothing", "end_pose_replay")
+REFERENCE_POLICIES = ("do_nothing", "end_pose_replay", "replay")
+PLANNER = "sim_planner"
+REPLAY_PROTOCOLS = ("from_source",)  # where replaying a source's commands starts from the source's state
 BASELINE = "baseline"
-NON_LEARNED = (BASELINE, *REFERENCE_POLICIES)  # what the baseline stage evaluates: <name>-<material>
+NON_LEARNED = (BASELINE, *REFERENCE_POLICIES, PLANNER)  # what the baseline stage evaluates: <name>-<material>
 
 
 class Policy(Protocol):
@@ -144,15 +152,15 @@ def train_run_id(info: Mapping[str, Any]) -> str | None:
 
 
 class DiminishingRigidityPolicy:
-    """Berenson's servo as a policy: (B, 78) observations -> (B, 6) desired poses."""
+    """Berenson's servo as a policy: (B, 78) observations -> (B, 6) desired poses (unlimited: the
+    command layer limits them, as every policy's)."""
 
-    def __init__(self, cfg: BaselineConfig, workspace: Workspace, period_s: float) -> None:
-        self.cfg, self.workspace, self.period_s = cfg, workspace, period_s
+    def __init__(self, cfg: BaselineConfig, period_s: float) -> None:
+        self.cfg, self.period_s = cfg, period_s
 
     def act(self, goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """One observation's desired poses, clipped to the workspace, in action order."""
-        new_left, new_right = servo_step(goal, shape, left, right, self.cfg, self.period_s)
-        return poses_to_action(self.workspace.clip_pose(new_left, "left"), self.workspace.clip_pose(new_right, "right"))
+        """One observation's desired poses, in action order."""
+        return poses_to_action(*servo_step(goal, shape, left, right, self.cfg, self.period_s))
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         obs = split_observation(check_batch(observations, "baseline"))
@@ -162,8 +170,8 @@ class DiminishingRigidityPolicy:
         return np.stack([self.act(obs.goal[i], obs.shape[i], obs.left[i], obs.right[i]) for i in range(n)])
 
 
-def make_baseline_policy(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float) -> DiminishingRigidityPolicy:
-    return DiminishingRigidityPolicy(cfg, workspace, 1.0 / policy_rate_hz)
+def make_baseline_policy(cfg: BaselineConfig, policy_rate_hz: float) -> DiminishingRigidityPolicy:
+    return DiminishingRigidityPolicy(cfg, 1.0 / policy_rate_hz)
 
 
 def do_nothing(observations: np.ndarray) -> np.ndarray:
@@ -204,6 +212,36 @@ class EndPoseReplay:
         return self._actions[self.goal_index(goals.reshape(len(goals), SHAPE_DIM))].copy()
 
 
+class ReplayPolicy:
+    """Reference policy: the active goal's source episode's recorded commands, at their recorded times.
+
+    At each query it returns the command the source episode had at the same time since its start (the
+    last 10 Hz frame at or before it; after the episode, its last command). Told about each goal by
+    ``start_goal``; needs the goal's ``commands`` (test goals have them)."""
+
+    def __init__(self, policy_rate_hz: float) -> None:
+        self.period_s = 1.0 / policy_rate_hz
+        self._commands: np.ndarray | None = None
+        self._episode = -1
+        self._query = 0
+
+    def start_goal(self, goal: Goal, robot: Any, hold_s: float) -> None:
+        if goal.commands is None or len(goal.commands) == 0:
+            raise PolicyError(f"replay: the goal of episode {goal.episode} has no recorded commands")
+        self._commands, self._episode, self._query = np.asarray(goal.commands, dtype=np.float64), goal.episode, 0
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        obs = check_batch(observations, "replay")
+        if self._commands is None:
+            raise PolicyError("replay: queried before its goal was set (start_goal)")
+        if len(obs) != 1:
+            raise PolicyError(f"replay: one observation per query, got {len(obs)}")
+        t = self._query * self.period_s
+        self._query += 1
+        row = max(int(np.searchsorted(self._commands[:, 0] - self._commands[0, 0], t + 1e-9, side="right")) - 1, 0)
+        return self._commands[row, 1:][None].copy()
+
+
 # What a source adds to its metrics from its own scores: (metrics, evaluate section) -> entries.
 ResultsInfo = Callable[[Mapping[str, Any], EvaluateConfig], Mapping[str, Any]]
 
@@ -218,6 +256,7 @@ class PolicySource:
     make: Callable[[Sequence[Goal]], Policy]
     info: Mapping[str, Any] = field(default_factory=dict)
     results_info: ResultsInfo | None = None
+    protocols: tuple[str, ...] | None = None  # the protocols it runs (None: the evaluation's)
 
 
 def end_pose_reachability(metrics: Mapping[str, Any], cfg: EvaluateConfig) -> dict[str, Any]:
@@ -246,11 +285,18 @@ class _Trained:
 @dataclass(frozen=True)
 class _Baseline:
     cfg: BaselineConfig
-    workspace: Workspace
     policy_rate_hz: float
 
     def __call__(self, pool: Sequence[Goal]) -> Policy:
-        return make_baseline_policy(self.cfg, self.workspace, self.policy_rate_hz)
+        return make_baseline_policy(self.cfg, self.policy_rate_hz)
+
+
+@dataclass(frozen=True)
+class _Replay:
+    policy_rate_hz: float
+
+    def __call__(self, pool: Sequence[Goal]) -> Policy:
+        return ReplayPolicy(self.policy_rate_hz)
 
 
 def _do_nothing(pool: Sequence[Goal]) -> Policy:
@@ -268,23 +314,25 @@ def trained_source(run: str, model: Path, material: str, model_info: Mapping[str
     return PolicySource(run, material, _Trained(Path(model)), info)
 
 
-def baseline_source(cfg: BaselineConfig, workspace: Workspace, policy_rate_hz: float, material: str) -> PolicySource:
+def baseline_source(cfg: BaselineConfig, policy_rate_hz: float, material: str) -> PolicySource:
     """Berenson's servo as ``baseline-<material>``; metrics record its config."""
     return PolicySource(
         f"baseline-{material}",
         material,
-        _Baseline(cfg, workspace, policy_rate_hz),
+        _Baseline(cfg, policy_rate_hz),
         {"baseline": to_dict(cfg)},
     )
 
 
-def reference_source(name: str, material: str) -> PolicySource:
-    """``do_nothing`` or ``end_pose_replay`` as ``<name>-<material>``."""
+def reference_source(name: str, material: str, policy_rate_hz: float = 2.0) -> PolicySource:
+    """``do_nothing``, ``end_pose_replay`` or ``replay`` (``from_source`` only) as ``<name>-<material>``."""
     makers: dict[str, Callable[[Sequence[Goal]], Policy]] = {
         "do_nothing": _do_nothing,
         "end_pose_replay": EndPoseReplay,
+        "replay": _Replay(policy_rate_hz),
     }
     if name not in makers:
         raise PolicyError(f"unknown reference policy {name!r} (known: {', '.join(REFERENCE_POLICIES)})")
     results = end_pose_reachability if name == "end_pose_replay" else None
-    return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name}, results)
+    protocols = REPLAY_PROTOCOLS if name == "replay" else None
+    return PolicySource(f"{name}-{material}", material, makers[name], {"reference": name}, results, protocols)

@@ -13,17 +13,18 @@ leaves the chord by the tolerance on both sides, else *convex* (+x) or
 *concave*. S-shapes are in the pool (the single protocol runs them) but in no
 balanced sequence. A goal also carries the gripper poses measured at the last
 frame of its source episode (``end_left`` / ``end_right``), which the
-end-pose-replay reference policy commands. Episode ids are the collection order
+end-pose replay reference policy commands, the source's commanded poses at 10 Hz
+(``commands``, which the replay reference sends) and its duration. Episode ids are the collection order
 (ingest numbers episodes as they were recorded).
 
-A balanced class with fewer goals than the pattern needs is an error, or,
-with ``class_shortfall: s_shape_stand_in`` (the default), the S-shapes
+A balanced class with fewer goals than the pattern needs is an error (the
+default), or, with ``class_shortfall: s_shape_stand_in``, the S-shapes
 nearest to that class stand in for it (:func:`class_distance`; for
 *straight*, the smallest largest excursion from the chord), each marked
-``stands_for`` in the logs and metrics. Why: the default collection never
-ends straight (the grippers stay <= 0.545 m apart on a 0.55 m rope, so the
-rope sags >= 3 cm from its chord), and a pool without straight goals would
-otherwise stop every evaluation.
+``stands_for`` in the logs and metrics. The default collection has a share
+of stretch episodes (``collect.p_stretch``) that end straight in the sense of
+:func:`pipeline.core.shape.shape_class` with ``straight_sag_m``, so its pools
+need no stand-ins.
 
 Protocols (names in :data:`~pipeline.evaluation.config.PROTOCOLS`)
 ------------------------------------------------------------------
@@ -43,10 +44,25 @@ Protocols (names in :data:`~pipeline.evaluation.config.PROTOCOLS`)
   permutation of that set. Robot mode runs the first
   ``n_random_sequences_robot`` of the same sequences.
 * ``single`` (:func:`make_single_sequences`): every goal of the pool (S-shapes
-  too) alone from the straight start, in collection order, held
-  ``single_hold_s`` (15 s: the timing law's 0.02 m/s restarts at every 2 Hz
-  query, so a 5 s hold ends short of a far goal). It separates reachability
-  from sequencing; robot mode runs the first ``n_single_goals_robot``.
+  too) alone from the rig's start, in collection order, held
+  ``single_hold_s`` (15 s: at the motion law's 0.02 m/s a 5 s hold ends short
+  of a far goal). It separates reachability from sequencing; robot mode runs
+  the first ``n_single_goals_robot``.
+* ``from_source`` (:func:`make_from_source_sequences`, sim only): the first
+  ``n_from_source_goals`` goals in collection order, each alone from its
+  source episode's recorded start state (the rig snapshot collection saved at
+  the end of the episode before it, ``episode_XXXXXX.state.npz`` in the raw
+  folder, or the rig's start for a session's first episode), held the source
+  episode's duration + ``from_source_margin_s``. Every goal is reachable by
+  construction: replaying the source's recorded commands from that state
+  reproduces it (the ``replay`` reference).
+
+Every sequence starts at the rig's start (:meth:`pipeline.rig.robot.SimRig.reset_start`:
+straight, the grippers at the stretch limit, settled: a state collection
+visits) unless it names a recorded start. Every sequence runs
+``rollout_seeds`` times (:func:`with_rollout_seeds`): seed 0 as is, seed r > 0
+with a small perturbation of the start (``perturb_qvel``), so that every
+policy, deterministic or not, carries the simulator's sensitivity.
 
 Sequences depend only on the pool and the config, so every policy, the
 baseline and the reference policies face the same ones.
@@ -56,8 +72,10 @@ Light on purpose (numpy and pyarrow): scoring, viz and the report import it.
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +87,7 @@ from pipeline.core.shape import N_POINTS, S_SHAPE_RATIO, chord_excursions, shape
 from pipeline.dataset.episodes import TRACKED_EPISODE_SCHEMA, SchemaError, column_array, episode_path, read_info, read_table
 from pipeline.evaluation.config import (
     CLASSES,
+    FROM_SOURCE,
     GOAL_CLASSES,
     GOAL_SPLITS,
     INVERSION,
@@ -92,6 +111,10 @@ class Goal:
     end_left: np.ndarray | None = None  # (x, y, yaw) measured at the episode's last frame
     end_right: np.ndarray | None = None
     stands_for: str | None = None  # the balanced class an S-shape stands in for (class_shortfall)
+    commands: np.ndarray | None = field(
+        default=None, compare=False
+    )  # (T, 7): [t_s, xl, yl, xr, yr, yaw_l, yaw_r] per 10 Hz frame
+    duration_s: float | None = None  # the source episode's length (its last frame's time + one frame)
 
 
 def check_shape(values: Any, what: str) -> np.ndarray:
@@ -112,13 +135,18 @@ def make_goal(
     end_left: np.ndarray | None = None,
     end_right: np.ndarray | None = None,
     s_shape_ratio: float = S_SHAPE_RATIO,
+    sag_m: float = 0.0,
 ) -> Goal:
     q = check_shape(shape, what)
-    return Goal(episode, q, shape_class(q, straight_tol_m, s_shape_ratio), signed_bow(q), end_left, end_right)
+    return Goal(episode, q, shape_class(q, straight_tol_m, s_shape_ratio, sag_m), signed_bow(q), end_left, end_right)
 
 
 def load_goal_pool(
-    tracked_dir: Path, straight_tol_m: float, split: str = "test", s_shape_ratio: float = S_SHAPE_RATIO
+    tracked_dir: Path,
+    straight_tol_m: float,
+    split: str = "test",
+    s_shape_ratio: float = S_SHAPE_RATIO,
+    sag_m: float = 0.0,
 ) -> list[Goal]:
     """The goals of a split's episodes of a tracked folder, by episode id.
 
@@ -150,17 +178,21 @@ def load_goal_pool(
             raise EvaluationError(f"goal of {split} episode {k}: {exc}") from exc
         if table.num_rows == 0:
             raise EvaluationError(f"{path}: {split} episode {k} has no frames, so no goal")
-        goals.append(
-            make_goal(
-                k,
-                column_array(table, "goal")[-1],
-                straight_tol_m,
-                f"{path} (goal of {split} episode {k})",
-                column_array(table, "pose_left")[-1],
-                column_array(table, "pose_right")[-1],
-                s_shape_ratio,
-            )
+        goal = make_goal(
+            k,
+            column_array(table, "goal")[-1],
+            straight_tol_m,
+            f"{path} (goal of {split} episode {k})",
+            column_array(table, "pose_left")[-1],
+            column_array(table, "pose_right")[-1],
+            s_shape_ratio,
+            sag_m,
         )
+        times = np.asarray(table.column("timestamp").to_numpy(), dtype=np.float64)
+        cmd_l, cmd_r = column_array(table, "cmd_left"), column_array(table, "cmd_right")
+        commands = np.column_stack([times, cmd_l[:, :2], cmd_r[:, :2], cmd_l[:, 2], cmd_r[:, 2]])
+        step = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
+        goals.append(replace(goal, commands=commands, duration_s=float(times[-1] - times[0] + step)))
     return goals
 
 
@@ -179,25 +211,29 @@ def selection_split(tracked_dir: Path) -> str:
     return "val" if split.get("val") else "train"
 
 
-def sequence_name(kind: str, index: int) -> str:
-    """``paper``, ``inversion``, or ``random_000`` / ``single_000`` (their indices start at 1)."""
-    return kind if kind in (PAPER, INVERSION) else f"{kind}_{index - 1:03d}"
+def sequence_name(kind: str, index: int, rollout_seed: int = 0) -> str:
+    """``paper``, ``inversion``, or ``random_000`` / ``single_000`` / ``from_source_000`` (their indices
+    start at 1); rollout seed r > 0 adds ``_r<r>``."""
+    base = kind if kind in (PAPER, INVERSION) else f"{kind}_{index - 1:03d}"
+    return f"{base}_r{rollout_seed}" if rollout_seed else base
 
 
 @dataclass(frozen=True)
 class SequenceSpec:
     """One test sequence: goals in order, their hold, and the protocol it belongs to."""
 
-    kind: str  # the protocol: "paper" | "inversion" | "random" | "single"
-    index: int  # 0 for paper and inversion, 1.. within random and single (the log's episode id)
+    kind: str  # the protocol: one of PROTOCOLS
+    index: int  # 0 for paper and inversion, 1.. within random, single and from_source (the log's episode id)
     goals: tuple[Goal, ...]
     set_index: int | None = None
     order_index: int | None = None
     hold_s: float = 5.0  # each goal is held this long
+    start_state: Path | None = None  # a recorded rig snapshot to start from (from_source); None: the rig's start
+    rollout_seed: int = 0  # 0: as is; r > 0: the start perturbed (pipeline.evaluation.rollout.perturbation_seed)
 
     @property
     def name(self) -> str:
-        return sequence_name(self.kind, self.index)
+        return sequence_name(self.kind, self.index, self.rollout_seed)
 
 
 def class_distance(goal: Goal, cls: str) -> float:
@@ -277,10 +313,61 @@ def make_single_sequences(pool: Sequence[Goal], cfg: EvaluateConfig, n_goals: in
     return [SequenceSpec(SINGLE, i + 1, (g,), hold_s=cfg.single_hold_s) for i, g in enumerate(ordered)]
 
 
-def make_sequences(
-    pool: Sequence[Goal], cfg: EvaluateConfig, mode: str, protocols: Sequence[str] | None = None
+def source_start(raw_dir: Path, episode: int) -> Path | None:
+    """The recorded start of ``episode``: the snapshot saved at the end of the episode before it in the same
+    session (``<raw_dir>/episode_XXXXXX.state.npz``), or ``None`` (the rig's start) for a session's first episode."""
+    raw_dir = Path(raw_dir)
+    manifest = raw_dir / "collect.json"
+    try:
+        sessions = json.loads(manifest.read_text())["sessions"]
+        firsts = {int(s["first_episode"]) for s in sessions}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise EvaluationError(f"{manifest}: no usable sessions list for the from_source protocol ({exc})") from exc
+    if episode in firsts:
+        return None
+    path = raw_dir / f"episode_{episode - 1:06d}.state.npz"
+    if not path.is_file():
+        raise EvaluationError(f"{path}: the recorded start of episode {episode} (from_source protocol) is missing")
+    return path
+
+
+def from_source_hold_s(goal: Goal, cfg: EvaluateConfig) -> float:
+    """The source episode's duration + ``from_source_margin_s``, up to a whole policy query."""
+    if goal.duration_s is None:
+        raise EvaluationError(f"goal of episode {goal.episode}: no source duration for the from_source protocol")
+    return math.ceil((goal.duration_s + cfg.from_source_margin_s) * cfg.policy_rate_hz - 1e-9) / cfg.policy_rate_hz
+
+
+def make_from_source_sequences(
+    pool: Sequence[Goal], cfg: EvaluateConfig, n_goals: int, raw_dir: Path | None
 ) -> list[SequenceSpec]:
-    """The sequences of ``protocols`` (default: ``cfg.protocols``), in :data:`PROTOCOLS` order."""
+    """The first ``n_goals`` goals in collection order, each alone from its source episode's recorded start."""
+    ordered = sorted(pool, key=lambda g: g.episode)[:n_goals]
+    if not ordered:
+        return []
+    if raw_dir is None:
+        raise ConfigError("the from_source protocol needs the raw folder of the goals' collection (--raw)")
+    return [
+        SequenceSpec(FROM_SOURCE, i + 1, (g,), hold_s=from_source_hold_s(g, cfg), start_state=source_start(raw_dir, g.episode))
+        for i, g in enumerate(ordered)
+    ]
+
+
+def with_rollout_seeds(specs: Sequence[SequenceSpec], n_seeds: int) -> list[SequenceSpec]:
+    """Each sequence once per rollout seed 0..n_seeds-1 (seed-major: every seed-0 run first)."""
+    return [replace(spec, rollout_seed=r) for r in range(n_seeds) for spec in specs]
+
+
+def make_sequences(
+    pool: Sequence[Goal],
+    cfg: EvaluateConfig,
+    mode: str,
+    protocols: Sequence[str] | None = None,
+    raw_dir: Path | None = None,
+    rollout_seeds: int | None = None,
+) -> list[SequenceSpec]:
+    """The sequences of ``protocols`` (default: ``cfg.protocols``), in :data:`PROTOCOLS` order, each
+    under ``rollout_seeds`` rollout seeds (default: ``cfg.n_rollout_seeds(mode, "test")``)."""
     wanted = cfg.protocols if protocols is None else tuple(protocols)
     unknown = [p for p in wanted if p not in PROTOCOLS]
     if unknown:
@@ -290,8 +377,10 @@ def make_sequences(
         INVERSION: lambda: [make_inversion_sequence(pool, cfg)],
         RANDOM: lambda: make_random_sequences(pool, cfg, cfg.n_random(mode)),
         SINGLE: lambda: make_single_sequences(pool, cfg, cfg.n_single(mode, len(pool))),
+        FROM_SOURCE: lambda: make_from_source_sequences(pool, cfg, cfg.n_from_source(mode, len(pool)), raw_dir),
     }
-    return [spec for p in PROTOCOLS if p in wanted for spec in makers[p]()]
+    specs = [spec for p in PROTOCOLS if p in wanted for spec in makers[p]()]
+    return with_rollout_seeds(specs, cfg.n_rollout_seeds(mode, "test") if rollout_seeds is None else rollout_seeds)
 
 
 def stand_ins(sequences: Sequence[SequenceSpec]) -> list[dict[str, Any]]:

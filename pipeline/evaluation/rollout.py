@@ -1,13 +1,19 @@
 """Rolling a policy out on a robot through a test sequence, recorded as one MCAP log.
 
-Each sequence starts with the DLO stretched along the ``x = start_x_m``
-(0.5 m) line (:meth:`EvalRobot.reset_straight`), where tracking is
-initialised. Its goals follow without a reset, each held the sequence's
-``hold_s`` (5 s; ``single_hold_s`` for the single protocol).
-The policy is queried at ``policy_rate_hz`` (2 Hz); its 6-D action
-``[xl, yl, xr, yr, yaw_l, yaw_r]`` becomes the new desired gripper poses
-(:meth:`EvalRobot.send_desired`), which the 50 Hz trajectory generator +
-controller inside the robot track.
+Each sequence starts from the rig's start (:meth:`EvalRobot.reset`: the DLO
+straight along ``x = rig.start_x_m``, the grippers at the stretch limit,
+settled) or from a recorded start state (the ``from_source`` protocol), where
+tracking is initialised; rollout seed r > 0 then perturbs the start
+(:func:`perturbation_rng`, ``evaluate.perturb_qvel``). Its goals follow
+without a reset, each held the sequence's ``hold_s`` (5 s; ``single_hold_s``
+for the single protocol). The policy is queried at ``policy_rate_hz`` (2 Hz);
+a policy with a ``start_goal(goal, robot, hold_s)`` method (the replay
+reference, the simulator planner) is told when each goal becomes active. Its
+6-D action ``[xl, yl, xr, yr, yaw_l, yaw_r]`` passes the command layer
+(:mod:`pipeline.rig.command`: workspace, stretch limit; the same for every
+policy) and becomes the new desired gripper poses
+(:meth:`EvalRobot.send_desired`), which the robot's motion law and 50 Hz
+controller track. The logged command is the limited one.
 
 The current shape q^c of each observation comes from a :class:`ShapeSource`:
 the simulator's state in sim mode (:class:`GroundTruthSource`), or camera
@@ -24,8 +30,8 @@ frames (``camera_rate_hz``) when the shape source needs them or
 ``sim_log_camera`` is set. Events on the events topic (JSON, each with
 ``episode`` = sequence index):
 
-* ``{"type": "start", "sequence": "paper"|"inversion"|"random"|"single",
-  "set": s, "order": o, "policy": ..., "material": ..., "eval_mode":
+* ``{"type": "start", "sequence": <protocol>, "set": s, "order": o,
+  "rollout_seed": r, "policy": ..., "material": ..., "eval_mode":
   "sim"|"robot", "mode": "evaluate", "hold_s": ..., "policy_rate_hz": ...}``
 * ``{"type": "goal", "index": j, "source_episode": k, "curvature": c,
   "shape": [36 values]}`` when goal j becomes active (plus ``"stands_for":
@@ -53,11 +59,12 @@ import cv2
 import numpy as np
 
 from pipeline.core.mdp import ACTION_DIM, make_observation
-from pipeline.core.workspace import Workspace, action_to_poses
-from pipeline.evaluation.config import EvaluateConfig, EvaluationError, PolicyError
+from pipeline.core.workspace import action_to_poses
+from pipeline.evaluation.config import PROTOCOLS, EvaluateConfig, EvaluationError, PolicyError
 from pipeline.evaluation.policies import Policy
 from pipeline.evaluation.protocol import SequenceSpec, check_shape
 from pipeline.rawlog.contract import LogConfig, LogWriter
+from pipeline.rig.command import CommandLayer
 from pipeline.rig.robot import RobotObservation
 from pipeline.rig.sim import CameraConfig, SimUnstableError
 
@@ -66,7 +73,10 @@ if TYPE_CHECKING:
 
 
 class EvalRobot(Protocol):
-    """A :class:`pipeline.rig.robot.Robot` that can also be brought to the straight start."""
+    """A :class:`pipeline.rig.robot.Robot` that can also be brought to a sequence's start.
+
+    ``reset(None)`` is the rig's start; a path is a recorded snapshot (simulated rigs only).
+    A simulated rig also has ``perturb(rng, sigma)`` (rollout seeds > 0)."""
 
     def observe(self, with_camera: bool = False) -> RobotObservation: ...
 
@@ -74,7 +84,7 @@ class EvalRobot(Protocol):
 
     def wait(self, duration_s: float) -> None: ...
 
-    def reset_straight(self, x_m: float = 0.5) -> None: ...
+    def reset(self, start_state: Path | None = None) -> None: ...
 
 
 class OnlineTracker(Protocol):
@@ -117,8 +127,13 @@ class NoisyDepthRobot:
     def wait(self, duration_s: float) -> None:
         self.robot.wait(duration_s)
 
-    def reset_straight(self, x_m: float = 0.5) -> None:
-        self.robot.reset_straight(x_m)
+    def reset(self, start_state: Path | None = None) -> None:
+        self.robot.reset(start_state)
+
+    def perturb(self, rng: np.random.Generator, sigma: float) -> None:
+        perturb = getattr(self.robot, "perturb", None)
+        if perturb is not None:
+            perturb(rng, sigma)
 
 
 class ShapeSource(Protocol):
@@ -200,13 +215,18 @@ class RolloutContext:
 
     cfg: EvaluateConfig
     log_cfg: LogConfig
-    workspace: Workspace
+    layer: CommandLayer
     policy_name: str
     material: str
     mode: str
     camera: CameraConfig
     ground_truth: Callable[[], np.ndarray] | None = None  # (K, 3) centreline, sim only
     pose_z_m: float = 0.0
+
+
+def perturbation_rng(cfg: EvaluateConfig, spec: SequenceSpec) -> np.random.Generator:
+    """The start perturbation of rollout seed r > 0: ``default_rng([evaluate.seed, protocol, sequence index, r])``."""
+    return np.random.default_rng([cfg.seed, PROTOCOLS.index(spec.kind), spec.index, spec.rollout_seed])
 
 
 def _check_action(action: Any, what: str) -> np.ndarray:
@@ -264,6 +284,7 @@ class SequenceLogger:
                 "sequence": spec.kind,
                 "set": spec.set_index,
                 "order": spec.order_index,
+                "rollout_seed": spec.rollout_seed,
                 "policy": ctx.policy_name,
                 "material": ctx.material,
                 "eval_mode": ctx.mode,
@@ -282,10 +303,23 @@ def run_sequence(
     ticks_per_camera = int(round(log_cfg.rate_hz / log_cfg.camera_rate_hz))
     camera = source.needs_camera or (ctx.mode == "sim" and cfg.sim_log_camera)
     dt_s = 1.0 / log_cfg.rate_hz
-    robot.reset_straight(cfg.start_x_m)
+    try:
+        robot.reset(spec.start_state)
+    except SimUnstableError as exc:
+        raise EvaluationError(
+            f"{spec.name} sequence, at its start: simulation became unstable ({exc}); no metrics written"
+        ) from exc
+    if spec.rollout_seed > 0 and cfg.perturb_qvel > 0:
+        perturb = getattr(robot, "perturb", None)
+        if perturb is None:
+            raise EvaluationError(
+                f"{spec.name}: rollout seed {spec.rollout_seed} needs a robot that can be perturbed (a simulated rig)"
+            )
+        perturb(perturbation_rng(cfg, spec), cfg.perturb_qvel)
     obs = robot.observe(with_camera=camera)
     first_shape = source.start(obs)
-    cmd = (ctx.workspace.clip_pose(obs.left_pose, "left"), ctx.workspace.clip_pose(obs.right_pose, "right"))
+    cmd = ctx.layer.apply(obs.left_pose, obs.right_pose)
+    start_goal = getattr(policy, "start_goal", None)
     with LogWriter(log_path, log_cfg) as writer:
         log = SequenceLogger(writer, ctx, spec.index)
         log.start(obs, spec)
@@ -304,13 +338,14 @@ def run_sequence(
                     **({"stands_for": goal.stands_for} if goal.stands_for else {}),
                 },
             )
+            if start_goal is not None:
+                start_goal(goal, robot, spec.hold_s)
             for _ in range(cfg.queries(spec.hold_s)):
                 where = f"{spec.name} sequence, policy step {step} (goal {j}, test episode {goal.episode}, t={obs.time_s:.2f} s)"
                 observation = make_observation(goal.shape, source.current(), obs.left_pose, obs.right_pose)
                 action = _check_action(policy(observation[None]), where)
-                left, right = action_to_poses(action)
-                robot.send_desired(left, right)
-                cmd = (ctx.workspace.clip_pose(left, "left"), ctx.workspace.clip_pose(right, "right"))
+                cmd = ctx.layer.apply(*action_to_poses(action))
+                robot.send_desired(*cmd)
                 log.event(_t_ns(obs), {"type": "target", "left": cmd[0].tolist(), "right": cmd[1].tolist()})
                 for _ in range(ticks_per_query):
                     try:

@@ -70,6 +70,7 @@ class SequenceLog:
     tracked_shapes: np.ndarray | None = None
     camera_times_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     camera_jpegs: list[bytes] = field(default_factory=list)
+    rollout_seed: int = 0
 
     @property
     def name(self) -> str:
@@ -175,6 +176,7 @@ def read_sequence_log(path: Path, log_cfg: LogConfig, with_images: bool = False)
         policy=start.get("policy"),
         material=start.get("material"),
         eval_mode=start.get("eval_mode"),
+        rollout_seed=int(start.get("rollout_seed", 0)),
         start_ns=int(start["_t"]),
         end_ns=end_ns,
         goals=goals,
@@ -235,6 +237,7 @@ class SequenceScore:
     source: str
     path: Path
     goals: tuple[GoalScore, ...]
+    rollout_seed: int = 0
 
     @property
     def rmse(self) -> np.ndarray:
@@ -249,12 +252,16 @@ def _sample_at(times_ns: np.ndarray, shapes: np.ndarray, t_ns: int, what: str) -
 
 
 def score_sequence(
-    log: SequenceLog, straight_tol_m: float, source: str | None = None, s_shape_ratio: float = S_SHAPE_RATIO
+    log: SequenceLog,
+    straight_tol_m: float,
+    source: str | None = None,
+    s_shape_ratio: float = S_SHAPE_RATIO,
+    sag_m: float = 0.0,
 ) -> SequenceScore:
     """Eq. (2) RMSE of each goal against the last shape at or before its window's end."""
 
     def classify(shape: np.ndarray) -> str:
-        return shape_class(shape, straight_tol_m, s_shape_ratio)
+        return shape_class(shape, straight_tol_m, s_shape_ratio, sag_m)
 
     source = source or log.default_source
     series = log.shapes(source)
@@ -283,7 +290,7 @@ def score_sequence(
                 stands_for=w.stands_for,
             )
         )
-    return SequenceScore(log.kind, log.index, log.set_index, log.order_index, source, log.path, tuple(scores))
+    return SequenceScore(log.kind, log.index, log.set_index, log.order_index, source, log.path, tuple(scores), log.rollout_seed)
 
 
 # What the stage passes in to draw an evaluation (pipeline.edges.rerun_viz.write_evaluation_rrd).

@@ -18,9 +18,9 @@ w_r]``). The gripper twists are the damped least-squares solution
 
 saturated per gripper at ``max_speed_mps`` / ``max_yaw_rate_rps``,
 integrated over one policy period (``1 / evaluate.policy_rate_hz``) from the
-measured poses, kept from overstretching (grippers at most
-``max_gripper_distance_m`` apart, Berenson's stretching constraint) and
-clipped to the safe workspace.
+measured poses. Berenson's stretching constraint and the safe workspace are
+the command layer's (:mod:`pipeline.rig.command`), which every policy's
+actions pass: the servo has no private limit.
 
 Units: ``k`` is per metre, as ``d`` is in metres. The paper uses ``k = 1``
 after a non-exhaustive tuning, but with d in metres exp(-1 * 0.55) = 0.58 at
@@ -84,7 +84,6 @@ class BaselineConfig:
     damping: float = 0.05  # damped least-squares lambda (m): regularises the near-collinear translation columns
     max_speed_mps: float = 0.05  # per-gripper translational speed limit of the servo command
     max_yaw_rate_rps: float = 0.3  # per-gripper yaw-rate limit of the servo command
-    max_gripper_distance_m: float = 0.53  # stretching constraint (below the 0.55 m DLO length)
     tuning: BaselineGrid = BaselineGrid()  # the grid stages/tune_baseline.py tunes k and gain on, over selection goals
 
     def with_gains(self, k: float, gain: float) -> BaselineConfig:
@@ -97,7 +96,6 @@ class BaselineConfig:
         check_range(self.damping, f"{prefix}.damping", lo=0.0, hi=10.0)
         check_range(self.max_speed_mps, f"{prefix}.max_speed_mps", lo=1e-4, hi=10.0)
         check_range(self.max_yaw_rate_rps, f"{prefix}.max_yaw_rate_rps", lo=1e-4, hi=100.0)
-        check_range(self.max_gripper_distance_m, f"{prefix}.max_gripper_distance_m", lo=0.01, hi=10.0)
 
 
 def geodesic_distances(shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,22 +137,10 @@ def servo_twists(goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: n
     return u
 
 
-def limit_stretch(left: np.ndarray, right: np.ndarray, max_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Pull the grippers towards their midpoint when they would overstretch the DLO."""
-    left, right = left.copy(), right.copy()
-    chord = right[:2] - left[:2]
-    dist = float(np.linalg.norm(chord))
-    if dist > max_distance_m:
-        mid = 0.5 * (left[:2] + right[:2])
-        half = 0.5 * max_distance_m * chord / dist
-        left[:2], right[:2] = mid - half, mid + half
-    return left, right
-
-
 def servo_step(
     goal: np.ndarray, shape: np.ndarray, left: np.ndarray, right: np.ndarray, cfg: BaselineConfig, period_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The servo's next gripper poses: the twists integrated over one policy period
-    from the measured poses, then kept from overstretching (not yet workspace-clipped)."""
+    """The servo's next gripper poses: the twists integrated over one policy period from the
+    measured poses (the command layer limits them, as every policy's)."""
     u = servo_twists(goal, shape, left, right, cfg)
-    return limit_stretch(left + u[:3] * period_s, right + u[3:] * period_s, cfg.max_gripper_distance_m)
+    return left + u[:3] * period_s, right + u[3:] * period_s

@@ -108,7 +108,7 @@ def tune_baseline(
     split = selection_split(Path(tracked))
     for k, gain in cfg.tuning.points():
         name = point_name(k, gain)
-        source = baseline_source(cfg.with_gains(k, gain), cfgs.rig.workspace, cfgs.evaluate.policy_rate_hz, material)
+        source = baseline_source(cfg.with_gains(k, gain), cfgs.evaluate.policy_rate_hz, material)
         points_dir = None if work_dir is None else Path(work_dir) / name
         score = score_on_selection_goals(source, tracked, cfgs, points_dir, evaluate, split)
         episodes = score["goal_episodes"]

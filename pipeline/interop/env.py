@@ -110,7 +110,7 @@ class DloShapeEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         super().reset(seed=seed)
-        self.rig.reset_straight(0.5)
+        self.rig.reset_start()
         if options and "goal" in options:
             self._goal = np.asarray(options["goal"], dtype=np.float64).reshape(SHAPE_DIM)
         elif self.goals is not None:

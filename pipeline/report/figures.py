@@ -23,8 +23,9 @@
   as whiskers) vs the baseline;
 * ``performance_profile.png`` (:func:`plot_profile`): the share of
   (seed, goal) pairs of the paper protocol with RMSE ≤ τ, over a τ grid, per
-  method: a plain performance profile (Agarwal et al. 2021, without
-  rliable's bootstrap bands).
+  method, with 95% bootstrap bands: the performance profile of Agarwal et
+  al. 2021, by rliable (:func:`pipeline.report.rliable_view.performance_profile`,
+  the same numbers as Table I's ``rliable.paper.profile``).
 
 :func:`per_goal_rows`, :func:`profile_rows` and :func:`rmse_step_rows` are
 the numbers these three draw, which ``plots/`` also writes for ``dvc plots``.
@@ -47,6 +48,7 @@ import numpy as np
 
 from pipeline.evaluation.config import PAPER
 from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, reference_name
+from pipeline.report.rliable_view import performance_profile
 from pipeline.report.stats import GoalMatrix
 from pipeline.report.table1 import METHOD_LABELS, METHODS, method_matrices, method_runs
 from pipeline.report.tables import SweepPoint, axis_label, sweep_points
@@ -254,7 +256,6 @@ def plot_training_curves(data: ReportData) -> bytes:
 
 
 GOAL_PROTOCOL = PAPER  # the per-goal bars and the profile: Table I's headline protocol, goals in sequence order
-PROFILE_POINTS = 101  # τ grid: 0 to just above the largest RMSE of any method
 
 
 def _method_matrix(data: ReportData, material: str, method: str) -> GoalMatrix | None:
@@ -299,14 +300,19 @@ def per_goal_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
     return rows
 
 
+def _profile(data: ReportData, material: str) -> tuple[dict[str, list[float]], dict[str, dict[str, list[float | None]]]]:
+    """rliable's performance profile of every method on :data:`GOAL_PROTOCOL` and its 95% bands (``report`` reps, seed)."""
+    matrices = {m: _method_matrix(data, material, m) for m in METHODS}
+    return performance_profile(matrices, data.cfg.n_bootstrap, data.cfg.bootstrap_seed)
+
+
 def profile_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
-    """The performance profile of each method: ``{tau, <method>: share of (seed, goal) RMSEs <= tau}`` per τ."""
-    values = {m: x.values.ravel() for m in METHODS if (x := _method_matrix(data, material, m)) is not None}
-    if not values:
+    """The performance profile of each method: ``{tau, <method>: share of (seed, goal) RMSEs <= tau}`` per τ (rliable)."""
+    profile, _ = _profile(data, material)
+    methods = [m for m in profile if m != "tau"]
+    if not methods:
         return []
-    top = max(float(v.max()) for v in values.values())
-    taus = np.linspace(0.0, top * 1.02, PROFILE_POINTS)
-    return [{"tau": round(float(t), 6), **{m: float((v <= t).mean()) for m, v in values.items()}} for t in taus]
+    return [{"tau": t, **{m: profile[m][i] for m in methods}} for i, t in enumerate(profile["tau"])]
 
 
 def rmse_step_rows(data: ReportData, material: str) -> list[dict[str, Any]]:
@@ -404,24 +410,29 @@ def plot_per_goal(data: ReportData) -> bytes:
 
 
 def plot_profile(data: ReportData) -> bytes:
-    """Per material: the share of (seed, goal) RMSEs ≤ τ for each method (higher and further left is better)."""
+    """Per material: the share of (seed, goal) RMSEs ≤ τ for each method with rliable's 95% bootstrap band
+    (higher and further left is better)."""
     materials = list(data.cfg.rl_groups)
     fig = _figure(4.6 * len(materials) + 0.5, 3.8)
     axes = fig.subplots(1, len(materials), squeeze=False)[0]
     for ax, material in zip(axes, materials, strict=True):
-        rows = profile_rows(data, material)
-        if not rows:
+        profile, bands = _profile(data, material)
+        methods = [m for m in METHODS if m in profile]
+        if not methods:
             _placeholder(ax, f"{material}: no usable {GOAL_PROTOCOL}-protocol evaluation")
             continue
-        taus = [r["tau"] for r in rows]
-        for i, method in enumerate(m for m in METHODS if m in rows[0]):
-            ax.step(taus, [r[method] for r in rows], where="post", color=f"C{i}", label=METHOD_LABELS[method])
+        taus = profile["tau"]
+        for i, method in enumerate(methods):
+            ax.step(taus, profile[method], where="post", color=f"C{i}", label=METHOD_LABELS[method])
+            lo, hi = (np.array([np.nan if v is None else v for v in bands[method][k]]) for k in ("lo", "hi"))
+            ax.fill_between(taus, lo, hi, step="post", color=f"C{i}", alpha=0.18, lw=0)
         ax.set_xlabel("τ: RMSE threshold (m)")
         ax.set_ylabel("share of goals with RMSE ≤ τ")
         ax.set_ylim(-0.02, 1.02)
         ax.set_title(f"{material}: performance profile ({GOAL_PROTOCOL} protocol, seeds × goals)", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, frameon=False, loc="lower right")
+    fig.suptitle("rliable performance profiles; shaded: 95% stratified bootstrap band over seeds", fontsize=9)
     return _png(fig)
 
 
@@ -445,8 +456,8 @@ FIGURE_FILES = {
 
 
 def sweep_references(data: ReportData, material: str) -> list[tuple[str, Evaluation | Missing]]:
-    """The baseline and reference-policy columns of a Fig. 5 panel."""
-    names = {"baseline": baseline_name(material), **{r: reference_name(r, material) for r in REFERENCES}}
+    """The baseline and reference-policy columns of a Fig. 5 panel (those with paper numbers: not the from_source-only ones)."""
+    names = {"baseline": baseline_name(material), **{r: reference_name(r, material) for r in REFERENCES if r in REFERENCE_LABELS}}
     return [(REFERENCE_LABELS[k], data.evaluation(name)) for k, name in names.items()]
 
 

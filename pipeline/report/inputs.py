@@ -87,6 +87,7 @@ class GoalResult:
     sequence: str
     position: int
     rmse_m: float
+    rollout_seed: int = 0  # evaluations before rollout seeds: 0
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,14 @@ def _goal_results(value: Any) -> tuple[GoalResult, ...] | None:
         if v is None or not isinstance(g.get("episode"), int):
             return None
         out.append(
-            GoalResult(int(g["episode"]), str(g.get("class", "?")), str(g.get("sequence", "?")), int(g.get("position", 0)), v)
+            GoalResult(
+                int(g["episode"]),
+                str(g.get("class", "?")),
+                str(g.get("sequence", "?")),
+                int(g.get("position", 0)),
+                v,
+                int(g.get("rollout_seed", 0)),
+            )
         )
     return tuple(out)
 
@@ -221,13 +229,31 @@ def read_evaluation(path: Path, name: str, material: str, mode: str) -> Evaluati
     data = read_json(path)
     if isinstance(data, Missing):
         return data
-    for key in ("material", "rmse_per_shape", *EVAL_STAT_KEYS):
+    protocols = data.get("protocols")
+    # A reference that runs only from_source (replay, sim_planner) has no paper headline.
+    no_paper = "rmse_per_shape" not in data and isinstance(protocols, dict) and bool(protocols) and "paper" not in protocols
+    for key in ("material",) if no_paper else ("material", "rmse_per_shape", *EVAL_STAT_KEYS):
         if key not in data:
             return Missing(Path(path), f"missing key {key!r}")
     if data["material"] != material:
         return Missing(Path(path), f"material is {data['material']!r}, expected {material!r}")
     if "mode" in data and data["mode"] != mode:
         return Missing(Path(path), f"mode is {data['mode']!r}, expected {mode!r}")
+    if no_paper:
+        notes_only: list[str] = []
+        return Evaluation(
+            name=name,
+            path=Path(path),
+            material=material,
+            rmse_per_shape=(),
+            random=None,
+            inversion_success=None,
+            final_shapes=(),
+            protocols=_protocols(data, (), notes_only),
+            reachability=None,
+            stand_ins=(),
+            notes=tuple(notes_only),
+        )
     per_shape = data["rmse_per_shape"]
     values = [number(v) for v in per_shape] if isinstance(per_shape, list) else []
     if not values or any(v is None for v in values):
@@ -369,7 +395,7 @@ class ReportData:
         return sum(not isinstance(v, Missing) for g in groups for v in g.values())
 
 
-REFERENCES = ("do_nothing", "end_pose_replay")  # pipeline.evaluation.policies.REFERENCE_POLICIES
+REFERENCES = ("do_nothing", "end_pose_replay", "replay", "sim_planner")  # the baseline stage's other policies
 
 
 def baseline_name(material: str) -> str:

@@ -9,6 +9,9 @@
           <protocol>: {"mean", "std", "min", "max", "ci95": [lo, hi], "n_seeds", "n_goals",
                        "share_of_do_nothing_removed"}},
       "rl_minus_baseline": {<protocol>: {"mean", "ci95", "n_goals", "n_seeds", "share_of_goals_better"}},
+      "rliable": {<protocol>: {"iqm": {<method>: {"value", "ci95", "n_runs", "n_goals"}},
+                               "probability_of_improvement": {"rl_vs_baseline": {"value", "ci95", "n_goals", "n_runs"}},
+                               "profile": {"tau": [...], <method>: [...]}, "profile_ci95": {<method>: {"lo", "hi"}}}},
       "reachability": {"tol_m", "protocol", "n_goals", "n_reachable", "unreachable", "goals",
                        "per_protocol": {<protocol>: {"n_goals", "n_unreachable"}}},
       "stand_ins": [{"episode", "stands_for"}],
@@ -30,8 +33,14 @@ pools exactly the runs of its train group's ``selection.json``
 goals; ``rl_selection`` is that file's record, ``alpha`` null and the RL
 cells missing, with the file and the reason under ``missing.rl``, when it is
 absent or invalid); the baseline and the reference policies are
-deterministic (one seed).
-:func:`table1_rows` and :func:`render_table1_md` show the same.
+deterministic (one seed). ``rliable`` is a second view of the same
+matrices by the rliable library (:mod:`pipeline.report.rliable_view`): per
+protocol the IQM of each method's RMSE with a stratified bootstrap interval,
+the probability that RL's RMSE is lower than the baseline's, and the
+performance profile; the mean and its two-way interval stay the primary
+statistic.
+:func:`table1_rows` and :func:`render_table1_md` show the same
+(:func:`rliable_rows`: the IQM and P(improvement), a table of their own).
 """
 
 from __future__ import annotations
@@ -41,11 +50,19 @@ from typing import Any
 
 from pipeline.evaluation.config import PROTOCOLS
 from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, missing_text, reference_name
+from pipeline.report.rliable_view import rliable_view
 from pipeline.report.selection import RlChoice, group_runs
 from pipeline.report.stats import GoalMatrix, cell_stats, goal_matrix, paired_difference
 
-METHODS = ("rl", "baseline", "do_nothing", "end_pose_replay")
-METHOD_LABELS = {"rl": "RL", "baseline": "Baseline", "do_nothing": "Do nothing", "end_pose_replay": "End-pose replay"}
+METHODS = ("rl", "baseline", "do_nothing", "end_pose_replay", "replay", "sim_planner")
+METHOD_LABELS = {
+    "rl": "RL",
+    "baseline": "Baseline",
+    "do_nothing": "Do nothing",
+    "end_pose_replay": "End-pose replay",
+    "replay": "Replay (from_source)",
+    "sim_planner": "Sim planner (from_source)",
+}
 
 
 def method_runs(data: ReportData, material: str, choice: RlChoice | Missing) -> dict[str, list[str]]:
@@ -96,10 +113,14 @@ def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, G
             missing.append(str(ev))
         else:
             usable.append(ev)
-    matrices = {
-        p: goal_matrix({ev.name: [(g.episode, g.rmse_m) for g in ev.protocols[p]] for ev in usable if p in ev.protocols})
-        for p in PROTOCOLS
-    }
+    # One row per (evaluation, rollout seed): the bootstrap resamples training runs and rollout seeds alike.
+    matrices = {}
+    for p in PROTOCOLS:
+        rows: dict[str, list[tuple[int, float]]] = {}
+        for ev in usable:
+            for g in ev.protocols.get(p, ()):
+                rows.setdefault(f"{ev.name}#r{g.rollout_seed}", []).append((g.episode, g.rmse_m))
+        matrices[p] = goal_matrix(rows)
     return matrices, usable, missing
 
 
@@ -157,10 +178,13 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
             entry["rl_minus_baseline"][p] = {"mean": None, "ci95": None, "n_goals": 0, "n_seeds": None}
         else:
             entry["rl_minus_baseline"][p] = paired_difference(rl, base, cfg.n_bootstrap, cfg.bootstrap_seed)
+    entry["rliable"] = {
+        p: rliable_view({m: matrices[m][p] for m in METHODS}, cfg.n_bootstrap, cfg.bootstrap_seed) for p in PROTOCOLS
+    }
     entry["reachability"] = _reachability(usable["end_pose_replay"], matrices)
     stand_ins = {(s.get("episode"), s.get("stands_for")) for evs in usable.values() for ev in evs for s in ev.stand_ins}
     entry["stand_ins"] = [{"episode": k, "stands_for": c} for k, c in sorted(stand_ins, key=str)]
-    order = ("runs", "rl_selection", *METHODS, "rl_minus_baseline", "reachability", "stand_ins", "missing")
+    order = ("runs", "rl_selection", *METHODS, "rl_minus_baseline", "rliable", "reachability", "stand_ins", "missing")
     return {k: entry[k] for k in order}
 
 
@@ -209,6 +233,42 @@ def table1_rows(e: Mapping[str, Any]) -> list[list[str]]:
     return rows
 
 
+RLIABLE_NOTE = (
+    "rliable (second view): IQM of RMSE (m) [95% stratified bootstrap CI: runs resampled within each goal] "
+    "(runs × goals; one run has nothing to resample); P(RL better): the probability that an RL run's RMSE "
+    "is below the baseline's on a goal, averaged over their common goals [95% CI] (0.5: no difference)."
+)
+
+
+def rliable_text(d: Mapping[str, Any] | None, digits: int, interval: bool = True) -> str:
+    """``0.021 [0.017, 0.026]`` of an IQM or P(improvement) entry (``interval``: with its CI), or "missing"."""
+    if not d or d.get("value") is None:
+        return "missing"
+    ci = d.get("ci95")
+    bounds = f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if interval and ci and None not in ci else ""
+    return f"{d['value']:.{digits}f}{bounds}"
+
+
+def rliable_rows(e: Mapping[str, Any]) -> list[list[str]]:
+    """One material's rliable rows: each method's IQM, then P(RL better than the baseline); header TABLE1_HEADER."""
+    view = e.get("rliable") or {}
+    rows = []
+    for method in METHODS:
+        cells = []
+        for p in PROTOCOLS:
+            d = ((view.get(p) or {}).get("iqm") or {}).get(method)
+            if not d:
+                cells.append(rliable_text(d, 3))
+            elif d["n_runs"] == 1:  # nothing to resample: the interval is the point
+                cells.append(rliable_text(d, 3, interval=False) + f" (1 run × {plural(d['n_goals'], 'goal')}, no interval)")
+            else:
+                cells.append(rliable_text(d, 3) + f" ({d['n_runs']} runs × {plural(d['n_goals'], 'goal')})")
+        rows.append([f"{METHOD_LABELS[method]} IQM", *cells])
+    pair = [((view.get(p) or {}).get("probability_of_improvement") or {}).get("rl_vs_baseline") for p in PROTOCOLS]
+    rows.append(["P(RL better than baseline)", *(rliable_text(d, 2) for d in pair)])
+    return rows
+
+
 def reachability_text(e: Mapping[str, Any]) -> str:
     reach = e.get("reachability")
     if not reach:
@@ -244,6 +304,15 @@ def render_table1_md(table: Mapping[str, Any], mode: str) -> str:
         ]
         if e.get("stand_ins"):
             lines.append("stand-ins: " + ", ".join(f"episode {s['episode']} for {s['stands_for']}" for s in e["stand_ins"]))
+        if e.get("rliable"):
+            lines += [
+                "",
+                RLIABLE_NOTE,
+                "",
+                "| " + " | ".join(TABLE1_HEADER) + " |",
+                "|" + "---|" * len(TABLE1_HEADER),
+                *("| " + " | ".join(row) + " |" for row in rliable_rows(e)),
+            ]
         missing = [f"- {material} {method}: {why}" for method, why in e["missing"].items()]
         if missing:
             lines += ["", "Missing:", *missing]

@@ -161,7 +161,7 @@ def _run_row(data: ReportData, name: str, run: RunSpec | None) -> dict[str, Any]
         row.update(dict.fromkeys(("rmse", "random", "inversion_success")))
     else:
         row["evaluation"] = "ok" + (f" ({'; '.join(ev.notes)})" if ev.notes else "")
-        row["rmse"] = ev.stats()
+        row["rmse"] = ev.stats() if ev.rmse_per_shape else None  # a from_source-only reference has no paper numbers
         row["random"] = ev.random
         row["inversion_success"] = ev.inversion_success
     if run is not None:

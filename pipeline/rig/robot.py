@@ -5,17 +5,33 @@ the logging clocks on one integer step counter, so that 20 Hz logs and 50 Hz
 control ticks land on exact times. It is also the default implementation of
 the :class:`Robot` interface that evaluation talks to; a real rig implements
 the same three calls.
+
+The start (:meth:`SimRig.reset_start`) is a state collection visits: every
+collection session and every evaluation sequence that does not start from a
+recorded state begins with the DLO straight along ``x = start_x_m``, the
+grippers then moved to ``max_gripper_distance_m`` apart (the stretch limit,
+inside the data; the rope is 0.55 m, so straight means 0.55 m apart, which
+no command may reach) and held for ``start_settle_s``. The clock is then 0.
+
+Snapshots (:meth:`SimRig.snapshot` / :meth:`SimRig.restore`) carry the
+physics state (with the solver's warm start), both arms' controller state and
+the step counter, so that a restored rig continues bit for bit as the
+original did: collection resumes from them, the ``from_source`` protocol
+starts from a test episode's recorded start, and the simulator planner rolls
+candidates out on copies of the live state.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from pipeline.core.config import ConfigError
+from pipeline.core.config import ConfigError, check_range
 from pipeline.core.workspace import Workspace
+from pipeline.rig.command import CommandLayer
 from pipeline.rig.control import ArmController, ControlConfig
 from pipeline.rig.sim import DloSim, SimConfig, make_sim
 
@@ -26,9 +42,26 @@ SIDES = ("left", "right")
 class RigConfig:
     workspace: Workspace = field(default_factory=Workspace)
     control: ControlConfig = field(default_factory=ControlConfig)
+    max_gripper_distance_m: float = 0.545  # the command layer's stretch limit (< the 0.55 m DLO)
+    start_x_m: float = 0.5  # the start: the DLO straight along this line ...
+    start_settle_s: float = 1.0  # ... grippers at the stretch limit, held this long
 
     def validate(self, prefix: str) -> None:
-        pass
+        check_range(self.max_gripper_distance_m, f"{prefix}.max_gripper_distance_m", lo=0.01, hi=10.0)
+        check_range(self.start_x_m, f"{prefix}.start_x_m", lo=-10.0, hi=10.0)
+        check_range(self.start_settle_s, f"{prefix}.start_settle_s", lo=0.0, hi=60.0)
+
+    def command_layer(self) -> CommandLayer:
+        return CommandLayer(self.workspace, self.max_gripper_distance_m)
+
+
+@dataclass(frozen=True)
+class RigSnapshot:
+    """A rig's whole state: physics (:meth:`DloSim.get_state`), each arm's controller rows, the step counter."""
+
+    sim_state: np.ndarray
+    arms: dict[str, np.ndarray]  # side -> ArmController.state()
+    step_count: int
 
 
 @dataclass
@@ -65,26 +98,66 @@ class SimRig:
         self.steps_per_tick = int(round(steps))
         self.timestep_s = sim_cfg.timestep_s
         self.step_count = 0
+        self.clock_origin = 0  # step_count at time 0 (a restored rig keeps its control phase)
+        self.layer = rig_cfg.command_layer()
         self.arms = {side: ArmController(rig_cfg.control, rig_cfg.workspace, side, self.sim.gripper_pose(side)) for side in SIDES}
+        self._start: RigSnapshot | None = None
+        self._loaded: dict[str, RigSnapshot] = {}  # start_state file -> its snapshot
 
     @property
     def time_s(self) -> float:
-        return self.step_count * self.timestep_s
+        return (self.step_count - self.clock_origin) * self.timestep_s
 
     def time_ns(self) -> int:
-        return int(round(self.step_count * self.timestep_s * 1e9))
+        return int(round((self.step_count - self.clock_origin) * self.timestep_s * 1e9))
 
     def reset_straight(self, x_m: float = 0.5) -> None:
-        """The straight start, with the rig clock back at 0: what follows does not depend on what came before."""
+        """The DLO straight along ``x = x_m``, grippers at its ends (0.55 m apart), clock at 0: not a start
+        (no command may reach it); :meth:`reset_start` begins from it."""
         self.sim.reset_straight(x_m)
-        self.step_count = 0
+        self.step_count = self.clock_origin = 0
         for side in SIDES:
             self.arms[side] = ArmController(self.cfg.control, self.cfg.workspace, side, self.sim.gripper_pose(side))
 
-    def sync_arms_from_sim(self) -> None:
-        """Re-seat the controllers on the sim's gripper poses (after set_state)."""
+    def reset_start(self) -> None:
+        """The start every session and sequence begins from (module docstring); computed once per rig."""
+        if self._start is None:
+            self.reset_straight(self.cfg.start_x_m)
+            left, right = self.layer.apply(self.sim.gripper_pose("left"), self.sim.gripper_pose("right"))
+            for side, pose in (("left", left), ("right", right)):
+                self.sim.set_gripper_pose(side, pose)
+                self.arms[side] = ArmController(self.cfg.control, self.cfg.workspace, side, pose)
+            self.advance(int(round(self.cfg.start_settle_s / self.timestep_s)))
+            self.step_count = self.clock_origin = 0
+            self._start = self.snapshot()
+        self.restore(self._start)
+
+    def reset(self, start_state: Path | None = None) -> None:
+        """A sequence's start: the rig's start, or the snapshot file ``start_state`` (clock at 0)."""
+        if start_state is None:
+            self.reset_start()
+            return
+        key = str(start_state)
+        if key not in self._loaded:
+            self._loaded[key] = load_snapshot(Path(start_state))
+        self.restore(self._loaded[key], zero_clock=True)
+
+    def perturb(self, rng: np.random.Generator, sigma: float) -> None:
+        """Add N(0, sigma) to every velocity DOF of the DLO (m/s and rad/s): a rollout seed's perturbation."""
+        self.sim.perturb_velocity(rng, sigma)
+
+    def snapshot(self) -> RigSnapshot:
+        return RigSnapshot(self.sim.get_state(), {side: self.arms[side].state() for side in SIDES}, self.step_count)
+
+    def restore(self, snap: RigSnapshot, zero_clock: bool = True) -> None:
+        """Put the rig in ``snap``'s state; with ``zero_clock`` its time starts at 0 (the control phase is kept)."""
+        self.sim.set_state(snap.sim_state)
+        self.step_count = int(snap.step_count)
+        self.clock_origin = self.step_count if zero_clock else 0
         for side in SIDES:
-            self.arms[side] = ArmController(self.cfg.control, self.cfg.workspace, side, self.sim.gripper_pose(side))
+            arm = ArmController(self.cfg.control, self.cfg.workspace, side, self.sim.gripper_pose(side))
+            arm.set_state(snap.arms[side])
+            self.arms[side] = arm
 
     # -- Robot interface ---------------------------------------------------------
     def observe(self, with_camera: bool = False) -> RobotObservation:
@@ -93,12 +166,11 @@ class SimRig:
             rgb, depth = self.sim.render_rgbd()
         return RobotObservation(self.time_s, self.arms["left"].pose.copy(), self.arms["right"].pose.copy(), rgb, depth)
 
-    def send_desired(self, left: np.ndarray, right: np.ndarray, durations_s: tuple[float, float] | None = None) -> float:
-        """New desired poses; trajectories restart from current pose/velocity. Returns the longer duration."""
-        t = self.time_s
-        dl = self.arms["left"].set_target(left, t, None if durations_s is None else durations_s[0])
-        dr = self.arms["right"].set_target(right, t, None if durations_s is None else durations_s[1])
-        return max(dl, dr)
+    def send_desired(self, left: np.ndarray, right: np.ndarray) -> float:
+        """New desired poses, through the command layer (idempotent: the caller may have applied it).
+        Returns the longer travel time of the two references."""
+        left, right = self.layer.apply(left, right)
+        return max(self.arms["left"].set_target(left), self.arms["right"].set_target(right))
 
     def wait(self, duration_s: float) -> None:
         self.advance(int(round(duration_s / self.timestep_s)))
@@ -115,11 +187,9 @@ class SimRig:
             self.step_count = nxt
 
     def _control_tick(self) -> None:
-        t = self.time_s
         for side in SIDES:
             arm = self.arms[side]
-            cmd = arm.update(t)
-            self.sim.set_gripper_pose(side, arm.integrate(cmd))
+            self.sim.set_gripper_pose(side, arm.integrate(arm.update()))
 
     def measured_poses(self) -> tuple[np.ndarray, np.ndarray]:
         return self.arms["left"].pose.copy(), self.arms["right"].pose.copy()
@@ -128,5 +198,22 @@ class SimRig:
         return self.arms["left"].desired.copy(), self.arms["right"].desired.copy()
 
     def motion_done(self) -> bool:
-        t = self.time_s
-        return all(self.arms[s].motion_done(t) for s in SIDES)
+        return all(self.arms[s].motion_done() for s in SIDES)
+
+
+def save_snapshot(path: Path, snap: RigSnapshot) -> None:
+    """``snap`` as an ``.npz`` (``sim_state``, ``step_count``, ``arm_left``, ``arm_right``), renamed into place."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, sim_state=snap.sim_state, step_count=snap.step_count, **{f"arm_{side}": snap.arms[side] for side in SIDES})  # type: ignore[arg-type]
+    tmp.replace(path)
+
+
+def load_snapshot(path: Path) -> RigSnapshot:
+    """The snapshot :func:`save_snapshot` wrote (plain arrays only: nothing in it is unpickled)."""
+    with np.load(Path(path), allow_pickle=False) as saved:
+        return RigSnapshot(
+            np.asarray(saved["sim_state"], dtype=np.float64),
+            {side: np.asarray(saved[f"arm_{side}"], dtype=np.float64) for side in SIDES},
+            int(saved["step_count"]),
+        )

@@ -288,6 +288,11 @@ class DloSim:
         self.data.mocap_quat[:] = np.asarray(state[size + 3 * nm : size + 7 * nm]).reshape(nm, 4)
         mujoco.mj_forward(self.model, self.data)
 
+    def perturb_velocity(self, rng: np.random.Generator, sigma: float) -> None:
+        """N(0, sigma) on every DOF velocity (the DLO is the model's only jointed body), then forward."""
+        self.data.qvel[:] += rng.normal(0.0, sigma, self.model.nv)
+        mujoco.mj_forward(self.model, self.data)
+
     # -- grippers ----------------------------------------------------------
     def set_gripper_pose(self, side: str, pose: np.ndarray) -> None:
         """Command a gripper's (x, y, yaw). The mocap body moves kinematically."""

@@ -31,6 +31,7 @@ from pipeline.core.config import Params, check, check_name, shown
 from pipeline.dataset.relabel import AugmentConfig, check_ratio
 from pipeline.edges.cli import make_parser, run_stage
 from pipeline.evaluation.config import EvaluateConfig
+from pipeline.evaluation.planner import PlannerConfig
 from pipeline.evaluation.servo import BaselineConfig
 from pipeline.ingest.config import IngestConfig
 from pipeline.rawlog.contract import LogConfig
@@ -54,6 +55,7 @@ SECTIONS: dict[str, type] = {
     "train": TrainConfig,
     "evaluate": EvaluateConfig,
     "baseline": BaselineConfig,
+    "planner": PlannerConfig,
     "report": ReportConfig,
 }
 
