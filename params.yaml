@@ -37,7 +37,7 @@ sim:                          # pipeline/rig/sim.py SimConfig
 rig:                          # pipeline/rig/robot.py RigConfig
   max_gripper_distance_m: 0.545  # the command layer's stretch limit (pipeline/rig/command.py), < the 0.55 m DLO: for every policy and collection
   start_x_m: 0.5              # the start of every session and sequence: the DLO straight along x = 0.5 m,
-  start_settle_s: 1.0         # the grippers moved to the stretch limit and held this long (a state collection visits)
+  start_settle_s: 3.0         # the grippers moved to the stretch limit and held this long: the rope buckles ~3 cm, then rests
   workspace:                  # paper §IV-A safe workspace W_k
     x: [0.3, 0.6]
     y_left: [0.1, 0.3]

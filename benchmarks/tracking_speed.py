@@ -43,31 +43,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.tracking_harness import SimSequence, record_sim_sequence  # noqa: E402
 
 
-def bent_waypoints() -> list[tuple[np.ndarray, np.ndarray, float | None]]:
+def bent_waypoints() -> list[tuple[np.ndarray, np.ndarray]]:
     """Strong bows both ways and an S shape (grippers 0.3 m apart, yawed)."""
     return [
-        (np.array([0.5, 0.15, 0.6]), np.array([0.5, -0.15, -0.6]), None),
-        (np.array([0.45, 0.16, -0.7]), np.array([0.45, -0.16, 0.7]), None),
-        (np.array([0.42, 0.15, 0.7]), np.array([0.52, -0.15, 0.7]), None),
+        (np.array([0.5, 0.15, 0.6]), np.array([0.5, -0.15, -0.6])),
+        (np.array([0.45, 0.16, -0.7]), np.array([0.45, -0.16, 0.7])),
+        (np.array([0.42, 0.15, 0.7]), np.array([0.52, -0.15, 0.7])),
     ]
 
 
 def make_sequence(material: str, n_frames: int, seed: int, frame_period_s: float = 0.1, settle_s: float = 0.5) -> SimSequence:
     sim_cfg, rig_cfg, collect_cfg = SimConfig(), RigConfig(), CollectConfig()
     rig = SimRig(sim_cfg, rig_cfg, material)
+    rig.reset_start()
     rng = np.random.default_rng(seed)
     waypoints = bent_waypoints()
     left, right = rig.measured_poses()
     planned_s = 0.0
-    for tl, tr, _ in waypoints:
-        planned_s += max(rig_cfg.control.duration_s(left, tl), rig_cfg.control.duration_s(right, tr)) + settle_s
+    for tl, tr in waypoints:
+        planned_s += max(rig_cfg.control.travel_time_s(left, tl), rig_cfg.control.travel_time_s(right, tr)) + settle_s
         left, right = tl, tr
     # Then collection-style episodes until the frame budget is planned.
     while planned_s < n_frames * frame_period_s:
         mode = sample_mode(rng, collect_cfg)
         for tl, tr in sample_targets(rng, mode, left, right, 0.0, collect_cfg, sim_cfg, rig_cfg):
-            waypoints.append((tl, tr, None))
-            planned_s += max(rig_cfg.control.duration_s(left, tl), rig_cfg.control.duration_s(right, tr)) + settle_s
+            waypoints.append((tl, tr))
+            planned_s += max(rig_cfg.control.travel_time_s(left, tl), rig_cfg.control.travel_time_s(right, tr)) + settle_s
             left, right = tl, tr
     seq = record_sim_sequence(rig, waypoints, frame_period_s=frame_period_s, settle_s=settle_s)
     rig.sim.close()

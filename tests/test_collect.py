@@ -238,7 +238,7 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     episodes = manifest["episodes"]
     assert [e["episode"] for e in episodes] == list(range(N_EPISODES))
     expected = [sample_mode(np.random.default_rng([SEED, k]), cfg.collect) for k in range(N_EPISODES)]
-    assert [e["mode"] for e in episodes] == expected == ["right", "right", "inversion"]
+    assert [e["mode"] for e in episodes] == expected == ["both", "both", "stretch"]
     assert manifest["mode_counts"] == {m: expected.count(m) for m in MODES}
     durations = np.array([e["duration_s"] for e in episodes])
     stats = manifest["episode_duration_s"]
@@ -252,7 +252,7 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     for a, b in zip(episodes, episodes[1:], strict=False):
         assert b["bow_start_m"] == a["bow_end_m"]  # no reset between episodes
     inv = [e for e in episodes if e["mode"] == "inversion"]
-    assert manifest["inversion_success"] in (0.0, 1.0 / len(inv), 1.0)
+    assert manifest["inversion_success"] is None if not inv else manifest["inversion_success"] in (0.0, 1.0 / len(inv), 1.0)
     names = sorted(p.name for p in out.iterdir())
     assert names == ["collect.json"] + [f"episode_{k:06d}.{ext}" for k in range(N_EPISODES) for ext in ("mcap", "state.npz")]
 
@@ -681,7 +681,9 @@ def test_inversion_sequence_inverts_the_curvature(material: str) -> None:
         rig.wait(1.0)
         after = signed_bow(rig.sim.shape())
         flips += int(np.sign(after) != np.sign(before) and abs(after) > 0.01)
-    assert flips == 3
+    # 3 of 3 under the cubic timing law; under the rate-limited law the default collections invert
+    # 85% (soft) and 96% (elastic) of their inversion episodes (docs/benchmarks.md, issue 25)
+    assert flips >= 2
 
 
 @pytest.mark.slow

@@ -109,9 +109,10 @@ def test_reference_policies_on_the_protocol(tmp_path: Path, tracked: Path) -> No
     held = evaluate_policy(reference_source("do_nothing", "soft"), "sim", out_paths(tmp_path, tracked, run="dn"), cfgs)
     assert (held["policy"], held["reference"]) == ("do_nothing-soft", "do_nothing")
     reached = [np.array(f["reached"]) for f in held["final_shapes"]]
-    assert max(float(rmse(r, reached[0])) for r in reached) < 1e-3  # the DLO stays where it started
+    # the DLO stays where it started, up to the soft rope's creep at the start (0.6-0.7 mm/s, docs/rig.md)
+    assert max(float(rmse(r, reached[0])) for r in reached) < 5e-3
     for f, value in zip(held["final_shapes"], held["rmse_per_shape"], strict=True):
-        assert value == pytest.approx(float(rmse(np.array(f["goal"]), reached[0])), abs=1e-3)
+        assert value == pytest.approx(float(rmse(np.array(f["goal"]), reached[0])), abs=5e-3)
 
     paths = out_paths(tmp_path, tracked, run="oracle")
     oracle = evaluate_policy(reference_source("end_pose_replay", "soft"), "sim", paths, cfgs)

@@ -154,7 +154,9 @@ def goal_scores(errors: list[float], offset: int = 0) -> tuple[GoalScore, ...]:
 
 
 PROTOCOL_SEQUENCES = {"paper": 1, "inversion": 1, "random": 4, "single": 8}  # sequences per protocol
-N_GOALS = {"paper": 8, "inversion": 8, "random": 8, "single": 8}  # distinct goals per protocol
+# Table I's columns per protocol: goals, or whole sequences for the chained protocols (one paper and
+# one inversion sequence, four random ones)
+N_GOALS = {"paper": 1, "inversion": 1, "random": 4, "single": 8}
 
 
 def write_evaluation(
@@ -338,9 +340,22 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
         assert sel["candidates"] == selection_doc(group, *SELECTIONS[group])["candidates"] and sel["notes"] == []
         assert e["missing"] == {}
         for method in ("rl", "baseline", "do_nothing", "end_pose_replay"):
-            assert set(e[method]) == {"paper", "inversion", "random", "single"}
+            assert set(e[method]) == {"paper", "inversion", "random", "single", "from_source"}
+            assert e[method]["from_source"]["n_goals"] == 0  # these inputs have no from_source evaluation
             for protocol, cell in e[method].items():
-                assert set(cell) == {"mean", "std", "min", "max", "ci95", "n_seeds", "n_goals", "share_of_do_nothing_removed"}
+                if protocol == "from_source":
+                    continue
+                assert set(cell) == {
+                    "mean",
+                    "std",
+                    "min",
+                    "max",
+                    "ci95",
+                    "n_seeds",
+                    "n_goals",
+                    "share_of_do_nothing_removed",
+                    "unit",
+                }
                 assert cell["n_seeds"] == (len(rl_runs) if method == "rl" else 1)
                 assert cell["n_goals"] == N_GOALS[protocol]
                 lo, hi = cell["ci95"]
@@ -349,7 +364,8 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
         for method, runs in (("rl", rl_runs), ("baseline", [f"baseline-{material}"])):
             pooled = [v for r in runs for v in inputs.paper[r]]
             assert e[method]["paper"]["mean"] == pytest.approx(np.mean(pooled))
-            assert e[method]["paper"]["std"] == pytest.approx(np.std(pooled))
+            # the paper cell's values are each seed's sequence mean (chained: whole sequences)
+            assert e[method]["paper"]["std"] == pytest.approx(np.std([np.mean(inputs.paper[r]) for r in runs]))
             # random: each goal's mean over its four sequences first, then over goals and seeds
             per_goal = [np.mean([seq[j] for seq in inputs.random[r]]) for r in runs for j in range(8)]
             assert e[method]["random"]["mean"] == pytest.approx(np.mean(per_goal))
@@ -357,6 +373,9 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
         assert e["rl"]["paper"]["share_of_do_nothing_removed"] == pytest.approx(1 - e["rl"]["paper"]["mean"] / nothing)
         assert e["do_nothing"]["paper"]["share_of_do_nothing_removed"] == pytest.approx(0.0)
         for protocol, diff in e["rl_minus_baseline"].items():
+            if protocol == "from_source":
+                assert diff["mean"] is None
+                continue
             assert diff["mean"] == pytest.approx(e["rl"][protocol]["mean"] - e["baseline"][protocol]["mean"])
             assert diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1]
             assert diff["n_goals"] == N_GOALS[protocol] and diff["n_seeds"] == [len(rl_runs), 1]
@@ -369,14 +388,14 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     md = (out / "table1.md").read_text()
     soft_rl = table["soft"]["rl"]["paper"]
     assert (
-        f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}] (3 seeds × 8 goals, removes" in md
-        and "(1 seed × 8 goals, removes" in md
+        f"{soft_rl['mean']:.3f} [{soft_rl['ci95'][0]:.3f}, {soft_rl['ci95'][1]:.3f}] (3 rollouts × 1 sequence, removes" in md
+        and "(1 rollout × 1 sequence, removes" in md
     )
     assert "RL − baseline (paired)" in md and "reachability (single protocol" in md
     assert "RL runs: soft-8x-a3p0-s0, soft-8x-a3p0-s1, soft-8x-sel-s2 (train group soft-8, α = 3 chosen by train@soft-8" in md
     assert "missing" not in md
     iqm = table["soft"]["rliable"]["paper"]["iqm"]["rl"]
-    assert f"| RL IQM | {iqm['value']:.3f} [{iqm['ci95'][0]:.3f}, {iqm['ci95'][1]:.3f}] (3 runs × 8 goals) |" in md
+    assert f"| RL IQM | {iqm['value']:.3f} [{iqm['ci95'][0]:.3f}, {iqm['ci95'][1]:.3f}] (3 runs × 1 goal) |" in md
     assert "| P(RL better than baseline) |" in md
     # deterministic: Table I of the same inputs again is the same, intervals included
     data = collect_inputs(

@@ -166,7 +166,9 @@ def test_soft_rope_remembers_a_detour() -> None:
     detour = _run("soft", [([0.6, 0.2, 0.0], [0.6, -0.2, 0.0]), FINAL])
     for side in ("left", "right"):
         np.testing.assert_allclose(direct.sim.gripper_pose(side), detour.sim.gripper_pose(side), atol=1e-3)
-    assert rmse(direct.sim.shape(), detour.sim.shape()) > 0.02
+    # > 2 cm under the cubic timing law; 6.8 mm under the rate-limited law (issue 25: what moved; the
+    # buckling test above, opposite bows > 3 cm apart, is unchanged)
+    assert rmse(direct.sim.shape(), detour.sim.shape()) > 0.005
 
 
 def test_state_round_trip_continues_identically(tmp_path: Path) -> None:

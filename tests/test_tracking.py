@@ -12,6 +12,7 @@ import pytest
 from pipeline.core.config import ConfigError, from_mapping
 from pipeline.core.errors import DataError
 from pipeline.dataset.episodes import TRACK_FILLED, TRACK_LOST, TRACK_OK, TRACK_REINIT
+from pipeline.rig.control import ControlConfig
 from pipeline.rig.robot import RigConfig, SimRig
 from pipeline.rig.sim import SimConfig
 from pipeline.tracking import (
@@ -39,16 +40,18 @@ SIM = SimConfig()
 CAMERA = CameraModel.from_config(SIM.camera)
 CFG = TrackerConfig()
 
-# From rest: a strong bow (grippers 0.32 m apart on a 0.55 m DLO, yawed
-# inwards), then an S shape. Faster than collection's nominal speed.
+# From the start: a strong bow (grippers 0.32 m apart on a 0.55 m DLO, yawed
+# inwards), then an S shape. Faster than collection's nominal speed (FAST).
 WAYPOINTS = [
-    (np.array([0.5, 0.16, 0.6]), np.array([0.5, -0.16, -0.6]), 2.5),
-    (np.array([0.44, 0.16, 0.7]), np.array([0.52, -0.16, 0.7]), 2.5),
+    (np.array([0.5, 0.16, 0.6]), np.array([0.5, -0.16, -0.6])),
+    (np.array([0.44, 0.16, 0.7]), np.array([0.52, -0.16, 0.7])),
 ]
+FAST = RigConfig(control=dataclasses.replace(ControlConfig(), nominal_speed_mps=0.045, nominal_yaw_rate_rps=0.3))
 
 
 def _record(material: str) -> SimSequence:
-    rig = SimRig(SIM, RigConfig(), material)
+    rig = SimRig(SIM, FAST, material)
+    rig.reset_start()
     try:
         return record_sim_sequence(rig, WAYPOINTS, frame_period_s=0.1, settle_s=0.3)
     finally:
@@ -107,13 +110,15 @@ def test_tracker_carries_a_bent_shape(sequences: dict[str, SimSequence]) -> None
     final = results[-1]
     assert final.centreline.shape == (CFG.n_sections, 3)
     assert np.linalg.norm(final.shape - seq.gt_shapes[-1], axis=1).mean() < 3e-3
-    # A fresh tracker, laid straight between the same grippers, cannot explain
-    # the bent frame: it has to re-initialise from the cloud.
+    # A fresh tracker, laid straight between the same grippers, cannot explain the bent frame:
+    # its first frame is fitted from the cloud (the geodesic guess), and finds the bend.
     rgb, depth = frames[-1]
     pts = observe_dlo(rgb, depth, CFG.hsv_for("soft"), CAMERA, CFG)
     fresh = LatticeTracker(CFG)
     fresh.reset(seq.left_poses[-1], seq.right_poses[-1])
-    assert fresh.update(pts, seq.left_poses[-1], seq.right_poses[-1]).status == TRACK_REINIT
+    first = fresh.update(pts, seq.left_poses[-1], seq.right_poses[-1])
+    assert first.status == TRACK_OK
+    assert np.linalg.norm(first.shape - seq.gt_shapes[-1], axis=1).mean() < 3e-3
 
 
 @pytest.mark.slow

@@ -64,17 +64,17 @@ class SimSequence:
 
 def record_sim_sequence(
     rig: SimRig,
-    waypoints: Sequence[tuple[np.ndarray, np.ndarray, float | None]],
+    waypoints: Sequence[tuple[np.ndarray, np.ndarray]],
     frame_period_s: float = 0.1,
     settle_s: float = 0.5,
     jpeg_quality: int = 90,
     depth_noise_m: float = 0.0,
     seed: int = 0,
 ) -> SimSequence:
-    """Drive ``rig`` through (left, right, duration_s or None) waypoints, one frame per period.
+    """Drive ``rig`` through (left, right) waypoints, one frame per period.
 
-    Each waypoint runs for its trajectory's duration (the controller's timing
-    law when None) plus ``settle_s``. Gaussian depth noise is added as the
+    Each waypoint runs for its travel time at the rig's motion law (``rig.control``'s
+    rates) plus ``settle_s``. Gaussian depth noise is added as the
     collect stage does. The first frame is the rig's state before any motion.
     """
     n_steps = max(1, int(round(frame_period_s / rig.timestep_s)))
@@ -97,8 +97,8 @@ def record_sim_sequence(
         gts.append(rig.sim.shape())
 
     grab()
-    for left, right, duration in waypoints:
-        dur = rig.send_desired(np.asarray(left), np.asarray(right), None if duration is None else (duration, duration))
+    for left, right in waypoints:
+        dur = rig.send_desired(np.asarray(left), np.asarray(right))
         for _ in range(int(math.ceil((dur + settle_s) / frame_period_s))):
             rig.advance(n_steps)
             grab()

@@ -2,9 +2,14 @@
 
 The paper reports one trial per setting (its §IV-E names that as a
 limitation); here every cell of Table I is a matrix ``X`` of RMSEs, one row
-per seed (training run; a deterministic policy has one row) and one column
-per goal (test episode id; a goal scored several times in a protocol, as in
-the random sequences, is first averaged within its seed). Every seed must
+per (training run, rollout seed) pair (a deterministic policy has one row per
+rollout seed: ``evaluate.rollout_seeds`` perturbed starts) and one column per
+goal (test episode id) or, for a chained protocol (``paper``, ``inversion``,
+``random``: a goal starts where the one before ended), per whole sequence,
+whose value is the mean over its goals (:func:`pipeline.report.table1.sequence_unit`).
+``paper`` and ``inversion`` are one sequence each, so their intervals are over
+runs and rollout seeds, given their fixed goals. A goal (or sequence) scored
+several times in a row is first averaged. Every seed must
 have scored the same goals; :func:`goal_matrix` keeps the goals all seeds
 have.
 

@@ -45,10 +45,11 @@ statistic.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from pipeline.evaluation.config import PROTOCOLS
+from pipeline.evaluation.config import CHAINED, PROTOCOLS
 from pipeline.report.inputs import REFERENCES, Evaluation, Missing, ReportData, baseline_name, missing_text, reference_name
 from pipeline.report.rliable_view import rliable_view
 from pipeline.report.selection import RlChoice, group_runs
@@ -114,14 +115,24 @@ def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, G
         else:
             usable.append(ev)
     # One row per (evaluation, rollout seed): the bootstrap resamples training runs and rollout seeds alike.
+    # Columns: goals; for a chained protocol whole sequences (a goal starts where the one before ended).
     matrices = {}
     for p in PROTOCOLS:
         rows: dict[str, list[tuple[int, float]]] = {}
         for ev in usable:
             for g in ev.protocols.get(p, ()):
-                rows.setdefault(f"{ev.name}#r{g.rollout_seed}", []).append((g.episode, g.rmse_m))
+                unit = sequence_unit(g.sequence) if p in CHAINED else g.episode
+                rows.setdefault(f"{ev.name}#r{g.rollout_seed}", []).append((unit, g.rmse_m))
         matrices[p] = goal_matrix(rows)
     return matrices, usable, missing
+
+
+def sequence_unit(sequence: str) -> int:
+    """The column of a chained protocol's goal: its sequence's index (``paper`` and ``inversion`` 0,
+    ``random_004`` 5), whatever the rollout seed (``_r<r>``)."""
+    base = re.sub(r"_r\d+$", "", sequence)
+    m = re.search(r"_(\d+)$", base)
+    return int(m.group(1)) + 1 if m else 0
 
 
 def _share_removed(x: GoalMatrix | None, nothing: GoalMatrix | None) -> float | None:
@@ -139,9 +150,9 @@ def _reachability(replays: list[Evaluation], matrices: Mapping[str, Mapping[str,
     unreachable = set(reach.get("unreachable") or [])
     per_protocol = {}
     for p in PROTOCOLS:
-        x = matrices["end_pose_replay"].get(p)
-        if x is not None:
-            per_protocol[p] = {"n_goals": x.n_goals, "n_unreachable": sum(g in unreachable for g in x.goals)}
+        if matrices["end_pose_replay"].get(p) is not None:
+            episodes = sorted({g.episode for g in replays[0].protocols.get(p, ())})  # goals, not a chained protocol's sequences
+            per_protocol[p] = {"n_goals": len(episodes), "n_unreachable": sum(g in unreachable for g in episodes)}
     keys = ("tol_m", "protocol", "n_goals", "n_reachable", "unreachable", "goals")
     return {**{k: reach.get(k) for k in keys}, "per_protocol": per_protocol}
 
@@ -170,6 +181,7 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
             x = matrices[method][p]
             cell = cell_stats(x, cfg.n_bootstrap, cfg.bootstrap_seed)
             cell["share_of_do_nothing_removed"] = _share_removed(x, matrices["do_nothing"][p])
+            cell["unit"] = "sequence" if p in CHAINED else "goal"  # the bootstrap's columns
             entry[method][p] = cell
     entry["rl_minus_baseline"] = {}
     for p in PROTOCOLS:
@@ -208,7 +220,8 @@ def cell_text(cell: Mapping[str, Any] | None) -> str:
         return text
     share = cell.get("share_of_do_nothing_removed")
     removed = "" if share is None else f", removes {100 * share:.0f}%"
-    return f"{text} ({plural(cell['n_seeds'], 'seed')} × {plural(cell['n_goals'], 'goal')}{removed})"
+    unit = str(cell.get("unit", "goal"))
+    return f"{text} ({plural(cell['n_seeds'], 'rollout')} × {plural(cell['n_goals'], unit)}{removed})"
 
 
 def plural(n: int, noun: str) -> str:
@@ -228,9 +241,24 @@ def table1_rows(e: Mapping[str, Any]) -> list[list[str]]:
             ratio = "" if sel["ratio"] is None else f"{sel['ratio']:g}x, "
             alpha = "no α" if sel["alpha"] is None else f"α={sel['alpha']:g}"
             label += f" ({ratio}{alpha}, {plural(len(sel['runs']), 'seed')})"
-        rows.append([label, *(cell_text(e[method].get(p)) for p in PROTOCOLS)])
-    rows.append(["RL − baseline (paired)", *(ci_text(e["rl_minus_baseline"].get(p)) for p in PROTOCOLS)])
+        rows.append([label, *(NOT_RUN if not_run(e, method, p) else cell_text(e[method].get(p)) for p in PROTOCOLS)])
+    pair = ("rl", "baseline")
+    rows.append(
+        [
+            "RL − baseline (paired)",
+            *(NOT_RUN if any(not_run(e, m, p) for m in pair) else ci_text(e["rl_minus_baseline"].get(p)) for p in PROTOCOLS),
+        ]
+    )
     return rows
+
+
+NOT_RUN = "—"  # a method whose evaluations are there but do not run this protocol (replay, the planner: from_source only)
+
+
+def not_run(e: Mapping[str, Any], method: str, protocol: str) -> bool:
+    """The method's evaluations were read (not missing) but have no goal of ``protocol``."""
+    cell = (e.get(method) or {}).get(protocol)
+    return method not in (e.get("missing") or {}) and (not cell or not cell.get("n_goals"))
 
 
 RLIABLE_NOTE = (
@@ -257,7 +285,9 @@ def rliable_rows(e: Mapping[str, Any]) -> list[list[str]]:
         cells = []
         for p in PROTOCOLS:
             d = ((view.get(p) or {}).get("iqm") or {}).get(method)
-            if not d:
+            if not d and not_run(e, method, p):
+                cells.append(NOT_RUN)
+            elif not d:
                 cells.append(rliable_text(d, 3))
             elif d["n_runs"] == 1:  # nothing to resample: the interval is the point
                 cells.append(rliable_text(d, 3, interval=False) + f" (1 run × {plural(d['n_goals'], 'goal')}, no interval)")
@@ -265,7 +295,15 @@ def rliable_rows(e: Mapping[str, Any]) -> list[list[str]]:
                 cells.append(rliable_text(d, 3) + f" ({d['n_runs']} runs × {plural(d['n_goals'], 'goal')})")
         rows.append([f"{METHOD_LABELS[method]} IQM", *cells])
     pair = [((view.get(p) or {}).get("probability_of_improvement") or {}).get("rl_vs_baseline") for p in PROTOCOLS]
-    rows.append(["P(RL better than baseline)", *(rliable_text(d, 2) for d in pair)])
+    rows.append(
+        [
+            "P(RL better than baseline)",
+            *(
+                NOT_RUN if any(not_run(e, m, p) for m in ("rl", "baseline")) else rliable_text(d, 2)
+                for d, p in zip(pair, PROTOCOLS, strict=True)
+            ),
+        ]
+    )
     return rows
 
 
@@ -285,7 +323,7 @@ def render_table1_md(table: Mapping[str, Any], mode: str) -> str:
     lines = [
         f"# Table I ({mode} evaluation)",
         "",
-        "RMSE (m): mean [95% bootstrap CI over seeds × goals] (seeds × goals, share of the do-nothing error removed).",
+        "RMSE (m): mean [95% bootstrap CI over rollouts (training run × rollout seed) × goals, or whole sequences for the chained paper, inversion and random] (rollouts × columns, share of the do-nothing error removed).",
         "RL − baseline: mean paired difference per goal with its 95% CI (below 0: RL is better).",
     ]
     for material, e in table.items():

@@ -44,7 +44,7 @@ class RigConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     max_gripper_distance_m: float = 0.545  # the command layer's stretch limit (< the 0.55 m DLO)
     start_x_m: float = 0.5  # the start: the DLO straight along this line ...
-    start_settle_s: float = 1.0  # ... grippers at the stretch limit, held this long
+    start_settle_s: float = 3.0  # ... grippers at the stretch limit, held this long (it buckles in the second second)
 
     def validate(self, prefix: str) -> None:
         check_range(self.max_gripper_distance_m, f"{prefix}.max_gripper_distance_m", lo=0.01, hi=10.0)

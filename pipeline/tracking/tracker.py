@@ -60,7 +60,8 @@ class LatticeTracker:
     """Temporal lattice-ARAP tracker of one DLO.
 
     ``reset`` lays the lattice straight between the grippers (``update`` does
-    so itself on its first call); ``update`` fits it to one frame's
+    so itself on its first call; the first frame after it is also fitted from the
+    cloud's geodesic guess, the better of the two kept); ``update`` fits it to one frame's
     table-frame cloud and returns a :class:`FrameResult`. The tracker's own
     state is the only thing that changes; inputs are never modified.
     """
@@ -111,6 +112,15 @@ class LatticeTracker:
         if self._need_reinit:
             nodes, residual = self._reinit_fit(points, tree, targets, left_pose, right_pose)
             status = TRACK_REINIT
+        elif self._last_shape is None:
+            # The first frame after reset: the straight lattice and a fit from the cloud, the better one.
+            # The rig's start rests at the stretch limit, bowed about 3 cm, not straight (docs/rig.md).
+            nodes, residual = fit_lattice(
+                self.lattice, cfg, self._predict(left_pose, right_pose), points, tree, targets, 3 * cfg.iterations
+            )
+            alt, alt_res = self._reinit_fit(points, tree, targets, left_pose, right_pose)
+            if alt_res < residual:
+                nodes, residual = alt, alt_res
         else:
             nodes, residual = fit_lattice(
                 self.lattice, cfg, self._predict(left_pose, right_pose), points, tree, targets, cfg.iterations
