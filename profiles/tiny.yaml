@@ -36,16 +36,16 @@ evaluate:
   workers: 1   # tiny sequences end before a worker process has started (tests/test_evaluate.py runs 2)
   hold_s: 1.0
   n_shapes: 3
-  # The seed-0 tiny test pools are too small for every class: the tiny sequence uses
-  # the class both hold three of (soft: 5 convex tracked; elastic: 3 convex, 3 concave).
-  sequence_pattern: [convex, convex, convex]
-  straight_tol_m: 0.005
+  # Six test goals per material cannot hold every class, and which ones they hold moves with any
+  # change to the rig: the tiny profile calls every goal straight (within 20 cm of its chord) and
+  # runs straight sequences. Classes are tested in tests/test_evaluation_protocol.py.
+  sequence_pattern: [straight, straight, straight]
+  straight_tol_m: 0.2
   n_random_sequences: 2
   n_random_sequences_robot: 0
   n_single_goals: 2
   n_single_goals_robot: 1
   single_hold_s: 2.0
-  straight_sag_m: 0.0   # the tiny sequence is one class (convex): no straight goal is needed
   n_from_source_goals: 2
   from_source_margin_s: 0.5
   rollout_seeds: 2      # the mechanism at the least cost (the default runs 3)

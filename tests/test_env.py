@@ -9,6 +9,9 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 from gymnasium.utils.env_checker import check_env
 
 from pipeline.core.shape import rmse
@@ -43,7 +46,11 @@ def test_goal_from_options() -> None:
     straight = np.stack([np.full(18, 0.5), np.linspace(0.275, -0.275, 18)], axis=1).ravel()
     obs, _ = env.reset(seed=1, options={"goal": straight})
     assert np.allclose(obs["desired_goal"], straight)
-    assert rmse(straight, obs["achieved_goal"].astype(np.float64)) < 0.005
+    # the env starts where every sequence does: the rig's start (grippers at the stretch limit, bowed ~3 cm)
+    start = SimRig(SimConfig(), RigConfig(), "elastic")
+    start.reset_start()
+    assert rmse(start.sim.shape().ravel(), obs["achieved_goal"].astype(np.float64)) < 1e-6
+    assert 0.01 < rmse(straight, obs["achieved_goal"].astype(np.float64)) < 0.03
     _, _, _, truncated, _ = env.step(env.action_space.sample())
     assert truncated
     env.close()

@@ -395,7 +395,7 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
     assert "RL runs: soft-8x-a3p0-s0, soft-8x-a3p0-s1, soft-8x-sel-s2 (train group soft-8, α = 3 chosen by train@soft-8" in md
     assert "missing" not in md
     iqm = table["soft"]["rliable"]["paper"]["iqm"]["rl"]
-    assert f"| RL IQM | {iqm['value']:.3f} [{iqm['ci95'][0]:.3f}, {iqm['ci95'][1]:.3f}] (3 runs × 1 goal) |" in md
+    assert f"| RL IQM | {iqm['value']:.3f} [{iqm['ci95'][0]:.3f}, {iqm['ci95'][1]:.3f}] (3 runs × 8 goals) |" in md
     assert "| P(RL better than baseline) |" in md
     # deterministic: Table I of the same inputs again is the same, intervals included
     data = collect_inputs(

@@ -261,7 +261,7 @@ GOAL_PROTOCOL = PAPER  # the per-goal bars and the profile: Table I's headline p
 def _method_matrix(data: ReportData, material: str, method: str) -> GoalMatrix | None:
     """Seeds x goals RMSEs of one Table I method on :data:`GOAL_PROTOCOL` (None when none is usable)."""
     names = method_runs(data, material, data.rl_choice(material))[method]
-    return method_matrices(data, names)[0][GOAL_PROTOCOL]
+    return method_matrices(data, names, by_goal=True)[0][GOAL_PROTOCOL]
 
 
 def _goal_order(data: ReportData, material: str) -> list[tuple[int, str]]:

@@ -52,7 +52,7 @@ def _alpha_text(row: Mapping[str, Any]) -> str:
 def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
     out = []
     for r in rows:
-        evaluated = r["rmse"] is not None
+        evaluated = r["rmse"] is not None or str(r.get("evaluation", "")).startswith("ok")
         if "training" not in r:  # a baseline: nothing trained
             train_cells = [""] * 5
         elif r["training"] != "ok":
@@ -73,10 +73,16 @@ def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
                 _alpha_text(r),
                 "" if r["seed"] is None else str(r["seed"]),
                 r["evaluation"],
-                mean_std(r["rmse"], 4) if evaluated else "missing",
-                value_range(r["rmse"], 4) if evaluated else "missing",
-                mean_std(r["random"], 4) if evaluated else "missing",
-                ("n/a" if r["inversion_success"] is None else f"{r['inversion_success']:.2f}") if evaluated else "missing",
+                *(
+                    ["—"] * 4  # a from_source-only reference: no paper or random numbers
+                    if evaluated and r["rmse"] is None
+                    else [
+                        mean_std(r["rmse"], 4) if evaluated else "missing",
+                        value_range(r["rmse"], 4) if evaluated else "missing",
+                        mean_std(r["random"], 4) if evaluated else "missing",
+                        ("n/a" if r["inversion_success"] is None else f"{r['inversion_success']:.2f}") if evaluated else "missing",
+                    ]
+                ),
                 *train_cells,
             ]
         )

@@ -104,8 +104,11 @@ def selection_text(sel: Mapping[str, Any]) -> str:
     return f"train group {group} selected no α ({source})"
 
 
-def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, GoalMatrix | None], list[Evaluation], list[str]]:
-    """Per protocol, the seeds x goals matrix of the usable evaluations among ``names``; and why some are not."""
+def method_matrices(
+    data: ReportData, names: Sequence[str], by_goal: bool = False
+) -> tuple[dict[str, GoalMatrix | None], list[Evaluation], list[str]]:
+    """Per protocol, the rollouts x goals (chained protocols: x sequences; ``by_goal``: goals always, for
+    per-goal figures) matrix of the usable evaluations among ``names``; and why some are not."""
     usable: list[Evaluation] = []
     missing: list[str] = []
     for name in names:
@@ -121,7 +124,7 @@ def method_matrices(data: ReportData, names: Sequence[str]) -> tuple[dict[str, G
         rows: dict[str, list[tuple[int, float]]] = {}
         for ev in usable:
             for g in ev.protocols.get(p, ()):
-                unit = sequence_unit(g.sequence) if p in CHAINED else g.episode
+                unit = sequence_unit(g.sequence) if p in CHAINED and not by_goal else g.episode
                 rows.setdefault(f"{ev.name}#r{g.rollout_seed}", []).append((unit, g.rmse_m))
         matrices[p] = goal_matrix(rows)
     return matrices, usable, missing
@@ -170,8 +173,10 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
         "missing": {},
     }
     usable: dict[str, list[Evaluation]] = {}
+    per_goal: dict[str, dict[str, GoalMatrix | None]] = {}
     for method in METHODS:
         matrices[method], usable[method], why = method_matrices(data, names[method])
+        per_goal[method] = method_matrices(data, names[method], by_goal=True)[0]
         why = (no_rl if method == "rl" else []) + why
         if why:
             entry["missing"][method] = "; ".join(why)
@@ -191,7 +196,8 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
         else:
             entry["rl_minus_baseline"][p] = paired_difference(rl, base, cfg.n_bootstrap, cfg.bootstrap_seed)
     entry["rliable"] = {
-        p: rliable_view({m: matrices[m][p] for m in METHODS}, cfg.n_bootstrap, cfg.bootstrap_seed) for p in PROTOCOLS
+        # rliable's tasks are goals (a performance profile is a share of goals), in every protocol
+        p: rliable_view({m: per_goal[m][p] for m in METHODS}, cfg.n_bootstrap, cfg.bootstrap_seed) for p in PROTOCOLS
     }
     entry["reachability"] = _reachability(usable["end_pose_replay"], matrices)
     stand_ins = {(s.get("episode"), s.get("stands_for")) for evs in usable.values() for ev in evs for s in ev.stand_ins}
