@@ -9,14 +9,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-
-from pipeline.rig.robot import RigConfig, SimRig
-from pipeline.rig.sim import SimConfig
 from gymnasium.utils.env_checker import check_env
 
 from pipeline.core.shape import rmse
 from pipeline.interop.env import DloShapeEnv
 from pipeline.interop.registration import ENV_ID, MAX_EPISODE_STEPS
+from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.sim import SimConfig
 
 
 def test_goal_env_contract_and_reward() -> None:

@@ -80,7 +80,9 @@ def _run_table_rows(rows: Sequence[Mapping[str, Any]]) -> list[list[str]]:
                         mean_std(r["rmse"], 4) if evaluated else "missing",
                         value_range(r["rmse"], 4) if evaluated else "missing",
                         mean_std(r["random"], 4) if evaluated else "missing",
-                        ("n/a" if r["inversion_success"] is None else f"{r['inversion_success']:.2f}") if evaluated else "missing",
+                        ("n/a" if r["inversion_success"] is None else f"{r['inversion_success']:.2f}")
+                        if evaluated
+                        else "missing",
                     ]
                 ),
                 *train_cells,

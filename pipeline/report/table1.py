@@ -197,7 +197,8 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
             entry["rl_minus_baseline"][p] = paired_difference(rl, base, cfg.n_bootstrap, cfg.bootstrap_seed)
     entry["rliable"] = {
         # rliable's tasks are goals (a performance profile is a share of goals), in every protocol
-        p: rliable_view({m: per_goal[m][p] for m in METHODS}, cfg.n_bootstrap, cfg.bootstrap_seed) for p in PROTOCOLS
+        p: rliable_view({m: per_goal[m][p] for m in METHODS}, cfg.n_bootstrap, cfg.bootstrap_seed)
+        for p in PROTOCOLS
     }
     entry["reachability"] = _reachability(usable["end_pose_replay"], matrices)
     stand_ins = {(s.get("episode"), s.get("stands_for")) for evs in usable.values() for ev in evs for s in ev.stand_ins}
