@@ -501,7 +501,7 @@ stages:
       - processed/models/${item.material}-${item.ratio}/${key}
       - processed/${item.material}/tracked
       - raw/sim/${item.material}
-      - processed/models/${item.material}-${item.ratio}/selection.json
+      - processed/models/${item.material}-${item.ratio}/table_runs.json
       params:
       - sim
       - rig

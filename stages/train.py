@@ -52,7 +52,7 @@ from pipeline.train.groups import (
     remove_strays,
     resolve,
 )
-from pipeline.train.runs import SELECTION_FILE
+from pipeline.train.runs import SELECTION_FILE, TABLE_RUNS_FILE
 from pipeline.train.selection import choose_alpha, selection_configs, selection_goal_scores, selection_record
 
 log = logging.getLogger("stages.train")
@@ -98,6 +98,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         trainer.train([resolve(s, alpha) for s in select], "select")
     record: Mapping[str, Any] = selection_record(args.group, group_cfg, fixed, select, protocols, choice, episodes, split)
     atomic_write_json(args.out / SELECTION_FILE, record)
+    # Which runs are Table I's, alone: evaluate_sim@<run> depends on it (a full or a sweep-point evaluation),
+    # and it changes only when the membership does, not with every candidate's score.
+    atomic_write_json(args.out / TABLE_RUNS_FILE, {"runs": record["runs"]})
 
 
 if __name__ == "__main__":

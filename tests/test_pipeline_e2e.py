@@ -50,7 +50,9 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
         result = json.loads((root / "reports/eval/sim" / f"{run_name}.json").read_text())
         assert len(result["rmse_per_shape"]) == params["evaluate"]["n_shapes"]
         assert 0.0 < result["rmse_mean"] < 0.5
-        in_table = run_name in json.loads((root / "processed/models" / group / "selection.json").read_text())["runs"]
+        in_table = run_name in json.loads((root / "processed/models" / group / "table_runs.json").read_text())["runs"]
+        table_runs = json.loads((root / "processed/models" / group / "table_runs.json").read_text())["runs"]
+        assert table_runs == json.loads((root / "processed/models" / group / "selection.json").read_text())["runs"]
         # Table I's runs run every protocol under every rollout seed; the sweep points the lighter set
         protocols = (
             params["evaluate"]["protocols"] if in_table else params["evaluate"].get("sweep_protocols", ["paper", "inversion"])

@@ -34,7 +34,7 @@ from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, eva
 from pipeline.evaluation.metrics import mlflow_metrics
 from pipeline.evaluation.policies import PolicySource, read_model_info, train_info, train_run_id, trained_source
 from pipeline.evaluation.rollout import load_online_tracker
-from pipeline.train.runs import CONFIG_FILE, SELECTION_FILE, check_name
+from pipeline.train.runs import CONFIG_FILE, TABLE_RUNS_FILE, check_name
 
 
 def add_evaluation_args(parser: argparse.ArgumentParser) -> None:
@@ -164,8 +164,9 @@ def summary_line(metrics: Mapping[str, Any]) -> str:
 
 
 def table_runs(group_dir: Path) -> list[str] | None:
-    """The Table I runs of a train group (``<group>/selection.json`` ``runs``); ``None`` without the file."""
-    path = Path(group_dir) / SELECTION_FILE
+    """The Table I runs of a train group (``<group>/table_runs.json``, selection.json's ``runs``); ``None``
+    without the file."""
+    path = Path(group_dir) / TABLE_RUNS_FILE
     if not path.is_file():
         return None
     try:

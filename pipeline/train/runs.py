@@ -38,6 +38,9 @@ STRATEGIES = ("intra", "inter", "mixed")  # goal relabelling (paper §III-C); pi
 Select = Literal["select"]  # experiments.<run>.alpha: chosen by train@<group> on selection goals
 SELECT: Select = "select"
 Alpha = float | Select  # a run's alpha: a number, or SELECT until pipeline.train.groups.resolve sets the chosen one
+TABLE_RUNS_FILE = (
+    "table_runs.json"  # processed/models/<group>/table_runs.json: only selection.json's runs (evaluate_sim depends on it)
+)
 SELECTION_FILE = "selection.json"  # processed/models/<group>/selection.json: the group's alpha choice and Table I runs
 NO_SELECTION = "no selection"  # its "source" for a group without select runs
 
