@@ -40,6 +40,7 @@ from pipeline.train.runs import (
     SELECT,
     SELECTION_FILE,
     SELECTION_GOALS_FILE,
+    TABLE_RUNS_FILE,
     WEIGHTS_FILE,
     Alpha,
     RunSpec,
@@ -343,8 +344,9 @@ def policies(out: Path) -> dict[str, tuple[bytes, int]]:
 
 def check_group(out: Path, tracked: Path, backend: str) -> dict[str, Any]:
     """The outputs of a finished stage with GROUP_RUNS: two candidates, one select run at the chosen alpha."""
-    assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE])  # no MLflow id in an output
+    assert sorted(p.name for p in out.iterdir()) == sorted([LOW, HIGH, SEL, SELECTION_FILE, TABLE_RUNS_FILE])  # no MLflow id
     selection = read_json(out / SELECTION_FILE)
+    assert read_json(out / TABLE_RUNS_FILE) == {"runs": selection["runs"]}  # what evaluate_sim depends on
     assert selection["group"] == GROUP and selection["goal_split"] == "train" and selection["source"] == selection_source("train")
     assert selection["protocols"] == ["paper", "inversion"]
     candidates = {c["alpha"]: c for c in selection["candidates"]}
