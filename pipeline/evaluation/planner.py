@@ -72,7 +72,7 @@ from pipeline.core.mdp import OBS_DIM, POSE_SLICE, SHAPE_DIM
 from pipeline.core.shape import rmse, signed_bow
 from pipeline.core.workspace import action_to_poses, poses_to_action
 from pipeline.evaluation.config import PROTOCOLS, PolicyError
-from pipeline.evaluation.policies import PLANNER, PolicySource
+from pipeline.evaluation.policies import PLANNER, PolicySource, recorded_rows
 from pipeline.rig.command import CommandLayer
 from pipeline.rig.robot import RigConfig, RigSnapshot, SimRig
 from pipeline.rig.sim import SimConfig, SimUnstableError
@@ -82,7 +82,6 @@ if TYPE_CHECKING:
     from pipeline.evaluation.evaluate import EvaluationConfigs
 
 Command = tuple[np.ndarray, np.ndarray]  # (left, right) desired poses
-TIME_TOL_S = 1e-9  # a recorded command counts from query time t when its time (from the first row) <= t + TIME_TOL_S
 
 
 @dataclass(frozen=True)
@@ -155,7 +154,7 @@ def recorded_schedule(commands: np.ndarray, n_queries: int, policy_rate_hz: floa
     if np.any(np.diff(rows[:, 0]) < 0):
         raise PolicyError("recorded commands: t_s is not sorted")
     times = np.arange(n_queries) * (1.0 / policy_rate_hz)
-    idx = np.maximum(np.searchsorted(rows[:, 0] - rows[0, 0], times + TIME_TOL_S, side="right") - 1, 0)
+    idx = recorded_rows(rows, times)
     return [action_to_poses(rows[i, 1:]) for i in idx]
 
 

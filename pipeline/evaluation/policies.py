@@ -238,8 +238,18 @@ class ReplayPolicy:
             raise PolicyError(f"replay: one observation per query, got {len(obs)}")
         t = self._query * self.period_s
         self._query += 1
-        row = max(int(np.searchsorted(self._commands[:, 0] - self._commands[0, 0], t + 1e-9, side="right")) - 1, 0)
+        row = int(recorded_rows(self._commands, np.array([t]))[0])
         return self._commands[row, 1:][None].copy()
+
+
+REPLAY_TIME_TOL_S = 1e-9  # a query at a frame's time gets that frame's command
+
+
+def recorded_rows(commands: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Row of the recorded command active at each time since the first row (``commands`` (T, 7) with
+    ``t_s`` first, sorted): the last row at or before it; after the episode, its last. The one rule of
+    the replay reference and the planner's ``recorded`` candidate."""
+    return np.maximum(np.searchsorted(commands[:, 0] - commands[0, 0], times + REPLAY_TIME_TOL_S, side="right") - 1, 0)
 
 
 # What a source adds to its metrics from its own scores: (metrics, evaluate section) -> entries.
