@@ -78,7 +78,8 @@ collect:                      # pipeline/collect/collection.py CollectConfig (pa
   p_both: 0.15
   p_inversion: 0.2            # more inversions than the paper's 0.1: test pools with both bow signs (docs/rig.md)
   p_stretch: 0.15             # both grippers to the stretch limit, small yaws: the straight goals of the balanced classes
-  settle_s: 1.0
+  settle_s: 1.0               # after the last motion, to the next point of the target_period_s grid
+  target_period_s: 0.5        # an episode's later targets and its end lie on this grid: evaluate.policy_rate_hz's period, so `replay` reproduces it
   max_motion_s: 30.0
   min_gripper_distance_m: 0.25     # the maximum is rig.max_gripper_distance_m (the command layer's)
   fov_margin_m: 0.03
@@ -148,7 +149,7 @@ augment:                      # pipeline/dataset/relabel.py AugmentConfig (paper
 
 train:                        # pipeline/train/config.py TrainConfig, shared by every train@<group>
   td3plusbc:                  # TD3PlusBCHyperparams: what a run learns (its fingerprint); d3rlpy TD3PlusBCConfig names
-    n_steps: 8000             # paper: 1e6 (profiles/paper.yaml); 3000 before both cores were used, 6000 before execution.workers
+    n_steps: 6000             # paper: 1e6 (profiles/paper.yaml); 8000 before issue 25 (rollout seeds, planner: the 60 min budget; 3k-20k steps learn alike, docs/benchmarks.md)
     n_steps_per_epoch: 500
     checkpoint_every_steps: 1000  # a multiple of n_steps_per_epoch (a resume then logs the same epoch means)
     batch_size: 256
@@ -228,7 +229,7 @@ evaluate:                     # pipeline/evaluation/config.py EvaluateConfig (pa
   n_single_goals: 6           # single protocol in sim mode: the first N test goals in collection order (0: all 40)
   n_single_goals_robot: 2
   n_from_source_goals: 8      # from_source (sim only): the first N test goals, each from its source episode's recorded start
-  from_source_margin_s: 1.0   # a from_source goal is held its source episode's duration + this
+  from_source_margin_s: 0.0   # a from_source goal is held its source episode's duration + this (0: the time its recorded commands took)
   rollout_seeds: 3            # every sequence of every policy, K times: seed 0 as is, r > 0 with the start perturbed
   rollout_seeds_robot: 1
   selection_rollout_seeds: 1  # on selection goals (every candidate alike)

@@ -47,7 +47,6 @@ evaluate:
   n_single_goals_robot: 1
   single_hold_s: 2.0
   n_from_source_goals: 2
-  from_source_margin_s: 0.5
   rollout_seeds: 2      # the mechanism at the least cost (the default runs 3)
 baseline:
   tuning: {k_per_m: [1.0, 10.0], gain: [1.0]}

@@ -247,8 +247,10 @@ def test_collect_summary(collection: tuple[Path, dict], cfg: Configs) -> None:
     for e in episodes:
         assert e["session"] == 0
         assert e["n_targets"] == (2 if e["mode"] == "inversion" else 1)
-        budget = e["n_targets"] * cfg.collect.max_motion_s + cfg.collect.settle_s + 1 / cfg.logs.rate_hz
+        period = cfg.collect.target_period_s
+        budget = e["n_targets"] * (cfg.collect.max_motion_s + period) + cfg.collect.settle_s
         assert cfg.collect.settle_s < e["duration_s"] <= budget + 1e-9
+        assert e["duration_s"] / period == pytest.approx(round(e["duration_s"] / period), abs=1e-9)  # ends on the grid
     for a, b in zip(episodes, episodes[1:], strict=False):
         assert b["bow_start_m"] == a["bow_end_m"]  # no reset between episodes
     inv = [e for e in episodes if e["mode"] == "inversion"]
@@ -357,6 +359,28 @@ def test_mcap_contract_read_back_with_rosbags(collection: tuple[Path, dict], cfg
             assert first_pose[0] == previous_end["t"]
             assert _plain(first_pose[1].pose) == _plain(previous_end["pose"])
         previous_end = {"t": by_topic[topics.left_pose][-1][0], "pose": by_topic[topics.left_pose][-1][1].pose}
+
+
+def test_targets_and_the_end_lie_on_the_policy_grid_and_their_frame_carries_them(cfg: Configs, tmp_path: Path) -> None:
+    """An inversion episode (two targets, no camera): its second target and its end lie on the
+    ``target_period_s`` grid from its start, and the command logged at each target's instant is
+    that target, so that a replay at the policy rate sends every recorded command on time."""
+    seed = next(s for s in range(1000) if sample_mode(np.random.default_rng([s, 0]), cfg.collect) == "inversion")
+    _collect(cfg, tmp_path, seed=seed, n_episodes=1, camera=False, max_motion_s=30.0)
+    _, msgs = _read(tmp_path / "episode_000000.mcap")
+    events = [(t, json.loads(m.data)) for topic, t, m in msgs if topic == cfg.logs.topics.events]
+    assert [e["type"] for _, e in events] == ["start", "target", "target", "end"]
+    period_ns = round(cfg.collect.target_period_s * 1e9)
+    t0 = events[0][0]
+    assert [(t - t0) % period_ns for t, _ in events] == [0, 0, 0, 0]
+    assert events[2][0] > events[1][0] and events[3][0] - events[2][0] >= cfg.collect.settle_s * 1e9
+    cmd = {t: m for topic, t, m in msgs if topic == cfg.logs.topics.left_cmd}
+    for t, e in events[1:3]:
+        pose = cmd[t].pose
+        np.testing.assert_allclose([pose.position.x, pose.position.y, _yaw(pose.orientation)], e["left"], atol=1e-12)
+        before = cmd.get(t - round(1e9 / cfg.logs.rate_hz))
+        if before is not None:  # the tick before still carries the previous command
+            assert [before.pose.position.x, before.pose.position.y] != [pose.position.x, pose.position.y]
 
 
 @pytest.mark.slow

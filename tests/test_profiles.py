@@ -84,6 +84,6 @@ def test_a_bad_profile_is_one_error_line(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["huge", "--in-place", "--params", str(params), "--profiles", str(REPO / "profiles")]) == 2
     err = capsys.readouterr().err.splitlines()
     assert err == ["error: profile: unknown profile 'huge' (known: none)"] + [
-        "error: profile: unknown profile 'huge' (known: data_curve, paper, tiny)"
+        f"error: profile: unknown profile 'huge' (known: {', '.join(sorted(f.stem for f in (REPO / 'profiles').glob('*.yaml')))})"
     ]
     assert params.read_bytes() == before

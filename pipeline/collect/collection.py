@@ -7,13 +7,18 @@ sequence inverts the DLO's curvature; with ``p_stretch`` (0.15) both grippers
 go to the stretch limit (``rig.max_gripper_distance_m``, at most 3 mm less)
 with small yaws, which ends as straight as the rig can make the rope (the
 balanced test classes need straight goals; a 0.55 m rope at 0.545 m still
-sags >= 3 cm). Every target passes the command layer
+sags >= 3 cm). An episode's later targets are sent on the ``target_period_s``
+grid from its start (the policy period), so that its recorded commands replay
+exactly at the policy rate (the ``replay`` reference); so does its end. Every target passes the command layer
 (:mod:`pipeline.rig.command`), as every evaluated action does, and the rig's
 rate-limited motion law (:mod:`pipeline.rig.control`). Targets are rejected
 unless the grippers stay between ``min_gripper_distance_m`` and the stretch
 limit apart and the DLO's largest possible bow stays inside the camera's field
-of view. The episode ends when the motion completes and the rope has settled;
-its final shape is the goal.
+of view. The episode ends ``settle_s`` after the motion completes, on the
+``target_period_s`` grid (the next point at or after): its final shape is the
+goal, and the from_source protocol holds it exactly the episode's duration.
+(The soft rope keeps creeping about 1 mm per 0.5 s on the table after a
+motion, MuJoCo's soft contacts: docs/rig.md.)
 
 Sessions. The episodes 0..n-1 are split into ``sessions`` contiguous blocks
 (``np.array_split`` sizes), like days at a real rig. Each session starts
@@ -92,7 +97,8 @@ class CollectConfig:
     p_both: float = 0.15
     p_inversion: float = 0.2
     p_stretch: float = 0.15
-    settle_s: float = 1.0
+    settle_s: float = 1.0  # after the last motion, up to the next target_period_s grid point
+    target_period_s: float = 0.5  # an episode's later targets and its end lie on this grid (the policy period: replayable)
     max_motion_s: float = 30.0
     min_gripper_distance_m: float = 0.25
     fov_margin_m: float = 0.03
@@ -116,6 +122,7 @@ class CollectConfig:
             f"mode probabilities must sum to 1, got {terms} = {total:g}",
         )
         check_range(self.settle_s, f"{prefix}.settle_s", lo=0.0, hi=600.0)
+        check_range(self.target_period_s, f"{prefix}.target_period_s", lo=0.0, hi=60.0)
         check_range(self.max_motion_s, f"{prefix}.max_motion_s", lo=0.5, hi=3600.0)
         check_range(self.min_gripper_distance_m, f"{prefix}.min_gripper_distance_m", lo=0.0)
         check_range(self.fov_margin_m, f"{prefix}.fov_margin_m", lo=0.0)
@@ -138,6 +145,8 @@ def check_against_sim(cfg: CollectConfig, sim_cfg: SimConfig, rig_cfg: RigConfig
     check(abs(steps - round(steps)) < 1e-6, "rig.control.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
     steps = 1.0 / (log_cfg.rate_hz * sim_cfg.timestep_s)
     check(abs(steps - round(steps)) < 1e-6, "logs.rate_hz", f"not a whole number of {sim_cfg.timestep_s} s physics steps")
+    ticks = cfg.target_period_s * log_cfg.rate_hz
+    check(abs(ticks - round(ticks)) < 1e-6, "collect.target_period_s", f"not a whole number of {log_cfg.rate_hz} Hz log ticks")
     ratio = log_cfg.rate_hz / log_cfg.camera_rate_hz
     check(abs(ratio - round(ratio)) < 1e-6, "logs.camera_rate_hz", "must divide logs.rate_hz")
 
@@ -327,13 +336,24 @@ class EpisodeRecorder:
             assert ok
             writer.write_camera(t_ns, jpeg.tobytes(), depth_mm, self.K)
 
-    def run_for(self, writer: LogWriter, duration_s: float, until_done: bool) -> None:
-        n = max(1, int(math.ceil(duration_s / (self.steps_per_log * self.sim_cfg.timestep_s))))
-        for _ in range(n):
+    @property
+    def tick_s(self) -> float:
+        return self.steps_per_log * self.sim_cfg.timestep_s
+
+    def run_motion(self, writer: LogWriter, max_s: float, t0_ns: int, period_s: float, min_s: float = 0.0) -> None:
+        """Log ticks until the motion is done, at least ``min_s`` has passed and the tick lies on the
+        ``period_s`` grid from ``t0_ns`` (any tick when 0), or ``max_s`` has passed. The tick it
+        stops on is not logged: the caller sends the next target first, so that the frame at a
+        command's instant carries it (as the first frame does), the rule a replay of the recorded
+        commands at the policy rate follows."""
+        period = max(1, int(round(period_s / self.tick_s)))
+        n_min = int(math.ceil(min_s / self.tick_s - 1e-9))
+        for j in range(1, max(1, int(math.ceil(max_s / self.tick_s - 1e-9))) + 1):
             self.rig.advance(self.steps_per_log)
-            self.log_tick(writer)
-            if until_done and self.rig.motion_done():
+            on_grid = round((self.rig.time_ns() - t0_ns) / (self.tick_s * 1e9)) % period == 0
+            if (j >= n_min and self.rig.motion_done() and on_grid) or j * self.tick_s >= max_s - 1e-9:
                 return
+            self.log_tick(writer)
 
 
 @dataclass(frozen=True)
@@ -526,7 +546,7 @@ def run_episode(
     bow_start = signed_bow(rig.sim.shape())
     targets = sample_targets(rng, mode, left, right, bow_start, cfg, sim_cfg, rig_cfg)
     path = episode_file(out_dir, k)
-    t0 = rig.time_s
+    t0, t0_ns = rig.time_s, rig.time_ns()
     with LogWriter(path, log_cfg) as writer:
         writer._writer.add_metadata("rig", {"source": "sim", "material": material, "episode": str(k), "session": str(session)})
         t_ns = rig.time_ns()
@@ -537,10 +557,11 @@ def run_episode(
             rig.send_desired(tl, tr)
             dl, dr = rig.desired_poses()
             writer.write_event(rig.time_ns(), {"type": "target", "episode": k, "left": dl.tolist(), "right": dr.tolist()})
-            if i == 0:
-                recorder.log_tick(writer)  # the episode's first frame already carries its command
-            recorder.run_for(writer, cfg.max_motion_s, until_done=True)
-        recorder.run_for(writer, cfg.settle_s, until_done=False)
+            recorder.log_tick(writer)  # the frame at a command's instant carries it
+            recorder.run_motion(writer, cfg.max_motion_s, t0_ns, cfg.target_period_s if i + 1 < len(targets) else 0.0)
+        recorder.log_tick(writer)  # the motion's end
+        recorder.run_motion(writer, cfg.settle_s + cfg.target_period_s, t0_ns, cfg.target_period_s, min_s=cfg.settle_s)
+        recorder.log_tick(writer)  # the episode's end, on the grid
         writer.write_event(rig.time_ns(), {"type": "end", "episode": k})
         writer.commit()
     save_snapshot(_state_file(out_dir, k), rig.snapshot())

@@ -73,7 +73,7 @@ class EvaluateConfig:
     n_single_goals: int = 6  # single protocol in sim mode: the first N goals in collection order (0: every goal)
     n_single_goals_robot: int = 2  # the same in robot mode (0: none)
     n_from_source_goals: int = 8  # from_source protocol (sim only): the first N goals in collection order (0: every goal)
-    from_source_margin_s: float = 1.0  # a from_source goal is held its source episode's duration + this (rounded up to a query)
+    from_source_margin_s: float = 0.0  # a from_source goal is held its source episode's duration + this (rounded up to a query)
     rollout_seeds: int = 3  # every sequence of every policy runs this many times: seed 0 as is, seed r > 0 perturbed
     rollout_seeds_robot: int = 1  # the same in robot mode (renders and tracks online)
     selection_rollout_seeds: int = 1  # the same on selection goals (tuning k/gain, choosing alpha): every candidate alike

@@ -114,7 +114,7 @@ class Goal:
     commands: np.ndarray | None = field(
         default=None, compare=False
     )  # (T, 7): [t_s, xl, yl, xr, yr, yaw_l, yaw_r] per 10 Hz frame
-    duration_s: float | None = None  # the source episode's length (its last frame's time + one frame)
+    duration_s: float | None = None  # the source episode's length: its last frame's time (its goal) from its first
 
 
 def check_shape(values: Any, what: str) -> np.ndarray:
@@ -191,8 +191,7 @@ def load_goal_pool(
         times = np.asarray(table.column("timestamp").to_numpy(), dtype=np.float64)
         cmd_l, cmd_r = column_array(table, "cmd_left"), column_array(table, "cmd_right")
         commands = np.column_stack([times, cmd_l[:, :2], cmd_r[:, :2], cmd_l[:, 2], cmd_r[:, 2]])
-        step = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
-        goals.append(replace(goal, commands=commands, duration_s=float(times[-1] - times[0] + step)))
+        goals.append(replace(goal, commands=commands, duration_s=float(times[-1] - times[0])))
     return goals
 
 

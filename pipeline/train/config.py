@@ -37,7 +37,7 @@ PRECISIONS = ("fp32", "bf16", "auto")  # pipeline.train.stacked.options.PRECISIO
 class TD3PlusBCHyperparams:
     """``train.td3plusbc``: TD3+BC's hyperparameters, networks, optimiser and step budget (shared by all runs)."""
 
-    n_steps: int = 8000  # gradient steps (paper: 1e6, profiles/paper.yaml)
+    n_steps: int = 6000  # gradient steps (paper: 1e6, profiles/paper.yaml)
     n_steps_per_epoch: int = 500  # losses are averaged and logged once per epoch
     checkpoint_every_steps: int = 1000  # full-model checkpoint interval: a multiple of n_steps_per_epoch
     batch_size: int = 256
