@@ -8,9 +8,9 @@ Run in a repository after a default ``dvc repro`` (it reads
 with the stacked trainer (the default ``train`` section, ``n_steps`` = the
 largest budget), exports every seed at every budget on the way (the same
 run: a 3000-step snapshot of a 20000-step run is the 3000-step run), and
-evaluates each snapshot on the test goals with the ``paper`` and ``single``
-protocols. Prints, per budget, RL's mean RMSE with its two-way bootstrap CI
-over seeds x goals and the paired difference RL - baseline per goal with
+evaluates each snapshot on the test goals with the ``paper``, ``single`` and ``from_source``
+protocols (the last from ``raw/sim/<material>``'s recorded starts). Prints, per budget, RL's mean
+RMSE with its two-way bootstrap CI over rollouts x goals and the paired difference RL - baseline per goal with
 its CI (pipeline/report/stats.py), next to the tuned baseline.
 ``--relabel-actions cut_pose`` rebuilds the dataset with that relabelling
 first (the ablation of ``augment.relabel_actions``); ``--precision fp32``
@@ -39,14 +39,14 @@ from pipeline.dataset.relabel import AugmentConfig, augment_tracked, read_datase
 from pipeline.evaluation.evaluate import EvaluationConfigs, EvaluationPaths, evaluate_policy  # noqa: E402
 from pipeline.evaluation.policies import trained_source  # noqa: E402
 from pipeline.report.inputs import Evaluation, read_evaluation  # noqa: E402
-from pipeline.report.stats import bootstrap_mean, goal_matrix, paired_difference  # noqa: E402
+from pipeline.report.stats import goal_matrix, versus_line  # noqa: E402
 from pipeline.train.config import TrainConfig  # noqa: E402
 from pipeline.train.d3rlpy_backend import TrainResult, TransitionSampler, observation_stats  # noqa: E402
 from pipeline.train.export import export_model  # noqa: E402
 from pipeline.train.runs import RunSpec  # noqa: E402
 from pipeline.train.stacked import StackedConfig, export_run, init_trainer  # noqa: E402
 
-PROTOCOLS = ("paper", "single")
+PROTOCOLS = ("paper", "single", "from_source")
 
 
 def evaluation(path: Path, name: str, material: str) -> Evaluation:
@@ -116,21 +116,14 @@ def main() -> int:
         for spec in specs:
             model = work / f"{step}" / spec.run
             out = work / f"{step}" / f"{spec.run}.json"
-            paths = EvaluationPaths(tracked, out, None, work / f"{step}" / f"{spec.run}-logs")
+            paths = EvaluationPaths(tracked, out, None, work / f"{step}" / f"{spec.run}-logs", REPO / "raw/sim" / args.material)
             evaluate_policy(trained_source(spec.run, model, args.material, {}), "sim", paths, cfgs)
             evals.append(evaluation(out, spec.run, args.material))
         for p in PROTOCOLS:
             rl = goal_matrix({ev.name: [(g.episode, g.rmse_m) for g in ev.protocols[p]] for ev in evals})
             base = goal_matrix({"baseline": [(g.episode, g.rmse_m) for g in baseline.protocols[p]]})
             assert rl is not None and base is not None
-            ci = bootstrap_mean(rl, args.n_bootstrap, 0)
-            diff = paired_difference(rl, base, args.n_bootstrap, 0)
-            print(
-                f"{step:>6} steps  {p:<6}  RL {rl.values.mean():.4f} [{ci[0]:.4f}, {ci[1]:.4f}]  "
-                f"baseline {base.values.mean():.4f}  RL - baseline {diff['mean']:+.4f} "
-                f"[{diff['ci95'][0]:+.4f}, {diff['ci95'][1]:+.4f}]",
-                flush=True,
-            )
+            print(f"{step:>6} steps  {p:<6}  {versus_line(rl, base, args.n_bootstrap, 0)}", flush=True)
     print(json.dumps({"work": str(work)}))
     return 0
 

@@ -38,7 +38,7 @@ from pipeline.evaluation.policies import PolicySource, baseline_source, referenc
 from pipeline.evaluation.servo import BaselineConfig  # noqa: E402
 from pipeline.evaluation.tuning import apply_selection, read_selection  # noqa: E402
 from pipeline.report.inputs import Evaluation, read_evaluation  # noqa: E402
-from pipeline.report.stats import bootstrap_mean, goal_matrix, paired_difference  # noqa: E402
+from pipeline.report.stats import goal_matrix, versus_line  # noqa: E402
 from pipeline.train.config import TrainConfig  # noqa: E402
 from pipeline.train.export import export_model  # noqa: E402
 from pipeline.train.runs import RunSpec  # noqa: E402
@@ -165,13 +165,7 @@ def main() -> int:
         print(f"{p}: {refs}")
         for n, evals in rows:
             rl = matrix(evals, p)
-            ci = bootstrap_mean(rl, args.n_bootstrap, 0)
-            diff = paired_difference(rl, base, args.n_bootstrap, 0)
-            print(
-                f"  N={n:>5}  RL {rl.values.mean():.4f} [{ci[0]:.4f}, {ci[1]:.4f}]  RL - baseline {diff['mean']:+.4f} "
-                f"[{diff['ci95'][0]:+.4f}, {diff['ci95'][1]:+.4f}]",
-                flush=True,
-            )
+            print(f"  N={n:>5}  {versus_line(rl, base, args.n_bootstrap, 0)}", flush=True)
     print(json.dumps({"work": str(work)}))
     return 0
 

@@ -29,12 +29,13 @@ sys.path.insert(0, str(REPO))
 from pipeline.core.config import ConfigError, Params  # noqa: E402
 from pipeline.core.mdp import make_observation  # noqa: E402
 from pipeline.core.shape import rmse, shape_class, signed_bow  # noqa: E402
-from pipeline.core.workspace import action_to_poses, poses_to_action  # noqa: E402
+from pipeline.core.workspace import action_to_poses  # noqa: E402
 from pipeline.evaluation.config import EvaluateConfig  # noqa: E402
 from pipeline.evaluation.planner import PlannerConfig, SimPlanner  # noqa: E402
 from pipeline.evaluation.protocol import Goal  # noqa: E402
 from pipeline.rawlog.contract import LogConfig  # noqa: E402
 from pipeline.rig.robot import RigConfig, SimRig  # noqa: E402
+from pipeline.rig.script import run_script  # noqa: E402
 from pipeline.rig.sim import SimConfig  # noqa: E402
 
 # (t_s, left, right) targets from the start: a convex bow, a concave one, an S, a two-step bow.
@@ -61,21 +62,6 @@ def configs(path: Path) -> tuple[SimConfig, RigConfig, LogConfig, EvaluateConfig
         return SimConfig(), RigConfig(), LogConfig(), EvaluateConfig(), f"dataclass defaults ({path} did not load: {exc})"
 
 
-def record(rig: SimRig, motion: list, duration_s: float) -> np.ndarray:
-    """Drive ``rig`` through ``motion``; its commands as 10 Hz rows [t_s, xl, yl, xr, yr, yaw_l, yaw_r]."""
-    rows, i = [], 0
-    cmd = rig.desired_poses()
-    for n in range(int(round(duration_s * 10))):
-        t = n / 10
-        while i < len(motion) and motion[i][0] <= t + 1e-9:
-            cmd = rig.layer.apply(np.array(motion[i][1]), np.array(motion[i][2]))
-            rig.send_desired(*cmd)
-            i += 1
-        rows.append([t, *poses_to_action(*cmd)])
-        rig.wait(0.1)
-    return np.array(rows)
-
-
 def make_goal(episode: int, rig: SimRig, commands: np.ndarray, straight_tol_m: float) -> Goal:
     shape = rig.sim.shape()
     left, right = rig.measured_poses()
@@ -99,7 +85,7 @@ def main() -> None:
     goals = []
     for k, motion in enumerate(MOTIONS[: args.goals]):
         rig.reset_start()
-        goals.append(make_goal(k, rig, record(rig, motion, hold_s), eval_cfg.straight_tol_m))
+        goals.append(make_goal(k, rig, run_script(rig, motion, hold_s), eval_cfg.straight_tol_m))
 
     t0 = time.perf_counter()
     planner = SimPlanner.from_configs(sim_cfg, rig_cfg, eval_cfg, log_cfg, args.material, cfg)

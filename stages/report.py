@@ -62,8 +62,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "report", cfg.experiment, f"report-{cfg.mode}", mlflow_params, inputs=[p for p in inputs if p.exists()]
     ) as run:
         prov = Provenance(sha, dirty, str(args.params))
-        written = write_report(data, args.out, prov)
         table = table1(data)
+        written = write_report(data, args.out, prov, table)
         missing = data.missing()
         run.log_metrics({**table1_metrics(table), "report/n_missing": len(missing), "report/n_usable": data.n_usable()})
         run.set_tags({"report.missing": "; ".join(f"{what}: {m.reason}" for what, m in missing)[:5000] or None})

@@ -81,6 +81,19 @@ def test_tiny_profile_runs_every_stage(tiny_repo: tuple[Path, dict[str, str], st
     assert (root / "reports/index.html").stat().st_size > 0
     table = json.loads((root / "reports/table1.json").read_text())
     assert set(table) == set(params["materials"])
+    methods = ("rl", "baseline", "do_nothing", "end_pose_replay", "replay", "sim_planner")
+    for material, entry in table.items():
+        for method in methods:
+            for protocol, cell in entry[method].items():
+                if cell["n_goals"]:  # every scored cell says how many runs and rollout seeds it pools
+                    runs = len(entry["runs"]["rl"]) if method == "rl" else 1
+                    counts = (cell["n_runs"], cell["n_rollout_seeds"], cell["n_seeds"])
+                    assert counts == (runs, params["evaluate"]["rollout_seeds"], runs * params["evaluate"]["rollout_seeds"]), (
+                        material,
+                        method,
+                        protocol,
+                        counts,
+                    )
 
 
 def _poses(log: Path, topics: Any) -> dict[str, list[np.ndarray]]:

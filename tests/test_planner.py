@@ -34,6 +34,7 @@ try:  # the replay reference (evaluation's `replay` policy); the local Replay be
 except ImportError:  # pragma: no cover
     ReplayPolicy = None
 from pipeline.rig.robot import RigConfig, SimRig
+from pipeline.rig.script import run_script
 from pipeline.rig.sim import SimConfig
 
 SIM, RIG = SimConfig(), RigConfig()
@@ -59,21 +60,6 @@ MOTIONS = {
 }
 
 
-def record_motion(rig: SimRig, motion: list[tuple[float, list[float], list[float]]], duration_s: float) -> np.ndarray:
-    """Drive ``rig`` from its state through ``motion``; the commands as 10 Hz rows ``[t_s, xl, yl, xr, yr, yaw_l, yaw_r]``."""
-    rows, i, t = [], 0, 0.0
-    cmd = rig.desired_poses()
-    for n in range(int(round(duration_s * 10))):
-        t = n / 10
-        while i < len(motion) and motion[i][0] <= t + 1e-9:
-            cmd = rig.layer.apply(np.array(motion[i][1]), np.array(motion[i][2]))
-            rig.send_desired(*cmd)
-            i += 1
-        rows.append([t, *poses_to_action(*cmd)])
-        rig.wait(0.1)
-    return np.array(rows)
-
-
 def make_goal(episode: int, rig: SimRig, commands: np.ndarray | None) -> Any:
     shape = rig.sim.shape()
     left, right = rig.measured_poses()
@@ -93,7 +79,7 @@ def goals(rig: SimRig) -> list[Any]:
     out = []
     for k, motion in enumerate(MOTIONS.values()):
         rig.reset_start()
-        commands = record_motion(rig, motion, HOLD_S)
+        commands = run_script(rig, motion, HOLD_S)
         out.append(make_goal(k, rig, commands))
     return out
 

@@ -355,8 +355,11 @@ def test_report_stage_writes_table_figures_html_and_mlflow_run(inputs: Inputs, s
                     "n_goals",
                     "share_of_do_nothing_removed",
                     "unit",
+                    "n_runs",
+                    "n_rollout_seeds",
                 }
                 assert cell["n_seeds"] == (len(rl_runs) if method == "rl" else 1)
+                assert (cell["n_runs"], cell["n_rollout_seeds"]) == (cell["n_seeds"], 1)  # one rollout seed each
                 assert cell["n_goals"] == N_GOALS[protocol]
                 lo, hi = cell["ci95"]
                 assert lo <= cell["mean"] <= hi and cell["min"] <= lo and hi <= cell["max"]

@@ -131,11 +131,14 @@ def manifest(data: ReportData, prov: Provenance, table: Mapping[str, Any] | None
     }
 
 
-def write_report(data: ReportData, out_dir: Path, prov: Provenance) -> list[Path]:
-    """Write every report output into ``out_dir``; returns their paths (plots/ as one folder)."""
+def write_report(data: ReportData, out_dir: Path, prov: Provenance, table: Mapping[str, Any] | None = None) -> list[Path]:
+    """Write every report output into ``out_dir``; returns their paths (plots/ as one folder).
+
+    ``table``: :func:`table1` of ``data`` where the caller has it already (its bootstraps are most of
+    a report's time); computed here otherwise."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = table1(data)
+    table = table if table is not None else table1(data)
     figures = make_figures(data)
     written: list[Path] = []
 

@@ -141,3 +141,14 @@ def paired_difference(a: GoalMatrix, b: GoalMatrix, n_resamples: int, seed: int)
         "n_seeds": [xa.n_seeds, xb.n_seeds],
         "share_of_goals_better": float(np.mean(per_goal < 0)),
     }
+
+
+def versus_line(a: GoalMatrix, b: GoalMatrix, n_resamples: int, seed: int, names: tuple[str, str] = ("RL", "baseline")) -> str:
+    """One printed line: ``a``'s mean [CI], ``b``'s mean, and the paired ``a - b`` [CI] (the curves' benchmarks)."""
+    ci = bootstrap_mean(a, n_resamples, seed)
+    diff = paired_difference(a, b, n_resamples, seed)
+    lo, hi = diff["ci95"]
+    return (
+        f"{names[0]} {a.values.mean():.4f} [{ci[0]:.4f}, {ci[1]:.4f}]  {names[1]} {b.values.mean():.4f}  "
+        f"{names[0]} - {names[1]} {diff['mean']:+.4f} [{lo:+.4f}, {hi:+.4f}]"
+    )

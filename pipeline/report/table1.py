@@ -130,6 +130,15 @@ def method_matrices(
     return matrices, usable, missing
 
 
+def rollout_counts(x: GoalMatrix | None) -> dict[str, int]:
+    """A cell's rows (``<evaluation>#r<rollout seed>``, :func:`method_matrices`) as ``n_runs`` (training
+    runs or one deterministic policy) and ``n_rollout_seeds`` (rollout seeds each was scored under)."""
+    if x is None:
+        return {"n_runs": 0, "n_rollout_seeds": 0}
+    pairs = [str(row).rsplit("#r", 1) for row in x.seeds]
+    return {"n_runs": len({run for run, _ in pairs}), "n_rollout_seeds": len({seed for _, seed in pairs})}
+
+
 def sequence_unit(sequence: str) -> int:
     """The column of a chained protocol's goal: its sequence's index (``paper`` and ``inversion`` 0,
     ``random_004`` 5), whatever the rollout seed (``_r<r>``)."""
@@ -187,6 +196,7 @@ def material_table(data: ReportData, material: str) -> dict[str, Any]:
             cell = cell_stats(x, cfg.n_bootstrap, cfg.bootstrap_seed)
             cell["share_of_do_nothing_removed"] = _share_removed(x, matrices["do_nothing"][p])
             cell["unit"] = "sequence" if p in CHAINED else "goal"  # the bootstrap's columns
+            cell.update(rollout_counts(x))
             entry[method][p] = cell
     entry["rl_minus_baseline"] = {}
     for p in PROTOCOLS:
